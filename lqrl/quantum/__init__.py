@@ -1,0 +1,31 @@
+"""A torch-native statevector engine for small variational circuits.
+
+`VQC` is the policy circuit of the paper as an nn.Module; `circuit` holds the same circuit as
+pure functions of its angles; `statevector` the matrix-free gate operations; `gates` the gate
+matrices; `gradients` the parameter-shift and finite-difference autograd Functions.
+"""
+
+from lqrl.quantum.circuit import CircuitSpec, expval_fused, expval_gates, run_gates
+from lqrl.quantum.gates import cnot, cz, hadamard, pauli_z, rx, ry, rz
+from lqrl.quantum.gradients import finite_diff, parameter_shift
+from lqrl.quantum.qasm import to_qasm
+from lqrl.quantum.vqc import DIFF_METHODS, VQC
+
+__all__ = [
+    "DIFF_METHODS",
+    "VQC",
+    "CircuitSpec",
+    "cnot",
+    "cz",
+    "expval_fused",
+    "expval_gates",
+    "finite_diff",
+    "hadamard",
+    "parameter_shift",
+    "pauli_z",
+    "run_gates",
+    "rx",
+    "ry",
+    "rz",
+    "to_qasm",
+]

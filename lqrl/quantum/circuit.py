@@ -1,0 +1,205 @@
+"""The paper's variational circuit (section III-E) as pure functions of its angles.
+
+Structure: an encoding block (one rotation per qubit, angle phi_i), then `n_layers` layers, each
+R_x, R_y, R_z on every qubit followed by an entangler, then <Z> on the readout wire. With data
+re-uploading the encoding block is repeated before every layer.
+
+Angles enter as two tensors that broadcast against each other:
+- encoding angles `phi` of shape [*b, R, n]: R = n_layers with re-uploading, else 1;
+- trainable weights `w` of shape [*b', n_layers, n, 3]: (x, y, z) rotation angles per qubit.
+The output <Z> has shape broadcast(b, b'). Rows of either batch are independent circuits, which is
+what lets parameter-shift and finite differences evaluate every shifted circuit in one call.
+
+Two evaluators compute the same number: `expval_gates` runs the statevector gate by gate (the
+reference, valid for everything); `expval_fused` uses that the trainable block does not depend
+on the input without re-uploading: <Z> = psi(phi)^H M psi(phi), M = U^H Z U, with psi(phi) the
+product encoding state and U the trainable block's 2^n x 2^n unitary, built once per call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import torch
+from torch import Tensor
+
+from lqrl.quantum import gates
+from lqrl.quantum import statevector as sv
+
+ENTANGLERS = ("ring", "linear", "none")
+ENCODINGS = ("rx", "ry")
+
+
+@dataclass(frozen=True)
+class CircuitSpec:
+    """The circuit's structure; angles are passed separately.
+
+    Attributes:
+        n_qubits: register size, >= 1.
+        n_layers: trainable layers, >= 1.
+        entangler: "ring" (CNOT i -> i+1 mod n; for two qubits one CNOT 0 -> 1), "linear"
+            (CNOT i -> i+1, no wrap) or "none".
+        readout: wire whose <Z> is the output.
+        encoding: rotation that loads phi_i onto qubit i, "ry" (the paper's) or "rx".
+        reupload: repeat the encoding before every layer.
+    """
+
+    n_qubits: int = 3
+    n_layers: int = 2
+    entangler: str = "ring"
+    readout: int = 0
+    encoding: str = "ry"
+    reupload: bool = False
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.n_qubits, int) or self.n_qubits < 1:
+            raise ValueError(f"n_qubits must be an integer >= 1, got {self.n_qubits!r}")
+        if not isinstance(self.n_layers, int) or self.n_layers < 1:
+            raise ValueError(f"n_layers must be an integer >= 1, got {self.n_layers!r}")
+        if self.entangler not in ENTANGLERS:
+            raise ValueError(f"entangler must be one of {ENTANGLERS}, got {self.entangler!r}")
+        if self.encoding not in ENCODINGS:
+            raise ValueError(f"encoding must be one of {ENCODINGS}, got {self.encoding!r}")
+        if not isinstance(self.readout, int) or not 0 <= self.readout < self.n_qubits:
+            raise ValueError(
+                f"readout wire {self.readout!r} is out of range for {self.n_qubits} qubits "
+                f"(0..{self.n_qubits - 1})"
+            )
+
+    @property
+    def encoding_repeats(self) -> int:
+        """R, the number of encoding blocks."""
+        return self.n_layers if self.reupload else 1
+
+    @property
+    def weight_shape(self) -> tuple[int, int, int]:
+        return (self.n_layers, self.n_qubits, 3)
+
+    @cached_property
+    def cnot_pairs(self) -> tuple[tuple[int, int], ...]:
+        """(control, target) of each entangling CNOT, in order of application."""
+        n = self.n_qubits
+        if self.entangler == "none" or n == 1:
+            return ()
+        if self.entangler == "linear" or n == 2:
+            return tuple((i, i + 1) for i in range(n - 1))
+        return tuple((i, (i + 1) % n) for i in range(n))
+
+    @cached_property
+    def entangler_permutation(self) -> tuple[int, ...]:
+        """The entangler as a basis permutation: (E psi)[i] = psi[perm[i]] on flattened indices."""
+        n = self.n_qubits
+        perm = list(range(2**n))
+        # Composing from the last CNOT inwards: E = C_k ... C_1, and each C is its own inverse.
+        for control, target in reversed(self.cnot_pairs):
+            c_bit, t_bit = 1 << (n - 1 - control), 1 << (n - 1 - target)
+            perm = [p ^ t_bit if p & c_bit else p for p in perm]
+        return tuple(perm)
+
+    def check_angles(self, phi: Tensor, weights: Tensor) -> None:
+        """Raise ValueError unless phi is [*b, R, n] and weights [*b', n_layers, n, 3]."""
+        r, n = self.encoding_repeats, self.n_qubits
+        if phi.dim() < 2 or tuple(phi.shape[-2:]) != (r, n):
+            raise ValueError(
+                f"encoding angles must have shape [*batch, {r}, {n}], got {tuple(phi.shape)}"
+            )
+        if weights.dim() < 3 or tuple(weights.shape[-3:]) != self.weight_shape:
+            raise ValueError(
+                f"weights must have shape [*batch, {', '.join(map(str, self.weight_shape))}], "
+                f"got {tuple(weights.shape)}"
+            )
+        try:
+            torch.broadcast_shapes(phi.shape[:-2], weights.shape[:-3])
+        except RuntimeError:
+            raise ValueError(
+                f"batch shapes of encoding angles {tuple(phi.shape[:-2])} and weights "
+                f"{tuple(weights.shape[:-3])} do not broadcast"
+            ) from None
+
+
+def run_gates(spec: CircuitSpec, phi: Tensor, weights: Tensor) -> Tensor:
+    """The final statevector [*broadcast(b, b'), 2, ..., 2], applied gate by gate."""
+    spec.check_angles(phi, weights)
+    n = spec.n_qubits
+    encode = sv.APPLY_ROTATION[spec.encoding]
+    state = sv.zero_state(n, dtype=gates.complex_dtype(weights.dtype), device=weights.device)
+    for layer in range(spec.n_layers):
+        if layer < spec.encoding_repeats:
+            for q in range(n):
+                state = encode(state, phi[..., layer, q], q, n)
+        for q in range(n):
+            state = sv.apply_rx(state, weights[..., layer, q, 0], q, n)
+            state = sv.apply_ry(state, weights[..., layer, q, 1], q, n)
+            state = sv.apply_rz(state, weights[..., layer, q, 2], q, n)
+        for control, target in spec.cnot_pairs:
+            state = sv.apply_cnot(state, control, target, n)
+    return state
+
+
+def expval_gates(spec: CircuitSpec, phi: Tensor, weights: Tensor) -> Tensor:
+    """<Z_readout> gate by gate, shape broadcast(b, b')."""
+    return sv.expval_z(run_gates(spec, phi, weights), spec.readout, spec.n_qubits)
+
+
+def _kron_wires(factors: Tensor) -> Tensor:
+    """Kronecker product over the wire axis: [*b, n, r, c] -> [*b, r^n, c^n], wire 0 leading."""
+    out = factors[..., 0, :, :]
+    for q in range(1, factors.shape[-3]):
+        f = factors[..., q, :, :]
+        out = out[..., :, None, :, None] * f[..., None, :, None, :]
+        out = out.reshape(*out.shape[:-4], out.shape[-4] * f.shape[-2], out.shape[-2] * f.shape[-1])
+    return out
+
+
+def trainable_unitary(spec: CircuitSpec, weights: Tensor) -> Tensor:
+    """U of the trainable layers (no encoding), [*b', 2^n, 2^n]. Valid without re-uploading."""
+    # One single-qubit matrix R_z R_y R_x per (layer, qubit), then a Kronecker product per layer.
+    local = gates.rz(weights[..., 2]) @ gates.ry(weights[..., 1]) @ gates.rx(weights[..., 0])
+    layers = _kron_wires(local)
+    perm = torch.tensor(spec.entangler_permutation, device=weights.device)
+    layers = layers.index_select(-2, perm)
+    unitary = layers[..., 0, :, :]
+    for layer in range(1, spec.n_layers):
+        unitary = layers[..., layer, :, :] @ unitary
+    return unitary
+
+
+def fused_observable(spec: CircuitSpec, weights: Tensor) -> Tensor:
+    """M = U^H Z_readout U, Hermitian [*b', 2^n, 2^n]: <Z> = psi^H M psi for any input state psi."""
+    unitary = trainable_unitary(spec, weights)
+    n = spec.n_qubits
+    index = torch.arange(2**n, device=weights.device)
+    z = 1 - 2 * ((index >> (n - 1 - spec.readout)) & 1).to(weights.dtype)
+    return unitary.mH @ (z[:, None] * unitary)
+
+
+def encoding_state(spec: CircuitSpec, phi: Tensor) -> Tensor:
+    """The product state of the encoding block on |0...0>, flattened [*b, 2^n].
+
+    Real for the R_y encoding (amplitudes cos(phi/2), sin(phi/2)); complex for R_x.
+    """
+    c, s = torch.cos(phi[..., 0, :] / 2), torch.sin(phi[..., 0, :] / 2)
+    if spec.encoding == "rx":
+        cdt = gates.complex_dtype(phi.dtype)
+        s = -1j * s.to(cdt)
+        c = c.to(cdt)
+    return _kron_wires(torch.stack((c, s), -1)[..., None])[..., 0]
+
+
+def expval_fused(spec: CircuitSpec, phi: Tensor, weights: Tensor) -> Tensor:
+    """<Z_readout> = psi(phi)^H M psi(phi), shape broadcast(b, b'). Needs reupload=False."""
+    if spec.reupload:
+        raise ValueError(
+            "the fused evaluator needs reupload=False (the trainable block must not "
+            "depend on the input)"
+        )
+    spec.check_angles(phi, weights)
+    observable = fused_observable(spec, weights)
+    psi = encoding_state(spec, phi)
+    if not psi.is_complex():
+        # psi real and M Hermitian: psi^T M psi = psi^T Re(M) psi, a real matmul.
+        observable = observable.real
+    # Row-vector form: with unbatched weights this folds into one [B, 2^n] x [2^n, 2^n] matmul.
+    m_psi = (psi.unsqueeze(-2) @ observable.mT).squeeze(-2)
+    return (psi.conj() * m_psi).real.sum(-1) if psi.is_complex() else (psi * m_psi).sum(-1)
