@@ -97,6 +97,12 @@ class CircuitSpec:
             perm = [p ^ t_bit if p & c_bit else p for p in perm]
         return tuple(perm)
 
+    @cached_property
+    def readout_signs(self) -> tuple[int, ...]:
+        """The diagonal of Z on the readout wire over the flattened basis: +1 or -1."""
+        shift = self.n_qubits - 1 - self.readout
+        return tuple(1 - 2 * ((i >> shift) & 1) for i in range(2**self.n_qubits))
+
     def check_angles(self, phi: Tensor, weights: Tensor) -> None:
         """Raise ValueError unless phi is [*b, R, n] and weights [*b', n_layers, n, 3]."""
         r, n = self.encoding_repeats, self.n_qubits
@@ -152,11 +158,26 @@ def _kron_wires(factors: Tensor) -> Tensor:
     return out
 
 
+def layer_rotations(weights: Tensor) -> Tensor:
+    """R_z(w_z) R_y(w_y) R_x(w_x) for every (layer, qubit), [*b', L, n, 2, 2].
+
+    Written out in closed form: the product is in SU(2), [[a, b], [-b*, a*]], and one set of
+    element-wise ops over all gates is much cheaper than three 2x2 matmuls per gate.
+    """
+    c, s = torch.cos(weights / 2), torch.sin(weights / 2)
+    cx, cy, cz = c.unbind(-1)
+    sx, sy, sz = s.unbind(-1)
+    cycx, sysx, sycx, cysx = cy * cx, sy * sx, sy * cx, cy * sx
+    a_re, a_im = cz * cycx + sz * sysx, cz * sysx - sz * cycx
+    b_re, b_im = -(cz * sycx + sz * cysx), sz * sycx - cz * cysx
+    real = torch.stack((a_re, b_re, -b_re, a_re), -1)
+    imag = torch.stack((a_im, b_im, b_im, -a_im), -1)
+    return torch.complex(real, imag).reshape(*weights.shape[:-1], 2, 2)
+
+
 def trainable_unitary(spec: CircuitSpec, weights: Tensor) -> Tensor:
     """U of the trainable layers (no encoding), [*b', 2^n, 2^n]. Valid without re-uploading."""
-    # One single-qubit matrix R_z R_y R_x per (layer, qubit), then a Kronecker product per layer.
-    local = gates.rz(weights[..., 2]) @ gates.ry(weights[..., 1]) @ gates.rx(weights[..., 0])
-    layers = _kron_wires(local)
+    layers = _kron_wires(layer_rotations(weights))
     perm = torch.tensor(spec.entangler_permutation, device=weights.device)
     layers = layers.index_select(-2, perm)
     unitary = layers[..., 0, :, :]
@@ -168,9 +189,7 @@ def trainable_unitary(spec: CircuitSpec, weights: Tensor) -> Tensor:
 def fused_observable(spec: CircuitSpec, weights: Tensor) -> Tensor:
     """M = U^H Z_readout U, Hermitian [*b', 2^n, 2^n]: <Z> = psi^H M psi for any input state psi."""
     unitary = trainable_unitary(spec, weights)
-    n = spec.n_qubits
-    index = torch.arange(2**n, device=weights.device)
-    z = 1 - 2 * ((index >> (n - 1 - spec.readout)) & 1).to(weights.dtype)
+    z = torch.tensor(spec.readout_signs, dtype=weights.dtype, device=weights.device)
     return unitary.mH @ (z[:, None] * unitary)
 
 
@@ -179,12 +198,16 @@ def encoding_state(spec: CircuitSpec, phi: Tensor) -> Tensor:
 
     Real for the R_y encoding (amplitudes cos(phi/2), sin(phi/2)); complex for R_x.
     """
-    c, s = torch.cos(phi[..., 0, :] / 2), torch.sin(phi[..., 0, :] / 2)
+    half = phi[..., 0, :] / 2
+    c, s = torch.cos(half), torch.sin(half)
     if spec.encoding == "rx":
         cdt = gates.complex_dtype(phi.dtype)
-        s = -1j * s.to(cdt)
-        c = c.to(cdt)
-    return _kron_wires(torch.stack((c, s), -1)[..., None])[..., 0]
+        c, s = c.to(cdt), -1j * s.to(cdt)
+    amplitudes = torch.stack((c, s), -1)
+    psi = amplitudes[..., 0, :]
+    for q in range(1, spec.n_qubits):
+        psi = (psi[..., :, None] * amplitudes[..., q, None, :]).flatten(-2)
+    return psi
 
 
 def expval_fused(spec: CircuitSpec, phi: Tensor, weights: Tensor) -> Tensor:
@@ -198,8 +221,11 @@ def expval_fused(spec: CircuitSpec, phi: Tensor, weights: Tensor) -> Tensor:
     observable = fused_observable(spec, weights)
     psi = encoding_state(spec, phi)
     if not psi.is_complex():
-        # psi real and M Hermitian: psi^T M psi = psi^T Re(M) psi, a real matmul.
+        # psi real and M Hermitian: psi^T M psi = psi^T Re(M) psi, all in real arithmetic.
         observable = observable.real
-    # Row-vector form: with unbatched weights this folds into one [B, 2^n] x [2^n, 2^n] matmul.
-    m_psi = (psi.unsqueeze(-2) @ observable.mT).squeeze(-2)
-    return (psi.conj() * m_psi).real.sum(-1) if psi.is_complex() else (psi * m_psi).sum(-1)
+    if weights.dim() == 3:
+        # One observable for the whole batch: a single [B, 2^n] x [2^n, 2^n] matmul.
+        m_psi = psi @ observable.mT
+        return (psi.conj() * m_psi).real.sum(-1) if psi.is_complex() else (psi * m_psi).sum(-1)
+    # Row-batched observables (shifted circuits): einsum contracts without expanding psi.
+    return torch.einsum("...i,...ij,...j->...", psi.conj(), observable, psi).real

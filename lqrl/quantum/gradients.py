@@ -28,14 +28,15 @@ Evaluator = Callable[[Tensor, Tensor], Tensor]
 
 
 def shifted_evaluations(
-    evaluate: Evaluator, phi: Tensor, weights: Tensor, shift: float
-) -> tuple[Tensor, Tensor]:
+    evaluate: Evaluator, phi: Tensor, weights: Tensor, shift: float, with_phi: bool = True
+) -> tuple[Tensor | None, Tensor]:
     """f(angle + shift e_k) - f(angle - shift e_k) for every angle, in one batched call.
 
     Args:
         evaluate: (phi [*b, R, n], weights [*b', L, n, 3]) -> <Z> [*o], o = broadcast(b, b').
         phi, weights: the unshifted angles (rad).
         shift: the shift (rad).
+        with_phi: also shift the encoding angles; without, d_phi is None.
 
     Returns:
         (d_phi [*o, R, n], d_w [*o, L, n, 3]): the differences for each encoding angle of each
@@ -45,7 +46,7 @@ def shifted_evaluations(
     n_batch = max(phi.dim() - 2, weights.dim() - 3)
     phi = phi.reshape(*([1] * (n_batch + 2 - phi.dim())), *phi.shape)
     weights = weights.reshape(*([1] * (n_batch + 3 - weights.dim())), *weights.shape)
-    k_phi, k_w = phi.shape[-2:].numel(), weights.shape[-3:].numel()
+    k_phi, k_w = phi.shape[-2:].numel() if with_phi else 0, weights.shape[-3:].numel()
     eye_phi = torch.eye(k_phi, dtype=phi.dtype, device=phi.device)
     eye_w = torch.eye(k_w, dtype=weights.dtype, device=weights.device)
     delta_phi = shift * eye_phi.reshape(k_phi, *([1] * (phi.dim() - 2)), *phi.shape[-2:])
@@ -62,7 +63,7 @@ def shifted_evaluations(
     f = evaluate(phi_rows, w_rows)
     diff_phi = f[:k_phi] - f[k_phi : 2 * k_phi]
     diff_w = f[2 * k_phi : 2 * k_phi + k_w] - f[2 * k_phi + k_w :]
-    d_phi = diff_phi.movedim(0, -1).reshape(*f.shape[1:], *phi.shape[-2:])
+    d_phi = diff_phi.movedim(0, -1).reshape(*f.shape[1:], *phi.shape[-2:]) if with_phi else None
     d_w = diff_w.movedim(0, -1).reshape(*f.shape[1:], *weights.shape[-3:])
     return d_phi, d_w
 
@@ -80,7 +81,9 @@ class _ShiftRuleFunction(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, grad_out):  # type: ignore[override]
         phi, weights = ctx.saved_tensors
-        d_phi, d_w = shifted_evaluations(ctx.evaluate, phi, weights, ctx.shift)
+        d_phi, d_w = shifted_evaluations(
+            ctx.evaluate, phi, weights, ctx.shift, with_phi=ctx.needs_input_grad[0]
+        )
         grad_phi = grad_w = None
         if ctx.needs_input_grad[0]:
             grad_phi = (ctx.scale * grad_out[..., None, None] * d_phi).sum_to_size(phi.shape)
