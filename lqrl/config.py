@@ -1,0 +1,342 @@
+"""Validated configuration: one pydantic model per section, the paper's Table III as the default.
+
+`Config()` is the embedded default (appendix A, Table III: dt 0.05 s, h 1.2 s, d0 5 m,
+u in [-3, 3] m/s^2, beta 0.6, gamma 0.05, lambda 2.0, c 0.05, 30 s). Configs live on disk as JSON;
+any field can be overridden with `--set section.field=value`. Every numeric field has a range and
+every section forbids unknown keys, so a typo or an out-of-range value is refused with one line
+naming the field and what is allowed (`InputError`), never a traceback.
+
+A new section is a new `_Section` subclass and one more field on `Config`.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from lqrl.errors import InputError
+
+__all__ = [
+    "CTHGains",
+    "Config",
+    "ControllersConfig",
+    "HardBrakeConfig",
+    "InitRanges",
+    "InitialCondition",
+    "LyapunovConfig",
+    "PIDGains",
+    "PlantConfig",
+    "RandomLeadConfig",
+    "RewardConfig",
+    "ScenarioConfig",
+    "ShieldConfig",
+    "StopAndGoConfig",
+    "apply_overrides",
+    "config_from_dict",
+    "format_validation_error",
+    "load_config",
+]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _bounded(low: float, high: float) -> Any:
+    """A [low, high] pair type whose two ends each lie in [low, high]."""
+    end = Annotated[float, Field(ge=low, le=high)]
+    return tuple[end, end]
+
+
+def _check_range(name: str, bounds: tuple[float, float]) -> None:
+    if bounds[0] > bounds[1]:
+        raise ValueError(f"{name}: low {bounds[0]} must not exceed high {bounds[1]}")
+
+
+class InitRanges(_Section):
+    """Uniform sampling ranges [low, high] for the initial state, one draw per episode."""
+
+    z0: _bounded(-1000.0, 1000.0) = Field((0.0, 0.0), description="spacing error z0 [m]")
+    v_r0: _bounded(-100.0, 100.0) = Field((0.0, 0.0), description="relative speed [m/s]")
+    v_e0: _bounded(0.0, 100.0) = Field((20.0, 20.0), description="ego speed [m/s]")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> InitRanges:
+        for name in ("z0", "v_r0", "v_e0"):
+            _check_range(name, getattr(self, name))
+        if self.v_e0[0] + self.v_r0[0] < 0:
+            raise ValueError("v_e0 + v_r0 (the lead's speed) can be negative; raise the lows")
+        return self
+
+
+class InitialCondition(_Section):
+    """The initial state x0 = (z0, v_r0, v_e0) (eq. 1); `ranges` samples it per episode."""
+
+    z0: float = Field(0.0, ge=-1000.0, le=1000.0, description="spacing error [m]")
+    v_r0: float = Field(0.0, ge=-100.0, le=100.0, description="relative speed [m/s]")
+    v_e0: float = Field(20.0, ge=0.0, le=100.0, description="ego speed [m/s]")
+    ranges: InitRanges | None = None
+
+    @model_validator(mode="after")
+    def _lead_speed(self) -> InitialCondition:
+        if self.v_e0 + self.v_r0 < 0:
+            raise ValueError("v_e0 + v_r0 is the lead's speed and must be >= 0")
+        return self
+
+
+class PlantConfig(_Section):
+    """The ACC plant (eq. 1-4), Euler-integrated at dt."""
+
+    dt: float = Field(0.05, gt=0.0, le=1.0, description="time step [s]")
+    h: float = Field(1.2, ge=0.0, le=10.0, description="time headway [s]")
+    d0: float = Field(5.0, ge=0.0, le=100.0, description="standstill distance [m]")
+    u_min: float = Field(-3.0, ge=-20.0, lt=0.0, description="braking limit [m/s^2]")
+    u_max: float = Field(3.0, gt=0.0, le=20.0, description="acceleration limit [m/s^2]")
+    duration: float = Field(30.0, gt=0.0, le=3600.0, description="episode length [s]")
+    init: InitialCondition = InitialCondition()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> PlantConfig:
+        if self.duration < self.dt:
+            raise ValueError(f"duration {self.duration} s is shorter than one step dt {self.dt} s")
+        lows = self.init.ranges
+        z0 = lows.z0[0] if lows else self.init.z0
+        v_e0 = lows.v_e0[0] if lows else self.init.v_e0
+        gap = z0 + self.d0 + self.h * v_e0
+        if gap <= 0:
+            raise ValueError(
+                f"init: the initial gap d = z0 + d0 + h v_e0 = {gap:g} m must be > 0 "
+                "(the episode would start collided)"
+            )
+        return self
+
+
+class HardBrakeConfig(_Section):
+    """`hard-brake`: cruise, then brake to a stop at a constant, seeded deceleration."""
+
+    decel: _bounded(0.1, 10.0) = Field((3.0, 5.0), description="deceleration range [m/s^2]")
+    t_brake: _bounded(0.0, 3600.0) = Field((2.0, 10.0), description="braking onset range [s]")
+
+    @model_validator(mode="after")
+    def _valid(self) -> HardBrakeConfig:
+        _check_range("decel", self.decel)
+        _check_range("t_brake", self.t_brake)
+        return self
+
+
+class StopAndGoConfig(_Section):
+    """`stop-and-go`: a smooth wave from the initial speed down to a stop and back."""
+
+    accel: float = Field(2.0, gt=0.0, le=5.0, description="peak |a_l| [m/s^2]")
+
+
+class RandomLeadConfig(_Section):
+    """`random`: a seeded sum of sinusoids, |a_l| <= a_max by construction."""
+
+    a_max: float = Field(1.5, gt=0.0, le=5.0, description="bound on |a_l| [m/s^2]")
+    n_modes: int = Field(4, ge=1, le=32, description="number of sinusoids")
+    omega: _bounded(0.001, 10.0) = Field((0.05, 0.6), description="angular frequencies [rad/s]")
+
+    @model_validator(mode="after")
+    def _valid(self) -> RandomLeadConfig:
+        _check_range("omega", self.omega)
+        return self
+
+
+class ScenarioConfig(_Section):
+    """Which lead-vehicle profile drives the episodes (see `lqrl.envs.scenarios`)."""
+
+    name: str = Field(
+        "paper",
+        min_length=1,
+        description="registry name, 'ngsim', 'ngsim:<profile_id>' or a CSV path",
+    )
+    profile: str | None = Field(None, description="profile_id to pick from a CSV")
+    seed: int = Field(0, ge=0, le=2**63 - 1, description="seed of random scenarios and init")
+    hard_brake: HardBrakeConfig = HardBrakeConfig()
+    stop_and_go: StopAndGoConfig = StopAndGoConfig()
+    random: RandomLeadConfig = RandomLeadConfig()
+
+
+class ShieldConfig(_Section):
+    """The Lyapunov and collision-barrier shield (`lqrl.lyapunov.Shield`); off by default."""
+
+    enabled: bool = False
+    d_min: float = Field(2.0, gt=0.0, le=100.0, description="gap the barrier keeps [m]")
+    lead_decel: float = Field(
+        5.0, gt=0.0, le=15.0, description="hardest lead braking the barrier assumes [m/s^2]"
+    )
+
+
+class LyapunovConfig(_Section):
+    """The Lyapunov candidate and its penalty (eq. 5-8)."""
+
+    candidate: Literal["paper", "certified"] = "paper"
+    beta: float = Field(0.6, gt=0.0, le=100.0, description="weight of v_r^2 in V (eq. 5)")
+    gamma: float = Field(0.05, gt=0.0, le=100.0, description="weight of v_e^2 in V (eq. 5)")
+    lam: float = Field(2.0, ge=0.0, le=1e6, description="penalty strength lambda (eq. 8)")
+    c: float = Field(0.05, gt=0.0, le=100.0, description="decay rate c (eq. 7) [1/s]")
+    shield: ShieldConfig = ShieldConfig()
+
+
+class RewardConfig(_Section):
+    """The per-step reward (eq. 9); a return is the plain sum of r_t over steps (no dt)."""
+
+    w_z: float = Field(1.0, ge=0.0, le=1e6, description="weight of z^2 [1/m^2]")
+    w_a: float = Field(0.1, ge=0.0, le=1e6, description="weight of u^2 [s^4/m^2]")
+    w_j: float = Field(0.0, ge=0.0, le=1e6, description="weight of (u - u_prev)^2 [s^4/m^2]")
+    collision_penalty: float = Field(
+        1.0e4,
+        ge=0.0,
+        le=1e9,
+        description="reward lost per step after a collision, so crashing never pays",
+    )
+
+
+class PIDGains(_Section):
+    """PID on the spacing error z: u = kp z + ki int z dt + kd dz/dt.
+
+    Tuned on the paper scenario and checked on the others; kd h must stay below 1 (the backward
+    difference of z contains -h u_prev, eq. 2, a loop of gain kd h).
+    """
+
+    kp: float = Field(3.0, ge=0.0, le=100.0, description="[1/s^2]")
+    ki: float = Field(0.2, ge=0.0, le=100.0, description="[1/s^3]")
+    kd: float = Field(0.5, ge=0.0, le=100.0, description="[1/s]")
+
+
+class CTHGains(_Section):
+    """Constant-time-headway law u = k1 z + k2 v_r.
+
+    The default is the textbook law u = (v_r + lambda_c z) / h (Rajamani, Vehicle Dynamics and
+    Control, ch. 6) with lambda_c = 0.5 1/s at h = 1.2 s: then z_dot = -lambda_c z exactly.
+    """
+
+    k1: float = Field(0.4167, ge=0.0, le=100.0, description="[1/s^2]")
+    k2: float = Field(0.8333, ge=0.0, le=100.0, description="[1/s]")
+
+
+class ControllersConfig(_Section):
+    """Gains of the classical controllers (the LQR's come from the Riccati equation)."""
+
+    pid: PIDGains = PIDGains()
+    cth: CTHGains = CTHGains()
+
+
+class Config(_Section):
+    """The whole configuration; `Config()` is the paper's Table III."""
+
+    plant: PlantConfig = PlantConfig()
+    scenario: ScenarioConfig = ScenarioConfig()
+    lyapunov: LyapunovConfig = LyapunovConfig()
+    reward: RewardConfig = RewardConfig()
+    controllers: ControllersConfig = ControllersConfig()
+
+    @model_validator(mode="after")
+    def _cross_section(self) -> Config:
+        kd, h = self.controllers.pid.kd, self.plant.h
+        if kd * h >= 1.0:
+            raise ValueError(
+                f"controllers.pid.kd {kd} must be < 1 / plant.h = {1.0 / h:.4g} s^-1 (the "
+                "derivative of z feeds back -h kd u_prev, which oscillates at gain >= 1)"
+            )
+        shield = self.lyapunov.shield
+        if shield.lead_decel < -self.plant.u_min:
+            raise ValueError(
+                f"lyapunov.shield.lead_decel {shield.lead_decel} must be >= -plant.u_min "
+                f"{-self.plant.u_min} (the barrier is only invariant when the lead is assumed "
+                "to brake at least as hard as the ego can)"
+            )
+        return self
+
+
+def _fields_at(loc: tuple[int | str, ...]) -> list[str]:
+    """The field names of the section at `loc` (a path into `Config`)."""
+    model: type[BaseModel] = Config
+    for part in loc:
+        annotation = model.model_fields[str(part)].annotation
+        model = next(a for a in (annotation, *getattr(annotation, "__args__", ())) if _is_model(a))
+    return list(model.model_fields)
+
+
+def _is_model(annotation: Any) -> bool:
+    return isinstance(annotation, type) and issubclass(annotation, BaseModel)
+
+
+def format_validation_error(err: ValidationError) -> str:
+    """One line: each failing field's dotted path and what is allowed, joined by '; '."""
+    parts = []
+    for item in err.errors():
+        path = ".".join(str(p) for p in item["loc"])
+        if item["type"] == "extra_forbidden":
+            allowed = ", ".join(_fields_at(item["loc"][:-1]))
+            parts.append(f"{path}: unknown field (allowed: {allowed})")
+            continue
+        message = item["msg"].removeprefix("Value error, ")
+        given = item.get("input")
+        shown = "" if isinstance(given, dict) else f" (got {json.dumps(given, default=str)})"
+        parts.append(f"{path}: {message}{shown}" if path else f"{message}")
+    return "; ".join(parts)
+
+
+def config_from_dict(data: Mapping[str, Any]) -> Config:
+    """Validate a plain dict into a `Config`; bad input raises `InputError` with one line."""
+    try:
+        return Config.model_validate(dict(data))
+    except ValidationError as err:
+        raise InputError(f"config: {format_validation_error(err)}") from None
+
+
+def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Config:
+    """Read a JSON config (or the default when `path` is None), then apply `--set` overrides."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        path = Path(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as err:
+            raise InputError(f"{path}: cannot read config ({err.strerror})") from None
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise InputError(f"{path}: invalid JSON at line {err.lineno}: {err.msg}") from None
+        if not isinstance(data, dict):
+            raise InputError(f"{path}: a config is a JSON object, got {type(data).__name__}")
+        try:
+            Config.model_validate(data)
+        except ValidationError as err:
+            raise InputError(f"{path}: {format_validation_error(err)}") from None
+    return apply_overrides(config_from_dict(data), overrides)
+
+
+def apply_overrides(config: Config, overrides: Iterable[str]) -> Config:
+    """Apply `a.b=value` overrides; value parsed as JSON, else taken as a string."""
+    data = config.model_dump()
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise InputError(f"--set {item!r}: expected section.field=value")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        *parents, leaf = key.split(".")
+        node = data
+        for depth, part in enumerate(parents):
+            child = node.get(part)
+            if child is None and part not in node:
+                raise InputError(f"--set {key}: unknown field {'.'.join(parents[: depth + 1])}")
+            if child is None:
+                child = node[part] = {}
+            if not isinstance(child, dict):
+                raise InputError(f"--set {key}: {'.'.join(parents[: depth + 1])} is not a section")
+            node = child
+        node[leaf] = value
+    try:
+        return Config.model_validate(data)
+    except ValidationError as err:
+        raise InputError(f"--set: {format_validation_error(err)}") from None

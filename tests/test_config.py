@@ -1,0 +1,80 @@
+"""Config: the embedded default is Table III; bad input is one line naming field and bounds."""
+
+import json
+
+import pytest
+
+from lqrl.config import Config, apply_overrides, config_from_dict, load_config
+from lqrl.errors import InputError
+
+
+def test_default_is_table_iii() -> None:
+    cfg = Config()
+    p, ly = cfg.plant, cfg.lyapunov
+    assert (p.dt, p.h, p.d0, p.u_min, p.u_max, p.duration) == (0.05, 1.2, 5.0, -3.0, 3.0, 30.0)
+    assert (ly.beta, ly.gamma, ly.lam, ly.c) == (0.6, 0.05, 2.0, 0.05)
+    assert (p.init.z0, p.init.v_r0, p.init.v_e0) == (0.0, 0.0, 20.0)
+    assert ly.candidate == "paper" and not ly.shield.enabled
+
+
+def test_json_round_trip(tmp_path) -> None:
+    cfg = apply_overrides(
+        Config(), ["plant.init.ranges.z0=[-2, 2]", "lyapunov.shield.enabled=true"]
+    )
+    path = tmp_path / "cfg.json"
+    path.write_text(cfg.model_dump_json(indent=2))
+    assert load_config(path) == cfg
+    assert load_config(path, ["plant.dt=0.1"]).plant.dt == 0.1
+
+
+def test_override_values_parse_as_json_else_string() -> None:
+    cfg = apply_overrides(
+        Config(), ["scenario.name=hard-brake", "scenario.seed=7", 'scenario.profile="17"']
+    )
+    assert (cfg.scenario.name, cfg.scenario.seed, cfg.scenario.profile) == ("hard-brake", 7, "17")
+    with pytest.raises(InputError, match=r"scenario\.profile: Input should be a valid string"):
+        apply_overrides(Config(), ["scenario.profile=17"])
+
+
+@pytest.mark.parametrize(
+    ("override", "expected"),
+    [
+        ("plant.dt=-1", "plant.dt: Input should be greater than 0 (got -1)"),
+        (
+            "plant.dtt=1",
+            "plant.dtt: unknown field (allowed: dt, h, d0, u_min, u_max, duration, init)",
+        ),
+        ("plant.u_max=50", "plant.u_max: Input should be less than or equal to 20"),
+        ("lyapunov.candidate=mine", "lyapunov.candidate: Input should be 'paper' or 'certified'"),
+        ("lyapunov.c=abc", "lyapunov.c: Input should be a valid number"),
+        ("plant.init.z0=-40", "initial gap d = z0 + d0 + h v_e0 = -11 m must be > 0"),
+        ("plant.init.ranges.z0=[3, 1]", "z0: low 3.0 must not exceed high 1.0"),
+        ("lyapunov.shield.lead_decel=2", "lead_decel 2.0 must be >= -plant.u_min 3.0"),
+        ("controllers.pid.kd=0.9", "controllers.pid.kd 0.9 must be < 1 / plant.h"),
+        ("plant.duration=0.01", "duration 0.01 s is shorter than one step"),
+        ("nope.x=1", "unknown field nope"),
+        ("plant.dt.x=1", "plant.dt is not a section"),
+        ("plant.dt", "expected section.field=value"),
+    ],
+)
+def test_bad_overrides_are_one_line(override: str, expected: str) -> None:
+    with pytest.raises(InputError) as info:
+        apply_overrides(Config(), [override])
+    message = str(info.value)
+    assert expected in message
+    assert "\n" not in message
+
+
+def test_bad_files(tmp_path) -> None:
+    with pytest.raises(InputError, match="cannot read config"):
+        load_config(tmp_path / "missing.json")
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"plant": {"dt": 0.05,}\n}')
+    with pytest.raises(InputError, match=r"broken.json: invalid JSON at line 1"):
+        load_config(broken)
+    typo = tmp_path / "typo.json"
+    typo.write_text(json.dumps({"reward": {"w_z": -1}}))
+    with pytest.raises(InputError, match=r"typo.json: reward.w_z: .*greater than or equal to 0"):
+        load_config(typo)
+    with pytest.raises(InputError, match=r"config: lyapunov\.lam"):
+        config_from_dict({"lyapunov": {"lam": -1}})
