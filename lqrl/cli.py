@@ -21,6 +21,16 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from lqrl.demo import run_demo
 
@@ -41,6 +51,29 @@ def _cmd_qasm(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_controllers(args: argparse.Namespace) -> int:
+    import json
+
+    import torch
+
+    from lqrl.config import load_config
+    from lqrl.envs import evaluate, format_table, make_episodes
+    from lqrl.policies import classical_controllers
+
+    overrides = list(args.set)
+    if args.scenario is not None:
+        overrides.append(f"scenario.name={json.dumps(args.scenario)}")
+    if args.profile is not None:
+        overrides.append(f"scenario.profile={json.dumps(args.profile)}")
+    if args.shield:
+        overrides.append("lyapunov.shield.enabled=true")
+    cfg = load_config(args.config, overrides)
+    x0, lead = make_episodes(cfg, dtype=torch.float64)
+    rows = evaluate(classical_controllers(cfg), x0, lead, cfg)
+    sys.stdout.write((json.dumps(rows, indent=2) if args.json else format_table(rows)) + "\n")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="lqrl", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"lqrl {__version__}")
@@ -52,11 +85,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     qasm = sub.add_parser("qasm", help="OpenQASM 2.0 of the policy circuit bound to one input")
     qasm.add_argument("--x", type=float, nargs="+", required=True, help="inputs, one per qubit")
-    qasm.add_argument("--qubits", type=int, default=3)
-    qasm.add_argument("--layers", type=int, default=2)
+    qasm.add_argument("--qubits", type=_positive_int, default=3)
+    qasm.add_argument("--layers", type=_positive_int, default=2)
     qasm.add_argument("--seed", type=int, default=0, help="seed of the random weights")
     qasm.add_argument("--measure", action="store_true", help="append a readout measurement")
     qasm.set_defaults(func=_cmd_qasm)
+
+    ctl = sub.add_parser("controllers", help="the classical controllers' table on a scenario")
+    ctl.add_argument("--scenario", help="scenario name, ngsim[:ID] or CSV path (default: paper)")
+    ctl.add_argument("--profile", help="profile_id to pick from a CSV")
+    ctl.add_argument("--config", help="JSON config file (default: the paper's Table III)")
+    ctl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    ctl.add_argument("--shield", action="store_true", help="switch the Lyapunov shield on")
+    ctl.add_argument("--json", action="store_true", help="print the rows as JSON")
+    ctl.set_defaults(func=_cmd_controllers)
     return parser
 
 

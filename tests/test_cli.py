@@ -1,0 +1,53 @@
+"""The command line: outputs that parse, and bad input as one line with exit code 2."""
+
+import subprocess
+import sys
+
+import pytest
+
+from lqrl.cli import main
+
+
+def test_qasm_command_prints_a_circuit_qiskit_loads(capsys):
+    qiskit = pytest.importorskip("qiskit")
+    assert main(["qasm", "--x", "0.1", "-0.5", "2.0", "--seed", "3"]) == 0
+    text = capsys.readouterr().out
+    circuit = qiskit.qasm2.loads(text)
+    assert circuit.num_qubits == 3
+    assert sum(1 for inst in circuit.data if inst.operation.name == "cx") == 6
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["qasm", "--x", "0.1", "0.2"], "--x: expected 3 values (one per qubit), got 2"),
+        (["qasm", "--x", "0.1", "--qubits", "0"], "argument --qubits: expected an integer >= 1"),
+        (["qasm"], "the following arguments are required: --x"),
+        (["nonsense"], "invalid choice"),
+    ],
+)
+def test_bad_arguments_give_one_line_and_exit_2(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        raise SystemExit(main(argv))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err
+    assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_python_dash_m_runs_the_cli():
+    result = subprocess.run(
+        [sys.executable, "-m", "lqrl", "--version"], capture_output=True, text=True, check=True
+    )
+    assert result.stdout.startswith("lqrl ")
+
+
+def test_demo_reports_agreeing_gradients(capsys):
+    assert main(["demo", "--seed", "1"]) == 0
+    rows = {
+        line.split()[0]: float(line.split()[1])
+        for line in capsys.readouterr().out.splitlines()
+        if line.strip().startswith(("backprop", "parameter-shift", "finite-diff"))
+    }
+    assert set(rows) == {"backprop", "parameter-shift", "finite-diff"}
+    assert rows["parameter-shift"] < 1e-12 and rows["finite-diff"] < 1e-6
