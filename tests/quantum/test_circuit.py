@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from lqrl.quantum import VQC, CircuitSpec, circuit, to_qasm
+from lqrl.quantum import VQC, CircuitSpec, circuit, gates, to_qasm
 
 F64 = torch.float64
 
@@ -218,3 +218,34 @@ def test_bad_angles_raise_value_error():
         circuit.expval_gates(spec, torch.zeros(4, 1, 3), torch.zeros(5, 2, 3, 3))
     with pytest.raises(ValueError, match="reupload=False"):
         circuit.expval_fused(CircuitSpec(reupload=True), torch.zeros(2, 3), torch.zeros(2, 3, 3))
+
+
+def test_twenty_qubits_run_gate_by_gate_without_a_dense_matrix():
+    # Without entanglers the register stays a product state, so <Z_19> follows from qubit 19's
+    # own 2x2 gates alone: an independent figure for a 2^20-amplitude simulation.
+    model = VQC(
+        n_qubits=20,
+        n_layers=1,
+        entangler="none",
+        readout=19,
+        dtype=torch.complex128,
+        generator=torch.Generator().manual_seed(0),
+    )
+    assert not model.uses_fused
+    x = torch.linspace(-1, 1, 20, dtype=F64)[None]
+    state = model.state(x)
+    assert state.shape == (1, *([2] * 20))
+    torch.testing.assert_close(state.abs().square().sum(), torch.tensor(1.0, dtype=F64))
+    w = model.weights.detach()[0, 19]
+    single = gates.rz(w[2]) @ gates.ry(w[1]) @ gates.rx(w[0]) @ gates.ry(model.encode(x)[0, 0, 19])
+    amp = single[:, 0]
+    expected = (amp[0].abs() ** 2 - amp[1].abs() ** 2).item()
+    assert abs(model(x).item() - expected) < 1e-12
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_matches_cpu():
+    cpu = VQC(dtype=torch.complex128, generator=torch.Generator().manual_seed(0))
+    gpu = VQC(dtype=torch.complex128, generator=torch.Generator().manual_seed(0)).to("cuda")
+    x = torch.randn(32, 3, dtype=F64)
+    torch.testing.assert_close(gpu(x.cuda()).cpu(), cpu(x), rtol=0, atol=1e-12)
