@@ -1,0 +1,340 @@
+"""Lead-vehicle scenarios: a registry of synthetic profiles, recorded NGSIM traffic, user CSVs.
+
+A scenario becomes a `LeadProfile` on the step grid t_k = k dt: the lead's acceleration a_l
+[T, B] [m/s^2] and, for recorded traffic, the speeds v_l [T + 1, B] [m/s] to replay. Synthetic
+profiles give only a_l; the plant integrates v_l from the episode's initial state.
+
+Names (`ScenarioConfig.name`):
+
+- `paper`: a_l(t) = 0.8 sin(0.2 t) - 0.5 sin(0.05 t) (eq. 17), the same for every episode.
+- `hard-brake`: cruise, then from a seeded onset in `t_brake` brake at a seeded constant
+  deceleration in `decel` until stopped, then stand. The default range (3-5 m/s^2) stays within
+  what the ego can survive at the paper's 1.2 s headway with |u_min| = 3 m/s^2; a harder stop
+  from there is unavoidable for any controller.
+- `stop-and-go`: one smooth wave a_l = -A sin(2 pi t / P), P = pi v_l0 / A, taking the lead
+  from v_l0 to a stop at P / 2 and back (|a_l| <= A); a lead that starts stopped stays stopped.
+- `random`: per episode a seeded sum of sinusoids, weights summing to `a_max`, so
+  |a_l| <= a_max; frequencies in `omega`, random phases.
+- `ngsim:<profile_id>` one recorded NGSIM I-80 profile, `ngsim` all eleven (see
+  lqrl/data/ngsim_i80/README.md for the data and its attribution).
+- any other name is a CSV path with columns `t` [s] and `v_l` [m/s], optionally `a_l`
+  [m/s^2] and `profile_id` (one episode per profile, or the one `profile` names).
+
+Recorded profiles are interpolated linearly onto the step grid and run their full length (the
+configured duration applies to synthetic scenarios only). A batch of profiles of different
+lengths runs for the longest; an episode past its end is frozen and masked out (`valid`). A
+recorded episode starts at z0 = 0 with the ego at the lead's speed. Where a CSV has no a_l it is
+the forward difference of the interpolated v_l, consistent with the Euler replay.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from torch import Tensor
+
+from lqrl.config import Config, ScenarioConfig
+from lqrl.errors import InputError
+
+__all__ = [
+    "SCENARIOS",
+    "LeadProfile",
+    "Recording",
+    "load_recordings",
+    "make_episodes",
+    "ngsim_recordings",
+    "paper_lead",
+    "recorded_lead",
+    "time_grid",
+]
+
+Synthetic = Callable[[Tensor, Tensor, ScenarioConfig, torch.Generator], Tensor]
+"""(t [T], v_l0 [B], scenario config, generator) -> a_l [T, B]."""
+
+
+@dataclass(frozen=True)
+class LeadProfile:
+    """A lead-vehicle profile on the step grid for a batch of B episodes.
+
+    a_l [T, B] m/s^2; v_l [T + 1, B] m/s to replay (None: integrate a_l from the initial state);
+    valid [T, B] marks steps inside each episode's profile; names [B] label the episodes.
+    """
+
+    dt: float
+    a_l: Tensor
+    v_l: Tensor | None
+    valid: Tensor
+    names: tuple[str, ...]
+
+    @property
+    def steps(self) -> int:
+        return self.a_l.shape[0]
+
+    @property
+    def batch(self) -> int:
+        return self.a_l.shape[1]
+
+    def select(self, index: int | slice | Tensor) -> LeadProfile:
+        """The profile of a subset of the episodes."""
+        keep = torch.arange(self.batch)[index].reshape(-1)
+        return LeadProfile(
+            dt=self.dt,
+            a_l=self.a_l[:, keep],
+            v_l=None if self.v_l is None else self.v_l[:, keep],
+            valid=self.valid[:, keep],
+            names=tuple(self.names[i] for i in keep.tolist()),
+        )
+
+
+def time_grid(duration: float, dt: float, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """t_k = k dt for the T = floor(duration / dt) steps of an episode [s]."""
+    steps = math.floor(duration / dt + 1e-9)
+    return torch.arange(steps, dtype=torch.float64).mul(dt).to(dtype=dtype, device=device)
+
+
+def paper_lead(t: Tensor) -> Tensor:
+    """a_l(t) = 0.8 sin(0.2 t) - 0.5 sin(0.05 t) [m/s^2] (eq. 17)."""
+    return 0.8 * torch.sin(0.2 * t) - 0.5 * torch.sin(0.05 * t)
+
+
+def _uniform(bounds: tuple[float, float], n: int, gen: torch.Generator) -> Tensor:
+    # Drawn on the CPU in float64, so the same seed gives the same episodes on any device.
+    low, high = bounds
+    return low + (high - low) * torch.rand(n, generator=gen, dtype=torch.float64)
+
+
+def _paper(t: Tensor, v_l0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) -> Tensor:
+    return paper_lead(t)[:, None].expand(-1, v_l0.shape[0])
+
+
+def _hard_brake(t: Tensor, v_l0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) -> Tensor:
+    n = v_l0.shape[0]
+    decel = _uniform(cfg.hard_brake.decel, n, gen).to(t)
+    onset = _uniform(cfg.hard_brake.t_brake, n, gen).to(t)
+    # One step past v_l0 / decel so the Euler speed reaches 0, where the plant stops the lead.
+    braking = (t[:, None] >= onset) & (t[:, None] < onset + v_l0 / decel + t[1])
+    return torch.where(braking, -decel, torch.zeros_like(decel))
+
+
+def _stop_and_go(t: Tensor, v_l0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) -> Tensor:
+    peak = cfg.stop_and_go.accel
+    moving = v_l0 > 0
+    period = math.pi * torch.where(moving, v_l0, torch.ones_like(v_l0)) / peak
+    wave = -peak * torch.sin(2.0 * math.pi * t[:, None] / period)
+    return torch.where(moving, wave, torch.zeros_like(wave))
+
+
+def _random(t: Tensor, v_l0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) -> Tensor:
+    n, k = v_l0.shape[0], cfg.random.n_modes
+    weights = torch.rand(n, k, generator=gen, dtype=torch.float64) + 1e-3
+    weights = cfg.random.a_max * weights / weights.sum(-1, keepdim=True)
+    omega = _uniform(cfg.random.omega, n * k, gen).reshape(n, k)
+    phase = 2.0 * math.pi * torch.rand(n, k, generator=gen, dtype=torch.float64)
+    t64 = t.to(torch.float64)
+    a_l = (weights * torch.sin(omega * t64[:, None, None] + phase)).sum(-1)
+    return a_l.to(t)
+
+
+SCENARIOS: dict[str, Synthetic] = {
+    "paper": _paper,
+    "hard-brake": _hard_brake,
+    "stop-and-go": _stop_and_go,
+    "random": _random,
+}
+"""Synthetic scenarios by name; recorded ones are `ngsim`, `ngsim:<id>` and CSV paths."""
+
+
+@dataclass(frozen=True)
+class Recording:
+    """One recorded lead profile: t [s] from 0, v_l [m/s], optional a_l [m/s^2] (numpy)."""
+
+    profile_id: str
+    t: np.ndarray
+    v_l: np.ndarray
+    a_l: np.ndarray | None
+
+
+def _refuse(path: Path | str, row: int, column: str, why: str) -> InputError:
+    # Row counts data rows from 1; the file's line adds the header.
+    return InputError(f"{path}: row {row + 1} (line {row + 2}), column '{column}': {why}")
+
+
+def load_recordings(path: str | Path, profile: str | None = None) -> list[Recording]:
+    """Read and check a lead-profile CSV; one `Recording` per profile_id (or the one named).
+
+    Refused, naming file, row and column: a missing `t` or `v_l` column, a value that is not a
+    number or is NaN, a non-increasing t within a profile, a negative speed, fewer than two rows.
+    """
+    path = Path(path)
+    try:
+        frame = pd.read_csv(path, dtype=str, keep_default_na=False)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such lead-profile CSV") from None
+    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
+        raise InputError(f"{path}: cannot read as CSV ({str(err).splitlines()[0]})") from None
+    frame.columns = [str(c).strip() for c in frame.columns]
+    for column in ("t", "v_l"):
+        if column not in frame.columns:
+            found = ", ".join(frame.columns) or "none"
+            raise InputError(f"{path}: missing column '{column}' (columns found: {found})")
+    numeric = {}
+    for column in ("t", "v_l", "a_l"):
+        if column not in frame.columns:
+            continue
+        values = pd.to_numeric(frame[column].str.strip(), errors="coerce").to_numpy(np.float64)
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            given = frame[column].iloc[bad[0]]
+            raise _refuse(path, int(bad[0]), column, f"not a finite number ({given!r})")
+        numeric[column] = values
+    negative = np.flatnonzero(numeric["v_l"] < 0)
+    if negative.size:
+        i = int(negative[0])
+        raise _refuse(path, i, "v_l", f"negative speed {numeric['v_l'][i]} m/s")
+
+    ids = frame["profile_id"].str.strip() if "profile_id" in frame.columns else None
+    order = list(dict.fromkeys(ids)) if ids is not None else [path.stem]
+    if profile is not None:
+        if profile not in order:
+            raise InputError(f"{path}: no profile_id {profile!r} (profiles: {', '.join(order)})")
+        order = [profile]
+    recordings = []
+    for pid in order:
+        rows = np.flatnonzero((ids == pid).to_numpy()) if ids is not None else np.arange(len(frame))
+        t = numeric["t"][rows]
+        if rows.size < 2:
+            raise InputError(f"{path}: profile {pid!r} has {rows.size} row(s), needs at least 2")
+        step = np.flatnonzero(np.diff(t) <= 0)
+        if step.size:
+            i = int(step[0]) + 1
+            raise _refuse(path, int(rows[i]), "t", f"t must increase ({t[i]} after {t[i - 1]})")
+        a_l = numeric["a_l"][rows] if "a_l" in numeric else None
+        recordings.append(Recording(pid, t - t[0], numeric["v_l"][rows], a_l))
+    return recordings
+
+
+def _ngsim_file() -> Path:
+    return Path(str(resources.files("lqrl") / "data" / "ngsim_i80" / "ngsim_i80_lead_profiles.csv"))
+
+
+def ngsim_recordings(profile: str | None = None) -> list[Recording]:
+    """The eleven vendored NGSIM I-80 lead profiles (or the one named)."""
+    path = _ngsim_file()
+    try:
+        return load_recordings(path, profile)
+    except InputError as err:
+        if profile is None:
+            raise
+        ids = ", ".join(r.profile_id for r in load_recordings(path))
+        raise InputError(f"unknown NGSIM profile {profile!r} (profiles: {ids})") from err
+
+
+def recorded_lead(
+    recordings: list[Recording], dt: float, dtype: torch.dtype, device: torch.device
+) -> LeadProfile:
+    """Interpolate recordings onto the step grid; pad shorter ones past their end (invalid)."""
+    grids = []
+    for rec in recordings:
+        n = math.floor(float(rec.t[-1]) / dt + 1e-9)
+        if n < 1:
+            raise InputError(f"profile {rec.profile_id!r} is shorter than one step dt = {dt} s")
+        tk = np.arange(n + 1) * dt
+        v_l = np.interp(tk, rec.t, rec.v_l)
+        a_l = np.diff(v_l) / dt if rec.a_l is None else np.interp(tk[:-1], rec.t, rec.a_l)
+        grids.append((v_l, a_l))
+    steps = max(len(a) for _, a in grids)
+    v_pad = np.stack([np.pad(v, (0, steps + 1 - len(v)), mode="edge") for v, _ in grids], 1)
+    a_pad = np.stack([np.pad(a, (0, steps - len(a))) for _, a in grids], 1)
+    valid = np.stack([np.arange(steps) < len(a) for _, a in grids], 1)
+    return LeadProfile(
+        dt=dt,
+        a_l=torch.as_tensor(a_pad, dtype=dtype, device=device),
+        v_l=torch.as_tensor(v_pad, dtype=dtype, device=device),
+        valid=torch.as_tensor(valid, device=device),
+        names=tuple(r.profile_id for r in recordings),
+    )
+
+
+def _recordings(cfg: ScenarioConfig) -> list[Recording] | None:
+    """The recordings a scenario name refers to, or None for a synthetic scenario."""
+    name = cfg.name
+    if name in SCENARIOS:
+        return None
+    if name == "ngsim":
+        return ngsim_recordings(cfg.profile)
+    if name.startswith("ngsim:"):
+        return ngsim_recordings(name.removeprefix("ngsim:"))
+    if name.lower().endswith(".csv") or Path(name).is_file():
+        return load_recordings(name, cfg.profile)
+    known = ", ".join(SCENARIOS)
+    raise InputError(
+        f"scenario.name: unknown scenario {name!r} (choose from {known}, ngsim, "
+        "ngsim:<profile_id>, or the path of a CSV file)"
+    )
+
+
+def _initial_states(cfg: Config, batch: int, gen: torch.Generator) -> Tensor:
+    init = cfg.plant.init
+    if init.ranges is None:
+        x0 = torch.tensor([init.z0, init.v_r0, init.v_e0], dtype=torch.float64)
+        return x0.expand(batch, 3)
+    ranges = init.ranges
+    return torch.stack(
+        [
+            _uniform(ranges.z0, batch, gen),
+            _uniform(ranges.v_r0, batch, gen),
+            _uniform(ranges.v_e0, batch, gen),
+        ],
+        dim=-1,
+    )
+
+
+def make_episodes(
+    cfg: Config,
+    batch: int | None = None,
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str = "cpu",
+) -> tuple[Tensor, LeadProfile]:
+    """Initial states x0 [B, 3] = (z0, v_r0, v_e0) and the lead profile for B episodes.
+
+    Synthetic scenarios: B = `batch` (default 1) episodes of the configured duration, x0 from
+    `cfg.plant.init` (sampled per episode when it has ranges). Recorded scenarios: one episode
+    per profile, tiled when `batch` is a multiple of their number, x0 = (0, 0, v_l(0)).
+    `generator` (default: seeded with `cfg.scenario.seed`) draws the initial states first, then
+    the scenario.
+    """
+    device = torch.device(device)
+    gen = generator if generator is not None else torch.Generator().manual_seed(cfg.scenario.seed)
+    recordings = _recordings(cfg.scenario)
+    if recordings is not None:
+        lead = recorded_lead(recordings, cfg.plant.dt, dtype, device)
+        if batch is not None and batch != lead.batch:
+            if batch % lead.batch:
+                raise InputError(
+                    f"batch {batch}: must be a multiple of the {lead.batch} recorded profile(s)"
+                )
+            lead = lead.select(torch.arange(batch) % lead.batch)
+        assert lead.v_l is not None
+        v0 = lead.v_l[0]
+        x0 = torch.stack((torch.zeros_like(v0), torch.zeros_like(v0), v0), dim=-1)
+        return x0, lead
+    n = 1 if batch is None else batch
+    x0 = _initial_states(cfg, n, gen)
+    t = time_grid(cfg.plant.duration, cfg.plant.dt, torch.float64, torch.device("cpu"))
+    a_l = SCENARIOS[cfg.scenario.name](t, x0[:, 1] + x0[:, 2], cfg.scenario, gen)
+    lead = LeadProfile(
+        dt=cfg.plant.dt,
+        a_l=a_l.to(dtype=dtype, device=device),
+        v_l=None,
+        valid=torch.ones(a_l.shape, dtype=torch.bool, device=device),
+        names=(cfg.scenario.name,) * n,
+    )
+    return x0.to(dtype=dtype, device=device), lead

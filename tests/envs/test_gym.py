@@ -1,0 +1,75 @@
+"""`lqrl/ACC-v0`: registered on import, passes Gymnasium's checker, deterministic, eq. 9 reward."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import lqrl.envs
+from lqrl.config import Config, apply_overrides
+from lqrl.envs.gym_env import ACCEnv
+
+
+def test_registered_and_passes_check_env() -> None:
+    for cfg in (
+        Config(),
+        apply_overrides(Config(), ["scenario.name=ngsim", "lyapunov.shield.enabled=true"]),
+    ):
+        env = gym.make(lqrl.envs.ENV_ID, config=cfg, render_mode="rgb_array")
+        check_env(env.unwrapped)
+
+
+def test_reset_is_deterministic_in_the_seed() -> None:
+    cfg = apply_overrides(Config(), ["scenario.name=random", "plant.init.ranges.z0=[-3, 3]"])
+    env = ACCEnv(cfg)
+
+    def run(seed: int) -> list[float]:
+        obs, _ = env.reset(seed=seed)
+        out = [*obs.tolist()]
+        for _ in range(50):
+            obs, reward, *_ = env.step(np.array([0.2], dtype=np.float32))
+            out += [*obs.tolist(), reward]
+        return out
+
+    assert run(3) == run(3)
+    assert run(3) != run(4)
+
+
+def test_action_rescaling_reward_and_info() -> None:
+    env = ACCEnv()
+    obs, info = env.reset(seed=0, options={"x0": [1.0, 0.5, 20.0]})
+    np.testing.assert_allclose(obs, [1.0, 0.5, 20.0])
+    assert info["d"] == pytest.approx(1.0 + 5.0 + 1.2 * 20.0)
+    _, reward, terminated, truncated, info = env.step(np.array([0.5], dtype=np.float32))
+    assert info["u"] == pytest.approx(1.5)  # -1 .. 1 maps linearly onto -3 .. 3 m/s^2
+    assert reward == pytest.approx(-(1.0**2) - 0.1 * 1.5**2)
+    assert info["V"] == pytest.approx(0.5 * (1.0 + 0.6 * 0.25 + 0.05 * 400))
+    assert {"V_dot", "collided", "v_l", "t", "a_l", "shield_active"} <= info.keys()
+    assert not terminated and not truncated
+
+
+def test_episode_ends_on_collision_or_at_the_end() -> None:
+    env = ACCEnv(apply_overrides(Config(), ["scenario.name=hard-brake"]))
+    env.reset(seed=1)
+    for _ in range(600):
+        *_, terminated, truncated, info = env.step(np.array([0.0], dtype=np.float32))
+        if terminated or truncated:
+            break
+    assert terminated and info["collided"] and info["d"] <= 0
+    env = ACCEnv()
+    env.reset(seed=0)
+    steps = 0
+    while True:
+        steps += 1
+        *_, terminated, truncated, _ = env.step(np.array([0.0], dtype=np.float32))
+        if terminated or truncated:
+            break
+    assert truncated and not terminated and steps == 600
+
+
+def test_render_rgb_array() -> None:
+    env = ACCEnv(render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (120, 480, 3) and frame.dtype == np.uint8
+    assert (frame == (40, 90, 220)).all(-1).any() and (frame == (40, 200, 80)).all(-1).any()

@@ -1,0 +1,246 @@
+"""Lyapunov candidates (eq. 5-8), the certified ISS bound, the LQR reference and the shield."""
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lqrl.config import Config, apply_overrides
+from lqrl.envs import Plant, PlantState, make_episodes, rollout
+from lqrl.errors import InputError
+from lqrl.lyapunov import (
+    CertifiedCandidate,
+    PaperCandidate,
+    Shield,
+    continuous_lyapunov,
+    error_dynamics,
+    lqr_gain,
+    make_candidate,
+    solve_dare,
+)
+from lqrl.policies import Controller, LinearController, LQRController
+
+F64 = torch.float64
+CERTIFIED = apply_overrides(Config(), ["lyapunov.candidate=certified"])
+
+
+def _paper() -> PaperCandidate:
+    cand = make_candidate(Config())
+    assert isinstance(cand, PaperCandidate)
+    return cand
+
+
+def _plant_rhs(x: torch.Tensor, u: torch.Tensor, a_l: torch.Tensor, h: float) -> torch.Tensor:
+    v_r = x[..., 1]
+    return torch.stack((v_r - h * u, a_l - u, u), dim=-1)  # eq. 2-4
+
+
+def test_paper_candidate_is_eq_5_to_8() -> None:
+    cand = _paper()
+    x = torch.tensor([[2.0, -1.0, 20.0]], dtype=F64)
+    u, a_l = torch.tensor([0.5], dtype=F64), torch.tensor([-0.3], dtype=F64)
+    assert cand.value(x).item() == pytest.approx(0.5 * (4.0 + 0.6 * 1.0 + 0.05 * 400.0))
+    v_dot = 2.0 * (-1.0 - 1.2 * 0.5) + 0.6 * -1.0 * (-0.3 - 0.5) + 0.05 * 20.0 * 0.5
+    assert cand.derivative(x, u, a_l).item() == pytest.approx(v_dot)
+    penalty = 2.0 * max(0.0, v_dot + 0.05 * cand.value(x).item())
+    assert cand.penalty(x, u, a_l).item() == pytest.approx(penalty)
+
+
+@pytest.mark.parametrize("cfg", [Config(), CERTIFIED], ids=["paper", "certified"])
+def test_derivative_is_gradient_along_the_plant(cfg: Config) -> None:
+    cand = make_candidate(cfg)
+    gen = torch.Generator().manual_seed(0)
+    x = (torch.randn(64, 3, generator=gen, dtype=F64) * 5).requires_grad_()
+    u, a_l = torch.randn(64, generator=gen, dtype=F64), torch.randn(64, generator=gen, dtype=F64)
+    (grad,) = torch.autograd.grad(cand.value(x).sum(), x)
+    expected = (grad * _plant_rhs(x, u, a_l, cfg.plant.h)).sum(-1)
+    torch.testing.assert_close(cand.derivative(x, u, a_l), expected, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("cfg", [Config(), CERTIFIED], ids=["paper", "certified"])
+def test_derivative_matches_finite_difference_of_v_along_a_trajectory(cfg: Config) -> None:
+    """(V(x_k+1) - V(x_k)) / dt - V_dot(x_k) is O(dt) along the Euler trajectory: halving dt
+    halves it."""
+    errors = []
+    for dt in (0.01, 0.005):
+        c = apply_overrides(cfg, [f"plant.dt={dt}", "plant.duration=20"])
+        x0, lead = make_episodes(c, dtype=F64)
+        traj = rollout(LinearController(0.3, 0.6), x0, lead, c)
+        cand = make_candidate(c)
+        v = cand.value(torch.cat((traj.state(), traj.x_final[None]), 0))
+        errors.append(((v[1:] - v[:-1]) / dt - traj.V_dot).abs().max().item())
+    assert errors[0] < 5e-3
+    assert errors[1] == pytest.approx(errors[0] / 2, rel=0.02)
+
+
+def test_paper_candidate_cannot_decay_while_following() -> None:
+    """At z = v_r = 0, V_dot <= -cV needs braking u <= -c v_e / 2 (the module's docstring)."""
+    cand = _paper()
+    x = torch.tensor([[0.0, 0.0, 20.0]], dtype=F64)
+    a_l = torch.zeros(1, dtype=F64)
+    edge = -cand.c * 20.0 / 2
+    assert bool(cand.decreasing(x, torch.tensor([edge - 1e-9], dtype=F64), a_l))
+    assert not bool(cand.decreasing(x, torch.tensor([edge + 1e-9], dtype=F64), a_l))
+
+
+def test_riccati_and_lyapunov_solvers_match_scipy() -> None:
+    cfg = Config()
+    a, b, _ = error_dynamics(cfg.plant.h)
+    a_d, b_d = np.eye(2) + 0.05 * a, 0.05 * b
+    q, r = np.diag([1.0, 0.0]), np.array([[0.1]])
+    np.testing.assert_allclose(
+        solve_dare(a_d, b_d, q, r), scipy.linalg.solve_discrete_are(a_d, b_d, q, r), rtol=1e-9
+    )
+    k_z, k_vr = lqr_gain(cfg.plant, cfg.reward)
+    assert (round(k_z, 2), round(k_vr, 2)) == (2.83, 0.76)
+    a_cl = a + b @ np.array([[k_z, k_vr]])
+    q_l = np.array([[2.0, 0.3], [0.3, 0.5]])
+    p = continuous_lyapunov(a_cl, q_l)
+    np.testing.assert_allclose(p, scipy.linalg.solve_continuous_lyapunov(a_cl.T, -q_l), rtol=1e-10)
+
+
+def test_certified_bound_holds_and_is_tight() -> None:
+    cand = make_candidate(CERTIFIED)
+    assert isinstance(cand, CertifiedCandidate)
+    p11, p12, p22 = cand.p
+    p = np.array([[p11, p12], [p12, p22]])
+    assert np.all(np.linalg.eigvalsh(p) > 0)
+    k = torch.tensor(cand.gain, dtype=F64)
+    gen = torch.Generator().manual_seed(1)
+    e = torch.randn(100_000, 2, generator=gen, dtype=F64) * torch.tensor([5.0, 2.0], dtype=F64)
+    x = torch.cat((e, torch.full((100_000, 1), 20.0, dtype=F64)), -1)
+    a_l = torch.randn(100_000, generator=gen, dtype=F64)
+    slack = cand.derivative(x, e @ k, a_l) + cand.c * cand.value(x) - cand.budget(a_l)
+    assert slack.max().item() <= 1e-12
+    # Tight: the worst state for a_l = 1 is e* = M^-1 P E, where the bound is an equality.
+    k_np = np.array([cand.gain])
+    q_l = np.diag([1.0, 0.0]) + 0.1 * k_np.T @ k_np
+    e_star = np.linalg.solve(q_l - cand.c * p, p @ np.array([0.0, 1.0]))
+    x_star = torch.tensor([[*e_star, 20.0]], dtype=F64)
+    one = torch.ones(1, dtype=F64)
+    worst = cand.derivative(x_star, x_star[:, :2] @ k, one) + cand.c * cand.value(x_star)
+    assert worst.item() == pytest.approx(cand.sigma, rel=1e-9)
+
+
+def test_lqr_pays_no_certified_penalty_on_the_paper_scenario() -> None:
+    x0, lead = make_episodes(CERTIFIED, dtype=F64)
+    traj = rollout(LQRController(CERTIFIED), x0, lead, CERTIFIED)
+    assert traj.u.abs().max().item() < 3.0  # never saturated, so the certificate applies
+    assert traj.penalty.max().item() <= 1e-12
+    assert traj.decrease_share(make_candidate(CERTIFIED)).item() == 1.0
+
+
+def test_certified_candidate_refuses_what_it_cannot_certify() -> None:
+    with pytest.raises(InputError, match=r"lyapunov\.c = 0\.9 is too fast .* must be < 0\.854"):
+        make_candidate(apply_overrides(CERTIFIED, ["lyapunov.c=0.9"]))
+    with pytest.raises(InputError, match=r"reward\.w_z must be > 0"):
+        make_candidate(apply_overrides(CERTIFIED, ["reward.w_z=0"]))
+
+
+def _shield(cfg: Config) -> Shield:
+    return Shield.from_config(cfg, make_candidate(cfg))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    z=st.floats(-30, 30),
+    v_r=st.floats(-10, 10),
+    v_e=st.floats(0, 40),
+    u=st.floats(-3, 3),
+    a_l=st.floats(-5, 3),
+    certified=st.booleans(),
+)
+def test_shield_projects_onto_the_feasible_interval(z, v_r, v_e, u, a_l, certified) -> None:
+    cfg = CERTIFIED if certified else Config()
+    shield = _shield(cfg)
+    x = torch.tensor([[z, v_r, v_e]], dtype=F64)
+    u_t, a_t = torch.tensor([u], dtype=F64), torch.tensor([a_l], dtype=F64)
+    out = shield.project(x, u_t, a_t)
+    safe = out.u.item()
+    assert -3.0 <= safe <= 3.0
+    lower, upper, _ = shield.lyapunov_bounds(x, a_t)
+    ceiling, _ = shield.barrier_bound(x)
+    if bool(out.feasible):
+        tol = 1e-9 * (1 + abs(z) + v_e) ** 2
+        cand = shield.candidate
+        out_t = out.u
+        assert (
+            cand.derivative(x, out_t, a_t) + cand.c * cand.value(x) - cand.budget(a_t)
+        ).item() <= tol
+        assert safe <= ceiling.item() + 1e-9
+        # The projection: nearest point of the feasible interval.
+        lo, hi = max(lower.item(), -3.0), min(upper.item(), ceiling.item(), 3.0)
+        assert safe == pytest.approx(min(max(u, lo), hi), abs=1e-9)
+    if not bool(out.active):
+        assert safe == u
+
+
+def test_shield_is_differentiable() -> None:
+    shield = _shield(CERTIFIED)
+    gen = torch.Generator().manual_seed(3)
+    x = (
+        torch.randn(256, 3, generator=gen, dtype=F64) * torch.tensor([5.0, 2.0, 3.0])
+        + torch.tensor([0.0, 0.0, 20.0], dtype=F64)
+    ).requires_grad_()
+    u = (torch.rand(256, generator=gen, dtype=F64) * 6 - 3).requires_grad_()
+    out = shield.project(x, u, torch.randn(256, generator=gen, dtype=F64))
+    gx, gu = torch.autograd.grad(out.u.sum(), (x, u))
+    assert torch.isfinite(gx).all() and torch.isfinite(gu).all()
+    assert bool(out.active.any()) and bool((~out.active).any())
+    torch.testing.assert_close(gu, (~out.active).to(F64))
+
+
+class _RandomPolicy(Controller):
+    """u uniform in [u_min, u_max], seeded, drawn on the CPU."""
+
+    def __init__(self, seed: int) -> None:
+        super().__init__()
+        self.gen = torch.Generator().manual_seed(seed)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (torch.rand(x.shape[0], generator=self.gen, dtype=x.dtype) * 6.0 - 3.0).to(x)
+
+
+@pytest.mark.parametrize("candidate", ["paper", "certified"])
+def test_shield_keeps_a_random_policy_collision_free_under_hard_braking(candidate: str) -> None:
+    cfg = apply_overrides(Config(), ["scenario.name=hard-brake", f"lyapunov.candidate={candidate}"])
+    x0, lead = make_episodes(cfg, batch=1000, dtype=F64)
+    assert -lead.a_l.min().item() > 4.9  # the draws reach the hardest braking configured
+    unshielded = rollout(_RandomPolicy(0), x0, lead, cfg)
+    assert unshielded.collided[-1].sum().item() > 100  # the test is not vacuous
+    traj = rollout(_RandomPolicy(0), x0, lead, cfg, shield=True)
+    assert traj.collided[-1].sum().item() == 0
+    d_min, b_e, dt = 2.0, 3.0, 0.05
+    assert traj.min_gap().min().item() >= d_min - dt**2 * b_e / 8
+    assert bool(traj.shield_active.any())
+
+
+def test_barrier_is_invariant_under_full_braking() -> None:
+    """From any state, braking at u_min while the lead brakes at lead_decel never lowers H by
+    more than the one-off dt^2 b_e / 8 of the ego coming to rest (the Shield docstring's claim);
+    from H >= 0 no episode collides."""
+    cfg = Config()
+    shield = _shield(cfg)
+    plant = Plant.from_config(cfg)
+    gen = torch.Generator().manual_seed(5)
+    n = 20_000
+    state = PlantState(
+        d=0.5 + 80 * torch.rand(n, generator=gen, dtype=F64),
+        v_l=35 * torch.rand(n, generator=gen, dtype=F64),
+        v_e=35 * torch.rand(n, generator=gen, dtype=F64),
+        u_prev=torch.zeros(n, dtype=F64),
+        collided=torch.zeros(n, dtype=torch.bool),
+    )
+    h_start = shield.barrier(plant.observe(state))
+    lowest = h_start
+    brake, lead = torch.full((n,), -3.0, dtype=F64), torch.full((n,), -5.0, dtype=F64)
+    for _ in range(300):
+        _, state = plant.step(state, brake, lead)
+        lowest = torch.minimum(lowest, shield.barrier(plant.observe(state)))
+    safe = h_start >= 0
+    assert 1000 < safe.sum().item() < n  # both kinds of start are represented
+    assert (lowest - h_start).min().item() >= -(0.05**2) * 3.0 / 8 - 1e-9
+    assert not state.collided[safe].any()
+    assert state.collided[~safe].any()
