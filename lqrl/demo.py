@@ -37,6 +37,22 @@ def circuit_report(seed: int = 0, batch: int = 64) -> str:
     return "\n".join(lines)
 
 
+def controllers_report() -> str:
+    """The classical references on the paper scenario with the embedded default config."""
+    from lqrl.config import Config
+    from lqrl.envs import evaluate, format_table, make_episodes
+    from lqrl.policies import classical_controllers
+
+    cfg = Config()
+    x0, lead = make_episodes(cfg, dtype=torch.float64)
+    table = format_table(evaluate(classical_controllers(cfg), x0, lead, cfg))
+    return (
+        f"Classical controllers on the paper scenario ({lead.steps} steps of {lead.dt} s):\n{table}"
+    )
+
+
 def run_demo(seed: int = 0) -> None:
-    """Print the demo report."""
+    """Print the demo report: the circuit's three gradients, then the controllers' table."""
     print(circuit_report(seed))
+    print()
+    print(controllers_report())
