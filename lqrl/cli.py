@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from lqrl import __version__
 from lqrl.errors import InputError
@@ -74,6 +75,75 @@ def _cmd_controllers(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {value}")
+    return value
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    import json
+
+    from lqrl.analysis import format_metrics
+    from lqrl.config import load_config
+    from lqrl.policies import classical_controllers
+    from lqrl.sim.run import simulate
+
+    overrides = list(args.set)
+    if args.scenario is not None:
+        overrides.append(f"scenario.name={json.dumps(args.scenario)}")
+    if args.profile is not None:
+        overrides.append(f"scenario.profile={json.dumps(args.profile)}")
+    if args.duration is not None:
+        overrides.append(f"plant.duration={args.duration!r}")
+    if args.seed is not None:
+        overrides.append(f"scenario.seed={args.seed}")
+    if args.shield:
+        overrides.append("lyapunov.shield.enabled=true")
+    if args.agent is not None:
+        raise InputError(
+            f"--agent {args.agent}: agent files come from `lqrl train`, which this version does "
+            "not have yet; simulate a --controller"
+        )
+    cfg = load_config(args.config, overrides)
+    controller = classical_controllers(cfg)[args.controller]
+    result = simulate(controller, cfg, args.out, video=not args.no_video, fps=args.fps)
+    print(format_metrics(result.metrics))
+    print("wrote " + ", ".join(str(path) for path in result.paths.values()))
+    return 0
+
+
+def _plots_path(log: str) -> Path:
+    """Where `analyze --plots` writes: beside the log, "<name>_log.csv" -> "<name>_plots.png"."""
+    path = Path(log)
+    return path.with_name(f"{path.stem.removesuffix('_log')}_plots.png")
+
+
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    import json
+
+    from lqrl.analysis import format_metrics, metrics, write_plots
+    from lqrl.config import load_config
+    from lqrl.sim import read_log
+
+    cfg = load_config(args.config, args.set)
+    log = read_log(args.log)
+    values = metrics(log, cfg.lyapunov.c)
+    if args.plots:
+        path = _plots_path(args.log)
+        try:
+            write_plots(log, path)
+        except OSError as err:
+            raise InputError(f"{path}: cannot write the plots ({err.strerror or err})") from None
+        print(f"wrote {path}", file=sys.stderr)
+    sys.stdout.write((json.dumps(values, indent=2) if args.json else format_metrics(values)) + "\n")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="lqrl", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"lqrl {__version__}")
@@ -99,6 +169,30 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--shield", action="store_true", help="switch the Lyapunov shield on")
     ctl.add_argument("--json", action="store_true", help="print the rows as JSON")
     ctl.set_defaults(func=_cmd_controllers)
+
+    sim = sub.add_parser("simulate", help="one run: log, plots, metrics and video of a controller")
+    who = sim.add_mutually_exclusive_group(required=True)
+    who.add_argument("--agent", help="a trained agent: DIR/agent.pt (or DIR) from `lqrl train`")
+    who.add_argument("--controller", choices=("zero", "pid", "cth", "lqr"))
+    sim.add_argument("--scenario", help="scenario name, ngsim[:ID] or CSV path (default: paper)")
+    sim.add_argument("--profile", help="profile_id to pick from a CSV or ngsim")
+    sim.add_argument("--duration", type=_positive_float, help="seconds (synthetic scenarios)")
+    sim.add_argument("--shield", action="store_true", help="switch the Lyapunov shield on")
+    sim.add_argument("--seed", type=int, help="scenario seed (random scenarios and init)")
+    sim.add_argument("--out", default="runs/sim", help="output folder (default: runs/sim)")
+    sim.add_argument("--no-video", action="store_true", help="skip simulation_run.mp4")
+    sim.add_argument("--fps", type=_positive_int, default=20, help="video frame rate (default 20)")
+    sim.add_argument("--config", help="JSON config file (default: the paper's Table III)")
+    sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    sim.set_defaults(func=_cmd_simulate)
+
+    ana = sub.add_parser("analyze", help="Table I metrics of a simulation_log.csv")
+    ana.add_argument("log", metavar="LOG.csv", help="a log written by `lqrl simulate`")
+    ana.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    ana.add_argument("--plots", action="store_true", help="write the Fig. 4 plots beside the log")
+    ana.add_argument("--config", help="JSON config whose lyapunov.c the decrease share uses")
+    ana.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    ana.set_defaults(func=_cmd_analyze)
     return parser
 
 

@@ -1,0 +1,24 @@
+"""Simulation outputs: the rollout log (`lqrl.sim.log`), the Pygame renderer and MP4 writer
+(`lqrl.sim.video`, which imports pygame), and `lqrl.sim.run.simulate`, which writes all of a
+run's files. Only the log is imported here, so reading logs never loads pygame.
+"""
+
+from lqrl.sim.log import (
+    FLAG_COLUMNS,
+    LOG_COLUMNS,
+    LOG_UNITS,
+    check_log,
+    read_log,
+    trajectory_log,
+    write_log,
+)
+
+__all__ = [
+    "FLAG_COLUMNS",
+    "LOG_COLUMNS",
+    "LOG_UNITS",
+    "check_log",
+    "read_log",
+    "trajectory_log",
+    "write_log",
+]

@@ -1,0 +1,164 @@
+"""The rollout log: one episode of a `Trajectory` as a pandas DataFrame, one row per step.
+
+Columns (SI units), as the paper's appendix C lists them plus the gap, lead speed and flags:
+
+- `t` [s]: the step's start time, t_k = k dt;
+- `z` [m], `v_r` [m/s], `v_e` [m/s]: the state x = (z, v_r, v_e) the control was applied in (eq. 1);
+- `u` [m/s^2]: the applied control (after the limits and the shield);
+- `a_l` [m/s^2]: the lead's effective acceleration over the step;
+- `V`, `V_dot`: the configured Lyapunov candidate and its derivative along the step (V's units
+  per s; for the paper's V, m^2 and m^2/s);
+- `d` [m]: the gap, lead's rear to ego's front; `v_l` [m/s]: the lead's speed;
+- `collided`: 1 when the step ended in a collision (d <= 0 after it), else 0;
+- `shield_active` (only when the shield is on): 1 when the shield changed the control.
+
+The log holds the steps that counted: a collision ends it (its last row has collided = 1) and a
+recorded profile's padding past its end is dropped. On disk it is a CSV with these headers,
+floats written to round-trip exactly and the flags as 0/1.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from lqrl.envs import Trajectory
+from lqrl.errors import InputError
+from lqrl.files import atomic_path
+
+__all__ = [
+    "FLAG_COLUMNS",
+    "LOG_COLUMNS",
+    "LOG_UNITS",
+    "check_log",
+    "read_log",
+    "trajectory_log",
+    "write_log",
+]
+
+LOG_COLUMNS = ("t", "z", "v_r", "v_e", "u", "a_l", "V", "V_dot", "d", "v_l", "collided")
+"""The columns every log has, in order; `shield_active` follows when the shield is on."""
+
+FLAG_COLUMNS = ("collided", "shield_active")
+"""Boolean columns (0/1 on disk)."""
+
+LOG_UNITS = {
+    "t": "s",
+    "z": "m",
+    "v_r": "m/s",
+    "v_e": "m/s",
+    "u": "m/s^2",
+    "a_l": "m/s^2",
+    "V": "units of V",
+    "V_dot": "units of V / s",
+    "d": "m",
+    "v_l": "m/s",
+    "collided": "0/1",
+    "shield_active": "0/1",
+}
+"""Unit of each column."""
+
+
+def trajectory_log(traj: Trajectory, episode: int = 0, *, shield: bool = False) -> pd.DataFrame:
+    """The log of one episode of `traj` (float64 columns, bool flags), counted steps only.
+
+    `shield` adds the `shield_active` column; pass whether the rollout ran with the shield.
+    """
+    if not 0 <= episode < traj.z.shape[1]:
+        raise IndexError(f"episode {episode} out of range for a batch of {traj.z.shape[1]}")
+    keep = traj.alive[:, episode].cpu().numpy()
+    columns = (*LOG_COLUMNS, "shield_active") if shield else LOG_COLUMNS
+    data = {}
+    for name in columns:
+        values = getattr(traj, name)[:, episode].detach().cpu().numpy()[keep]
+        data[name] = values.astype(bool if name in FLAG_COLUMNS else np.float64)
+    return pd.DataFrame(data)
+
+
+def write_log(log: pd.DataFrame, path: str | Path) -> Path:
+    """Write `log` as CSV to `path` atomically (temporary file, then rename); returns `path`."""
+    path = Path(path)
+    frame = log.copy()
+    for name in FLAG_COLUMNS:
+        if name in frame.columns:
+            frame[name] = frame[name].astype(np.int8)
+    with atomic_path(path) as tmp:
+        # pandas writes each float's shortest repr, which reads back to the same float64.
+        frame.to_csv(tmp, index=False)
+    return path
+
+
+def _refuse(source: str, row: int, column: str, why: str) -> InputError:
+    # Row counts data rows from 1; the file's line adds the header.
+    return InputError(f"{source}: row {row + 1} (line {row + 2}), column '{column}': {why}")
+
+
+def _column(raw: pd.Series, name: str, source: str) -> np.ndarray:
+    """One column as float64 (bool for flags), from numbers or from the CSV's text."""
+    if name in FLAG_COLUMNS:
+        if pd.api.types.is_bool_dtype(raw):
+            return raw.to_numpy(bool)
+        text = raw.astype(str).str.strip().str.lower()
+        text = text.replace({"true": "1", "false": "0", "1.0": "1", "0.0": "0"})
+        bad = np.flatnonzero(~text.isin(["0", "1"]).to_numpy())
+        if bad.size:
+            i = int(bad[0])
+            raise _refuse(source, i, name, f"expected 0 or 1, got {raw.iloc[i]!r}")
+        return (text == "1").to_numpy()
+    if pd.api.types.is_numeric_dtype(raw):
+        values = raw.to_numpy(np.float64)
+    else:
+        values = pd.to_numeric(raw.astype(str).str.strip(), errors="coerce").to_numpy(np.float64)
+    bad = np.flatnonzero(~np.isfinite(values))
+    if bad.size:
+        i = int(bad[0])
+        raise _refuse(source, i, name, f"not a finite number ({raw.iloc[i]!r})")
+    return values
+
+
+def check_log(frame: pd.DataFrame, source: str = "log") -> pd.DataFrame:
+    """A validated copy of a log: float64 columns, bool flags, extra columns kept as given.
+
+    Refused (`InputError`, naming `source`, row and column): a missing column, a value that is
+    not a finite number, a flag other than 0/1, fewer than two rows, a time step that is not
+    positive or not uniform (the metrics need dt).
+    """
+    missing = [c for c in LOG_COLUMNS if c not in frame.columns]
+    if missing:
+        found = ", ".join(map(str, frame.columns)) or "none"
+        raise InputError(f"{source}: missing column(s) {', '.join(missing)} (found: {found})")
+    if len(frame) < 2:
+        raise InputError(f"{source}: a log needs at least 2 rows (one per step), got {len(frame)}")
+    out = frame.copy()
+    for name in (*LOG_COLUMNS, "shield_active"):
+        if name in frame.columns:
+            out[name] = _column(frame[name], name, source)
+    steps = np.diff(out["t"].to_numpy())
+    # Loose enough for a float32 rollout's t (rounding ~1e-4 of dt at an hour), tight enough to
+    # catch a missing row.
+    dt = steps[0]
+    uneven = np.flatnonzero((steps <= 0) | ~np.isclose(steps, dt, rtol=1e-2, atol=0.0))
+    if uneven.size:
+        i = int(uneven[0]) + 1
+        t = out["t"].to_numpy()
+        raise _refuse(
+            source, i, "t", f"time steps must be equal and positive ({t[i]} after {t[i - 1]})"
+        )
+    return out
+
+
+def read_log(path: str | Path) -> pd.DataFrame:
+    """Read and validate a log CSV (see `check_log` for what is refused)."""
+    path = Path(path)
+    try:
+        frame = pd.read_csv(path, dtype=str, keep_default_na=False)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such log file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder, expected a log CSV") from None
+    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
+        raise InputError(f"{path}: cannot read as CSV ({str(err).splitlines()[0]})") from None
+    frame.columns = [str(c).strip() for c in frame.columns]
+    return check_log(frame, str(path))

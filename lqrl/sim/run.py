@@ -1,0 +1,119 @@
+"""One simulation run, start to files: rollout, log, metrics, plots and video into a folder.
+
+Nothing partial is ever left: the scenario is checked and the rollout run before anything is
+written, the files are written into a staging folder beside the target, and only when all of
+them are complete are they renamed into place (each rename atomic). On failure the staging
+folder and any parent folders this run created are removed.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+import torch
+
+from lqrl.analysis import metrics as log_metrics
+from lqrl.analysis import write_json, write_plots
+from lqrl.config import Config
+from lqrl.envs import Controller, LeadProfile, make_episodes, rollout
+from lqrl.errors import InputError
+from lqrl.sim.log import trajectory_log, write_log
+
+__all__ = ["FILES", "SimulationResult", "simulate"]
+
+FILES = {
+    "log": "simulation_log.csv",
+    "plots": "simulation_plots.png",
+    "video": "simulation_run.mp4",
+    "metrics": "metrics.json",
+}
+"""The files a run writes, by kind."""
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """The run's log, its metrics (`lqrl.analysis.metrics`) and the files written, by kind."""
+
+    log: pd.DataFrame
+    metrics: dict[str, float | bool]
+    paths: dict[str, Path]
+
+
+def _single_episode(cfg: Config, dtype: torch.dtype) -> tuple[torch.Tensor, LeadProfile]:
+    x0, lead = make_episodes(cfg, dtype=dtype)
+    if lead.batch != 1:
+        profiles = ", ".join(lead.names)
+        raise InputError(
+            f"scenario {cfg.scenario.name!r} has {lead.batch} profiles and a run is one episode: "
+            f"pick one with --profile (profiles: {profiles})"
+        )
+    return x0, lead
+
+
+def simulate(
+    controller: Controller,
+    cfg: Config,
+    out: str | Path,
+    *,
+    video: bool = True,
+    fps: int = 20,
+    size: tuple[int, int] = (960, 240),
+    progress: bool = True,
+    dtype: torch.dtype = torch.float64,
+) -> SimulationResult:
+    """Run `controller` on one episode of `cfg`'s scenario and write `FILES` into `out`.
+
+    The rollout uses `cfg` as given (shield, duration, seed; float64 by default); the metrics
+    take c from `cfg.lyapunov.c`. `video=False` skips the MP4 and removes one an earlier run left
+    in `out`, so the folder never mixes runs. `size` is the video's (width, height) in px,
+    multiples of 16. Bad input (scenario, profile, an `out` that is a file or cannot be
+    written) raises `InputError` before anything is written.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a folder")
+    if video and (fps < 1 or size[0] % 16 or size[1] % 16):
+        raise InputError(f"video: fps must be >= 1 and the size multiples of 16, got {fps}, {size}")
+    x0, lead = _single_episode(cfg, dtype)
+    shield = cfg.lyapunov.shield.enabled
+    with torch.no_grad():
+        traj = rollout(controller, x0, lead, cfg, shield=shield)
+    log = trajectory_log(traj, shield=shield)
+    values = log_metrics(log, cfg.lyapunov.c)
+
+    created = [p for p in (out, *out.parents) if not p.exists()]
+    stage = out.parent / f".{out.name or 'out'}.{uuid.uuid4().hex[:12]}.tmp"
+    done = False
+    try:
+        stage.mkdir(parents=True)
+        write_log(log, stage / FILES["log"])
+        write_plots(log, stage / FILES["plots"])
+        write_json(values, stage / FILES["metrics"])
+        if video:
+            from lqrl.sim.video import write_video
+
+            write_video(log, stage / FILES["video"], fps, *size, progress=progress)
+        if out.exists():
+            for name in FILES.values():
+                if (stage / name).exists():
+                    os.replace(stage / name, out / name)
+            if not video:
+                (out / FILES["video"]).unlink(missing_ok=True)
+        else:
+            os.replace(stage, out)
+        done = True
+    except OSError as err:
+        raise InputError(f"--out {out}: cannot write ({err.strerror or err})") from None
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+        if not done:
+            for folder in created:  # deepest first; only the empty ones this run made
+                if folder.is_dir() and not any(folder.iterdir()):
+                    folder.rmdir()
+    kinds = [kind for kind in FILES if video or kind != "video"]
+    return SimulationResult(log=log, metrics=values, paths={k: out / FILES[k] for k in kinds})

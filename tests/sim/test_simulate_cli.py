@@ -1,0 +1,87 @@
+"""`lqrl simulate`: the four files, values equal to a direct rollout, and bad input as one line
+with exit code 2 and nothing written."""
+
+import json
+
+import imageio.v2 as imageio
+import numpy as np
+import pandas as pd
+import pytest
+
+import lqrl.sim.video
+from lqrl.cli import main
+from lqrl.sim import LOG_COLUMNS
+from tests.sim.conftest import CRASH, run
+
+
+def test_simulate_writes_the_log_plots_metrics_and_video(tmp_path, capsys):
+    out = tmp_path / "runs" / "sim"
+    argv = ["simulate", "--controller", "cth", "--duration", "2", "--fps", "10", "--out", str(out)]
+    assert main(argv) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "metrics.json",
+        "simulation_log.csv",
+        "simulation_plots.png",
+        "simulation_run.mp4",
+    ]
+    assert [p.name for p in (tmp_path / "runs").iterdir()] == ["sim"]  # no staging left
+    with imageio.get_reader(out / "simulation_run.mp4", format="FFMPEG") as reader:
+        assert sum(1 for _ in reader.iter_data()) == 20
+    assert (out / "simulation_plots.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    log = pd.read_csv(out / "simulation_log.csv")
+    assert tuple(log.columns) == LOG_COLUMNS
+    _, traj = run("cth", ["plant.duration=2"])
+    for name in LOG_COLUMNS:
+        np.testing.assert_array_equal(log[name].to_numpy(), getattr(traj, name)[:, 0].numpy())
+
+    capsys.readouterr()
+    assert main(["analyze", str(out / "simulation_log.csv"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == json.loads((out / "metrics.json").read_text())
+
+
+def test_shielded_crash_run_without_video_replaces_an_earlier_run(tmp_path):
+    out = tmp_path / "sim"
+    assert main(["simulate", "--controller", "lqr", "--duration", "1", "--out", str(out)]) == 0
+    overrides = [a for item in CRASH for a in ("--set", item)]
+    argv = ["simulate", "--controller", "zero", "--shield", "--no-video", "--out", str(out)]
+    assert main([*argv, *overrides]) == 0
+    assert not (out / "simulation_run.mp4").exists()  # the first run's video is not kept
+    log = pd.read_csv(out / "simulation_log.csv")
+    assert tuple(log.columns) == (*LOG_COLUMNS, "shield_active")
+    assert log["shield_active"].any() and not log["collided"].any()
+    assert json.loads((out / "metrics.json").read_text())["duration"] == pytest.approx(5.0)
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--controller", "lqr", "--scenario", "nowhere"], "unknown scenario 'nowhere'"),
+        (["--controller", "lqr", "--scenario", "ngsim", "--profile", "x"], "NGSIM profile 'x'"),
+        (["--controller", "lqr", "--scenario", "ngsim"], "pick one with --profile"),
+        (["--controller", "lqr", "--scenario", "missing.csv"], "no such lead-profile CSV"),
+        (["--controller", "lqr", "--set", "plant.dt=0"], "plant.dt"),
+        (["--controller", "lqr", "--duration", "-1"], "--duration: expected a number > 0"),
+        (["--controller", "ghost"], "invalid choice: 'ghost'"),
+        (["--agent", "nowhere/agent.pt"], "nowhere/agent.pt"),
+        ([], "one of the arguments --agent --controller is required"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, extra, message):
+    out = tmp_path / "new" / "sim"
+    with pytest.raises(SystemExit) as exc:
+        raise SystemExit(main(["simulate", *extra, "--out", str(out)]))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and "Traceback" not in err
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_failure_while_writing_leaves_nothing_behind(tmp_path, monkeypatch):
+    def broken(*args, **kwargs):
+        raise RuntimeError("encoder died")
+
+    monkeypatch.setattr(lqrl.sim.video, "write_video", broken)
+    with pytest.raises(RuntimeError, match="encoder died"):
+        main(["simulate", "--controller", "lqr", "--duration", "1", "--out", str(tmp_path / "a/b")])
+    assert not list(tmp_path.iterdir())
