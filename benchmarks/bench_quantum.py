@@ -7,7 +7,8 @@ weights, for lqrl's three diff methods (fused and gate by gate) and PennyLane de
 the torch interface (backprop and parameter-shift). Ratios are against PennyLane backprop at the
 same batch, measured in the same run.
 
-    python benchmarks/bench_quantum.py [--batches 1 64 4096 65536] [--budget 0.5] [--out FILE]
+    python benchmarks/bench_quantum.py [--batches 1 64 4096 65536] [--budget 0.6] [--rounds 3]
+                                       [--out FILE]
 """
 
 from __future__ import annotations
@@ -15,7 +16,6 @@ from __future__ import annotations
 import argparse
 import math
 import platform
-import statistics
 import time
 from collections.abc import Callable
 
@@ -25,7 +25,10 @@ from lqrl.quantum import VQC
 
 
 def timed(fn: Callable[[], object], budget: float, min_reps: int = 3) -> float:
-    """Median seconds per call over repeats filling about `budget` seconds, after a warm-up."""
+    """Best seconds per call over repeats filling about `budget` seconds, after a warm-up.
+
+    The minimum, as timeit advises: on a shared machine other load only ever adds time.
+    """
     fn()
     times: list[float] = []
     start = time.perf_counter()
@@ -35,7 +38,7 @@ def timed(fn: Callable[[], object], budget: float, min_reps: int = 3) -> float:
         times.append(time.perf_counter() - t0)
         if len(times) >= 1000:
             break
-    return statistics.median(times)
+    return min(times)
 
 
 def lqrl_case(diff_method: str, fuse: bool) -> tuple[Callable, Callable]:
@@ -108,7 +111,8 @@ def targets(measured: dict[int, dict[str, tuple[float, float]]]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 4096, 65536])
-    parser.add_argument("--budget", type=float, default=0.5, help="seconds per measurement")
+    parser.add_argument("--budget", type=float, default=0.6, help="seconds per measurement")
+    parser.add_argument("--rounds", type=int, default=3, help="round-robin passes per batch")
     parser.add_argument("--no-pennylane", action="store_true")
     parser.add_argument("--out", help="also write the Markdown table here")
     args = parser.parse_args()
@@ -125,11 +129,16 @@ def main() -> None:
     measured: dict[int, dict[str, tuple[float, float]]] = {}
     for batch in args.batches:
         x = torch.randn(batch, 3, generator=torch.Generator().manual_seed(1))
-        results = {}
-        for name, (forward, gradient) in cases.items():
-            t_fwd = timed(lambda f=forward, x=x: f(x), args.budget)
-            t_grad = timed(lambda g=gradient, x=x: g(x), args.budget)
-            results[name] = (t_fwd, t_grad)
+        results: dict[str, tuple[float, float]] = {}
+        # Round-robin over the cases, keeping each one's best: a burst of other load on a
+        # shared machine then slows one round of every case instead of all rounds of one.
+        for _ in range(args.rounds):
+            for name, (forward, gradient) in cases.items():
+                t_fwd = timed(lambda f=forward, x=x: f(x), args.budget / args.rounds)
+                t_grad = timed(lambda g=gradient, x=x: g(x), args.budget / args.rounds)
+                best = results.get(name, (math.inf, math.inf))
+                results[name] = (min(best[0], t_fwd), min(best[1], t_grad))
+        for name, (t_fwd, t_grad) in results.items():
             print(
                 f"batch {batch:>6}  {name:<30} fwd {t_fwd * 1e3:9.3f} ms  "
                 f"grad {t_grad * 1e3:9.3f} ms",
