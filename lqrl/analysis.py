@@ -21,7 +21,7 @@ from matplotlib.figure import Figure
 
 from lqrl.config import LyapunovConfig
 from lqrl.files import atomic_path
-from lqrl.sim.log import check_log
+from lqrl.sim.log import check_log, time_step
 
 __all__ = [
     "COMPARISON_COLUMNS",
@@ -72,8 +72,7 @@ def metrics(log: pd.DataFrame, c: float | None = None) -> dict[str, float | bool
     t, z, u = (log[name].to_numpy(np.float64) for name in ("t", "z", "u"))
     d, v_l, v_e = (log[name].to_numpy(np.float64) for name in ("d", "v_l", "v_e"))
     value, derivative = log["V"].to_numpy(np.float64), log["V_dot"].to_numpy(np.float64)
-    # The mean step: check_log allows float32 rounding in t, which this averages out.
-    dt = float(t[-1] - t[0]) / (len(t) - 1)
+    dt = time_step(log)
     gap_after = d[-1] + dt * (v_l[-1] - v_e[-1])
     return {
         "rmse_z": float(np.sqrt(np.mean(z**2))),
@@ -137,7 +136,7 @@ def simulation_figure(log: pd.DataFrame) -> Figure:
     ax_u.set_ylabel("control u [m/s$^2$]")
     handles = ax_l.get_lines()[:1] + ax_u.get_lines()
     if "shield_active" in log.columns and log["shield_active"].any():
-        dt = t[1] - t[0]
+        dt = time_step(log)
         active = log["shield_active"].to_numpy(bool)
         span = ax_l.fill_between(
             t + dt,

@@ -9,6 +9,7 @@ from lqrl.sim.log import (
     LOG_UNITS,
     check_log,
     read_log,
+    time_step,
     trajectory_log,
     write_log,
 )
@@ -19,6 +20,7 @@ __all__ = [
     "LOG_UNITS",
     "check_log",
     "read_log",
+    "time_step",
     "trajectory_log",
     "write_log",
 ]

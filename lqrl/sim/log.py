@@ -34,6 +34,7 @@ __all__ = [
     "LOG_UNITS",
     "check_log",
     "read_log",
+    "time_step",
     "trajectory_log",
     "write_log",
 ]
@@ -147,6 +148,12 @@ def check_log(frame: pd.DataFrame, source: str = "log") -> pd.DataFrame:
             source, i, "t", f"time steps must be equal and positive ({t[i]} after {t[i - 1]})"
         )
     return out
+
+
+def time_step(log: pd.DataFrame) -> float:
+    """The log's time step dt = t_1 - t_0 [s]: the configured dt exactly for a float64 rollout
+    (t_k = k dt, t_0 = 0); `check_log` has checked that the other steps agree."""
+    return float(log["t"].iloc[1] - log["t"].iloc[0])
 
 
 def read_log(path: str | Path) -> pd.DataFrame:

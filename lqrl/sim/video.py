@@ -25,7 +25,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from lqrl.files import atomic_path
-from lqrl.sim.log import check_log
+from lqrl.sim.log import check_log, time_step
 
 # Before pygame is imported: no window, and no banner on stdout.
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -63,10 +63,8 @@ ALERT = (200, 30, 30)
 
 def frame_times(log: pd.DataFrame, fps: int) -> np.ndarray:
     """t_0 + f / fps for the floor(duration fps) frames of the log's duration N dt [s]."""
-    t = log["t"].to_numpy(np.float64)
-    dt = t[1] - t[0]
-    frames = math.floor(len(t) * dt * fps + 1e-9)
-    return t[0] + np.arange(frames, dtype=np.float64) / fps
+    frames = math.floor(len(log) * time_step(log) * fps + 1e-9)
+    return float(log["t"].iloc[0]) + np.arange(frames, dtype=np.float64) / fps
 
 
 def resample(log: pd.DataFrame, fps: int) -> pd.DataFrame:
@@ -74,7 +72,7 @@ def resample(log: pd.DataFrame, fps: int) -> pd.DataFrame:
     are exactly linear within an Euler step), u and the flags of the step the frame falls in,
     and x_e, the ego's distance travelled since t_0 [m] (the Euler sum of v_e dt)."""
     t = log["t"].to_numpy(np.float64)
-    dt = t[1] - t[0]
+    dt = time_step(log)
     times = frame_times(log, fps)
     step = np.minimum(np.floor((times - t[0]) / dt + 1e-9).astype(np.int64), len(t) - 1)
     v_e = log["v_e"].to_numpy(np.float64)
