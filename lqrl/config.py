@@ -12,6 +12,7 @@ A new section is a new `_Section` subclass and one more field on `Config`.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -30,11 +31,13 @@ __all__ = [
     "LyapunovConfig",
     "PIDGains",
     "PlantConfig",
+    "PolicyConfig",
     "RandomLeadConfig",
     "RewardConfig",
     "ScenarioConfig",
     "ShieldConfig",
     "StopAndGoConfig",
+    "TrainConfig",
     "apply_overrides",
     "config_from_dict",
     "format_validation_error",
@@ -227,6 +230,76 @@ class ControllersConfig(_Section):
     cth: CTHGains = CTHGains()
 
 
+class PolicyConfig(_Section):
+    """The learned policy (section III-E): `quantum` (the VQC, eq. 14-15) or `mlp` (classical).
+
+    Not in Table III; these defaults are what training needs (README, "Training"). The inputs
+    x = (z, v_r, v_e) are divided by `input_scale` before the tanh encoding: z and v_r on the
+    scale of the errors that occur keep the encoding near-linear there, and a large v_e scale
+    keeps the ego speed (20 m/s, not an error) from dominating the angles.
+    """
+
+    kind: Literal["quantum", "mlp"] = "quantum"
+    input_scale: tuple[
+        Annotated[float, Field(gt=0.0, le=1e4)],
+        Annotated[float, Field(gt=0.0, le=1e4)],
+        Annotated[float, Field(gt=0.0, le=1e4)],
+    ] = Field((4.0, 4.0, 100.0), description="scales of (z, v_r, v_e) [m, m/s, m/s]")
+    n_layers: int = Field(2, ge=1, le=16, description="variational layers")
+    entangler: Literal["ring", "linear", "none"] = "ring"
+    encoding_scale: float = Field(
+        math.pi, gt=0.0, le=2.0 * math.pi, description="tanh amplitude of the angles [rad]"
+    )
+    init: Literal["linear", "random"] = Field(
+        "linear", description="circuit start: linear response in (z, v_r), or uniform angles"
+    )
+    init_spread: float = Field(0.05, ge=0.0, le=math.pi, description="noise on the start [rad]")
+    s0: float = Field(1.0, ge=-100.0, le=100.0, description="initial output scale s (eq. 15)")
+    b0: float = Field(0.0, ge=-100.0, le=100.0, description="initial output bias b (eq. 15)")
+    hidden: tuple[Annotated[int, Field(ge=1, le=1024)], ...] = Field(
+        (16,), max_length=8, description="mlp: hidden widths"
+    )
+    mlp_init_gain: float = Field(
+        1.0, gt=0.0, le=100.0, description="mlp: scale of the output layer's initial weights"
+    )
+
+
+class TrainConfig(_Section):
+    """The training loop (section III-F): J(theta) = mean over episodes of sum_t r_t - sum_t
+    L_stab,t (eq. 9-10), its gradient by `grad`, and an optimiser step per episode.
+
+    One training episode is one update from a batch of `batch` rollouts simulated together,
+    their initial states drawn from `init` (the evaluation keeps `plant.init`). Table III's
+    values (lr 0.02, 60 episodes, finite differences, plain gradient steps, eq. 16) are in
+    configs/paper.json; these defaults are what reaching the LQR's return needs.
+    """
+
+    grad: Literal["autograd", "param-shift", "fd"] = Field(
+        "autograd", description="gradient estimator of dJ/dtheta"
+    )
+    episodes: int = Field(40, ge=1, le=1_000_000, description="training episodes (updates)")
+    batch: int = Field(8, ge=1, le=65_536, description="rollouts per update")
+    optimizer: Literal["adam", "sgd"] = "adam"
+    lr: float = Field(0.05, gt=0.0, le=100.0, description="learning rate alpha (eq. 16)")
+    clip: float | None = Field(
+        100.0, gt=0.0, le=1e12, description="largest gradient norm (None: no clipping)"
+    )
+    fd_mode: Literal["central", "spsa"] = Field(
+        "central", description="fd: every coordinate, or random simultaneous perturbations"
+    )
+    fd_step: float = Field(1e-4, gt=0.0, le=1.0, description="fd: perturbation of theta")
+    spsa_samples: int = Field(8, ge=1, le=4096, description="fd spsa: directions per update")
+    init: InitRanges | None = Field(
+        InitRanges(z0=(-2.0, 2.0), v_r0=(-1.0, 1.0), v_e0=(15.0, 25.0)),
+        description="initial states of training episodes (None: plant.init)",
+    )
+    duration: float | None = Field(
+        10.0, gt=0.0, le=3600.0, description="training episode length [s] (None: plant's)"
+    )
+    dtype: Literal["float32", "float64"] = "float64"
+    seed: int = Field(0, ge=0, le=2**63 - 1, description="seed of initial weights and episodes")
+
+
 class Config(_Section):
     """The whole configuration; `Config()` is the paper's Table III."""
 
@@ -235,6 +308,8 @@ class Config(_Section):
     lyapunov: LyapunovConfig = LyapunovConfig()
     reward: RewardConfig = RewardConfig()
     controllers: ControllersConfig = ControllersConfig()
+    policy: PolicyConfig = PolicyConfig()
+    train: TrainConfig = TrainConfig()
 
     @model_validator(mode="after")
     def _cross_section(self) -> Config:

@@ -1,0 +1,182 @@
+"""The learned policies: squashing (eq. 15), theta layout, row-batched evaluation, agent.npy."""
+
+import math
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from lqrl.config import Config, apply_overrides
+from lqrl.envs import make_episodes, rollout
+from lqrl.errors import InputError
+from lqrl.policies import MLPPolicy, QuantumPolicy, RowBatched, make_policy
+
+
+def _quantum(**kw) -> QuantumPolicy:
+    kw.setdefault("generator", torch.Generator().manual_seed(0))
+    return QuantumPolicy(-3.0, 3.0, (4.0, 4.0, 100.0), dtype=torch.float64, **kw)
+
+
+def _mlp() -> MLPPolicy:
+    return MLPPolicy(
+        -3.0,
+        3.0,
+        (4.0, 4.0, 100.0),
+        dtype=torch.float64,
+        hidden=(8, 4),
+        generator=torch.Generator().manual_seed(0),
+    )
+
+
+def test_theta_is_circuit_weights_then_s_and_b() -> None:
+    policy = _quantum(s0=1.5, b0=-0.25)
+    assert policy.parameter_names == ("vqc.weights", "s", "b")
+    assert policy.n_params == 2 * 3 * 3 + 2
+    theta = policy.theta()
+    assert theta[-2:].tolist() == [1.5, -0.25]
+    torch.testing.assert_close(theta[:-2].reshape(2, 3, 3), policy.vqc.weights.detach())
+
+
+def test_output_is_tanh_rescaled_to_the_limits() -> None:
+    policy = QuantumPolicy(
+        -2.0,
+        1.0,
+        dtype=torch.float64,
+        init="random",
+        s0=5.0,
+        generator=torch.Generator().manual_seed(1),
+    )
+    x = torch.randn(256, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(2)) * 5
+    u = policy(x)
+    assert u.shape == (256,) and bool(((u >= -2.0) & (u <= 1.0)).all())
+    expval = policy.vqc(x)
+    expected = -2.0 + 0.5 * (torch.tanh(policy.s * expval + policy.b) + 1.0) * 3.0
+    torch.testing.assert_close(u, expected)
+
+
+def test_linear_init_is_a_proportional_law_in_z_and_vr_blind_to_ve() -> None:
+    policy = _quantum(init_spread=0.0)
+    for v_e in (0.0, 20.0, 35.0):
+        x = torch.tensor([[0.0, 0.0, v_e]], dtype=torch.float64, requires_grad=True)
+        u = policy(x)
+        (grad,) = torch.autograd.grad(u.sum(), x)
+        assert abs(float(u.detach())) < 1e-12
+        # du/dz = 3 s a / scale / sqrt(2) with a = pi (encoding) and s = 1.
+        slope = 3.0 * math.pi / 4.0 / math.sqrt(2.0)
+        torch.testing.assert_close(grad[0], torch.tensor([slope, slope, 0.0], dtype=torch.float64))
+
+
+@pytest.mark.parametrize("make", [_quantum, _mlp])
+def test_row_batched_rows_equal_the_policy_at_each_theta(make) -> None:
+    policy = make()
+    gen = torch.Generator().manual_seed(3)
+    rows = policy.theta() + 0.1 * torch.randn(
+        5, policy.n_params, generator=gen, dtype=torch.float64
+    )
+    x = torch.randn(5 * 7, 3, generator=gen, dtype=torch.float64)
+    batched = RowBatched(policy, rows)(x).reshape(5, 7)
+    for k in range(5):
+        policy.set_theta(rows[k])
+        torch.testing.assert_close(batched[k], policy(x.reshape(5, 7, 3)[k]))
+
+
+def test_diff_method_passes_through_and_gradients_agree() -> None:
+    x = torch.randn(16, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    grads = {}
+    for method in ("backprop", "parameter-shift", "finite-diff"):
+        policy = _quantum(diff_method=method)
+        assert policy.vqc.diff_method == method
+        xx = x.clone().requires_grad_()
+        params = [p for _, p in policy.theta_parameters()]
+        grads[method] = torch.autograd.grad(policy(xx).sum(), [*params, xx])
+    for method in ("parameter-shift", "finite-diff"):
+        tol = 1e-12 if method == "parameter-shift" else 1e-7
+        for a, b in zip(grads[method], grads["backprop"], strict=True):
+            torch.testing.assert_close(a, b, atol=tol, rtol=0)
+
+
+@pytest.mark.parametrize("kind", ["quantum", "mlp"])
+def test_learned_policies_drive_a_rollout(kind) -> None:
+    cfg = apply_overrides(Config(), [f"policy.kind={kind}", "plant.duration=1.0"])
+    policy = make_policy(cfg, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    x0, lead = make_episodes(cfg, batch=3, dtype=torch.float64)
+    traj = rollout(policy, x0, lead, cfg)
+    assert traj.u.shape == (20, 3) and bool(torch.isfinite(traj.reward).all())
+
+
+@pytest.mark.parametrize("make", [_quantum, _mlp])
+def test_agent_npy_round_trip(make, tmp_path) -> None:
+    policy = make()
+    theta = policy.theta() + 0.5
+    policy.set_theta(theta)
+    policy.save(tmp_path / "agent.npy")
+    assert np.load(tmp_path / "agent.npy", allow_pickle=False).dtype == np.float64
+    other = make()
+    other.load(tmp_path / "agent.npy")
+    assert torch.equal(other.theta(), theta)
+
+
+def _write_bad(kind: str, path) -> None:
+    if kind == "wrong-shape":
+        np.save(path, np.zeros(7))
+    elif kind == "matrix":
+        np.save(path, np.zeros((4, 5)))
+    elif kind == "truncated":
+        np.save(path, np.zeros(20))
+        path.write_bytes(path.read_bytes()[:100])
+    elif kind == "text":
+        path.write_text("theta = [1, 2, 3]\n")
+    elif kind == "pickle":
+        path.write_bytes(pickle.dumps({"theta": [0.0] * 20}))
+    elif kind == "object":
+        np.save(path, np.array([None] * 20, dtype=object), allow_pickle=True)
+    elif kind == "npz":
+        with open(path, "wb") as f:
+            np.savez(f, theta=np.zeros(20))
+    elif kind == "nan":
+        np.save(path, np.full(20, np.nan))
+    elif kind == "integers":
+        np.save(path, np.zeros(20, dtype=np.int64))
+
+
+@pytest.mark.parametrize(
+    "kind",
+    ["wrong-shape", "matrix", "truncated", "text", "pickle", "object", "npz", "nan", "integers"],
+)
+def test_a_bad_agent_file_is_one_clear_input_error(kind, tmp_path) -> None:
+    path = tmp_path / "agent.npy"
+    _write_bad(kind, path)
+    policy = _quantum()
+    before = policy.theta()
+    with pytest.raises(InputError, match=r"agent\.npy: ") as err:
+        policy.load(path)
+    assert "\n" not in str(err.value)
+    assert torch.equal(policy.theta(), before)
+
+
+def test_missing_agent_file_and_bad_theta_shape() -> None:
+    policy = _quantum()
+    with pytest.raises(InputError, match="no such agent file"):
+        policy.load("/nonexistent/agent.npy")
+    with pytest.raises(
+        InputError, match=r"expected a vector of 20 values \(vqc.weights \[2, 3, 3\]"
+    ):
+        policy.set_theta(torch.zeros(19, dtype=torch.float64))
+
+
+@pytest.mark.parametrize(
+    ("override", "field"),
+    [
+        ("train.episodes=0", "train.episodes"),
+        ("train.lr=-0.1", "train.lr"),
+        ("train.grad=adjoint", "train.grad"),
+        ("policy.input_scale=[1, 0, 1]", "policy.input_scale.1"),
+        ("policy.n_layers=1.5", "policy.n_layers"),
+        ("train.optimiser=adam", "train.optimiser"),
+    ],
+)
+def test_policy_and_train_sections_refuse_bad_values(override, field) -> None:
+    with pytest.raises(InputError, match=rf"{field}") as err:
+        apply_overrides(Config(), [override])
+    assert "\n" not in str(err.value)
