@@ -35,31 +35,17 @@ class Controller(Protocol):
 
 
 @dataclass(frozen=True)
-class Trajectory:
-    """Logged quantities, tensors [T, B] (step k holds the state the control was applied in).
+class Trajectory(StepLog):
+    """A rollout: every `StepLog` field stacked over steps, tensors [T, B] (step k holds the state
+    the control was applied in), plus the time grid and the state after the last step.
 
     t [s]; z, d [m]; v_r, v_e, v_l [m/s]; u, a_l [m/s^2]; V, V_dot of the configured candidate;
     penalty (eq. 8); reward (eq. 9); alive (the step counted: no collision before it and inside
     the profile); collided (collision at or before this step); shield_active, shield_feasible.
-    `x_final` [B, 3] and `d_final` [B] are the state after the last step.
+    `x_final` [B, 3] and `d_final` [B] are the state after the last step; `names` label episodes.
     """
 
     t: Tensor
-    z: Tensor
-    v_r: Tensor
-    v_e: Tensor
-    d: Tensor
-    v_l: Tensor
-    u: Tensor
-    a_l: Tensor
-    V: Tensor
-    V_dot: Tensor
-    penalty: Tensor
-    reward: Tensor
-    alive: Tensor
-    collided: Tensor
-    shield_active: Tensor
-    shield_feasible: Tensor
     x_final: Tensor
     d_final: Tensor
     names: tuple[str, ...]
