@@ -1,0 +1,147 @@
+"""Three estimators of dJ/dtheta for one rollout objective (eq. 10; DESIGN: one rollout, three
+gradients).
+
+- `autograd`: backpropagation through the whole batched rollout (BPTT), the circuit by backprop.
+- `param-shift`: the same graph, the circuit differentiated by its parameter-shift Function
+  (only expectation values of shifted circuits, as on hardware: d<Z>/dangle =
+  [<Z>(angle + pi/2) - <Z>(angle - pi/2)] / 2 for every weight and encoding angle); the plant,
+  encoding and squashing by autograd. Equal to `autograd` up to float round-off.
+- `fd`: the paper's method (section III-F), black-box: J at theta +- h e_i for every coordinate
+  (`central`, 2P + 1 rows with the centre) or at theta +- h Delta_s for random sign vectors
+  Delta_s (`spsa`, 2S + 1 rows), all rows simulated as ONE rollout of K x B episodes
+  (`RowBatched`). No backpropagation.
+
+Each returns the gradient as a flat vector [P] in theta's order, J at theta, the unperturbed
+trajectory and the number of circuit evaluations it cost (one per <Z> row).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import torch
+from torch import Tensor
+
+from lqrl.config import Config
+from lqrl.envs import LeadProfile, Trajectory
+from lqrl.errors import InputError
+from lqrl.policies import LearnedPolicy, QuantumPolicy, RowBatched
+from lqrl.train.objective import episode_objective, objective, slice_episodes
+
+__all__ = ["METHODS", "Gradient", "gradient"]
+
+METHODS = ("autograd", "param-shift", "fd")
+_CIRCUIT_DIFF = {"autograd": "backprop", "param-shift": "parameter-shift"}
+
+
+@dataclass(frozen=True)
+class Gradient:
+    """dJ/dtheta [P] (detached), J at theta, its trajectory (detached) and circuit evaluations."""
+
+    grad: Tensor
+    J: float
+    traj: Trajectory
+    circuit_evals: int
+
+
+def gradient(
+    method: str,
+    policy: LearnedPolicy,
+    x0: Tensor,
+    lead: LeadProfile,
+    cfg: Config,
+    *,
+    fd_mode: str = "central",
+    fd_step: float = 1e-4,
+    spsa_samples: int = 8,
+    generator: torch.Generator | None = None,
+) -> Gradient:
+    """dJ/dtheta at the policy's current theta by `method` (see the module docstring).
+
+    x0 [B, 3] and `lead` are the batch of episodes; `generator` draws SPSA's directions.
+    """
+    if method not in METHODS:
+        raise InputError(f"gradient method must be one of {', '.join(METHODS)}, got {method!r}")
+    if method == "fd":
+        return _finite_differences(policy, x0, lead, cfg, fd_mode, fd_step, spsa_samples, generator)
+    return _backprop(method, policy, x0, lead, cfg)
+
+
+def _backprop(
+    method: str, policy: LearnedPolicy, x0: Tensor, lead: LeadProfile, cfg: Config
+) -> Gradient:
+    steps, batch = lead.steps, x0.shape[0]
+    if isinstance(policy, QuantumPolicy):
+        previous = policy.vqc.diff_method
+        policy.vqc.diff_method = _CIRCUIT_DIFF[method]
+        try:
+            J, traj = objective(policy, x0, lead, cfg)
+            grads = torch.autograd.grad(J, [p for _, p in policy.theta_parameters()])
+        finally:
+            policy.vqc.diff_method = previous
+        evals = steps * batch
+        if method == "param-shift":
+            k_w, k_phi = policy.vqc.weights.numel(), policy.vqc.n_qubits
+            # Every step shifts each weight twice per episode; from the second step on the
+            # state depends on theta, so each encoding angle is shifted too (the first step's
+            # state x0 is a constant and needs no input gradient).
+            evals += batch * 2 * (k_w + (steps - 1) * (k_w + k_phi))
+    elif method == "param-shift":
+        raise InputError("--grad param-shift differentiates a circuit; the mlp policy has none")
+    else:
+        J, traj = objective(policy, x0, lead, cfg)
+        grads = torch.autograd.grad(J, [p for _, p in policy.theta_parameters()])
+        evals = 0
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    return Gradient(flat, float(J.detach()), _detached(traj), evals)
+
+
+def _finite_differences(
+    policy: LearnedPolicy,
+    x0: Tensor,
+    lead: LeadProfile,
+    cfg: Config,
+    mode: str,
+    step: float,
+    samples: int,
+    generator: torch.Generator | None,
+) -> Gradient:
+    theta = policy.theta()
+    n = theta.numel()
+    if mode == "central":
+        directions = torch.eye(n, dtype=theta.dtype, device=theta.device)
+    elif mode == "spsa":
+        # Rademacher directions, drawn on the CPU so a seed gives the same ones on any device.
+        signs = torch.randint(0, 2, (samples, n), generator=generator, dtype=torch.int64)
+        directions = (2 * signs - 1).to(theta)
+    else:
+        raise InputError(f"train.fd_mode must be 'central' or 'spsa', got {mode!r}")
+    rows = torch.cat((theta[None], theta + step * directions, theta - step * directions))
+    k, batch = rows.shape[0], x0.shape[0]
+    with torch.no_grad():
+        _, traj = objective(
+            RowBatched(policy, rows),
+            x0.repeat(k, 1),
+            lead.select(torch.arange(k * batch) % batch),
+            cfg,
+        )
+        per_row = episode_objective(traj).reshape(k, batch).mean(1)
+    m = directions.shape[0]
+    slopes = (per_row[1 : 1 + m] - per_row[1 + m :]) / (2.0 * step)
+    # Central: slopes are the partial derivatives; SPSA: average of slope_s * Delta_s
+    # (Delta_s has +-1 entries, so 1/Delta = Delta).
+    grad = slopes if mode == "central" else (slopes[:, None] * directions).mean(0)
+    evals = k * batch * lead.steps if isinstance(policy, QuantumPolicy) else 0
+    centre = slice_episodes(traj, slice(0, batch))
+    return Gradient(grad, float(per_row[0]), centre, evals)
+
+
+def _detached(traj: Trajectory) -> Trajectory:
+    return replace(
+        traj,
+        **{
+            f.name: getattr(traj, f.name).detach()
+            for f in fields(traj)
+            if isinstance(getattr(traj, f.name), Tensor)
+        },
+    )

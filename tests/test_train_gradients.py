@@ -1,0 +1,110 @@
+"""dJ/dtheta three ways (eq. 10): autograd, parameter-shift and batched finite differences."""
+
+import pytest
+import torch
+
+from lqrl.config import Config, apply_overrides
+from lqrl.envs import make_episodes
+from lqrl.policies import make_policy
+from lqrl.quantum import circuit
+from lqrl.train import gradient, objective
+from lqrl.train import gradients as gradients_module
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # Tiny tensors: intra-op threads only add contention on a shared machine.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _setup(kind: str = "quantum", steps: int = 40, batch: int = 4):
+    cfg = apply_overrides(
+        Config(),
+        [
+            f"policy.kind={kind}",
+            f"plant.duration={steps * 0.05}",
+            "lyapunov.candidate=certified",
+            "plant.init.ranges.z0=[-2, 2]",
+            "plant.init.ranges.v_r0=[-1, 1]",
+            "policy.init_spread=0.3",
+        ],
+    )
+    gen = torch.Generator().manual_seed(0)
+    policy = make_policy(cfg, dtype=torch.float64, generator=gen)
+    x0, lead = make_episodes(cfg, batch=batch, generator=gen, dtype=torch.float64)
+    return cfg, policy, x0, lead
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).abs().max() / b.abs().max())
+
+
+def test_three_methods_agree_on_a_short_horizon() -> None:
+    cfg, policy, x0, lead = _setup()
+    grads = {
+        m: gradient(m, policy, x0, lead, cfg, fd_step=1e-5)
+        for m in ("autograd", "param-shift", "fd")
+    }
+    ref = grads["autograd"]
+    assert float(ref.grad.abs().max()) > 1e-3
+    assert _rel(grads["param-shift"].grad, ref.grad) < 1e-8
+    assert _rel(grads["fd"].grad, ref.grad) < 1e-4
+    with torch.no_grad():
+        J, _ = objective(policy, x0, lead, cfg)
+    for g in grads.values():
+        assert g.J == pytest.approx(float(J), rel=1e-12)
+    # The policy's own circuit method is left as it was.
+    assert policy.vqc.diff_method == "backprop"
+
+
+def test_mlp_gradients_agree() -> None:
+    cfg, policy, x0, lead = _setup("mlp", steps=20)
+    ref = gradient("autograd", policy, x0, lead, cfg)
+    fd = gradient("fd", policy, x0, lead, cfg, fd_step=1e-5)
+    assert _rel(fd.grad, ref.grad) < 1e-4
+
+
+def test_fd_is_one_batched_rollout_and_spsa_points_uphill(monkeypatch) -> None:
+    cfg, policy, x0, lead = _setup(steps=20)
+    calls = []
+    real = gradients_module.objective
+
+    def counting(controller, x, lead_, cfg_):
+        calls.append(x.shape[0])
+        return real(controller, x, lead_, cfg_)
+
+    monkeypatch.setattr(gradients_module, "objective", counting)
+    gradient("fd", policy, x0, lead, cfg)
+    assert calls == [(2 * policy.n_params + 1) * x0.shape[0]]
+    ref = gradient("autograd", policy, x0, lead, cfg).grad
+    spsa = gradient(
+        "fd",
+        policy,
+        x0,
+        lead,
+        cfg,
+        fd_mode="spsa",
+        spsa_samples=64,
+        generator=torch.Generator().manual_seed(1),
+    ).grad
+    assert float(torch.nn.functional.cosine_similarity(spsa, ref, dim=0)) > 0.5
+
+
+@pytest.mark.parametrize("method", ["autograd", "param-shift", "fd"])
+def test_circuit_evaluations_are_counted(method, monkeypatch) -> None:
+    cfg, policy, x0, lead = _setup(steps=10, batch=3)
+    rows = []
+    for name in ("expval_fused", "expval_gates"):
+        real = getattr(circuit, name)
+
+        def counting(spec, phi, weights, real=real):
+            out = real(spec, phi, weights)
+            rows.append(out.numel())
+            return out
+
+        monkeypatch.setattr(circuit, name, counting)
+    result = gradient(method, policy, x0, lead, cfg)
+    assert result.circuit_evals == sum(rows)
