@@ -10,9 +10,13 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from lqrl import __version__
 from lqrl.errors import InputError
+
+if TYPE_CHECKING:
+    from lqrl.config import Config
 
 
 class _Parser(argparse.ArgumentParser):
@@ -144,6 +148,98 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def _nonnegative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _training_setup(args: argparse.Namespace, extra: list[str]) -> Config:
+    """The resolved config of `train`/`gradcheck`: the file, else the run being resumed, else
+    the embedded training default; then --set and the command's own flags."""
+    import torch
+
+    from lqrl.config import apply_overrides, config_from_dict, load_config
+    from lqrl.train.trainer import default_config, load_checkpoint
+
+    # Tiny tensors: intra-op threads only add contention on a 2-core machine (10x slower).
+    torch.set_num_threads(1)
+    overrides = [*args.set, *extra]
+    if args.config is not None:
+        return load_config(args.config, overrides)
+    if getattr(args, "resume", False):
+        saved = load_checkpoint(Path(args.out) / "agent.pt")
+        return apply_overrides(config_from_dict(saved["config"]), overrides)
+    return apply_overrides(default_config(), overrides)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    import torch
+
+    from lqrl.envs import format_table
+    from lqrl.train.trainer import evaluate_policy, train
+
+    extra = []
+    for flag, key in (("grad", "grad"), ("episodes", "episodes"), ("seed", "seed")):
+        value = getattr(args, flag)
+        if value is not None:
+            extra.append(f"train.{key}={value}")
+    if args.fd_mode is not None:
+        extra.append(f"train.fd_mode={args.fd_mode}")
+    cfg = _training_setup(args, extra)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device cuda: no CUDA device is available")
+    result = train(cfg, args.out, resume=args.resume, device=args.device)
+    if result.stopped is not None:
+        print(f"lqrl train: {result.stopped}", file=sys.stderr)
+    print(format_table(evaluate_policy(result.policy, cfg, args.device)))
+    names = ("agent.npy", "agent.pt", "training_log.csv", "config.json")
+    print("wrote " + ", ".join(str(Path(args.out) / name) for name in names))
+    if result.stopped is None:
+        return 0
+    return 130 if result.stopped.startswith("interrupted") else 1
+
+
+def _cmd_gradcheck(args: argparse.Namespace) -> int:
+    import json
+
+    import torch
+
+    from lqrl.envs import make_episodes
+    from lqrl.policies import make_policy
+    from lqrl.train.gradients import compare_methods
+    from lqrl.train.trainer import training_config
+
+    cfg = _training_setup(args, [f"train.seed={args.seed}"] if args.seed is not None else [])
+    steps_cfg = training_config(cfg)
+    duration = args.steps * steps_cfg.plant.dt
+    short = steps_cfg.model_copy(
+        update={"plant": steps_cfg.plant.model_copy(update={"duration": duration})}
+    )
+    generator = torch.Generator().manual_seed(cfg.train.seed)
+    policy = make_policy(cfg, dtype=torch.float64, generator=generator)
+    x0, lead = make_episodes(short, args.batch, generator, torch.float64)
+    rows = compare_methods(policy, x0, lead, short, fd_step=cfg.train.fd_step)
+    if args.json:
+        print(json.dumps({"steps": lead.steps, "batch": args.batch, "rows": rows}, indent=2))
+        return 0
+    print(
+        f"dJ/dtheta at the initial theta (P = {policy.n_params}), {args.batch} episodes x "
+        f"{lead.steps} steps, float64; J = {rows[0]['J']:.6g}"
+    )
+    print(f"  {'method':<12} {'max rel diff':>12} {'|grad|':>10} {'wall s':>8} {'circuits':>10}")
+    for row in rows:
+        print(
+            f"  {row['method']:<12} {row['max_rel_diff']:>12.2e} {row['grad_norm']:>10.4g} "
+            f"{row['wall_s']:>8.3f} {row['circuit_evals']:>10}"
+        )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="lqrl", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"lqrl {__version__}")
@@ -193,6 +289,27 @@ def build_parser() -> argparse.ArgumentParser:
     ana.add_argument("--config", help="JSON config whose lyapunov.c the decrease share uses")
     ana.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     ana.set_defaults(func=_cmd_analyze)
+
+    tr = sub.add_parser("train", help="train the policy: agent.npy, agent.pt, training_log.csv")
+    tr.add_argument("--config", help="JSON config file (default: the embedded training default)")
+    tr.add_argument("--grad", choices=("fd", "param-shift", "autograd"), help="gradient method")
+    tr.add_argument("--fd-mode", choices=("central", "spsa"), help="fd: all coordinates or SPSA")
+    tr.add_argument("--episodes", type=_positive_int, help="training episodes (updates)")
+    tr.add_argument("--seed", type=_nonnegative_int, help="seed of the run")
+    tr.add_argument("--out", default="runs/train", help="run directory (default: runs/train)")
+    tr.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out")
+    tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    tr.set_defaults(func=_cmd_train)
+
+    gc = sub.add_parser("gradcheck", help="dJ/dtheta by autograd, param-shift and fd side by side")
+    gc.add_argument("--config", help="JSON config file (default: the embedded training default)")
+    gc.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    gc.add_argument("--steps", type=_positive_int, default=40, help="horizon in steps")
+    gc.add_argument("--batch", type=_positive_int, default=4, help="episodes")
+    gc.add_argument("--seed", type=_nonnegative_int, help="seed of theta and the episodes")
+    gc.add_argument("--json", action="store_true", help="print the rows as JSON")
+    gc.set_defaults(func=_cmd_gradcheck)
     return parser
 
 

@@ -277,10 +277,10 @@ class TrainConfig(_Section):
     grad: Literal["autograd", "param-shift", "fd"] = Field(
         "autograd", description="gradient estimator of dJ/dtheta"
     )
-    episodes: int = Field(40, ge=1, le=1_000_000, description="training episodes (updates)")
-    batch: int = Field(8, ge=1, le=65_536, description="rollouts per update")
+    episodes: int = Field(30, ge=1, le=1_000_000, description="training episodes (updates)")
+    batch: int = Field(32, ge=1, le=65_536, description="rollouts per update")
     optimizer: Literal["adam", "sgd"] = "adam"
-    lr: float = Field(0.05, gt=0.0, le=100.0, description="learning rate alpha (eq. 16)")
+    lr: float = Field(0.1, gt=0.0, le=100.0, description="learning rate alpha (eq. 16)")
     clip: float | None = Field(
         100.0, gt=0.0, le=1e12, description="largest gradient norm (None: no clipping)"
     )

@@ -17,7 +17,9 @@ trajectory and the number of circuit evaluations it cost (one per <Z> row).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, fields, replace
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -28,7 +30,7 @@ from lqrl.errors import InputError
 from lqrl.policies import LearnedPolicy, QuantumPolicy, RowBatched
 from lqrl.train.objective import episode_objective, objective, slice_episodes
 
-__all__ = ["METHODS", "Gradient", "gradient"]
+__all__ = ["METHODS", "Gradient", "compare_methods", "gradient"]
 
 METHODS = ("autograd", "param-shift", "fd")
 _CIRCUIT_DIFF = {"autograd": "backprop", "param-shift": "parameter-shift"}
@@ -145,3 +147,39 @@ def _detached(traj: Trajectory) -> Trajectory:
             if isinstance(getattr(traj, f.name), Tensor)
         },
     )
+
+
+def compare_methods(
+    policy: LearnedPolicy,
+    x0: Tensor,
+    lead: LeadProfile,
+    cfg: Config,
+    *,
+    fd_step: float = 1e-4,
+) -> list[dict[str, Any]]:
+    """The gradient of J at the policy's theta by every method that applies, side by side.
+
+    One row per method: J, the gradient's norm, its largest deviation from autograd's relative
+    to autograd's largest component (max_i |g_i - g_ref,i| / max_i |g_ref,i|), wall time [s]
+    and circuit evaluations. param-shift is left out for a policy without a circuit.
+    """
+    methods = [m for m in METHODS if m != "param-shift" or isinstance(policy, QuantumPolicy)]
+    rows, reference = [], None
+    for method in methods:
+        start = time.perf_counter()
+        result = gradient(method, policy, x0, lead, cfg, fd_step=fd_step)
+        wall = time.perf_counter() - start
+        reference = result.grad if reference is None else reference
+        scale = float(reference.abs().max())
+        deviation = float((result.grad - reference).abs().max())
+        rows.append(
+            {
+                "method": method,
+                "J": result.J,
+                "grad_norm": float(result.grad.norm()),
+                "max_rel_diff": deviation / scale if scale > 0 else deviation,
+                "wall_s": wall,
+                "circuit_evals": result.circuit_evals,
+            }
+        )
+    return rows

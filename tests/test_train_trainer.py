@@ -1,0 +1,202 @@
+"""The trainer and `lqrl train`: improvement, determinism, resume, files, and bad input."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from lqrl.cli import main
+from lqrl.config import apply_overrides
+from lqrl.envs import make_episodes
+from lqrl.errors import InputError
+from lqrl.policies import make_policy
+from lqrl.train import objective
+from lqrl.train import trainer as trainer_module
+from lqrl.train.trainer import (
+    LOG_COLUMNS,
+    default_config,
+    load_agent,
+    load_checkpoint,
+    train,
+    training_config,
+)
+
+SHORT = ["train.duration=2.0", "train.batch=4", "train.episodes=5"]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _cfg(*extra: str):
+    return apply_overrides(default_config(), [*SHORT, *extra])
+
+
+def _fixed_J(policy, cfg) -> float:
+    """J on a fixed batch of 16 training-like episodes (not the ones training drew)."""
+    episodes = training_config(cfg)
+    x0, lead = make_episodes(episodes, 16, torch.Generator().manual_seed(123), policy.theta().dtype)
+    with torch.no_grad():
+        return float(objective(policy, x0, lead, episodes)[0])
+
+
+@pytest.mark.parametrize(
+    ("method", "kind"),
+    [("autograd", "quantum"), ("param-shift", "quantum"), ("fd", "quantum"), ("autograd", "mlp")],
+)
+def test_five_episodes_improve_J(method, kind) -> None:
+    cfg = _cfg(f"train.grad={method}", f"policy.kind={kind}")
+    start = make_policy(cfg, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    result = train(cfg, progress=False)
+    assert result.stopped is None and len(result.log) == 5
+    assert _fixed_J(result.policy, cfg) > _fixed_J(start, cfg)
+
+
+def test_same_seed_gives_identical_files(tmp_path) -> None:
+    cfg = _cfg("train.episodes=3")
+    train(cfg, tmp_path / "a", progress=False)
+    train(cfg, tmp_path / "b", progress=False)
+    assert (tmp_path / "a/agent.npy").read_bytes() == (tmp_path / "b/agent.npy").read_bytes()
+    assert (tmp_path / "a/config.json").read_bytes() == (tmp_path / "b/config.json").read_bytes()
+    other = train(_cfg("train.episodes=3", "train.seed=1"), progress=False)
+    assert not torch.equal(other.policy.theta(), load_agent(tmp_path / "a")[0].theta())
+
+
+def _without_wall(path) -> pd.DataFrame:
+    return pd.read_csv(path).drop(columns=["wall_s"])
+
+
+@pytest.mark.parametrize("method", ["autograd", "fd"])
+def test_interrupt_then_resume_equals_an_uninterrupted_run(method, tmp_path) -> None:
+    cfg = _cfg(f"train.grad={method}", "train.episodes=4", "train.fd_mode=spsa")
+    train(cfg, tmp_path / "whole", progress=False)
+
+    def interrupt(episode, row):
+        if episode == 2:
+            raise KeyboardInterrupt
+
+    cut = train(cfg, tmp_path / "cut", progress=False, on_episode=interrupt)
+    assert cut.stopped.startswith("interrupted after episode 2")
+    assert load_checkpoint(tmp_path / "cut/agent.pt")["episode"] == 2
+    resumed = train(cfg, tmp_path / "cut", resume=True, progress=False)
+    assert resumed.stopped is None
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    assert (whole / "agent.npy").read_bytes() == (cut / "agent.npy").read_bytes()
+    pd.testing.assert_frame_equal(
+        _without_wall(whole / "training_log.csv"), _without_wall(cut / "training_log.csv")
+    )
+
+
+def test_resume_refuses_a_different_config(tmp_path) -> None:
+    train(_cfg("train.episodes=1"), tmp_path, progress=False)
+    with pytest.raises(InputError, match=r"differs in train\.lr"):
+        train(_cfg("train.episodes=2", "train.lr=0.5"), tmp_path, resume=True, progress=False)
+    with pytest.raises(InputError, match="already holds a run"):
+        train(_cfg("train.episodes=1"), tmp_path, progress=False)
+
+
+def test_files_round_trip(tmp_path) -> None:
+    cfg = _cfg("train.episodes=2", "train.grad=param-shift")
+    result = train(cfg, tmp_path, progress=False)
+    theta = np.load(tmp_path / "agent.npy", allow_pickle=False)
+    np.testing.assert_array_equal(theta, result.policy.theta().numpy())
+    policy, saved_cfg = load_agent(tmp_path)
+    assert saved_cfg == cfg
+    assert torch.equal(policy.theta(), result.policy.theta())
+    fresh = make_policy(cfg, dtype=torch.float64)
+    fresh.load(tmp_path / "agent.npy")
+    assert torch.equal(fresh.theta(), result.policy.theta())
+    checkpoint = load_checkpoint(tmp_path / "agent.pt")
+    assert checkpoint["method"] == "param-shift" and checkpoint["seed"] == 0
+    assert checkpoint["version"] and "git_commit" in checkpoint
+    assert json.loads((tmp_path / "config.json").read_text()) == cfg.model_dump(mode="json")
+    log = pd.read_csv(tmp_path / "training_log.csv")
+    assert tuple(log.columns) == LOG_COLUMNS and log["episode"].tolist() == [1, 2]
+    assert (log["circuit_evals"].diff().dropna() > 0).all()
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_non_finite_gradient_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    real = trainer_module.gradient
+    calls = []
+
+    def poisoned(*args, **kwargs):
+        result = real(*args, **kwargs)
+        calls.append(1)
+        if len(calls) == 3:
+            return type(result)(result.grad * np.nan, result.J, result.traj, 0)
+        return result
+
+    monkeypatch.setattr(trainer_module, "gradient", poisoned)
+    result = train(_cfg(), tmp_path, progress=False)
+    assert "episode 3" in result.stopped and "not finite" in result.stopped
+    assert len(result.log) == 2
+    assert load_checkpoint(tmp_path / "agent.pt")["episode"] == 2
+    assert torch.equal(load_agent(tmp_path)[0].theta(), result.policy.theta())
+
+
+def _one_line_exit_2(argv, capsys) -> str:
+    with pytest.raises(SystemExit) as exc:
+        raise SystemExit(main(argv))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    return err
+
+
+@pytest.mark.parametrize(
+    ("args", "field"),
+    [
+        (["--set", "train.optimiser=adam"], "train.optimiser: unknown field"),
+        (["--set", "train.batch=many"], "train.batch"),
+        (["--set", "plant.dt=-0.05"], "plant.dt"),
+        (["--set", "plant.u_min=3.5"], "plant.u_min"),
+        (["--set", "train.episodes=0"], "train.episodes"),
+        (["--episodes", "0"], "--episodes"),
+    ],
+)
+def test_config_errors_exit_2_with_one_line(args, field, tmp_path, capsys) -> None:
+    err = _one_line_exit_2(["train", "--out", str(tmp_path / "run"), *args], capsys)
+    assert field in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_config_file_errors_exit_2(tmp_path, capsys) -> None:
+    path = tmp_path / "cfg.json"
+    path.write_text(json.dumps({"train": {"episodes": 5, "learning_rate": 0.1}}))
+    err = _one_line_exit_2(["train", "--config", str(path), "--out", str(tmp_path)], capsys)
+    assert "train.learning_rate: unknown field" in err
+
+
+@pytest.mark.parametrize("damage", ["truncated", "foreign", "other-format"])
+def test_a_damaged_checkpoint_is_a_clear_error(damage, tmp_path, capsys) -> None:
+    train(_cfg("train.episodes=1"), tmp_path, progress=False)
+    path = tmp_path / "agent.pt"
+    if damage == "truncated":
+        path.write_bytes(path.read_bytes()[:200])
+    elif damage == "foreign":
+        path.write_text("not a checkpoint\n")
+    else:
+        torch.save({"weights": torch.zeros(3)}, path)
+    with pytest.raises(InputError, match=r"agent\.pt: not a"):
+        load_agent(tmp_path)
+    _one_line_exit_2(["train", "--out", str(tmp_path), "--resume"], capsys)
+
+
+def test_train_and_gradcheck_commands(tmp_path, capsys) -> None:
+    out = tmp_path / "run"
+    argv = ["train", "--out", str(out), "--grad", "fd", "--episodes", "2", "--seed", "3"]
+    assert main([*argv, "--set", "train.duration=1.0", "--set", "train.batch=2"]) == 0
+    text = capsys.readouterr().out
+    assert "| lqrl |" in text and "| lqr |" in text
+    assert load_checkpoint(out / "agent.pt")["method"] == "fd"
+    assert main(["gradcheck", "--steps", "20", "--batch", "2", "--json"]) == 0
+    rows = {r["method"]: r for r in json.loads(capsys.readouterr().out)["rows"]}
+    assert rows["param-shift"]["max_rel_diff"] < 1e-8 and rows["fd"]["max_rel_diff"] < 1e-4
+    assert rows["autograd"]["circuit_evals"] == 40
