@@ -154,11 +154,17 @@ def simulation_figure(log: pd.DataFrame) -> Figure:
     ax_l.legend(handles=handles, loc="best", fontsize="small")
     ax_l.set_title(r"(c) Lyapunov derivative and control", loc="left")
     if log["collided"].any():
-        hit = float(t[np.argmax(log["collided"].to_numpy(bool))])
+        # The flag is set on the step that ended in the collision: mark that step's end.
+        hit = float(t[np.argmax(log["collided"].to_numpy(bool))]) + time_step(log)
         for ax in (ax_z, ax_v, ax_l):
             ax.axvline(hit, color="tab:red", ls="--", lw=1.0)
         ax_z.annotate(
-            "collision", (hit, 1.0), xycoords=("data", "axes fraction"), ha="right", va="top"
+            "collision",
+            (hit, 1.0),
+            xycoords=("data", "axes fraction"),
+            ha="right",
+            va="top",
+            color="tab:red",
         )
     for ax in (ax_z, ax_v, ax_l):
         ax.grid(True, alpha=0.3)

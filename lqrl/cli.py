@@ -92,8 +92,10 @@ def _positive_float(text: str) -> float:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     import json
 
+    import torch
+
     from lqrl.analysis import format_metrics
-    from lqrl.config import load_config
+    from lqrl.config import apply_overrides, load_config
     from lqrl.policies import classical_controllers
     from lqrl.sim.run import simulate
 
@@ -109,13 +111,20 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.shield:
         overrides.append("lyapunov.shield.enabled=true")
     if args.agent is not None:
-        raise InputError(
-            f"--agent {args.agent}: agent files come from `lqrl train`, which this version does "
-            "not have yet; simulate a --controller"
-        )
-    cfg = load_config(args.config, overrides)
-    controller = classical_controllers(cfg)[args.controller]
-    result = simulate(controller, cfg, args.out, video=not args.no_video, fps=args.fps)
+        from lqrl.train.trainer import load_agent
+
+        controller, trained = load_agent(args.agent)
+        # The agent's own config (plant, policy, candidate) unless a config file replaces it.
+        if args.config is None:
+            cfg = apply_overrides(trained, overrides)
+        else:
+            cfg = load_config(args.config, overrides)
+        dtype = controller.theta().dtype
+    else:
+        cfg = load_config(args.config, overrides)
+        controller = classical_controllers(cfg)[args.controller]
+        dtype = torch.float64
+    result = simulate(controller, cfg, args.out, video=not args.no_video, fps=args.fps, dtype=dtype)
     print(format_metrics(result.metrics))
     print("wrote " + ", ".join(str(path) for path in result.paths.values()))
     return 0

@@ -85,3 +85,27 @@ def test_a_failure_while_writing_leaves_nothing_behind(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="encoder died"):
         main(["simulate", "--controller", "lqr", "--duration", "1", "--out", str(tmp_path / "a/b")])
     assert not list(tmp_path.iterdir())
+
+
+def test_simulate_runs_a_trained_agent_as_a_direct_rollout_does(tmp_path):
+    import torch
+
+    from lqrl.config import load_config
+    from lqrl.envs import make_episodes, rollout
+    from lqrl.train.trainer import load_agent, train
+
+    cfg = load_config(None, ["train.episodes=1", "train.batch=1", "train.duration=1"])
+    train(cfg, tmp_path / "agent", progress=False)
+    out = tmp_path / "sim"
+    argv = ["simulate", "--agent", str(tmp_path / "agent" / "agent.pt"), "--duration", "2"]
+    assert main([*argv, "--no-video", "--out", str(out)]) == 0
+    policy, trained = load_agent(tmp_path / "agent")
+    trained = trained.model_copy(
+        update={"plant": trained.plant.model_copy(update={"duration": 2.0})}
+    )
+    x0, lead = make_episodes(trained, dtype=torch.float64)
+    with torch.no_grad():
+        traj = rollout(policy, x0, lead, trained)
+    log = pd.read_csv(out / "simulation_log.csv")
+    np.testing.assert_array_equal(log["u"].to_numpy(), traj.u[:, 0].numpy())
+    assert len(log) == 40
