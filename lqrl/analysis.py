@@ -17,15 +17,19 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import torch
 from matplotlib.figure import Figure
 
-from lqrl.config import LyapunovConfig
+from lqrl.config import Config
+from lqrl.errors import InputError
 from lqrl.files import atomic_path
+from lqrl.lyapunov import Candidate, make_candidate
 from lqrl.sim.log import check_log, time_step
 
 __all__ = [
     "COMPARISON_COLUMNS",
     "METRICS",
+    "check_candidate",
     "comparison_frame",
     "comparison_markdown",
     "format_metrics",
@@ -47,12 +51,31 @@ METRICS = (
     ("min_gap", "min gap", "m", "{:.4g}"),
     ("collided", "collided", "", "{}"),
     ("jerk_rms", "jerk RMS", "m/s^3", "{:.4g}"),
-    ("lyapunov_decrease_share", "share V_dot <= -c V", "", "{:.1%}"),
+    ("lyapunov_decrease_share", "V decrease share", "", "{:.1%}"),
 )
 """(key, label, unit, format) of each metric, in the order `metrics` returns them."""
 
 
-def metrics(log: pd.DataFrame, c: float | None = None) -> dict[str, float | bool]:
+def check_candidate(log: pd.DataFrame, candidate: Candidate, source: str = "log") -> None:
+    """Refuse (`InputError`) a log whose V is not `candidate`'s V(z, v_r, v_e): its decrease
+    condition would then be judged against the wrong function."""
+    x = torch.tensor(log[["z", "v_r", "v_e"]].to_numpy(np.float64))
+    expected = candidate.value(x).numpy()
+    logged = log["V"].to_numpy(np.float64)
+    # Loose enough for a float32 rollout's V, tight enough to tell the two candidates apart.
+    bad = np.flatnonzero(~np.isclose(logged, expected, rtol=1e-4, atol=1e-6))
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(
+            f"{source}: row {i + 1}: V = {logged[i]:.6g} is not the V of the config's "
+            f"{type(candidate).__name__} ({expected[i]:.6g}); analyze with the config the log "
+            "was simulated with (--config, e.g. the run's config.json)"
+        )
+
+
+def metrics(
+    log: pd.DataFrame, candidate: Candidate | None = None, source: str = "log"
+) -> dict[str, float | bool]:
     """Table I of a log, plus safety and comfort figures, over its N steps of dt:
 
     - rmse_z = sqrt(mean z^2) [m]; mean_abs_u = mean |u| [m/s^2]; mean_V_dot = mean V_dot;
@@ -61,17 +84,21 @@ def metrics(log: pd.DataFrame, c: float | None = None) -> dict[str, float | bool
       (d + dt (v_l - v_e), the plant's Euler step) included, so a collision shows as <= 0;
     - collided: whether any step ended in a collision;
     - jerk_rms = sqrt(mean ((u_k - u_{k-1}) / dt)^2) over the N - 1 changes [m/s^3];
-    - lyapunov_decrease_share: share of steps with V_dot <= -c V (eq. 7) on the logged V.
+    - lyapunov_decrease_share: share of steps meeting the candidate's decrease condition
+      V_dot + c V <= budget(a_l) on the logged V, V_dot and a_l: V_dot <= -c V (eq. 7) for the
+      paper's V, V_dot + c V <= sigma a_l^2 for the certified one (`lqrl.lyapunov`).
 
-    `c` [1/s] is the decay rate of that condition, by default `lyapunov.c` of the embedded
-    config (0.05). For the certified candidate this is exact decay, stricter than its ISS
-    condition V_dot + c V <= sigma a_l^2, which needs the candidate and is in `lqrl.envs.evaluate`.
+    `candidate` is the one the log was simulated with (`make_candidate(cfg)`), by default the
+    embedded config's (the paper's V, c = 0.05 1/s); a log whose V is not its V is refused
+    (`check_candidate`, naming `source`).
     """
-    log = check_log(log)
-    c = LyapunovConfig().c if c is None else c
+    log = check_log(log, source)
+    candidate = make_candidate(Config()) if candidate is None else candidate
+    check_candidate(log, candidate, source)
     t, z, u = (log[name].to_numpy(np.float64) for name in ("t", "z", "u"))
     d, v_l, v_e = (log[name].to_numpy(np.float64) for name in ("d", "v_l", "v_e"))
     value, derivative = log["V"].to_numpy(np.float64), log["V_dot"].to_numpy(np.float64)
+    budget = candidate.budget(torch.tensor(log["a_l"].to_numpy(np.float64))).numpy()
     dt = time_step(log)
     gap_after = d[-1] + dt * (v_l[-1] - v_e[-1])
     return {
@@ -84,7 +111,7 @@ def metrics(log: pd.DataFrame, c: float | None = None) -> dict[str, float | bool
         "min_gap": float(min(d.min(), gap_after)),
         "collided": bool(log["collided"].any()),
         "jerk_rms": float(np.sqrt(np.mean((np.diff(u) / dt) ** 2))),
-        "lyapunov_decrease_share": float(np.mean(derivative <= -c * value)),
+        "lyapunov_decrease_share": float(np.mean(derivative + candidate.c * value <= budget)),
     }
 
 

@@ -141,11 +141,15 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 
     from lqrl.analysis import format_metrics, metrics, write_plots
     from lqrl.config import load_config
+    from lqrl.lyapunov import make_candidate
     from lqrl.sim import read_log
 
-    cfg = load_config(args.config, args.set)
+    # The config the log was simulated with: --config, else the config.json `simulate` wrote
+    # beside it, else the embedded default.
     log = read_log(args.log)
-    values = metrics(log, cfg.lyapunov.c)
+    beside = Path(args.log).with_name("config.json")
+    cfg = load_config(args.config or (beside if beside.is_file() else None), args.set)
+    values = metrics(log, make_candidate(cfg), source=args.log)
     if args.plots:
         path = _plots_path(args.log)
         try:
@@ -295,7 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
     ana.add_argument("log", metavar="LOG.csv", help="a log written by `lqrl simulate`")
     ana.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     ana.add_argument("--plots", action="store_true", help="write the Fig. 4 plots beside the log")
-    ana.add_argument("--config", help="JSON config whose lyapunov.c the decrease share uses")
+    ana.add_argument(
+        "--config", help="the run's config (default: config.json beside the log, if any)"
+    )
     ana.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     ana.set_defaults(func=_cmd_analyze)
 

@@ -17,6 +17,9 @@ from lqrl.analysis import (
     write_plots,
 )
 from lqrl.cli import main
+from lqrl.config import Config, LyapunovConfig
+from lqrl.errors import InputError
+from lqrl.lyapunov import make_candidate
 from lqrl.sim import write_log
 
 KEYS = [
@@ -34,7 +37,8 @@ KEYS = [
 
 
 def hand_made_log() -> pd.DataFrame:
-    """Four steps of dt = 0.1 s; the numbers below are worked out by hand from it."""
+    """Four steps of dt = 0.1 s; the numbers below are worked out by hand from it. V is the
+    paper's 1/2 (z^2 + 0.6 v_r^2 + 0.05 v_e^2), as the default config's candidate requires."""
     return pd.DataFrame(
         {
             "t": [0.0, 0.1, 0.2, 0.3],
@@ -43,8 +47,8 @@ def hand_made_log() -> pd.DataFrame:
             "v_e": [20.0, 20.0, 20.0, 20.0],
             "u": [0.0, 1.0, -1.0, 0.5],
             "a_l": [0.0, 0.0, 0.0, 0.0],
-            "V": [2.0, 1.0, 4.0, 1.0],
-            "V_dot": [-0.1, -0.06, 0.5, -1.0],
+            "V": [10.5, 12.075, 12.075, 10.0],
+            "V_dot": [-0.53, -0.6, -1.0, 0.3],
             "d": [10.0, 9.0, 8.0, 7.0],
             "v_l": [10.0, 10.0, 10.0, 10.0],
             "collided": [False, False, False, False],
@@ -55,14 +59,14 @@ def hand_made_log() -> pd.DataFrame:
 EXPECTED = {
     "rmse_z": 1.5,  # sqrt((1 + 4 + 4 + 0) / 4)
     "mean_abs_u": 0.625,  # (0 + 1 + 1 + 0.5) / 4
-    "mean_V_dot": -0.165,  # (-0.1 - 0.06 + 0.5 - 1) / 4
-    "final_V": 1.0,
+    "mean_V_dot": -0.4575,  # (-0.53 - 0.6 - 1.0 + 0.3) / 4
+    "final_V": 10.0,
     "duration": 0.4,  # 4 steps of 0.1 s
     "max_abs_z": 2.0,
     "min_gap": 6.0,  # after the last step: 7 + 0.1 (10 - 20)
     "collided": False,
     "jerk_rms": math.sqrt(725 / 3),  # du / dt = 10, -20, 15 m/s^3
-    "lyapunov_decrease_share": 0.75,  # -c V = -0.1, -0.05, -0.2, -0.05 at c = 0.05
+    "lyapunov_decrease_share": 0.5,  # -c V = -0.525, -0.60375, -0.60375, -0.5 at c = 0.05
 }
 
 
@@ -70,12 +74,23 @@ def test_metrics_of_a_hand_made_log():
     values = metrics(hand_made_log())
     assert list(values) == KEYS == [key for key, *_ in METRICS]
     assert values == pytest.approx(EXPECTED, rel=1e-12)
-    assert metrics(hand_made_log(), c=0.2)["lyapunov_decrease_share"] == 0.25
+    slower = make_candidate(Config(lyapunov=LyapunovConfig(c=0.02)))
+    assert metrics(hand_made_log(), slower)["lyapunov_decrease_share"] == 0.75  # -0.21, -0.2415
+
+
+def test_a_log_of_another_candidate_is_refused():
+    log = hand_made_log()
+    log.loc[2, "V"] = 3.0
+    with pytest.raises(InputError, match=r"row 3: V = 3 is not the V of the config's Paper"):
+        metrics(log, source="run.csv")
+    certified = make_candidate(Config(lyapunov=LyapunovConfig(candidate="certified")))
+    with pytest.raises(InputError, match="CertifiedCandidate"):
+        metrics(hand_made_log(), certified)
 
 
 def test_the_table_names_every_metric_with_its_unit():
     text = format_metrics(EXPECTED)
-    assert "RMSE_z" in text and "1.5 m" in text and "jerk RMS" in text and "75.0%" in text
+    assert "RMSE_z" in text and "1.5 m" in text and "jerk RMS" in text and "50.0%" in text
     assert len(text.splitlines()) == len(KEYS)
 
 
@@ -119,9 +134,9 @@ def test_analyze_prints_json_or_a_table_and_writes_plots(tmp_path, capsys):
     assert main(["analyze", str(path), "--json"]) == 0
     values = json.loads(capsys.readouterr().out)
     assert list(values) == KEYS and values == pytest.approx(EXPECTED, rel=1e-12)
-    assert main(["analyze", str(path), "--plots", "--set", "lyapunov.c=0.2"]) == 0
+    assert main(["analyze", str(path), "--plots", "--set", "lyapunov.c=0.02"]) == 0
     out = capsys.readouterr().out
-    assert "25.0%" in out and "RMSE_z" in out
+    assert "75.0%" in out and "RMSE_z" in out
     assert (tmp_path / "simulation_plots.png").read_bytes()[:4] == b"\x89PNG"
 
 

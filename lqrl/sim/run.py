@@ -22,6 +22,7 @@ from lqrl.analysis import write_json, write_plots
 from lqrl.config import Config
 from lqrl.envs import Controller, LeadProfile, make_episodes, rollout
 from lqrl.errors import InputError
+from lqrl.lyapunov import make_candidate
 from lqrl.sim.log import trajectory_log, write_log
 
 __all__ = ["FILES", "SimulationResult", "simulate"]
@@ -31,6 +32,7 @@ FILES = {
     "plots": "simulation_plots.png",
     "video": "simulation_run.mp4",
     "metrics": "metrics.json",
+    "config": "config.json",
 }
 """The files a run writes, by kind."""
 
@@ -69,7 +71,8 @@ def simulate(
     """Run `controller` on one episode of `cfg`'s scenario and write `FILES` into `out`.
 
     The rollout uses `cfg` as given (shield, duration, seed; float64 by default); the metrics
-    take c from `cfg.lyapunov.c`. `video=False` skips the MP4 and removes one an earlier run left
+    judge the decrease by `cfg`'s candidate, and config.json records `cfg`, so `lqrl analyze`
+    of the log finds them again. `video=False` skips the MP4 and removes one an earlier run left
     in `out`, so the folder never mixes runs. `size` is the video's (width, height) in px,
     multiples of 16. Bad input (scenario, profile, an `out` that is a file or cannot be
     written) raises `InputError` before anything is written.
@@ -84,7 +87,7 @@ def simulate(
     with torch.no_grad():
         traj = rollout(controller, x0, lead, cfg, shield=shield)
     log = trajectory_log(traj, shield=shield)
-    values = log_metrics(log, cfg.lyapunov.c)
+    values = log_metrics(log, make_candidate(cfg))
 
     created = [p for p in (out, *out.parents) if not p.exists()]
     stage = out.parent / f".{out.name or 'out'}.{uuid.uuid4().hex[:12]}.tmp"
@@ -94,6 +97,7 @@ def simulate(
         write_log(log, stage / FILES["log"])
         write_plots(log, stage / FILES["plots"])
         write_json(values, stage / FILES["metrics"])
+        write_json(cfg.model_dump(mode="json"), stage / FILES["config"])
         if video:
             from lqrl.sim.video import write_video
 

@@ -7,9 +7,12 @@ import imageio.v2 as imageio
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 
 import lqrl.sim.video
 from lqrl.cli import main
+from lqrl.envs import evaluate, make_episodes
+from lqrl.policies import classical_controllers
 from lqrl.sim import LOG_COLUMNS
 from tests.sim.conftest import CRASH, run
 
@@ -17,8 +20,9 @@ from tests.sim.conftest import CRASH, run
 def test_simulate_writes_the_log_plots_metrics_and_video(tmp_path, capsys):
     out = tmp_path / "runs" / "sim"
     argv = ["simulate", "--controller", "cth", "--duration", "2", "--fps", "10", "--out", str(out)]
-    assert main(argv) == 0
+    assert main([*argv, "--set", "lyapunov.candidate=certified"]) == 0
     assert sorted(p.name for p in out.iterdir()) == [
+        "config.json",
         "metrics.json",
         "simulation_log.csv",
         "simulation_plots.png",
@@ -31,13 +35,20 @@ def test_simulate_writes_the_log_plots_metrics_and_video(tmp_path, capsys):
 
     log = pd.read_csv(out / "simulation_log.csv")
     assert tuple(log.columns) == LOG_COLUMNS
-    _, traj = run("cth", ["plant.duration=2"])
+    cfg, traj = run("cth", ["plant.duration=2", "lyapunov.candidate=certified"])
     for name in LOG_COLUMNS:
         np.testing.assert_array_equal(log[name].to_numpy(), getattr(traj, name)[:, 0].numpy())
 
+    # The decrease share is the certified candidate's own condition, as `evaluate` counts it;
+    # analyze finds the candidate again in the config.json beside the log.
+    metrics = json.loads((out / "metrics.json").read_text())
+    x0, lead = make_episodes(cfg, dtype=torch.float64)
+    row = evaluate({"cth": classical_controllers(cfg)["cth"]}, x0, lead, cfg)[0]
+    assert metrics["lyapunov_decrease_share"] == pytest.approx(row["decrease_certified"])
+    assert metrics["rmse_z"] == pytest.approx(row["rmse_z"], rel=1e-12)
     capsys.readouterr()
     assert main(["analyze", str(out / "simulation_log.csv"), "--json"]) == 0
-    assert json.loads(capsys.readouterr().out) == json.loads((out / "metrics.json").read_text())
+    assert json.loads(capsys.readouterr().out) == metrics
 
 
 def test_shielded_crash_run_without_video_replaces_an_earlier_run(tmp_path):
@@ -88,10 +99,8 @@ def test_a_failure_while_writing_leaves_nothing_behind(tmp_path, monkeypatch):
 
 
 def test_simulate_runs_a_trained_agent_as_a_direct_rollout_does(tmp_path):
-    import torch
-
     from lqrl.config import load_config
-    from lqrl.envs import make_episodes, rollout
+    from lqrl.envs import rollout
     from lqrl.train.trainer import load_agent, train
 
     cfg = load_config(None, ["train.episodes=1", "train.batch=1", "train.duration=1"])
