@@ -291,7 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", default="runs/sim", help="output folder (default: runs/sim)")
     sim.add_argument("--no-video", action="store_true", help="skip simulation_run.mp4")
     sim.add_argument("--fps", type=_positive_int, default=20, help="video frame rate (default 20)")
-    sim.add_argument("--config", help="JSON config file (default: the paper's Table III)")
+    sim.add_argument(
+        "--config", help="JSON config file (default: the agent's own, else the paper's Table III)"
+    )
     sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     sim.set_defaults(func=_cmd_simulate)
 
