@@ -1,6 +1,7 @@
 """The trainer and `lqrl train`: improvement, determinism, resume, files, and bad input."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -8,7 +9,7 @@ import pytest
 import torch
 
 from lqrl.cli import main
-from lqrl.config import apply_overrides
+from lqrl.config import apply_overrides, load_config
 from lqrl.envs import make_episodes
 from lqrl.errors import InputError
 from lqrl.policies import make_policy
@@ -200,3 +201,14 @@ def test_train_and_gradcheck_commands(tmp_path, capsys) -> None:
     rows = {r["method"]: r for r in json.loads(capsys.readouterr().out)["rows"]}
     assert rows["param-shift"]["max_rel_diff"] < 1e-8 and rows["fd"]["max_rel_diff"] < 1e-4
     assert rows["autograd"]["circuit_evals"] == 40
+
+
+def test_shipped_paper_config_is_table_iii() -> None:
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "paper.json")
+    p, ly, tr = cfg.plant, cfg.lyapunov, cfg.train
+    assert (p.dt, p.h, p.d0, p.u_min, p.u_max, p.duration) == (0.05, 1.2, 5.0, -3.0, 3.0, 30.0)
+    assert (ly.candidate, ly.beta, ly.gamma, ly.lam, ly.c) == ("paper", 0.6, 0.05, 2.0, 0.05)
+    assert (tr.grad, tr.optimizer, tr.lr, tr.episodes) == ("fd", "sgd", 0.02, 60)
+    assert (tr.batch, tr.init, tr.duration, tr.clip) == (1, None, None, None)
+    # The embedded default differs from it only where training needs it (README).
+    assert default_config().lyapunov.candidate == "certified"
