@@ -164,6 +164,9 @@ def compare_methods(
     and circuit evaluations. param-shift is left out for a policy without a circuit.
     """
     methods = [m for m in METHODS if m != "param-shift" or isinstance(policy, QuantumPolicy)]
+    # One untimed pass first, so no method's wall time carries the first call's set-up cost.
+    for method in methods:
+        gradient(method, policy, x0, lead, cfg, fd_step=fd_step)
     rows, reference = [], None
     for method in methods:
         start = time.perf_counter()
