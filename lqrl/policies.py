@@ -341,10 +341,6 @@ class QuantumPolicy(LearnedPolicy):
         expval = evaluate(spec, self.vqc.encode(x), weights[:, None])
         return self.squash(s[:, None] * expval + b[:, None])
 
-    def circuit_rows(self, x: Tensor) -> int:
-        """Circuits one forward over x [*b, 3] evaluates (one per row)."""
-        return x[..., 0].numel()
-
 
 class MLPPolicy(LearnedPolicy):
     """The classical row: u = rescale(tanh(f(x / input_scale))), f a tanh MLP (eq. 15 squashing).
@@ -417,9 +413,6 @@ class MLPPolicy(LearnedPolicy):
         parts = self.unflatten(theta)
         n = len(self.weights)
         return self._net(x, parts[:n], parts[n:])
-
-    def circuit_rows(self, x: Tensor) -> int:
-        return 0
 
 
 class RowBatched(Controller):

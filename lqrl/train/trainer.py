@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from lqrl import __version__
 from lqrl.config import Config, config_from_dict
-from lqrl.envs import LeadProfile, evaluate, make_episodes
+from lqrl.envs import evaluate, make_episodes
 from lqrl.errors import InputError
 from lqrl.policies import LearnedPolicy, LQRController, ZeroController, make_policy
 from lqrl.train.gradients import gradient
@@ -108,12 +108,6 @@ def training_config(cfg: Config) -> Config:
         return config_from_dict(data)
     except InputError as err:
         raise InputError(f"train.init/train.duration as the plant's: {err}") from None
-
-
-def _episodes(
-    cfg: Config, generator: torch.Generator, dtype: torch.dtype, device: str
-) -> tuple[torch.Tensor, LeadProfile]:
-    return make_episodes(cfg, cfg.train.batch, generator, dtype, device)
 
 
 def _git_commit() -> str | None:
@@ -309,7 +303,7 @@ def train(
     )
     try:
         for episode in range(start, tc.episodes):
-            x0, lead = _episodes(episodes_cfg, generator, dtype, device)
+            x0, lead = make_episodes(episodes_cfg, tc.batch, generator, dtype, device)
             est = gradient(
                 method,
                 policy,
