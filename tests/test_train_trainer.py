@@ -212,3 +212,13 @@ def test_shipped_paper_config_is_table_iii() -> None:
     assert (tr.batch, tr.init, tr.duration, tr.clip) == (1, None, None, None)
     # The embedded default differs from it only where training needs it (README).
     assert default_config().lyapunov.candidate == "certified"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("method", ["autograd", "param-shift", "fd"])
+def test_cuda_training_matches_cpu(method) -> None:
+    cfg = _cfg("train.episodes=2", f"train.grad={method}")
+    cpu = train(cfg, progress=False)
+    gpu = train(cfg, device="cuda", progress=False)
+    assert gpu.policy.theta().is_cuda
+    torch.testing.assert_close(gpu.policy.theta().cpu(), cpu.policy.theta(), rtol=1e-7, atol=1e-9)
