@@ -160,6 +160,7 @@ def _one_line_exit_2(argv, capsys) -> str:
         (["--set", "plant.u_min=3.5"], "plant.u_min"),
         (["--set", "train.episodes=0"], "train.episodes"),
         (["--episodes", "0"], "--episodes"),
+        (["--set", "scenario.name=ngsim"], "multiple of the 11 recorded profile(s)"),
     ],
 )
 def test_config_errors_exit_2_with_one_line(args, field, tmp_path, capsys) -> None:
