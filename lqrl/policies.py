@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from torch import Tensor, nn
 
 from lqrl.config import Config
 from lqrl.errors import InputError
+from lqrl.files import atomic_path
 from lqrl.lyapunov import lqr_gain
 from lqrl.quantum import VQC, circuit
 
@@ -190,11 +190,8 @@ class LearnedPolicy(Controller):
 
     def save(self, path: str | Path) -> None:
         """Write theta (float64) to an .npy file, atomically."""
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp")
-        with open(tmp, "wb") as f:
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
             np.save(f, self.theta().to(torch.float64).cpu().numpy(), allow_pickle=False)
-        os.replace(tmp, path)
 
     def load(self, path: str | Path) -> None:
         """Read theta from an .npy file written by `save`; a wrong or damaged file is an

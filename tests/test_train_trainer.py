@@ -176,7 +176,7 @@ def test_config_file_errors_exit_2(tmp_path, capsys) -> None:
     assert "train.learning_rate: unknown field" in err
 
 
-@pytest.mark.parametrize("damage", ["truncated", "foreign", "other-format"])
+@pytest.mark.parametrize("damage", ["truncated", "foreign", "junk", "other-format"])
 def test_a_damaged_checkpoint_is_a_clear_error(damage, tmp_path, capsys) -> None:
     train(_cfg("train.episodes=1"), tmp_path, progress=False)
     path = tmp_path / "agent.pt"
@@ -184,6 +184,9 @@ def test_a_damaged_checkpoint_is_a_clear_error(damage, tmp_path, capsys) -> None
         path.write_bytes(path.read_bytes()[:200])
     elif damage == "foreign":
         path.write_text("not a checkpoint\n")
+    elif damage == "junk":
+        # Bytes that lead the legacy unpickler to a missing memo key rather than a bad opcode.
+        path.write_text("junk\n")
     else:
         torch.save({"weights": torch.zeros(3)}, path)
     with pytest.raises(InputError, match=r"agent\.pt: not a"):

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 import pickle
 import subprocess
 import time
@@ -38,6 +37,7 @@ from lqrl import __version__
 from lqrl.config import Config, config_from_dict
 from lqrl.envs import evaluate, make_episodes
 from lqrl.errors import InputError
+from lqrl.files import atomic_path
 from lqrl.policies import LearnedPolicy, LQRController, ZeroController, make_policy
 from lqrl.train.gradients import gradient
 from lqrl.train.objective import summarize
@@ -126,9 +126,8 @@ def _git_commit() -> str | None:
 
 
 def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        write(tmp)
 
 
 def _write_run(out: Path, checkpoint: dict[str, Any], policy: LearnedPolicy) -> None:
@@ -151,6 +150,11 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         RuntimeError,
         EOFError,
         ValueError,
+        # A non-zip file goes to the legacy unpickler, which fails in whatever way its bytes
+        # happen to lead it: an unknown opcode, a missing memo key, a bad index.
+        KeyError,
+        IndexError,
+        TypeError,
         pickle.UnpicklingError,
         zipfile.BadZipFile,
     ):
