@@ -259,30 +259,38 @@ def plot_comparison(
     path: str | Path,
     keys: Sequence[str] = ("rmse_z", "mean_abs_u", "min_gap", "lyapunov_decrease_share"),
     dpi: int = 100,
+    columns: _Columns = COMPARISON_COLUMNS,
+    log_keys: Sequence[str] = ("rmse_z",),
 ) -> Path:
-    """A bar chart per metric in `keys`: one bar per controller, one colour per scenario;
-    written atomically as a PNG at `path`."""
+    """A horizontal bar chart per metric in `keys`, side by side: one bar per controller (top
+    to bottom in row order, labelled once on the left), one colour per scenario; written
+    atomically as a PNG at `path`. Panel titles come from `columns`; `log_keys` get a log axis,
+    since the zero controller's spacing error dwarfs everyone else's."""
     frame = pd.DataFrame([dict(row) for row in rows])
-    titles = {key: title for key, title, _ in COMPARISON_COLUMNS}
+    titles = {key: title for key, title, _ in columns}
     controllers = list(dict.fromkeys(frame["controller"]))
     scenarios = list(dict.fromkeys(frame["scenario"])) if "scenario" in frame else [None]
-    fig = Figure(figsize=(4.0 * len(keys), 3.6), layout="constrained")
-    axes = np.atleast_1d(fig.subplots(1, len(keys)))
+    height = 1.2 + 0.22 * len(controllers) * max(1.0, len(scenarios) / 2)
+    fig = Figure(figsize=(3.0 * len(keys) + 3.5, height), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(keys), sharey=True))
     width = 0.8 / len(scenarios)
-    x = np.arange(len(controllers))
+    y = np.arange(len(controllers))
     for ax, key in zip(axes, keys, strict=True):
         for j, scenario in enumerate(scenarios):
             part = frame if scenario is None else frame[frame["scenario"] == scenario]
             values = part.set_index("controller").reindex(controllers).get(key)
-            heights = (
+            lengths = (
                 np.full(len(controllers), np.nan) if values is None else values.to_numpy(float)
             )
-            ax.bar(x + (j - (len(scenarios) - 1) / 2) * width, heights, width, label=scenario)
-        ax.set_xticks(x, controllers, rotation=30, ha="right", fontsize="small")
+            ax.barh(y + (j - (len(scenarios) - 1) / 2) * width, lengths, width, label=scenario)
+        if key in log_keys:
+            ax.set_xscale("log")
         ax.set_title(titles.get(key, key), fontsize="medium")
-        ax.grid(True, axis="y", alpha=0.3)
+        ax.grid(True, axis="x", alpha=0.3)
+    axes[0].set_yticks(y, controllers, fontsize="small")
+    axes[0].invert_yaxis()
     if scenarios != [None]:
-        axes[0].legend(fontsize="small", title="scenario")
+        axes[-1].legend(fontsize="small", title="scenario")
     path = Path(path)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=dpi)
@@ -290,10 +298,13 @@ def plot_comparison(
 
 
 def write_comparison(
-    rows: Iterable[Mapping[str, Any]], out: str | Path, columns: _Columns = COMPARISON_COLUMNS
+    rows: Iterable[Mapping[str, Any]],
+    out: str | Path,
+    columns: _Columns = COMPARISON_COLUMNS,
+    plot_keys: Sequence[str] = ("rmse_z", "mean_abs_u", "min_gap", "lyapunov_decrease_share"),
 ) -> dict[str, Path]:
-    """Write comparison.md, comparison.csv and comparison.png into the folder `out` (each
-    atomically); returns their paths by kind ("md", "csv", "png")."""
+    """Write comparison.md, comparison.csv and comparison.png (a bar chart of `plot_keys`) into
+    the folder `out` (each atomically); returns their paths by kind ("md", "csv", "png")."""
     rows = list(rows)
     out = Path(out)
     paths = {kind: out / f"comparison.{kind}" for kind in ("md", "csv", "png")}
@@ -301,5 +312,5 @@ def write_comparison(
         tmp.write_text(comparison_markdown(rows, columns) + "\n", encoding="utf-8")
     with atomic_path(paths["csv"]) as tmp:
         comparison_frame(rows, columns).to_csv(tmp, index=False)
-    plot_comparison(rows, paths["png"])
+    plot_comparison(rows, paths["png"], plot_keys, columns=columns)
     return paths

@@ -39,7 +39,13 @@ def _positive_int(text: str) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from lqrl.demo import run_demo
 
-    run_demo(seed=args.seed)
+    run_demo(
+        seed=args.seed,
+        out=args.out,
+        episodes=args.episodes,
+        duration=args.duration,
+        video=not args.no_video,
+    )
     return 0
 
 
@@ -161,6 +167,35 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from lqrl.analysis import comparison_markdown
+    from lqrl.compare import (
+        COLUMNS,
+        classical_contenders,
+        compare,
+        load_contenders,
+        parse_scenarios,
+        write_outputs,
+    )
+    from lqrl.config import load_config
+
+    # Everything that can be refused (config, agents, scenarios) is checked before a rollout.
+    cfg = load_config(args.config, args.set)
+    contenders = [*classical_contenders(cfg), *load_contenders(args.agents)]
+    rows = compare(
+        contenders,
+        parse_scenarios(args.scenarios),
+        cfg,
+        shield=args.shield,
+        episodes=args.episodes,
+        duration=args.duration,
+    )
+    paths = write_outputs(rows, args.out)
+    print(comparison_markdown(rows, COLUMNS))
+    print("wrote " + ", ".join(str(path) for path in paths.values()), file=sys.stderr)
+    return 0
+
+
 def _nonnegative_int(text: str) -> int:
     try:
         value = int(text)
@@ -258,8 +293,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"lqrl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    demo = sub.add_parser("demo", help="the README's main job on the embedded defaults")
-    demo.add_argument("--seed", type=int, default=0)
+    demo = sub.add_parser(
+        "demo", help="the README's main job: train, simulate and compare, into runs/demo"
+    )
+    demo.add_argument("--seed", type=_nonnegative_int, default=0, help="seed of every run")
+    demo.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
+    demo.add_argument(
+        "--episodes", type=_positive_int, help="training episodes of every run (default: each's)"
+    )
+    demo.add_argument(
+        "--duration", type=_positive_float, help="seconds of every episode (default: each's)"
+    )
+    demo.add_argument("--no-video", action="store_true", help="skip the simulation videos")
     demo.set_defaults(func=_cmd_demo)
 
     qasm = sub.add_parser("qasm", help="OpenQASM 2.0 of the policy circuit bound to one input")
@@ -306,6 +351,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ana.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     ana.set_defaults(func=_cmd_analyze)
+
+    cmp = sub.add_parser("compare", help="Table II: classical, DRL and LQRL agents side by side")
+    cmp.add_argument(
+        "--agents", nargs="*", default=[], metavar="DIR", help="trained runs (DIR or DIR/agent.pt)"
+    )
+    cmp.add_argument(
+        "--scenarios",
+        default="paper,hard-brake,ngsim",
+        help="comma-separated scenario names, ngsim[:ID] or CSV paths (default: "
+        "paper,hard-brake,ngsim)",
+    )
+    cmp.add_argument("--out", default="runs/compare", help="output folder (default: runs/compare)")
+    cmp.add_argument(
+        "--shield", choices=("both", "off", "on"), default="both", help="rows without/with it"
+    )
+    cmp.add_argument(
+        "--episodes", type=_positive_int, default=8, help="seeded episodes per synthetic scenario"
+    )
+    cmp.add_argument("--duration", type=_positive_float, help="seconds (synthetic scenarios)")
+    cmp.add_argument("--config", help="JSON config file (default: the paper's Table III)")
+    cmp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    cmp.set_defaults(func=_cmd_compare)
 
     tr = sub.add_parser("train", help="train the policy: agent.npy, agent.pt, training_log.csv")
     tr.add_argument("--config", help="JSON config file (default: the embedded training default)")

@@ -1,12 +1,37 @@
-"""`lqrl demo`: the README's main job on the embedded defaults, printed as a short report."""
+"""`lqrl demo`: the README's main job, start to finish, into one folder (runs/demo by default).
+
+1. The policy circuit's gradient by each diff method, side by side (cheap, complex128).
+2. Train three agents: the paper's configuration (configs/paper.json, Table III: finite
+   differences, plain gradient steps, the paper's V), the embedded default (autograd, Adam,
+   the certified V) and the same default with the classical MLP policy (the DRL row).
+3. Simulate both quantum agents on the paper scenario: log, Fig. 4 plots, video, metrics.
+4. Table II: the classical controllers and the three agents on the paper scenario, without
+   and with the shield, printed and written as comparison.md/.csv/.png.
+
+Outputs: `<out>/{paper,default,mlp}/` (agent.pt, agent.npy, training_log.csv, config.json),
+`<out>/sim-{paper,default}/` (`lqrl.sim.run.FILES`) and `<out>/comparison.*`. The folder is the
+demo's own: a rerun replaces the runs it holds.
+"""
 
 from __future__ import annotations
 
+import os
+import shutil
+import sys
 import time
+import uuid
+from pathlib import Path
 
 import torch
 
+from lqrl.config import Config, apply_overrides, load_config
+from lqrl.errors import InputError
 from lqrl.quantum import DIFF_METHODS, VQC
+
+__all__ = ["PAPER_CONFIG", "circuit_report", "demo_configs", "run_demo"]
+
+PAPER_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "paper.json"
+"""The paper's configuration (Table III) in a clone of the repository."""
 
 
 def circuit_report(seed: int = 0, batch: int = 64) -> str:
@@ -37,22 +62,112 @@ def circuit_report(seed: int = 0, batch: int = 64) -> str:
     return "\n".join(lines)
 
 
-def controllers_report() -> str:
-    """The classical references on the paper scenario with the embedded default config."""
-    from lqrl.config import Config
-    from lqrl.envs import evaluate, format_table, make_episodes
-    from lqrl.policies import classical_controllers
+def demo_configs(
+    seed: int = 0, episodes: int | None = None, duration: float | None = None
+) -> dict[str, tuple[str, Config]]:
+    """The three training runs by folder name: (description, resolved config).
 
-    cfg = Config()
-    x0, lead = make_episodes(cfg, dtype=torch.float64)
-    table = format_table(evaluate(classical_controllers(cfg), x0, lead, cfg))
-    return (
-        f"Classical controllers on the paper scenario ({lead.steps} steps of {lead.dt} s):\n{table}"
-    )
+    `episodes` replaces every run's training episodes; `duration` [s] every episode's length
+    (training, simulation and comparison), both for a quick run.
+    """
+    from lqrl.train.trainer import default_config
+
+    if not PAPER_CONFIG.is_file():
+        raise InputError(
+            f"{PAPER_CONFIG}: not found; the demo trains the paper's configuration from a clone "
+            "of the repository (make demo)"
+        )
+    overrides = [f"train.seed={seed}"]
+    if episodes is not None:
+        overrides.append(f"train.episodes={episodes}")
+    if duration is not None:
+        overrides.append(f"plant.duration={duration!r}")
+    default = default_config()
+    runs = {
+        "paper": ("the paper's configuration (configs/paper.json)", load_config(PAPER_CONFIG)),
+        "default": ("the embedded default", default),
+        "mlp": ("the classical MLP policy (embedded default)", default),
+    }
+    resolved = {}
+    for name, (text, cfg) in runs.items():
+        extra = ["policy.kind=mlp"] if name == "mlp" else []
+        if duration is not None and cfg.train.duration is not None:
+            extra.append(f"train.duration={min(duration, cfg.train.duration)!r}")
+        cfg = apply_overrides(cfg, [*overrides, *extra])
+        method = f"{cfg.train.grad}, {cfg.train.optimizer}, {cfg.lyapunov.candidate} V"
+        resolved[name] = (f"{text}: {cfg.train.episodes} episode(s), {method}", cfg)
+    return resolved
 
 
-def run_demo(seed: int = 0) -> None:
-    """Print the demo report: the circuit's three gradients, then the controllers' table."""
+def _train_run(cfg: Config, target: Path) -> str:
+    """Train into a staging folder, then put it at `target` (replacing an earlier demo run);
+    returns a one-line summary."""
+    from lqrl.train.trainer import train
+
+    if target.exists() and not (target / "agent.pt").is_file():
+        raise InputError(f"{target}: exists and is not a training run; choose another --out")
+    stage = target.with_name(f".{target.name}.{uuid.uuid4().hex[:12]}.tmp")
+    try:
+        result = train(cfg, stage)
+        if target.exists():
+            shutil.rmtree(target)
+        os.replace(stage, target)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    last = result.log.iloc[-1]
+    summary = f"final J {last['J']:.6g}, {last['wall_s']:.1f} s"
+    return summary + (f" ({result.stopped})" if result.stopped else "")
+
+
+def run_demo(
+    seed: int = 0,
+    out: str | Path = "runs/demo",
+    *,
+    episodes: int | None = None,
+    duration: float | None = None,
+    video: bool = True,
+) -> None:
+    """Run the demo (module docstring) into `out`, printing each stage and the final table."""
+    from lqrl.analysis import comparison_markdown
+    from lqrl.compare import COLUMNS, classical_contenders, compare, load_contenders, write_outputs
+    from lqrl.sim.run import simulate
+    from lqrl.train.trainer import load_agent
+
+    began = time.perf_counter()
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a folder")
+    runs = demo_configs(seed, episodes, duration)
     print(circuit_report(seed))
-    print()
-    print(controllers_report())
+    threads = torch.get_num_threads()
+    # Tiny tensors: intra-op threads only add contention on a 2-core machine.
+    torch.set_num_threads(1)
+    try:
+        for i, (name, (text, cfg)) in enumerate(runs.items(), 1):
+            print(f"\n[{i}/5] training {text} -> {out / name}", flush=True)
+            print(f"  {_train_run(cfg, out / name)}", flush=True)
+        for name in ("paper", "default"):
+            print(f"\n[4/5] simulating the {name} agent on the paper scenario", flush=True)
+            policy, cfg = load_agent(out / name)
+            sim_cfg = apply_overrides(cfg, ['scenario.name="paper"'])
+            result = simulate(
+                policy,
+                sim_cfg,
+                out / f"sim-{name}",
+                video=video,
+                progress=sys.stderr.isatty(),
+                dtype=policy.theta().dtype,
+            )
+            shown = ", ".join(path.name for path in result.paths.values())
+            rmse = result.metrics["rmse_z"]
+            print(f"  RMSE_z {rmse:.4g} m; wrote {out / f'sim-{name}'}: {shown}")
+        print("\n[5/5] comparing on the paper scenario (Table II)", flush=True)
+        base = Config()  # Table III: the plant, reward and the classical rows' paper V
+        contenders = [*classical_contenders(base), *load_contenders(out / n for n in runs)]
+        rows = compare(contenders, ["paper"], base, duration=duration)
+        paths = write_outputs(rows, out)
+    finally:
+        torch.set_num_threads(threads)
+    print(comparison_markdown(rows, COLUMNS))
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    print(f"demo took {time.perf_counter() - began:.0f} s")

@@ -42,12 +42,26 @@ def test_python_dash_m_runs_the_cli():
     assert result.stdout.startswith("lqrl ")
 
 
-def test_demo_reports_agreeing_gradients(capsys):
-    assert main(["demo", "--seed", "1"]) == 0
+def test_demo_reports_agreeing_gradients(tmp_path, capsys):
+    # A tiny demo: one update per run, 1 s episodes, no video; the full one is `make demo`.
+    out = tmp_path / "demo"
+    argv = ["demo", "--seed", "1", "--episodes", "1", "--duration", "1", "--no-video"]
+    assert main([*argv, "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
     rows = {
         line.split()[0]: float(line.split()[1])
-        for line in capsys.readouterr().out.splitlines()
+        for line in lines
         if line.strip().startswith(("backprop", "parameter-shift", "finite-diff"))
     }
     assert set(rows) == {"backprop", "parameter-shift", "finite-diff"}
     assert rows["parameter-shift"] < 1e-12 and rows["finite-diff"] < 1e-6
+    for run in ("paper", "default", "mlp"):
+        assert (out / run / "agent.pt").is_file()
+    for run in ("sim-paper", "sim-default"):
+        assert (out / run / "simulation_log.csv").is_file()
+        assert not (out / run / "simulation_run.mp4").exists()
+    table = [line for line in lines if line.startswith("| paper |")]
+    assert len(table) == 14  # zero, PID, CTH, LQR and the three agents, without and with shield
+    assert any("LQRL quantum, paper V, fd (paper)" in line for line in table)
+    assert any("LQRL quantum, certified V, autograd (default)" in line for line in table)
+    assert (out / "comparison.md").read_text().count("| paper |") == 14

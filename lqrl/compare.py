@@ -1,0 +1,312 @@
+"""Table II, extended: every controller on the same scenarios, plant and reward, side by side.
+
+Rows, per scenario: the classical references (zero, PID, CTH, LQR), then the trained agents
+given as checkpoints (the classical DRL row, `MLPPolicy`, first; then the quantum policies with
+the paper's V, then with the certified V), each without and with the shield; on NGSIM scenarios
+also the recorded human follower. Every controller runs on the base config's plant, reward and
+scenario; an agent keeps its own Lyapunov section, so its shield is built on the candidate it
+was trained with, while the classical rows use the base config's (Table III: the paper's V).
+Both decrease shares are reported for every row, each by its own condition: V_dot <= -c V for
+the paper's V (eq. 7), V_dot + c V <= sigma a_l^2 for the certified one.
+
+This module loads agents (`lqrl.train.trainer.load_agent`), so it sits above the trainer;
+`lqrl.analysis` only formats and writes the rows.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+from tqdm import tqdm
+
+from lqrl.analysis import COMPARISON_COLUMNS, write_comparison
+from lqrl.config import Config, LyapunovConfig, apply_overrides
+from lqrl.envs import SCENARIOS, Controller, Trajectory, make_episodes, rollout
+from lqrl.errors import InputError
+from lqrl.lyapunov import CertifiedCandidate, make_candidate
+from lqrl.policies import MLPPolicy, classical_controllers
+
+__all__ = [
+    "COLUMNS",
+    "HUMAN",
+    "PLOT_KEYS",
+    "Contender",
+    "classical_contenders",
+    "compare",
+    "human_follower_row",
+    "load_contenders",
+    "parse_scenarios",
+    "scenario_config",
+    "write_outputs",
+]
+
+_SPLIT = {
+    "scenario": (("scenario", "scenario", "{}"), ("episodes", "episodes", "{:.0f}")),
+    "lyapunov_decrease_share": (
+        ("decrease_paper", "decrease (paper V)", "{:.1%}"),
+        ("decrease_certified", "decrease (certified V)", "{:.1%}"),
+    ),
+}
+COLUMNS = tuple(
+    column
+    for key, title, fmt in COMPARISON_COLUMNS
+    for column in _SPLIT.get(key, ((key, title, fmt),))
+)
+"""(key, title, format) of the comparison's columns: `lqrl.analysis.COMPARISON_COLUMNS` with
+the number of episodes after the scenario (collisions count episodes) and the decrease share
+split into the paper's and the certified candidate's."""
+
+PLOT_KEYS = ("rmse_z", "mean_abs_u", "min_gap", "decrease_certified")
+"""The metrics drawn in comparison.png, one panel each."""
+
+HUMAN = "human (NGSIM follower)"
+"""The label of the recorded human follower's row."""
+
+
+@dataclass(frozen=True)
+class Contender:
+    """A labelled controller. `lyapunov` is the config section its shield is built on (None:
+    the base config's); `dtype` the floating type it runs in."""
+
+    label: str
+    controller: Controller
+    lyapunov: LyapunovConfig | None = None
+    dtype: torch.dtype = torch.float64
+
+
+def classical_contenders(cfg: Config) -> list[Contender]:
+    """Zero, PID, CTH and LQR with `cfg`'s gains."""
+    names = {"zero": "zero", "pid": "PID", "cth": "CTH", "lqr": "LQR"}
+    return [Contender(names[key], ctl) for key, ctl in classical_controllers(cfg).items()]
+
+
+def load_contenders(paths: Iterable[str | Path]) -> list[Contender]:
+    """The agents in run directories (or their agent.pt), labelled from their checkpoint:
+    policy kind, Lyapunov candidate, gradient method and the run's directory name (its full
+    path where two names clash). Ordered MLP first, then quantum with the paper's V, then
+    quantum with the certified V; the order given within each. A missing or foreign
+    checkpoint is an `InputError`."""
+    from lqrl.train.trainer import load_agent
+
+    loaded = []
+    for given in paths:
+        path = Path(given)
+        if not path.exists():
+            raise InputError(f"--agents {given}: no such run directory or agent.pt")
+        policy, cfg = load_agent(path)
+        run = path if path.is_dir() else path.parent
+        loaded.append((run, policy, cfg))
+    names = [run.resolve().name or str(run) for run, _, _ in loaded]
+    contenders = []
+    for (run, policy, cfg), name in zip(loaded, names, strict=True):
+        source = str(run) if names.count(name) > 1 else name
+        kind = "DRL mlp" if isinstance(policy, MLPPolicy) else "LQRL quantum"
+        label = f"{kind}, {cfg.lyapunov.candidate} V, {cfg.train.grad} ({source})"
+        contenders.append(
+            Contender(label, policy, lyapunov=cfg.lyapunov, dtype=policy.theta().dtype)
+        )
+
+    def rank(item: Contender) -> int:
+        if isinstance(item.controller, MLPPolicy):
+            return 0
+        return 1 if item.lyapunov.candidate == "paper" else 2
+
+    return sorted(contenders, key=rank)
+
+
+def parse_scenarios(text: str) -> list[str]:
+    """'paper,hard-brake,ngsim' -> the names, stripped, in order, without repeats."""
+    names = list(dict.fromkeys(part.strip() for part in text.split(",") if part.strip()))
+    if not names:
+        raise InputError(f"--scenarios {text!r}: expected a comma-separated list of scenarios")
+    return names
+
+
+def scenario_config(cfg: Config, name: str, duration: float | None = None) -> Config:
+    """`cfg` with the scenario `name` (and the plant's duration, if given, for synthetic ones);
+    an unknown scenario or bad profile is an `InputError` naming it."""
+    overrides = [f"scenario.name={json.dumps(name)}", "scenario.profile=null"]
+    if duration is not None:
+        overrides.append(f"plant.duration={duration!r}")
+    scenario_cfg = apply_overrides(cfg, overrides)
+    try:
+        make_episodes(scenario_cfg, dtype=torch.float64)
+    except InputError as err:
+        raise InputError(f"--scenarios {name}: {err}") from None
+    return scenario_cfg
+
+
+def _pooled(values: torch.Tensor, mask: torch.Tensor) -> float:
+    mask = mask.to(torch.float64)
+    return float((values.to(torch.float64) * mask).sum() / mask.sum().clamp(min=1))
+
+
+def _row(traj: Trajectory, cfg: Config) -> dict[str, Any]:
+    """The number of episodes and, pooled over their counted steps: RMSE_z [m], mean |u|
+    [m/s^2], jerk RMS [m/s^3] over consecutive counted steps, both decrease shares; min gap [m]
+    over all episodes, collisions (episodes), return (episode mean of sum r_t)."""
+    paper_section = cfg.lyapunov.model_copy(update={"candidate": "paper"})
+    paper = make_candidate(cfg.model_copy(update={"lyapunov": paper_section}))
+    certified = CertifiedCandidate.from_config(cfg)
+    alive, x, dt = traj.alive, traj.state(), cfg.plant.dt
+    jerk = ((traj.u[1:] - traj.u[:-1]) / dt) ** 2
+    return {
+        "episodes": alive.shape[1],
+        "rmse_z": _pooled(traj.z**2, alive) ** 0.5,
+        "mean_abs_u": _pooled(traj.u.abs(), alive),
+        "min_gap": float(traj.min_gap().min()),
+        "collisions": int(traj.collided[-1].sum()),
+        "return": float(traj.returns().mean()),
+        "decrease_paper": _pooled(paper.decreasing(x, traj.u, traj.a_l), alive),
+        "decrease_certified": _pooled(certified.decreasing(x, traj.u, traj.a_l), alive),
+        "jerk_rms": _pooled(jerk, alive[1:] & alive[:-1]) ** 0.5,
+    }
+
+
+def _follower_pairs() -> pd.DataFrame:
+    path = resources.files("lqrl") / "data" / "ngsim_i80" / "ngsim_i80_follower_pairs.csv"
+    with resources.as_file(path) as file:
+        return pd.read_csv(file, dtype={"profile_id": str})
+
+
+def human_follower_row(scenario: str) -> dict[str, Any] | None:
+    """The recorded human follower of an NGSIM scenario (`ngsim`: all eleven pooled,
+    `ngsim:<id>`: that profile), from the vendored follower pairs; None for other scenarios.
+
+    min_gap [m]: the smallest recorded gap; mean_abs_u [m/s^2]: mean |a_f| with a_f the
+    forward difference of the follower's speed v_f; jerk_rms [m/s^3]: RMS of a_f's
+    difference quotient. Differences never cross from one profile to the next. The other
+    columns (spacing error, return, decrease) have no recorded counterpart.
+    """
+    if scenario == "ngsim":
+        wanted = None
+    elif scenario.startswith("ngsim:"):
+        wanted = scenario.removeprefix("ngsim:")
+    else:
+        return None
+    pairs = _follower_pairs()
+    if wanted is not None:
+        pairs = pairs[pairs["profile_id"] == wanted]
+        if pairs.empty:
+            raise InputError(f"no recorded follower for NGSIM profile {wanted!r}")
+    accel, jerk = [], []
+    for _, one in pairs.groupby("profile_id", sort=False):
+        t, v_f = one["t"].to_numpy(np.float64), one["v_f"].to_numpy(np.float64)
+        a_f = np.diff(v_f) / np.diff(t)
+        accel.append(a_f)
+        jerk.append(np.diff(a_f) / np.diff(t[1:]))
+    return {
+        "scenario": scenario,
+        "controller": HUMAN,
+        "episodes": len(accel),
+        "mean_abs_u": float(np.mean(np.abs(np.concatenate(accel)))),
+        "min_gap": float(pairs["gap"].min()),
+        "jerk_rms": float(np.sqrt(np.mean(np.concatenate(jerk) ** 2))),
+    }
+
+
+def _batch(cfg: Config, episodes: int) -> int | None:
+    """Episodes to run: a recording runs each profile once (None); a synthetic scenario that
+    draws nothing per episode (paper, stop-and-go) from a fixed initial state runs once."""
+    if cfg.scenario.name not in SCENARIOS:
+        return None
+    drawn = cfg.scenario.name in ("hard-brake", "random") or cfg.plant.init.ranges is not None
+    return episodes if drawn else 1
+
+
+def compare(
+    contenders: Sequence[Contender],
+    scenarios: Sequence[str],
+    cfg: Config,
+    *,
+    shield: str = "both",
+    episodes: int = 1,
+    duration: float | None = None,
+    progress: bool | None = None,
+) -> list[dict[str, Any]]:
+    """One row per (scenario, contender, shield setting), plus the human follower's on NGSIM
+    scenarios; keys as `COLUMNS`.
+
+    `cfg` gives the plant, reward and scenario settings (its classical rows' Lyapunov section);
+    `shield` is "off", "on" or "both" (unshielded, then shielded); `episodes` seeded episodes
+    per synthetic scenario that draws any (`_batch`; recorded ones run each profile once);
+    `duration` [s] replaces the synthetic scenarios' length. Every scenario is checked before
+    any rollout runs.
+    `progress` shows a tqdm bar on stderr (None: when stderr is a terminal).
+    """
+    if shield not in ("off", "on", "both"):
+        raise InputError(f"shield must be 'off', 'on' or 'both', got {shield!r}")
+    settings = {"off": (False,), "on": (True,), "both": (False, True)}[shield]
+    configs = {name: scenario_config(cfg, name, duration) for name in scenarios}
+    rows: list[dict[str, Any]] = []
+    bar = tqdm(
+        total=len(scenarios) * len(contenders) * len(settings),
+        desc="compare",
+        unit="run",
+        disable=None if progress is None else not progress,
+    )
+    with bar:
+        for name, scenario_cfg in configs.items():
+            x0, lead = make_episodes(
+                scenario_cfg, _batch(scenario_cfg, episodes), dtype=torch.float64
+            )
+            for contender in contenders:
+                lyapunov = contender.lyapunov or scenario_cfg.lyapunov
+                for on in settings:
+                    section = lyapunov.model_copy(
+                        update={"shield": lyapunov.shield.model_copy(update={"enabled": on})}
+                    )
+                    row_cfg = scenario_cfg.model_copy(update={"lyapunov": section})
+                    with torch.no_grad():
+                        traj = rollout(contender.controller, x0.to(contender.dtype), lead, row_cfg)
+                    label = contender.label
+                    if on:
+                        label += f" + shield ({section.candidate} V)"
+                    # Judged under the scenario's own candidates, the same for every row.
+                    rows.append({"scenario": name, "controller": label, **_row(traj, scenario_cfg)})
+                    bar.update()
+            human = human_follower_row(scenario_cfg.scenario.name)
+            if human is not None:
+                rows.append({**human, "scenario": name})
+    return rows
+
+
+def write_outputs(rows: Sequence[Mapping[str, Any]], out: str | Path) -> dict[str, Path]:
+    """comparison.md, comparison.csv and comparison.png into the folder `out`, all or none:
+    written into a staging folder beside it, then each renamed into place. Returns the paths
+    by kind; a folder that cannot be written is an `InputError`."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a folder")
+    created = [p for p in (out, *out.parents) if not p.exists()]
+    stage = out.parent / f".{out.name or 'out'}.{uuid.uuid4().hex[:12]}.tmp"
+    done = False
+    try:
+        stage.mkdir(parents=True)
+        staged = write_comparison(rows, stage, COLUMNS, PLOT_KEYS)
+        out.mkdir(parents=True, exist_ok=True)
+        paths = {}
+        for kind, path in staged.items():
+            paths[kind] = out / path.name
+            os.replace(path, paths[kind])
+        done = True
+    except OSError as err:
+        raise InputError(f"--out {out}: cannot write ({err.strerror or err})") from None
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+        if not done:
+            for folder in created:  # deepest first; only the empty ones made here
+                if folder.is_dir() and not any(folder.iterdir()):
+                    folder.rmdir()
+    return paths
