@@ -364,10 +364,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cmp.add_argument("--out", default="runs/compare", help="output folder (default: runs/compare)")
     cmp.add_argument(
-        "--shield", choices=("both", "off", "on"), default="both", help="rows without/with it"
+        "--shield",
+        choices=("both", "off", "on"),
+        default="both",
+        help="rows without the shield, with it, or both (default)",
     )
     cmp.add_argument(
-        "--episodes", type=_positive_int, default=8, help="seeded episodes per synthetic scenario"
+        "--episodes",
+        type=_positive_int,
+        default=8,
+        help="seeded episodes per synthetic scenario that draws any (default 8)",
     )
     cmp.add_argument("--duration", type=_positive_float, help="seconds (synthetic scenarios)")
     cmp.add_argument("--config", help="JSON config file (default: the paper's Table III)")
