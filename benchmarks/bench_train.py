@@ -16,14 +16,14 @@ import time
 
 import torch
 
-from lqrl.config import apply_overrides, load_config
+from lqrl.config import Config, apply_overrides, load_config
 from lqrl.train.gradients import METHODS
-from lqrl.train.trainer import default_config, evaluate_policy, train
+from lqrl.train.trainer import evaluate_policy, train
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", help="JSON config (default: the embedded training default)")
+    parser.add_argument("--config", help="JSON config (default: the embedded default)")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
@@ -37,7 +37,7 @@ def main() -> None:
     )
     print("|---|---|---|---|---|---|---|---|---|")
     for method in args.methods:
-        cfg = apply_overrides(base or default_config(), [*overrides, f"train.grad={method}"])
+        cfg = apply_overrides(base or Config(), [*overrides, f"train.grad={method}"])
         start = time.perf_counter()
         result = train(cfg, progress=False)
         wall = time.perf_counter() - start

@@ -208,11 +208,11 @@ def _nonnegative_int(text: str) -> int:
 
 def _training_setup(args: argparse.Namespace, extra: list[str]) -> Config:
     """The resolved config of `train`/`gradcheck`: the file, else the run being resumed, else
-    the embedded training default; then --set and the command's own flags."""
+    the embedded default; then --set and the command's own flags."""
     import torch
 
-    from lqrl.config import apply_overrides, config_from_dict, load_config
-    from lqrl.train.trainer import default_config, load_checkpoint
+    from lqrl.config import Config, apply_overrides, config_from_dict, load_config
+    from lqrl.train.trainer import load_checkpoint
 
     # Tiny tensors: intra-op threads only add contention on a 2-core machine (10x slower).
     torch.set_num_threads(1)
@@ -222,7 +222,7 @@ def _training_setup(args: argparse.Namespace, extra: list[str]) -> Config:
     if getattr(args, "resume", False):
         saved = load_checkpoint(Path(args.out) / "agent.pt")
         return apply_overrides(config_from_dict(saved["config"]), overrides)
-    return apply_overrides(default_config(), overrides)
+    return apply_overrides(Config(), overrides)
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -318,7 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
     ctl = sub.add_parser("controllers", help="the classical controllers' table on a scenario")
     ctl.add_argument("--scenario", help="scenario name, ngsim[:ID] or CSV path (default: paper)")
     ctl.add_argument("--profile", help="profile_id to pick from a CSV")
-    ctl.add_argument("--config", help="JSON config file (default: the paper's Table III)")
+    ctl.add_argument("--config", help="JSON config file (default: the embedded default)")
     ctl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     ctl.add_argument("--shield", action="store_true", help="switch the Lyapunov shield on")
     ctl.add_argument("--json", action="store_true", help="print the rows as JSON")
@@ -337,7 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-video", action="store_true", help="skip simulation_run.mp4")
     sim.add_argument("--fps", type=_positive_int, default=20, help="video frame rate (default 20)")
     sim.add_argument(
-        "--config", help="JSON config file (default: the agent's own, else the paper's Table III)"
+        "--config", help="JSON config file (default: the agent's own, else the embedded default)"
     )
     sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     sim.set_defaults(func=_cmd_simulate)
@@ -376,12 +376,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="seeded episodes per synthetic scenario that draws any (default 8)",
     )
     cmp.add_argument("--duration", type=_positive_float, help="seconds (synthetic scenarios)")
-    cmp.add_argument("--config", help="JSON config file (default: the paper's Table III)")
+    cmp.add_argument("--config", help="JSON config file (default: the embedded default)")
     cmp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     cmp.set_defaults(func=_cmd_compare)
 
     tr = sub.add_parser("train", help="train the policy: agent.npy, agent.pt, training_log.csv")
-    tr.add_argument("--config", help="JSON config file (default: the embedded training default)")
+    tr.add_argument("--config", help="JSON config file (default: the embedded default)")
     tr.add_argument("--grad", choices=("fd", "param-shift", "autograd"), help="gradient method")
     tr.add_argument("--fd-mode", choices=("central", "spsa"), help="fd: all coordinates or SPSA")
     tr.add_argument("--episodes", type=_positive_int, help="training episodes (updates)")
@@ -393,7 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.set_defaults(func=_cmd_train)
 
     gc = sub.add_parser("gradcheck", help="dJ/dtheta by autograd, param-shift and fd side by side")
-    gc.add_argument("--config", help="JSON config file (default: the embedded training default)")
+    gc.add_argument("--config", help="JSON config file (default: the embedded default)")
     gc.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     gc.add_argument("--steps", type=_positive_int, default=40, help="horizon in steps")
     gc.add_argument("--batch", type=_positive_int, default=4, help="episodes")

@@ -5,7 +5,7 @@ given as checkpoints (the classical DRL row, `MLPPolicy`, first; then the quantu
 the paper's V, then with the certified V), each without and with the shield; on NGSIM scenarios
 also the recorded human follower. Every controller runs on the base config's plant, reward and
 scenario; an agent keeps its own Lyapunov section, so its shield is built on the candidate it
-was trained with, while the classical rows use the base config's (Table III: the paper's V).
+was trained with, while the classical rows use the base config's (by default the certified V).
 Both decrease shares are reported for every row, each by its own condition: V_dot <= -c V for
 the paper's V (eq. 7), V_dot + c V <= sigma a_l^2 for the certified one.
 

@@ -1,7 +1,11 @@
-"""Validated configuration: one pydantic model per section, the paper's Table III as the default.
+"""Validated configuration: one pydantic model per section; `Config()` is the embedded default.
 
-`Config()` is the embedded default (appendix A, Table III: dt 0.05 s, h 1.2 s, d0 5 m,
-u in [-3, 3] m/s^2, beta 0.6, gamma 0.05, lambda 2.0, c 0.05, 30 s). Configs live on disk as JSON;
+The embedded default keeps the paper's Table III (appendix A: dt 0.05 s, h 1.2 s, d0 5 m,
+u in [-3, 3] m/s^2, beta 0.6, gamma 0.05, lambda 2.0, c 0.05, 30 s) where it works and changes
+what training needs to reach LQR-level control: the certified Lyapunov candidate, and the
+optimiser, learning rate, clipping, episodes, batch, sampled starts and horizon of the `train`
+section (the README lists each). configs/paper.json holds Table III exactly. Configs live on disk
+as JSON;
 any field can be overridden with `--set section.field=value`. Every numeric field has a range and
 every section forbids unknown keys, so a typo or an out-of-range value is refused with one line
 naming the field and what is allowed (`InputError`), never a traceback.
@@ -176,9 +180,16 @@ class ShieldConfig(_Section):
 
 
 class LyapunovConfig(_Section):
-    """The Lyapunov candidate and its penalty (eq. 5-8)."""
+    """The Lyapunov candidate and its penalty (eq. 5-8).
 
-    candidate: Literal["paper", "certified"] = "paper"
+    The default candidate is the certified one: the paper's V counts the ego's kinetic energy, so
+    V_dot <= -c V asks for braking whenever the car follows a moving lead (at z = v_r = 0 it
+    needs u <= -c v_e / 2), and at lambda = 2 its penalty outweighs the tracking reward. The
+    certified V = e^T P e on the errors is met by the LQR itself (see `lqrl.lyapunov`), so its
+    penalty only adds where a policy departs from stable tracking.
+    """
+
+    candidate: Literal["paper", "certified"] = "certified"
     beta: float = Field(0.6, gt=0.0, le=100.0, description="weight of v_r^2 in V (eq. 5)")
     gamma: float = Field(0.05, gt=0.0, le=100.0, description="weight of v_e^2 in V (eq. 5)")
     lam: float = Field(2.0, ge=0.0, le=1e6, description="penalty strength lambda (eq. 8)")
@@ -301,7 +312,7 @@ class TrainConfig(_Section):
 
 
 class Config(_Section):
-    """The whole configuration; `Config()` is the paper's Table III."""
+    """The whole configuration; `Config()` is the embedded default (see the module docstring)."""
 
     plant: PlantConfig = PlantConfig()
     scenario: ScenarioConfig = ScenarioConfig()

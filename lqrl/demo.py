@@ -70,8 +70,6 @@ def demo_configs(
     `episodes` replaces every run's training episodes; `duration` [s] every episode's length
     (training, simulation and comparison), both for a quick run.
     """
-    from lqrl.train.trainer import default_config
-
     if not PAPER_CONFIG.is_file():
         raise InputError(
             f"{PAPER_CONFIG}: not found; the demo trains the paper's configuration from a clone "
@@ -82,7 +80,7 @@ def demo_configs(
         overrides.append(f"train.episodes={episodes}")
     if duration is not None:
         overrides.append(f"plant.duration={duration!r}")
-    default = default_config()
+    default = Config()
     runs = {
         "paper": ("the paper's configuration (configs/paper.json)", load_config(PAPER_CONFIG)),
         "default": ("the embedded default", default),
@@ -162,7 +160,7 @@ def run_demo(
             rmse = result.metrics["rmse_z"]
             print(f"  RMSE_z {rmse:.4g} m; wrote {out / f'sim-{name}'}: {shown}")
         print("\n[5/5] comparing on the paper scenario (Table II)", flush=True)
-        base = Config()  # Table III: the plant, reward and the classical rows' paper V
+        base = Config()  # the plant, reward and the classical rows' (certified) candidate
         contenders = [*classical_contenders(base), *load_contenders(out / n for n in runs)]
         rows = compare(contenders, ["paper"], base, duration=duration)
         paths = write_outputs(rows, out)

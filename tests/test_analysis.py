@@ -38,7 +38,7 @@ KEYS = [
 
 def hand_made_log() -> pd.DataFrame:
     """Four steps of dt = 0.1 s; the numbers below are worked out by hand from it. V is the
-    paper's 1/2 (z^2 + 0.6 v_r^2 + 0.05 v_e^2), as the default config's candidate requires."""
+    paper's 1/2 (z^2 + 0.6 v_r^2 + 0.05 v_e^2), so it is analysed with the paper's candidate."""
     return pd.DataFrame(
         {
             "t": [0.0, 0.1, 0.2, 0.3],
@@ -70,11 +70,14 @@ EXPECTED = {
 }
 
 
+PAPER = make_candidate(Config(lyapunov=LyapunovConfig(candidate="paper")))
+
+
 def test_metrics_of_a_hand_made_log():
-    values = metrics(hand_made_log())
+    values = metrics(hand_made_log(), PAPER)
     assert list(values) == KEYS == [key for key, *_ in METRICS]
     assert values == pytest.approx(EXPECTED, rel=1e-12)
-    slower = make_candidate(Config(lyapunov=LyapunovConfig(c=0.02)))
+    slower = make_candidate(Config(lyapunov=LyapunovConfig(candidate="paper", c=0.02)))
     assert metrics(hand_made_log(), slower)["lyapunov_decrease_share"] == 0.75  # -0.21, -0.2415
 
 
@@ -82,7 +85,7 @@ def test_a_log_of_another_candidate_is_refused():
     log = hand_made_log()
     log.loc[2, "V"] = 3.0
     with pytest.raises(InputError, match=r"row 3: V = 3 is not the V of the config's Paper"):
-        metrics(log, source="run.csv")
+        metrics(log, PAPER, source="run.csv")
     certified = make_candidate(Config(lyapunov=LyapunovConfig(candidate="certified")))
     with pytest.raises(InputError, match="CertifiedCandidate"):
         metrics(hand_made_log(), certified)
@@ -131,10 +134,11 @@ def test_comparison_markdown_csv_and_bar_plot(tmp_path):
 
 def test_analyze_prints_json_or_a_table_and_writes_plots(tmp_path, capsys):
     path = write_log(hand_made_log(), tmp_path / "simulation_log.csv")
-    assert main(["analyze", str(path), "--json"]) == 0
+    paper = ["--set", "lyapunov.candidate=paper"]
+    assert main(["analyze", str(path), "--json", *paper]) == 0
     values = json.loads(capsys.readouterr().out)
     assert list(values) == KEYS and values == pytest.approx(EXPECTED, rel=1e-12)
-    assert main(["analyze", str(path), "--plots", "--set", "lyapunov.c=0.02"]) == 0
+    assert main(["analyze", str(path), "--plots", *paper, "--set", "lyapunov.c=0.02"]) == 0
     out = capsys.readouterr().out
     assert "75.0%" in out and "RMSE_z" in out
     assert (tmp_path / "simulation_plots.png").read_bytes()[:4] == b"\x89PNG"

@@ -11,8 +11,8 @@ import torch
 
 from lqrl.cli import main
 from lqrl.compare import HUMAN, human_follower_row, load_contenders
-from lqrl.config import apply_overrides
-from lqrl.train.trainer import default_config, train
+from lqrl.config import Config, apply_overrides
+from lqrl.train.trainer import train
 
 DATA = Path(__file__).resolve().parents[1] / "lqrl" / "data" / "ngsim_i80"
 
@@ -26,7 +26,7 @@ def agents(tmp_path_factory):
     torch.set_num_threads(1)
     try:
         for name, extra in (("quantum", []), ("mlp", ["policy.kind=mlp"])):
-            train(apply_overrides(default_config(), [*tiny, *extra]), root / name, progress=False)
+            train(apply_overrides(Config(), [*tiny, *extra]), root / name, progress=False)
     finally:
         torch.set_num_threads(threads)
     return root
@@ -53,7 +53,7 @@ def test_compare_on_a_tiny_setting_lqr_beats_zero(agents, tmp_path, capsys):
         "comparison.png",
     ]
     frame = pd.read_csv(out / "comparison.csv").set_index("controller")
-    assert list(frame.index[:2]) == ["zero", "zero + shield (paper V)"]
+    assert list(frame.index[:2]) == ["zero", "zero + shield (certified V)"]
     assert len(frame) == 12 and (frame["episodes"] == 1).all()
     assert frame.index[-1] == "LQRL quantum, certified V, autograd (quantum) + shield (certified V)"
     lqr, zero = frame.loc["LQR"], frame.loc["zero"]

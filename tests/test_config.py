@@ -8,13 +8,14 @@ from lqrl.config import Config, apply_overrides, config_from_dict, load_config
 from lqrl.errors import InputError
 
 
-def test_default_is_table_iii() -> None:
+def test_default_keeps_table_iii_for_plant_and_lyapunov_constants() -> None:
     cfg = Config()
     p, ly = cfg.plant, cfg.lyapunov
     assert (p.dt, p.h, p.d0, p.u_min, p.u_max, p.duration) == (0.05, 1.2, 5.0, -3.0, 3.0, 30.0)
     assert (ly.beta, ly.gamma, ly.lam, ly.c) == (0.6, 0.05, 2.0, 0.05)
     assert (p.init.z0, p.init.v_r0, p.init.v_e0) == (0.0, 0.0, 20.0)
-    assert ly.candidate == "paper" and not ly.shield.enabled
+    # The candidate is one of the listed departures from Table III (configs/paper.json has it).
+    assert ly.candidate == "certified" and not ly.shield.enabled
 
 
 def test_json_round_trip(tmp_path) -> None:

@@ -22,12 +22,15 @@ from lqrl.lyapunov import (
 )
 from lqrl.policies import Controller, LinearController, LQRController
 
+# The paper's own candidate (eq. 5-8); the embedded default uses the certified one.
+PAPER = apply_overrides(Config(), ["lyapunov.candidate=paper"])
+
 F64 = torch.float64
 CERTIFIED = apply_overrides(Config(), ["lyapunov.candidate=certified"])
 
 
 def _paper() -> PaperCandidate:
-    cand = make_candidate(Config())
+    cand = make_candidate(PAPER)
     assert isinstance(cand, PaperCandidate)
     return cand
 
@@ -48,7 +51,7 @@ def test_paper_candidate_is_eq_5_to_8() -> None:
     assert cand.penalty(x, u, a_l).item() == pytest.approx(penalty)
 
 
-@pytest.mark.parametrize("cfg", [Config(), CERTIFIED], ids=["paper", "certified"])
+@pytest.mark.parametrize("cfg", [PAPER, CERTIFIED], ids=["paper", "certified"])
 def test_derivative_is_gradient_along_the_plant(cfg: Config) -> None:
     cand = make_candidate(cfg)
     gen = torch.Generator().manual_seed(0)
@@ -59,7 +62,7 @@ def test_derivative_is_gradient_along_the_plant(cfg: Config) -> None:
     torch.testing.assert_close(cand.derivative(x, u, a_l), expected, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("cfg", [Config(), CERTIFIED], ids=["paper", "certified"])
+@pytest.mark.parametrize("cfg", [PAPER, CERTIFIED], ids=["paper", "certified"])
 def test_derivative_matches_finite_difference_of_v_along_a_trajectory(cfg: Config) -> None:
     """(V(x_k+1) - V(x_k)) / dt - V_dot(x_k) is O(dt) along the Euler trajectory: halving dt
     halves it."""
@@ -86,7 +89,7 @@ def test_paper_candidate_cannot_decay_while_following() -> None:
 
 
 def test_riccati_and_lyapunov_solvers_match_scipy() -> None:
-    cfg = Config()
+    cfg = PAPER
     a, b, _ = error_dynamics(cfg.plant.h)
     a_d, b_d = np.eye(2) + 0.05 * a, 0.05 * b
     q, r = np.diag([1.0, 0.0]), np.array([[0.1]])
@@ -153,7 +156,7 @@ def _shield(cfg: Config) -> Shield:
     certified=st.booleans(),
 )
 def test_shield_projects_onto_the_feasible_interval(z, v_r, v_e, u, a_l, certified) -> None:
-    cfg = CERTIFIED if certified else Config()
+    cfg = CERTIFIED if certified else PAPER
     shield = _shield(cfg)
     x = torch.tensor([[z, v_r, v_e]], dtype=F64)
     u_t, a_t = torch.tensor([u], dtype=F64), torch.tensor([a_l], dtype=F64)
@@ -205,7 +208,7 @@ class _RandomPolicy(Controller):
 
 @pytest.mark.parametrize("candidate", ["paper", "certified"])
 def test_shield_keeps_a_random_policy_collision_free_under_hard_braking(candidate: str) -> None:
-    cfg = apply_overrides(Config(), ["scenario.name=hard-brake", f"lyapunov.candidate={candidate}"])
+    cfg = apply_overrides(PAPER, ["scenario.name=hard-brake", f"lyapunov.candidate={candidate}"])
     x0, lead = make_episodes(cfg, batch=1000, dtype=F64)
     assert -lead.a_l.min().item() > 4.9  # the draws reach the hardest braking configured
     unshielded = rollout(_RandomPolicy(0), x0, lead, cfg)
@@ -221,7 +224,7 @@ def test_barrier_is_invariant_under_full_braking() -> None:
     """From any state, braking at u_min while the lead brakes at lead_decel never lowers H by
     more than the one-off dt^2 b_e / 8 of the ego coming to rest (the Shield docstring's claim);
     from H >= 0 no episode collides."""
-    cfg = Config()
+    cfg = PAPER
     shield = _shield(cfg)
     plant = Plant.from_config(cfg)
     gen = torch.Generator().manual_seed(5)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from lqrl.cli import main
-from lqrl.config import apply_overrides, load_config
+from lqrl.config import Config, apply_overrides, load_config
 from lqrl.envs import make_episodes
 from lqrl.errors import InputError
 from lqrl.policies import make_policy
@@ -17,7 +17,6 @@ from lqrl.train import objective
 from lqrl.train import trainer as trainer_module
 from lqrl.train.trainer import (
     LOG_COLUMNS,
-    default_config,
     load_agent,
     load_checkpoint,
     train,
@@ -36,7 +35,7 @@ def _one_thread():
 
 
 def _cfg(*extra: str):
-    return apply_overrides(default_config(), [*SHORT, *extra])
+    return apply_overrides(Config(), [*SHORT, *extra])
 
 
 def _fixed_J(policy, cfg) -> float:
@@ -215,7 +214,7 @@ def test_shipped_paper_config_is_table_iii() -> None:
     assert (tr.grad, tr.optimizer, tr.lr, tr.episodes) == ("fd", "sgd", 0.02, 60)
     assert (tr.batch, tr.init, tr.duration, tr.clip) == (1, None, None, None)
     # The embedded default differs from it only where training needs it (README).
-    assert default_config().lyapunov.candidate == "certified"
+    assert Config().lyapunov.candidate == "certified"
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

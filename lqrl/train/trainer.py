@@ -46,7 +46,6 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "LOG_COLUMNS",
     "TrainResult",
-    "default_config",
     "evaluate_policy",
     "load_agent",
     "load_checkpoint",
@@ -82,19 +81,6 @@ class TrainResult:
     log: pd.DataFrame
     config: Config
     stopped: str | None
-
-
-def default_config() -> Config:
-    """The embedded default of `lqrl train`: Table III, except the certified Lyapunov candidate.
-
-    The paper's candidate counts the ego's kinetic energy, so V_dot <= -c V asks for braking
-    whenever the car follows a moving lead (at z = v_r = 0 it needs u <= -c v_e / 2); at
-    lambda = 2 its penalty outweighs the tracking reward and training learns to fall back. The
-    certified V = e^T P e on the errors is met by the LQR itself (see `lqrl.lyapunov`), so its
-    penalty only adds where a policy departs from stable tracking. The train and policy
-    sections' defaults are already the tuned ones (configs/paper.json holds Table III).
-    """
-    return config_from_dict({"lyapunov": {"candidate": "certified"}})
 
 
 def training_config(cfg: Config) -> Config:

@@ -36,7 +36,7 @@ def test_reset_is_deterministic_in_the_seed() -> None:
 
 
 def test_action_rescaling_reward_and_info() -> None:
-    env = ACCEnv()
+    env = ACCEnv(apply_overrides(Config(), ["lyapunov.candidate=paper"]))
     obs, info = env.reset(seed=0, options={"x0": [1.0, 0.5, 20.0]})
     np.testing.assert_allclose(obs, [1.0, 0.5, 20.0])
     assert info["d"] == pytest.approx(1.0 + 5.0 + 1.2 * 20.0)

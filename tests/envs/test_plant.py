@@ -8,6 +8,9 @@ from lqrl.config import Config, apply_overrides
 from lqrl.envs import make_episodes, paper_lead, rollout
 from lqrl.policies import Controller, LinearController, LQRController, ZeroController
 
+# The paper's own candidate (eq. 5-8); the embedded default uses the certified one.
+PAPER = apply_overrides(Config(), ["lyapunov.candidate=paper"])
+
 F64 = torch.float64
 
 
@@ -32,7 +35,7 @@ def test_euler_equals_analytic_solution_to_first_order(dt: float) -> None:
     """Constant u and a_l: z(t) = z0 + (v_r0 - h u) t + (a_l - u) t^2 / 2. Euler's z_N differs by
     exactly -(a_l - u) t dt / 2 (the O(dt) term); v_r and v_e are exact."""
     cfg = apply_overrides(
-        Config(), [f"plant.dt={dt}", "plant.duration=5", "plant.init.z0=1.5", "plant.init.v_r0=2"]
+        PAPER, [f"plant.dt={dt}", "plant.duration=5", "plant.init.z0=1.5", "plant.init.v_r0=2"]
     )
     u, a_l, h = 0.3, -0.4, 1.2
     x0, lead = _constant_lead(cfg, a_l)
@@ -47,7 +50,7 @@ def test_euler_equals_analytic_solution_to_first_order(dt: float) -> None:
 
 
 def test_state_is_eq_1() -> None:
-    cfg = Config()
+    cfg = PAPER
     x0, lead = make_episodes(apply_overrides(cfg, ["scenario.name=random"]), batch=4, dtype=F64)
     traj = rollout(LinearController(0.5, 0.5), x0, lead, cfg)
     torch.testing.assert_close(traj.z, traj.d - (5.0 + 1.2 * traj.v_e))
@@ -57,7 +60,7 @@ def test_state_is_eq_1() -> None:
 
 def test_batch_equals_loop() -> None:
     cfg = apply_overrides(
-        Config(),
+        PAPER,
         [
             "scenario.name=random",
             "plant.init.ranges.z0=[-3, 3]",
@@ -75,7 +78,7 @@ def test_batch_equals_loop() -> None:
 
 
 def test_rollout_is_differentiable_in_gains_and_initial_state() -> None:
-    cfg = apply_overrides(Config(), ["plant.duration=10", "plant.init.z0=2"])
+    cfg = apply_overrides(PAPER, ["plant.duration=10", "plant.init.z0=2"])
     x0, lead = make_episodes(cfg, dtype=F64)
     gains = torch.tensor([0.5, 0.7], dtype=F64, requires_grad=True)
     x0 = x0.clone().requires_grad_()
@@ -109,7 +112,7 @@ def test_rollout_is_differentiable_in_gains_and_initial_state() -> None:
 
 
 def test_float32_follows_x0() -> None:
-    cfg = Config()
+    cfg = PAPER
     x0, lead = make_episodes(cfg)
     traj = rollout(LQRController(cfg), x0, lead, cfg)
     assert traj.z.dtype == torch.float32 and traj.z.shape == (600, 1)
@@ -117,7 +120,7 @@ def test_float32_follows_x0() -> None:
 
 
 def test_speeds_never_go_below_zero() -> None:
-    cfg = apply_overrides(Config(), ["scenario.name=hard-brake", "plant.duration=40"])
+    cfg = apply_overrides(PAPER, ["scenario.name=hard-brake", "plant.duration=40"])
     x0, lead = make_episodes(cfg, batch=8, dtype=F64)
     traj = rollout(_Constant(-3.0), x0, lead, cfg)
     assert traj.v_l.min().item() == 0.0 and traj.v_e.min().item() == 0.0
@@ -127,7 +130,7 @@ def test_speeds_never_go_below_zero() -> None:
 
 
 def test_collision_is_flagged_and_freezes_the_episode() -> None:
-    cfg = apply_overrides(Config(), ["scenario.name=hard-brake"])
+    cfg = apply_overrides(PAPER, ["scenario.name=hard-brake"])
     x0, lead = make_episodes(cfg, batch=4, dtype=F64)
     traj = rollout(ZeroController(), x0, lead, cfg)
     assert bool(traj.collided[-1].all())
@@ -142,7 +145,7 @@ def test_collision_is_flagged_and_freezes_the_episode() -> None:
 
 
 def test_reward_is_eq_9_with_jerk() -> None:
-    cfg = apply_overrides(Config(), ["reward.w_j=0.5"])
+    cfg = apply_overrides(PAPER, ["reward.w_j=0.5"])
     x0, lead = make_episodes(cfg, dtype=F64)
     traj = rollout(LinearController(1.0, 1.0), x0, lead, cfg)
     u = traj.u[:, 0]
@@ -154,7 +157,7 @@ def test_reward_is_eq_9_with_jerk() -> None:
 def test_zero_control_and_lqr_reproduce_the_quoted_figures() -> None:
     """Paper scenario, 30 s, dt 0.05, v0 20, z0 = v_r0 = 0, w_z 1, w_a 0.1 (the issue's figures,
     computed independently): zero control RMSE_z 41.27 m; LQR 0.022 m, return -32.9."""
-    cfg = Config()
+    cfg = PAPER
     x0, lead = make_episodes(cfg, dtype=F64)
     zero = rollout(ZeroController(), x0, lead, cfg)
     assert zero.rmse_z().item() == pytest.approx(41.27, abs=0.05)
@@ -183,7 +186,7 @@ def _preview_optimum(cfg: Config) -> float:
 def test_no_controller_beats_the_preview_optimum() -> None:
     """The LQR is optimal without knowledge of a_l; with it, -32.16 is the floor of the cost. The
     textbook CTH law (k2 = 1/h) holds z = 0 at the effort bound 32.6."""
-    cfg = Config()
+    cfg = PAPER
     best = _preview_optimum(cfg)
     assert best == pytest.approx(-32.16, abs=0.01)
     x0, lead = make_episodes(cfg, dtype=F64)
