@@ -8,9 +8,11 @@ Names (`ScenarioConfig.name`):
 
 - `paper`: a_l(t) = 0.8 sin(0.2 t) - 0.5 sin(0.05 t) (eq. 17), the same for every episode.
 - `hard-brake`: cruise, then from a seeded onset in `t_brake` brake at a seeded constant
-  deceleration in `decel` until stopped, then stand. The default range (3-5 m/s^2) stays within
-  what the ego can survive at the paper's 1.2 s headway with |u_min| = 3 m/s^2; a harder stop
-  from there is unavoidable for any controller.
+  deceleration in `decel` until stopped, then stand. The default range (3-5 m/s^2) is survivable
+  at the paper's 1.2 s headway with |u_min| = 3 m/s^2 only by braking hard from the onset: a
+  tracking controller that reacts to the spacing error (the LQR, CTH) collides in most seeded
+  episodes, and the shield's barrier is what keeps every episode collision-free. A harder stop
+  is unavoidable for any controller.
 - `stop-and-go`: one smooth wave a_l = -A sin(2 pi t / P), P = pi v_l0 / A, taking the lead
   from v_l0 to a stop at P / 2 and back (|a_l| <= A); a lead that starts stopped stays stopped.
 - `random`: per episode a seeded sum of sinusoids, weights summing to `a_max`, so

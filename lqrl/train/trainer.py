@@ -227,7 +227,10 @@ def train(
     episodes_cfg = training_config(cfg)
     # Bad scenario settings (an unreadable CSV, a batch that does not tile the recordings)
     # surface here, before anything is written; a throwaway generator keeps the run's draws.
-    make_episodes(episodes_cfg, tc.batch, torch.Generator().manual_seed(0), dtype)
+    try:
+        make_episodes(episodes_cfg, tc.batch, torch.Generator().manual_seed(0), dtype)
+    except InputError as err:
+        raise InputError(f"train.batch / scenario: {err}") from None
     out_dir = Path(out) if out is not None else None
     if out_dir is not None and not resume and (out_dir / "agent.pt").exists():
         raise InputError(f"{out_dir}: already holds a run; pass --resume or choose another --out")
