@@ -62,6 +62,20 @@ def _cmd_qasm(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scenario_overrides(args: argparse.Namespace) -> list[str]:
+    """--set, then --scenario, --profile and --shield as the config fields they stand for."""
+    import json
+
+    overrides = list(args.set)
+    if args.scenario is not None:
+        overrides.append(f"scenario.name={json.dumps(args.scenario)}")
+    if args.profile is not None:
+        overrides.append(f"scenario.profile={json.dumps(args.profile)}")
+    if args.shield:
+        overrides.append("lyapunov.shield.enabled=true")
+    return overrides
+
+
 def _cmd_controllers(args: argparse.Namespace) -> int:
     import json
 
@@ -71,14 +85,7 @@ def _cmd_controllers(args: argparse.Namespace) -> int:
     from lqrl.envs import evaluate, format_table, make_episodes
     from lqrl.policies import classical_controllers
 
-    overrides = list(args.set)
-    if args.scenario is not None:
-        overrides.append(f"scenario.name={json.dumps(args.scenario)}")
-    if args.profile is not None:
-        overrides.append(f"scenario.profile={json.dumps(args.profile)}")
-    if args.shield:
-        overrides.append("lyapunov.shield.enabled=true")
-    cfg = load_config(args.config, overrides)
+    cfg = load_config(args.config, _scenario_overrides(args))
     x0, lead = make_episodes(cfg, dtype=torch.float64)
     rows = evaluate(classical_controllers(cfg), x0, lead, cfg)
     sys.stdout.write((json.dumps(rows, indent=2) if args.json else format_table(rows)) + "\n")
@@ -96,7 +103,6 @@ def _positive_float(text: str) -> float:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    import json
 
     import torch
 
@@ -105,17 +111,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from lqrl.policies import classical_controllers
     from lqrl.sim.run import simulate
 
-    overrides = list(args.set)
-    if args.scenario is not None:
-        overrides.append(f"scenario.name={json.dumps(args.scenario)}")
-    if args.profile is not None:
-        overrides.append(f"scenario.profile={json.dumps(args.profile)}")
+    overrides = _scenario_overrides(args)
     if args.duration is not None:
         overrides.append(f"plant.duration={args.duration!r}")
     if args.seed is not None:
         overrides.append(f"scenario.seed={args.seed}")
-    if args.shield:
-        overrides.append("lyapunov.shield.enabled=true")
     if args.agent is not None:
         from lqrl.train.trainer import load_agent
 

@@ -16,9 +16,6 @@ This module loads agents (`lqrl.train.trainer.load_agent`), so it sits above the
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -34,6 +31,7 @@ from lqrl.analysis import COMPARISON_COLUMNS, write_comparison
 from lqrl.config import Config, LyapunovConfig, apply_overrides
 from lqrl.envs import SCENARIOS, Controller, Trajectory, make_episodes, rollout
 from lqrl.errors import InputError
+from lqrl.files import staged_folder
 from lqrl.lyapunov import CertifiedCandidate, make_candidate
 from lqrl.policies import MLPPolicy, classical_controllers
 
@@ -287,26 +285,6 @@ def write_outputs(rows: Sequence[Mapping[str, Any]], out: str | Path) -> dict[st
     written into a staging folder beside it, then each renamed into place. Returns the paths
     by kind; a folder that cannot be written is an `InputError`."""
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: exists and is not a folder")
-    created = [p for p in (out, *out.parents) if not p.exists()]
-    stage = out.parent / f".{out.name or 'out'}.{uuid.uuid4().hex[:12]}.tmp"
-    done = False
-    try:
-        stage.mkdir(parents=True)
+    with staged_folder(out) as stage:
         staged = write_comparison(rows, stage, COLUMNS, PLOT_KEYS)
-        out.mkdir(parents=True, exist_ok=True)
-        paths = {}
-        for kind, path in staged.items():
-            paths[kind] = out / path.name
-            os.replace(path, paths[kind])
-        done = True
-    except OSError as err:
-        raise InputError(f"--out {out}: cannot write ({err.strerror or err})") from None
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
-        if not done:
-            for folder in created:  # deepest first; only the empty ones made here
-                if folder.is_dir() and not any(folder.iterdir()):
-                    folder.rmdir()
-    return paths
+    return {kind: out / path.name for kind, path in staged.items()}

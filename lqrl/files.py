@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path"]
+from lqrl.errors import InputError
+
+__all__ = ["atomic_path", "staged_folder"]
 
 
 @contextlib.contextmanager
@@ -26,3 +29,35 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def staged_folder(out: str | Path) -> Iterator[Path]:
+    """Yield an empty staging folder beside the output folder `out`; on success move every file
+    written there into `out` (created when missing; each rename atomic), on failure leave `out`
+    as it was and remove the staging folder and any parent folders this call created.
+
+    A run's files therefore appear together or not at all. An `out` that is a file, or a folder
+    that cannot be written, is an `InputError` naming it.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a folder")
+    created = [p for p in (out, *out.parents) if not p.exists()]
+    stage = out.parent / f".{out.name or 'out'}.{uuid.uuid4().hex[:12]}.tmp"
+    done = False
+    try:
+        stage.mkdir(parents=True)
+        yield stage
+        out.mkdir(parents=True, exist_ok=True)
+        for path in sorted(stage.iterdir()):
+            os.replace(path, out / path.name)
+        done = True
+    except OSError as err:
+        raise InputError(f"--out {out}: cannot write ({err.strerror or err})") from None
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+        if not done:
+            for folder in created:  # deepest first; only the empty ones made here
+                if folder.is_dir() and not any(folder.iterdir()):
+                    folder.rmdir()

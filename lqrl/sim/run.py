@@ -8,9 +8,6 @@ folder and any parent folders this run created are removed.
 
 from __future__ import annotations
 
-import os
-import shutil
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +19,7 @@ from lqrl.analysis import write_json, write_plots
 from lqrl.config import Config
 from lqrl.envs import Controller, LeadProfile, make_episodes, rollout
 from lqrl.errors import InputError
+from lqrl.files import staged_folder
 from lqrl.lyapunov import make_candidate
 from lqrl.sim.log import trajectory_log, write_log
 
@@ -79,7 +77,7 @@ def simulate(
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: exists and is not a folder")
+        raise InputError(f"--out {out}: exists and is not a folder")  # before the rollout
     if video and (fps < 1 or size[0] % 16 or size[1] % 16):
         raise InputError(f"video: fps must be >= 1 and the size multiples of 16, got {fps}, {size}")
     x0, lead = _single_episode(cfg, dtype)
@@ -89,11 +87,7 @@ def simulate(
     log = trajectory_log(traj, shield=shield)
     values = log_metrics(log, make_candidate(cfg))
 
-    created = [p for p in (out, *out.parents) if not p.exists()]
-    stage = out.parent / f".{out.name or 'out'}.{uuid.uuid4().hex[:12]}.tmp"
-    done = False
-    try:
-        stage.mkdir(parents=True)
+    with staged_folder(out) as stage:
         write_log(log, stage / FILES["log"])
         write_plots(log, stage / FILES["plots"])
         write_json(values, stage / FILES["metrics"])
@@ -102,22 +96,7 @@ def simulate(
             from lqrl.sim.video import write_video
 
             write_video(log, stage / FILES["video"], fps, *size, progress=progress)
-        if out.exists():
-            for name in FILES.values():
-                if (stage / name).exists():
-                    os.replace(stage / name, out / name)
-            if not video:
-                (out / FILES["video"]).unlink(missing_ok=True)
-        else:
-            os.replace(stage, out)
-        done = True
-    except OSError as err:
-        raise InputError(f"--out {out}: cannot write ({err.strerror or err})") from None
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
-        if not done:
-            for folder in created:  # deepest first; only the empty ones this run made
-                if folder.is_dir() and not any(folder.iterdir()):
-                    folder.rmdir()
+    if not video:
+        (out / FILES["video"]).unlink(missing_ok=True)
     kinds = [kind for kind in FILES if video or kind != "video"]
     return SimulationResult(log=log, metrics=values, paths={k: out / FILES[k] for k in kinds})
