@@ -89,7 +89,7 @@ def metrics(
       paper's V, V_dot + c V <= sigma a_l^2 for the certified one (`lqrl.lyapunov`).
 
     `candidate` is the one the log was simulated with (`make_candidate(cfg)`), by default the
-    embedded config's (the paper's V, c = 0.05 1/s); a log whose V is not its V is refused
+    embedded config's (the certified V, c = 0.05 1/s); a log whose V is not its V is refused
     (`check_candidate`, naming `source`).
     """
     log = check_log(log, source)

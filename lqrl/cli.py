@@ -7,6 +7,7 @@ code 2, with nothing half-written.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -56,6 +57,8 @@ def _cmd_qasm(args: argparse.Namespace) -> int:
 
     if len(args.x) != args.qubits:
         raise InputError(f"--x: expected {args.qubits} values (one per qubit), got {len(args.x)}")
+    if not all(math.isfinite(v) for v in args.x):
+        raise InputError(f"--x: values must be finite numbers, got {args.x}")
     generator = torch.Generator().manual_seed(args.seed)
     circuit = VQC(n_qubits=args.qubits, n_layers=args.layers, generator=generator)
     sys.stdout.write(circuit.to_qasm(torch.tensor(args.x), measure=args.measure))

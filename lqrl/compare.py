@@ -75,12 +75,37 @@ HUMAN = "human (NGSIM follower)"
 @dataclass(frozen=True)
 class Contender:
     """A labelled controller. `lyapunov` is the config section its shield is built on (None:
-    the base config's); `dtype` the floating type it runs in."""
+    the base config's); `dtype` the floating type it runs in; `trained` the config an agent
+    was trained with (None for the classical rows), whose plant and reward must be the base's."""
 
     label: str
     controller: Controller
     lyapunov: LyapunovConfig | None = None
     dtype: torch.dtype = torch.float64
+    trained: Config | None = None
+
+
+# The plant fields an agent's policy depends on (its output limits, its sense of time and
+# spacing); init and duration are per run and may differ.
+_PLANT_FIELDS = ("dt", "h", "d0", "u_min", "u_max")
+
+
+def _check_same_plant(contender: Contender, cfg: Config) -> None:
+    trained = contender.trained
+    if trained is None:
+        return
+    for name in _PLANT_FIELDS:
+        mine, base = getattr(trained.plant, name), getattr(cfg.plant, name)
+        if mine != base:
+            raise InputError(
+                f"{contender.label}: trained with plant.{name} = {mine}, the comparison runs "
+                f"{base}; compare agents on the plant they were trained on (--config)"
+            )
+    if trained.reward != cfg.reward:
+        raise InputError(
+            f"{contender.label}: trained with another reward ({trained.reward}); compare "
+            "agents under the reward they were trained for (--config)"
+        )
 
 
 def classical_contenders(cfg: Config) -> list[Contender]:
@@ -112,7 +137,7 @@ def load_contenders(paths: Iterable[str | Path]) -> list[Contender]:
         kind = "DRL mlp" if isinstance(policy, MLPPolicy) else "LQRL quantum"
         label = f"{kind}, {cfg.lyapunov.candidate} V, {cfg.train.grad} ({source})"
         contenders.append(
-            Contender(label, policy, lyapunov=cfg.lyapunov, dtype=policy.theta().dtype)
+            Contender(label, policy, lyapunov=cfg.lyapunov, dtype=policy.theta().dtype, trained=cfg)
         )
 
     def rank(item: Contender) -> int:
@@ -246,6 +271,8 @@ def compare(
     if shield not in ("off", "on", "both"):
         raise InputError(f"shield must be 'off', 'on' or 'both', got {shield!r}")
     settings = {"off": (False,), "on": (True,), "both": (False, True)}[shield]
+    for contender in contenders:
+        _check_same_plant(contender, cfg)
     configs = {name: scenario_config(cfg, name, duration) for name in scenarios}
     rows: list[dict[str, Any]] = []
     bar = tqdm(

@@ -23,6 +23,7 @@ def test_qasm_command_prints_a_circuit_qiskit_loads(capsys):
         (["qasm", "--x", "0.1", "0.2"], "--x: expected 3 values (one per qubit), got 2"),
         (["qasm", "--x", "0.1", "--qubits", "0"], "argument --qubits: expected an integer >= 1"),
         (["qasm"], "the following arguments are required: --x"),
+        (["qasm", "--x", "nan", "0", "1"], "--x: values must be finite numbers"),
         (["nonsense"], "invalid choice"),
     ],
 )

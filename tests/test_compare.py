@@ -105,12 +105,14 @@ def test_human_follower_row_on_ngsim_is_the_recording(tmp_path, capsys):
         (["--scenarios", "paper,bogus"], "--scenarios bogus: scenario.name: unknown scenario"),
         (["--scenarios", "ngsim:i80_0"], "unknown NGSIM profile 'i80_0'"),
         (["--scenarios", " , "], "expected a comma-separated list of scenarios"),
+        (["--agents", "{agents}/quantum", "--set", "plant.h=1.5"], "trained with plant.h = 1.2"),
+        (["--agents", "{agents}/mlp", "--set", "reward.w_a=0.2"], "trained with another reward"),
     ],
 )
-def test_bad_input_is_one_line_exit_2_and_nothing_written(argv, message, tmp_path, capsys):
+def test_bad_input_is_one_line_exit_2_and_nothing_written(argv, message, agents, tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("not a checkpoint\n")
     out = tmp_path / "out" / "cmp"
-    argv = [arg.format(tmp=tmp_path) for arg in argv]
+    argv = [arg.format(tmp=tmp_path, agents=agents) for arg in argv]
     assert main(["compare", *argv, "--duration", "1", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("lqrl compare: error: ") and message in err

@@ -247,3 +247,19 @@ def test_barrier_is_invariant_under_full_braking() -> None:
     assert (lowest - h_start).min().item() >= -(0.05**2) * 3.0 / 8 - 1e-9
     assert not state.collided[safe].any()
     assert state.collided[~safe].any()
+
+
+def test_a_barrier_no_harsher_than_the_ego_leaves_the_lqr_alone_near_equilibrium() -> None:
+    """With the lead assumed to brake no harder than the ego can (lead_decel = -u_min), the
+    headway equilibrium lies inside the safe set: the shield must not touch the LQR tracking
+    the paper's lead. (The default lead_decel = 5 m/s^2 trades this for hard-brake safety.)"""
+    cfg = apply_overrides(
+        Config(), ["lyapunov.shield.enabled=true", "lyapunov.shield.lead_decel=3.0"]
+    )
+    x0, lead = make_episodes(cfg, dtype=torch.float64)
+    shielded = rollout(LQRController(cfg), x0, lead, cfg)
+    plain = rollout(LQRController(cfg), x0, lead, cfg, shield=False)
+    assert not shielded.shield_active.any()
+    torch.testing.assert_close(shielded.u, plain.u, rtol=0, atol=0)
+    default = apply_overrides(Config(), ["lyapunov.shield.enabled=true"])
+    assert rollout(LQRController(default), x0, lead, default).shield_active.float().mean() > 0.5

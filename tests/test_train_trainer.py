@@ -175,6 +175,15 @@ def test_config_file_errors_exit_2(tmp_path, capsys) -> None:
     assert "train.learning_rate: unknown field" in err
 
 
+@pytest.mark.parametrize("out", ["file", "file/run"])
+def test_an_out_where_a_file_stands_is_exit_2(out, tmp_path, capsys) -> None:
+    (tmp_path / "file").write_text("not a folder\n")
+    argv = ["train", "--episodes", "1", "--set", "train.duration=0.5", "--set", "train.batch=1"]
+    err = _one_line_exit_2([*argv, "--out", str(tmp_path / out)], capsys)
+    assert "a file stands where the run's folder would be" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
 @pytest.mark.parametrize("damage", ["truncated", "foreign", "junk", "other-format"])
 def test_a_damaged_checkpoint_is_a_clear_error(damage, tmp_path, capsys) -> None:
     train(_cfg("train.episodes=1"), tmp_path, progress=False)

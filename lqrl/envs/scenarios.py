@@ -268,11 +268,22 @@ def _recordings(cfg: ScenarioConfig) -> list[Recording] | None:
     """The recordings a scenario name refers to, or None for a synthetic scenario."""
     name = cfg.name
     if name in SCENARIOS:
+        if cfg.profile is not None:
+            raise InputError(
+                f"scenario.profile {cfg.profile!r}: {name!r} is synthetic and has no profiles "
+                "(a profile picks a recording of ngsim or a CSV file)"
+            )
         return None
     if name == "ngsim":
         return ngsim_recordings(cfg.profile)
     if name.startswith("ngsim:"):
-        return ngsim_recordings(name.removeprefix("ngsim:"))
+        named = name.removeprefix("ngsim:")
+        if cfg.profile is not None and cfg.profile != named:
+            raise InputError(
+                f"scenario.profile {cfg.profile!r} contradicts scenario.name {name!r} "
+                "(give the profile once)"
+            )
+        return ngsim_recordings(named)
     if name.lower().endswith(".csv") or Path(name).is_file():
         return load_recordings(name, cfg.profile)
     known = ", ".join(SCENARIOS)

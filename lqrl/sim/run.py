@@ -78,6 +78,11 @@ def simulate(
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: exists and is not a folder")  # before the rollout
+    if (out / "agent.pt").exists():
+        raise InputError(
+            f"--out {out}: holds a training run (agent.pt); simulate into another folder so its "
+            "config.json stays the training config"
+        )
     if video and (fps < 1 or size[0] % 16 or size[1] % 16):
         raise InputError(f"video: fps must be >= 1 and the size multiples of 16, got {fps}, {size}")
     x0, lead = _single_episode(cfg, dtype)

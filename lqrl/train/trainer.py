@@ -112,8 +112,11 @@ def _git_commit() -> str | None:
 
 
 def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
-    with atomic_path(path) as tmp:
-        write(tmp)
+    try:
+        with atomic_path(path) as tmp:
+            write(tmp)
+    except OSError as err:
+        raise InputError(f"{path}: cannot write ({err.strerror or err})") from None
 
 
 def _write_run(out: Path, checkpoint: dict[str, Any], policy: LearnedPolicy) -> None:
@@ -232,6 +235,10 @@ def train(
     except InputError as err:
         raise InputError(f"train.batch / scenario: {err}") from None
     out_dir = Path(out) if out is not None else None
+    if out_dir is not None and any(
+        p.exists() and not p.is_dir() for p in (out_dir, *out_dir.parents)
+    ):
+        raise InputError(f"--out {out_dir}: a file stands where the run's folder would be")
     if out_dir is not None and not resume and (out_dir / "agent.pt").exists():
         raise InputError(f"{out_dir}: already holds a run; pass --resume or choose another --out")
 
@@ -281,7 +288,10 @@ def train(
         }
 
     if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise InputError(f"--out {out_dir}: cannot create ({err.strerror or err})") from None
         text = cfg.model_dump_json(indent=2) + "\n"
         _write_atomic(out_dir / "config.json", lambda p: p.write_text(text, encoding="utf-8"))
     good = snapshot(start, wall_before)

@@ -70,6 +70,11 @@ def test_shielded_crash_run_without_video_replaces_an_earlier_run(tmp_path):
         (["--controller", "lqr", "--scenario", "nowhere"], "unknown scenario 'nowhere'"),
         (["--controller", "lqr", "--scenario", "ngsim", "--profile", "x"], "NGSIM profile 'x'"),
         (["--controller", "lqr", "--scenario", "ngsim"], "pick one with --profile"),
+        (["--controller", "lqr", "--profile", "i80_121"], "'paper' is synthetic and has no"),
+        (
+            ["--controller", "lqr", "--scenario", "ngsim:i80_2121", "--profile", "i80_121"],
+            "contradicts scenario.name 'ngsim:i80_2121'",
+        ),
         (["--controller", "lqr", "--scenario", "missing.csv"], "no such lead-profile CSV"),
         (["--controller", "lqr", "--set", "plant.dt=0"], "plant.dt"),
         (["--controller", "lqr", "--duration", "-1"], "--duration: expected a number > 0"),
@@ -118,3 +123,15 @@ def test_simulate_runs_a_trained_agent_as_a_direct_rollout_does(tmp_path):
     log = pd.read_csv(out / "simulation_log.csv")
     np.testing.assert_array_equal(log["u"].to_numpy(), traj.u[:, 0].numpy())
     assert len(log) == 40
+
+
+def test_simulate_refuses_to_write_into_a_training_run(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "agent.pt").write_bytes(b"")
+    (run / "config.json").write_text("{}\n")
+    assert main(["simulate", "--controller", "lqr", "--out", str(run), "--no-video"]) == 2
+    err = capsys.readouterr().err
+    assert "holds a training run (agent.pt)" in err and err.count("\n") == 1
+    assert (run / "config.json").read_text() == "{}\n"
+    assert sorted(p.name for p in run.iterdir()) == ["agent.pt", "config.json"]
