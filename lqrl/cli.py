@@ -37,6 +37,19 @@ def _positive_int(text: str) -> int:
     return value
 
 
+# Above this a frame shows less than one plant step (dt = 0.05 s) at several times the cost.
+MAX_FPS = 120
+
+
+def _fps(text: str) -> int:
+    value = _positive_int(text)
+    if value > MAX_FPS:
+        raise argparse.ArgumentTypeError(
+            f"expected at most {MAX_FPS} frames per second, got {value}"
+        )
+    return value
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from lqrl.demo import run_demo
 
@@ -338,7 +351,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, help="scenario seed (random scenarios and init)")
     sim.add_argument("--out", default="runs/sim", help="output folder (default: runs/sim)")
     sim.add_argument("--no-video", action="store_true", help="skip simulation_run.mp4")
-    sim.add_argument("--fps", type=_positive_int, default=20, help="video frame rate (default 20)")
+    sim.add_argument(
+        "--fps", type=_fps, default=20, help=f"video frame rate, 1..{MAX_FPS} (default 20)"
+    )
     sim.add_argument(
         "--config", help="JSON config file (default: the agent's own, else the embedded default)"
     )

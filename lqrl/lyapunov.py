@@ -224,6 +224,12 @@ class CertifiedCandidate(Candidate):
     @classmethod
     def from_config(cls, cfg: Config) -> CertifiedCandidate:
         """The candidate of the configured plant, reward weights (for the LQR), c and lambda."""
+        if cfg.reward.w_a <= 0:
+            # Without a control cost the LQR reference is deadbeat and P certifies no decay.
+            raise InputError(
+                "lyapunov.candidate=certified needs a control cost in its LQR reference: "
+                f"reward.w_a must be > 0, got {cfg.reward.w_a}"
+            )
         k_z, k_vr = lqr_gain(cfg.plant, cfg.reward)
         a, b, e = error_dynamics(cfg.plant.h)
         k = np.array([[k_z, k_vr]])

@@ -263,3 +263,8 @@ def test_a_barrier_no_harsher_than_the_ego_leaves_the_lqr_alone_near_equilibrium
     torch.testing.assert_close(shielded.u, plain.u, rtol=0, atol=0)
     default = apply_overrides(Config(), ["lyapunov.shield.enabled=true"])
     assert rollout(LQRController(default), x0, lead, default).shield_active.float().mean() > 0.5
+
+
+def test_certified_candidate_needs_a_control_cost() -> None:
+    with pytest.raises(InputError, match=r"reward\.w_a must be > 0, got 0\.0"):
+        CertifiedCandidate.from_config(apply_overrides(Config(), ["reward.w_a=0"]))
