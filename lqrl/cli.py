@@ -27,27 +27,38 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
+def _bounded(
+    cast: type, low: float, high: float | None = None, strict: bool = False
+) -> Callable[[str], float]:
+    """An argparse type: `cast` of the text, at least `low` (above it if `strict`), at most
+    `high`; anything else is one line naming what is allowed."""
+    kind = "an integer" if cast is int else "a number"
+    allowed = f"{kind} {'>' if strict else '>='} {low}" + (
+        f" and <= {high}" if high is not None else ""
+    )
+
+    def parse(text: str) -> float:
+        try:
+            value = cast(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {allowed}, got {text!r}") from None
+        if not math.isfinite(value) or value < low or (strict and value == low):
+            raise argparse.ArgumentTypeError(f"expected {allowed}, got {value}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"expected {allowed}, got {value}")
+        return value
+
+    return parse
 
 
-# Above this a frame shows less than one plant step (dt = 0.05 s) at several times the cost.
+_positive_int = _bounded(int, 1)
+_nonnegative_int = _bounded(int, 0)
+_positive_float = _bounded(float, 0, strict=True)
+
+
+# Frames past the plant's 20 steps per second only interpolate the log; this bounds their cost.
 MAX_FPS = 120
-
-
-def _fps(text: str) -> int:
-    value = _positive_int(text)
-    if value > MAX_FPS:
-        raise argparse.ArgumentTypeError(
-            f"expected at most {MAX_FPS} frames per second, got {value}"
-        )
-    return value
+_fps = _bounded(int, 1, MAX_FPS)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -106,16 +117,6 @@ def _cmd_controllers(args: argparse.Namespace) -> int:
     rows = evaluate(classical_controllers(cfg), x0, lead, cfg)
     sys.stdout.write((json.dumps(rows, indent=2) if args.json else format_table(rows)) + "\n")
     return 0
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {value}")
-    return value
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -210,16 +211,6 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     print(comparison_markdown(rows, COLUMNS))
     print("wrote " + ", ".join(str(path) for path in paths.values()), file=sys.stderr)
     return 0
-
-
-def _nonnegative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
 
 
 def _training_setup(args: argparse.Namespace, extra: list[str]) -> Config:

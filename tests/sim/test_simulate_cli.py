@@ -79,7 +79,7 @@ def test_shielded_crash_run_without_video_replaces_an_earlier_run(tmp_path):
         (["--controller", "lqr", "--set", "plant.dt=0"], "plant.dt"),
         (["--controller", "lqr", "--duration", "-1"], "--duration: expected a number > 0"),
         (["--controller", "ghost"], "invalid choice: 'ghost'"),
-        (["--controller", "lqr", "--fps", "100000"], "expected at most 120 frames per second"),
+        (["--controller", "lqr", "--fps", "100000"], "--fps: expected an integer >= 1 and <= 120"),
         (["--agent", "nowhere/agent.pt"], "nowhere/agent.pt"),
         ([], "one of the arguments --agent --controller is required"),
     ],
