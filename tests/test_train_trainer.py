@@ -234,3 +234,32 @@ def test_cuda_training_matches_cpu(method) -> None:
     gpu = train(cfg, device="cuda", progress=False)
     assert gpu.policy.theta().is_cuda
     torch.testing.assert_close(gpu.policy.theta().cpu(), cpu.policy.theta(), rtol=1e-7, atol=1e-9)
+
+
+def test_an_interrupt_inside_a_gradient_resumes_to_the_uninterrupted_run(
+    tmp_path, monkeypatch
+) -> None:
+    """Ctrl-C while episode 3's gradient is computed: the run rolls back to episode 2's
+    checkpoint, and resuming replays episode 3 from there, byte for byte."""
+    cfg = _cfg("train.grad=param-shift", "train.episodes=4")
+    train(cfg, tmp_path / "whole", progress=False)
+
+    real, calls = trainer_module.gradient, []
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(trainer_module, "gradient", interrupted)
+    cut = train(cfg, tmp_path / "cut", progress=False)
+    monkeypatch.setattr(trainer_module, "gradient", real)
+    assert cut.stopped.startswith("interrupted after episode 2")
+    assert load_checkpoint(tmp_path / "cut/agent.pt")["episode"] == 2
+    assert train(cfg, tmp_path / "cut", resume=True, progress=False).stopped is None
+    whole, cut_dir = tmp_path / "whole", tmp_path / "cut"
+    assert (whole / "agent.npy").read_bytes() == (cut_dir / "agent.npy").read_bytes()
+    pd.testing.assert_frame_equal(
+        _without_wall(whole / "training_log.csv"), _without_wall(cut_dir / "training_log.csv")
+    )
