@@ -10,14 +10,7 @@ from lqrl.quantum import circuit
 from lqrl.train import gradient, objective
 from lqrl.train import gradients as gradients_module
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Tiny tensors: intra-op threads only add contention on a shared machine.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _setup(kind: str = "quantum", steps: int = 40, batch: int = 4):

@@ -26,12 +26,7 @@ from lqrl.train.trainer import (
 SHORT = ["train.duration=2.0", "train.batch=4", "train.episodes=5"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _cfg(*extra: str):
