@@ -3,9 +3,9 @@
 The circuit is the paper's policy circuit: 3 qubits, R_y(pi tanh x) encoding, 2 layers of
 R_x R_y R_z and a CNOT ring (0->1, 1->2, 2->0), <Z_0>. For each batch size it reports forward
 evaluations per second (no autograd) and the milliseconds of one forward + backward to the
-weights, for lqrl's three diff methods (fused and gate by gate) and PennyLane default.qubit with
-the torch interface (backprop and parameter-shift). Ratios are against PennyLane backprop at the
-same batch, measured in the same run.
+weights, for lqrl's three diff methods (autograd, param-shift and finite-diff; fused and gate by
+gate) and PennyLane default.qubit with the torch interface (backprop and parameter-shift). Ratios
+are against PennyLane backprop at the same batch, measured in the same run.
 
     python benchmarks/bench_quantum.py [--batches 1 64 4096 65536] [--budget 0.6] [--rounds 3]
                                        [--out FILE]
@@ -21,7 +21,7 @@ from collections.abc import Callable
 
 import torch
 
-from lqrl.quantum import VQC
+from lqrl.quantum import VQC, DiffMethod
 
 
 def timed(fn: Callable[[], object], budget: float, min_reps: int = 3) -> float:
@@ -93,12 +93,12 @@ def targets(measured: dict[int, dict[str, tuple[float, float]]]) -> str:
     def get(batch: int, name: str, k: int) -> float | None:
         return measured.get(batch, {}).get(name, (None, None))[k]
 
-    fused, shift = "lqrl backprop (fused)", "lqrl parameter-shift (fused)"
+    fused, shift = "lqrl autograd (fused)", "lqrl param-shift (fused)"
     pl_bp, pl_ps = "PennyLane backprop", "PennyLane parameter-shift"
     if (a := get(4096, fused, 0)) and (b := get(4096, pl_bp, 0)):
         lines.append(f"forward at batch 4096 vs PennyLane backprop: {b / a:.1f}x (target >= 10x)")
     if a := get(4096, fused, 1):
-        lines.append(f"backprop gradient at batch 4096: {a * 1e3:.2f} ms (target <= 3 ms)")
+        lines.append(f"autograd gradient at batch 4096: {a * 1e3:.2f} ms (target <= 3 ms)")
     if a := get(1, fused, 0):
         lines.append(f"forward at batch 1: {a * 1e3:.3f} ms (target <= 0.3 ms)")
     if a := get(1, shift, 1):
@@ -118,7 +118,7 @@ def main() -> None:
     args = parser.parse_args()
 
     cases: dict[str, tuple[Callable, Callable]] = {}
-    for method in ("backprop", "parameter-shift", "finite-diff"):
+    for method in DiffMethod:
         for fuse in (True, False):
             cases[f"lqrl {method} ({'fused' if fuse else 'gates'})"] = lqrl_case(method, fuse)
     if not args.no_pennylane:

@@ -17,14 +17,14 @@ import time
 import torch
 
 from lqrl.config import Config, apply_overrides, load_config
-from lqrl.train.gradients import METHODS
-from lqrl.train.trainer import evaluate_policy, train
+from lqrl.experiment import Experiment
+from lqrl.train import METHODS, evaluate_policy, train
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", help="JSON config (default: the embedded default)")
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--methods", nargs="+", default=[str(m) for m in METHODS], choices=METHODS)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args()
@@ -41,14 +41,14 @@ def main() -> None:
         start = time.perf_counter()
         result = train(cfg, progress=False)
         wall = time.perf_counter() - start
-        rows = {row["controller"]: row for row in evaluate_policy(result.policy, cfg)}
+        rows = {row["controller"]: row for row in evaluate_policy(result.policy, Experiment(cfg))}
         last = result.log.iloc[-1]
         ours, lqr = rows["lqrl"], rows["lqr"]
         print(
             f"| {method} | {cfg.train.episodes} | {last['J']:.2f} | {ours['rmse_z']:.4f} "
             f"| {ours['return']:.2f} | {lqr['return']:.2f} | {ours['collisions']} "
             f"| {wall:.1f} | {int(last['circuit_evals']):,} |"
-            + (f" stopped: {result.stopped}" if result.stopped else "")
+            + (f" stopped: {result.note}" if result.note else "")
         )
 
 

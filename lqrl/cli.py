@@ -109,23 +109,23 @@ def _cmd_controllers(args: argparse.Namespace) -> int:
     import torch
 
     from lqrl.config import load_config
-    from lqrl.envs import evaluate, format_table, make_episodes
-    from lqrl.policies import classical_controllers
+    from lqrl.experiment import Experiment
+    from lqrl.results import CONTROLLER_TABLE, evaluate, markdown
 
-    cfg = load_config(args.config, _scenario_overrides(args))
-    x0, lead = make_episodes(cfg, dtype=torch.float64)
-    rows = evaluate(classical_controllers(cfg), x0, lead, cfg)
-    sys.stdout.write((json.dumps(rows, indent=2) if args.json else format_table(rows)) + "\n")
+    experiment = Experiment(load_config(args.config, _scenario_overrides(args)))
+    x0, lead = experiment.evaluation.draw(dtype=torch.float64)
+    rows = evaluate(experiment.controllers(), experiment.plant, x0, lead, experiment.judges)
+    table = markdown(rows, ("controller", *CONTROLLER_TABLE))
+    sys.stdout.write((json.dumps(rows, indent=2) if args.json else table) + "\n")
     return 0
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-
     import torch
 
-    from lqrl.analysis import format_metrics
     from lqrl.config import apply_overrides, load_config
-    from lqrl.policies import classical_controllers
+    from lqrl.experiment import Experiment
+    from lqrl.results import ANALYZE, text_view
     from lqrl.sim.run import simulate
 
     overrides = _scenario_overrides(args)
@@ -134,7 +134,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.seed is not None:
         overrides.append(f"scenario.seed={args.seed}")
     if args.agent is not None:
-        from lqrl.train.trainer import load_agent
+        from lqrl.agents import load_agent
 
         controller, trained = load_agent(args.agent)
         # The agent's own config (plant, policy, candidate) unless a config file replaces it.
@@ -142,13 +142,16 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             cfg = apply_overrides(trained, overrides)
         else:
             cfg = load_config(args.config, overrides)
-        dtype = controller.theta().dtype
+        experiment = Experiment(cfg)
+        dtype = controller.dtype
     else:
-        cfg = load_config(args.config, overrides)
-        controller = classical_controllers(cfg)[args.controller]
+        experiment = Experiment(load_config(args.config, overrides))
+        controller = experiment.controller(args.controller)
         dtype = torch.float64
-    result = simulate(controller, cfg, args.out, video=not args.no_video, fps=args.fps, dtype=dtype)
-    print(format_metrics(result.metrics))
+    result = simulate(
+        controller, experiment, args.out, video=not args.no_video, fps=args.fps, dtype=dtype
+    )
+    print(text_view(result.metrics, ANALYZE))
     print("wrote " + ", ".join(str(path) for path in result.paths.values()))
     return 0
 
@@ -162,30 +165,33 @@ def _plots_path(log: str) -> Path:
 def _cmd_analyze(args: argparse.Namespace) -> int:
     import json
 
-    from lqrl.analysis import format_metrics, metrics, write_plots
     from lqrl.config import load_config
-    from lqrl.lyapunov import make_candidate
-    from lqrl.sim import read_log
+    from lqrl.experiment import Experiment
+    from lqrl.results import ANALYZE, check_candidate, measure, text_view, write_plots
+    from lqrl.sim import log_trajectory, read_log
 
     # The config the log was simulated with: --config, else the config.json `simulate` wrote
     # beside it, else the embedded default.
-    log = read_log(args.log)
+    traj = log_trajectory(read_log(args.log))
     beside = Path(args.log).with_name("config.json")
-    cfg = load_config(args.config or (beside if beside.is_file() else None), args.set)
-    values = metrics(log, make_candidate(cfg), source=args.log)
+    experiment = Experiment(
+        load_config(args.config or (beside if beside.is_file() else None), args.set)
+    )
+    check_candidate(traj, experiment.candidate, source=args.log)
+    values = measure(traj, ANALYZE, experiment.judges)
     if args.plots:
         path = _plots_path(args.log)
         try:
-            write_plots(log, path)
+            write_plots(traj, path)
         except OSError as err:
             raise InputError(f"{path}: cannot write the plots ({err.strerror or err})") from None
         print(f"wrote {path}", file=sys.stderr)
-    sys.stdout.write((json.dumps(values, indent=2) if args.json else format_metrics(values)) + "\n")
+    text = json.dumps(values, indent=2) if args.json else text_view(values, ANALYZE)
+    sys.stdout.write(text + "\n")
     return 0
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from lqrl.analysis import comparison_markdown
     from lqrl.compare import (
         COLUMNS,
         classical_contenders,
@@ -195,10 +201,12 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         write_outputs,
     )
     from lqrl.config import load_config
+    from lqrl.experiment import Experiment
+    from lqrl.results import markdown
 
     # Everything that can be refused (config, agents, scenarios) is checked before a rollout.
     cfg = load_config(args.config, args.set)
-    contenders = [*classical_contenders(cfg), *load_contenders(args.agents)]
+    contenders = [*classical_contenders(Experiment(cfg)), *load_contenders(args.agents)]
     rows = compare(
         contenders,
         parse_scenarios(args.scenarios),
@@ -208,7 +216,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         duration=args.duration,
     )
     paths = write_outputs(rows, args.out)
-    print(comparison_markdown(rows, COLUMNS))
+    print(markdown(rows, COLUMNS))
     print("wrote " + ", ".join(str(path) for path in paths.values()), file=sys.stderr)
     return 0
 
@@ -218,8 +226,8 @@ def _training_setup(args: argparse.Namespace, extra: list[str]) -> Config:
     the embedded default; then --set and the command's own flags."""
     import torch
 
+    from lqrl.agents import load_checkpoint
     from lqrl.config import Config, apply_overrides, config_from_dict, load_config
-    from lqrl.train.trainer import load_checkpoint
 
     # Tiny tensors: intra-op threads only add contention on a 2-core machine (10x slower).
     torch.set_num_threads(1)
@@ -235,8 +243,9 @@ def _training_setup(args: argparse.Namespace, extra: list[str]) -> Config:
 def _cmd_train(args: argparse.Namespace) -> int:
     import torch
 
-    from lqrl.envs import format_table
-    from lqrl.train.trainer import evaluate_policy, train
+    from lqrl.experiment import Experiment
+    from lqrl.results import CONTROLLER_TABLE, markdown
+    from lqrl.train import StopReason, evaluate_policy, train
 
     extra = []
     for flag, key in (("grad", "grad"), ("episodes", "episodes"), ("seed", "seed")):
@@ -249,14 +258,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.device == "cuda" and not torch.cuda.is_available():
         raise InputError("--device cuda: no CUDA device is available")
     result = train(cfg, args.out, resume=args.resume, device=args.device)
-    if result.stopped is not None:
-        print(f"lqrl train: {result.stopped}", file=sys.stderr)
-    print(format_table(evaluate_policy(result.policy, cfg, args.device)))
+    if result.note is not None:
+        print(f"lqrl train: {result.note}", file=sys.stderr)
+    rows = evaluate_policy(result.policy, Experiment(cfg), args.device)
+    print(markdown(rows, ("controller", *CONTROLLER_TABLE)))
     names = ("agent.npy", "agent.pt", "training_log.csv", "config.json")
     print("wrote " + ", ".join(str(Path(args.out) / name) for name in names))
-    if result.stopped is None:
-        return 0
-    return 130 if result.stopped.startswith("interrupted") else 1
+    exits = {StopReason.COMPLETED: 0, StopReason.INTERRUPTED: 130, StopReason.NOT_FINITE: 1}
+    return exits[result.stop]
 
 
 def _cmd_gradcheck(args: argparse.Namespace) -> int:
@@ -264,21 +273,21 @@ def _cmd_gradcheck(args: argparse.Namespace) -> int:
 
     import torch
 
-    from lqrl.envs import make_episodes
-    from lqrl.policies import make_policy
-    from lqrl.train.gradients import compare_methods
-    from lqrl.train.trainer import training_config
+    from lqrl.config import update_config
+    from lqrl.experiment import Experiment
+    from lqrl.train import compare_methods
 
     cfg = _training_setup(args, [f"train.seed={args.seed}"] if args.seed is not None else [])
-    steps_cfg = training_config(cfg)
-    duration = args.steps * steps_cfg.plant.dt
-    short = steps_cfg.model_copy(
-        update={"plant": steps_cfg.plant.model_copy(update={"duration": duration})}
+    # The training episodes, cut to --steps.
+    short = update_config(
+        cfg, {"train": {"duration": args.steps * cfg.plant.dt}}, source="gradcheck --steps"
     )
+    experiment = Experiment(short)
     generator = torch.Generator().manual_seed(cfg.train.seed)
-    policy = make_policy(cfg, dtype=torch.float64, generator=generator)
-    x0, lead = make_episodes(short, args.batch, generator, torch.float64)
-    rows = compare_methods(policy, x0, lead, short, fd_step=cfg.train.fd_step)
+    policy = experiment.policy(dtype=torch.float64, generator=generator)
+    x0, lead = experiment.training.draw(args.batch, generator, torch.float64)
+    plant = experiment.plant_with(shield=False)
+    rows = compare_methods(policy, plant, x0, lead, fd_step=cfg.train.fd_step)
     if args.json:
         print(json.dumps({"steps": lead.steps, "batch": args.batch, "rows": rows}, indent=2))
         return 0

@@ -1,21 +1,5 @@
-"""Table II, extended: every controller on the same scenarios, plant and reward, side by side.
-
-Rows, per scenario: the classical references (zero, PID, CTH, LQR), then the trained agents
-given as checkpoints (the classical DRL row, `MLPPolicy`, first; then the quantum policies with
-the paper's V, then with the certified V), each without and with the shield; on NGSIM scenarios
-also the recorded human follower. Every controller runs on the base config's plant, reward and
-scenario; an agent keeps its own Lyapunov section, so its shield is built on the candidate it
-was trained with, while the classical rows use the base config's (by default the certified V).
-Both decrease shares are reported for every row, each by its own condition: V_dot <= -c V for
-the paper's V (eq. 7), V_dot + c V <= sigma a_l^2 for the certified one.
-
-This module loads agents (`lqrl.train.trainer.load_agent`), so it sits above the trainer;
-`lqrl.analysis` only formats and writes the rows.
-"""
-
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -27,13 +11,14 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from lqrl.analysis import COMPARISON_COLUMNS, write_comparison
-from lqrl.config import Config, LyapunovConfig, apply_overrides
-from lqrl.envs import SCENARIOS, Controller, Trajectory, make_episodes, rollout
+from lqrl.agents import load_agent
+from lqrl.config import Config, LyapunovConfig, update_config
+from lqrl.envs import Controller, rollout
 from lqrl.errors import InputError
-from lqrl.files import staged_folder
-from lqrl.lyapunov import CertifiedCandidate, make_candidate
-from lqrl.policies import MLPPolicy, classical_controllers
+from lqrl.experiment import Experiment
+from lqrl.files import atomic_path, staged_folder
+from lqrl.policies import MLPPolicy
+from lqrl.results import frame, markdown, measure, plot_comparison
 
 __all__ = [
     "COLUMNS",
@@ -49,21 +34,21 @@ __all__ = [
     "write_outputs",
 ]
 
-_SPLIT = {
-    "scenario": (("scenario", "scenario", "{}"), ("episodes", "episodes", "{:.0f}")),
-    "lyapunov_decrease_share": (
-        ("decrease_paper", "decrease (paper V)", "{:.1%}"),
-        ("decrease_certified", "decrease (certified V)", "{:.1%}"),
-    ),
-}
-COLUMNS = tuple(
-    column
-    for key, title, fmt in COMPARISON_COLUMNS
-    for column in _SPLIT.get(key, ((key, title, fmt),))
+METRICS = (
+    "episodes",
+    "rmse_z",
+    "mean_abs_u",
+    "min_gap",
+    "collisions",
+    "return",
+    "decrease_paper",
+    "decrease_certified",
+    "jerk_rms",
 )
-"""(key, title, format) of the comparison's columns: `lqrl.analysis.COMPARISON_COLUMNS` with
-the number of episodes after the scenario (collisions count episodes) and the decrease share
-split into the paper's and the certified candidate's."""
+"""The metrics of each row (`lqrl.results.METRICS`): episodes and, pooled over them, the rest."""
+
+COLUMNS = ("scenario", *METRICS[:1], "controller", *METRICS[1:])
+"""The comparison's columns, in order (`lqrl.results.tables.column`)."""
 
 PLOT_KEYS = ("rmse_z", "mean_abs_u", "min_gap", "decrease_certified")
 """The metrics drawn in comparison.png, one panel each."""
@@ -108,10 +93,10 @@ def _check_same_plant(contender: Contender, cfg: Config) -> None:
         )
 
 
-def classical_contenders(cfg: Config) -> list[Contender]:
-    """Zero, PID, CTH and LQR with `cfg`'s gains."""
+def classical_contenders(experiment: Experiment) -> list[Contender]:
+    """Zero, PID, CTH and LQR with the experiment's gains."""
     names = {"zero": "zero", "pid": "PID", "cth": "CTH", "lqr": "LQR"}
-    return [Contender(names[key], ctl) for key, ctl in classical_controllers(cfg).items()]
+    return [Contender(names[key], ctl) for key, ctl in experiment.controllers().items()]
 
 
 def load_contenders(paths: Iterable[str | Path]) -> list[Contender]:
@@ -120,8 +105,6 @@ def load_contenders(paths: Iterable[str | Path]) -> list[Contender]:
     path where two names clash). Ordered MLP first, then quantum with the paper's V, then
     quantum with the certified V; the order given within each. A missing or foreign
     checkpoint is an `InputError`."""
-    from lqrl.train.trainer import load_agent
-
     loaded = []
     for given in paths:
         path = Path(given)
@@ -134,15 +117,16 @@ def load_contenders(paths: Iterable[str | Path]) -> list[Contender]:
     contenders = []
     for (run, policy, cfg), name in zip(loaded, names, strict=True):
         source = str(run) if names.count(name) > 1 else name
-        kind = "DRL mlp" if isinstance(policy, MLPPolicy) else "LQRL quantum"
+        kind = "classical MLP" if isinstance(policy, MLPPolicy) else "LQRL quantum"
         label = f"{kind}, {cfg.lyapunov.candidate} V, {cfg.train.grad} ({source})"
         contenders.append(
-            Contender(label, policy, lyapunov=cfg.lyapunov, dtype=policy.theta().dtype, trained=cfg)
+            Contender(label, policy, lyapunov=cfg.lyapunov, dtype=policy.dtype, trained=cfg)
         )
 
     def rank(item: Contender) -> int:
         if isinstance(item.controller, MLPPolicy):
             return 0
+        assert item.lyapunov is not None
         return 1 if item.lyapunov.candidate == "paper" else 2
 
     return sorted(contenders, key=rank)
@@ -157,44 +141,17 @@ def parse_scenarios(text: str) -> list[str]:
 
 
 def scenario_config(cfg: Config, name: str, duration: float | None = None) -> Config:
-    """`cfg` with the scenario `name` (and the plant's duration, if given, for synthetic ones);
-    an unknown scenario or bad profile is an `InputError` naming it."""
-    overrides = [f"scenario.name={json.dumps(name)}", "scenario.profile=null"]
+    """`cfg` with the scenario `name` (and the plant's duration, if given, for synthetic ones),
+    validated; an unknown scenario or bad profile is an `InputError` naming it."""
+    changes: dict[str, Any] = {"scenario": {"name": name, "profile": None}}
     if duration is not None:
-        overrides.append(f"plant.duration={duration!r}")
-    scenario_cfg = apply_overrides(cfg, overrides)
+        changes["plant"] = {"duration": duration}
+    scenario_cfg = update_config(cfg, changes, source=f"--scenarios {name}")
     try:
-        make_episodes(scenario_cfg, dtype=torch.float64)
+        Experiment(scenario_cfg)
     except InputError as err:
         raise InputError(f"--scenarios {name}: {err}") from None
     return scenario_cfg
-
-
-def _pooled(values: torch.Tensor, mask: torch.Tensor) -> float:
-    mask = mask.to(torch.float64)
-    return float((values.to(torch.float64) * mask).sum() / mask.sum().clamp(min=1))
-
-
-def _row(traj: Trajectory, cfg: Config) -> dict[str, Any]:
-    """The number of episodes and, pooled over their counted steps: RMSE_z [m], mean |u|
-    [m/s^2], jerk RMS [m/s^3] over consecutive counted steps, both decrease shares; min gap [m]
-    over all episodes, collisions (episodes), return (episode mean of sum r_t)."""
-    paper_section = cfg.lyapunov.model_copy(update={"candidate": "paper"})
-    paper = make_candidate(cfg.model_copy(update={"lyapunov": paper_section}))
-    certified = CertifiedCandidate.from_config(cfg)
-    alive, x, dt = traj.alive, traj.state(), cfg.plant.dt
-    jerk = ((traj.u[1:] - traj.u[:-1]) / dt) ** 2
-    return {
-        "episodes": alive.shape[1],
-        "rmse_z": _pooled(traj.z**2, alive) ** 0.5,
-        "mean_abs_u": _pooled(traj.u.abs(), alive),
-        "min_gap": float(traj.min_gap().min()),
-        "collisions": int(traj.collided[-1].sum()),
-        "return": float(traj.returns().mean()),
-        "decrease_paper": _pooled(paper.decreasing(x, traj.u, traj.a_l), alive),
-        "decrease_certified": _pooled(certified.decreasing(x, traj.u, traj.a_l), alive),
-        "jerk_rms": _pooled(jerk, alive[1:] & alive[:-1]) ** 0.5,
-    }
 
 
 def _follower_pairs() -> pd.DataFrame:
@@ -239,12 +196,13 @@ def human_follower_row(scenario: str) -> dict[str, Any] | None:
     }
 
 
-def _batch(cfg: Config, episodes: int) -> int | None:
+def _batch(experiment: Experiment, episodes: int) -> int | None:
     """Episodes to run: a recording runs each profile once (None); a synthetic scenario that
     draws nothing per episode (paper, stop-and-go) from a fixed initial state runs once."""
-    if cfg.scenario.name not in SCENARIOS:
+    evaluation = experiment.evaluation
+    if evaluation.scenario.recorded:
         return None
-    drawn = cfg.scenario.name in ("hard-brake", "random") or cfg.plant.init.ranges is not None
+    drawn = evaluation.scenario.draws or evaluation.init.ranges is not None
     return episodes if drawn else 1
 
 
@@ -283,23 +241,27 @@ def compare(
     )
     with bar:
         for name, scenario_cfg in configs.items():
-            x0, lead = make_episodes(
-                scenario_cfg, _batch(scenario_cfg, episodes), dtype=torch.float64
-            )
+            base = Experiment(scenario_cfg)
+            x0, lead = base.evaluation.draw(_batch(base, episodes), dtype=torch.float64)
             for contender in contenders:
-                lyapunov = contender.lyapunov or scenario_cfg.lyapunov
+                own = base
+                if contender.lyapunov is not None:
+                    section = {"lyapunov": contender.lyapunov.model_dump()}
+                    own = Experiment(update_config(scenario_cfg, section))
                 for on in settings:
-                    section = lyapunov.model_copy(
-                        update={"shield": lyapunov.shield.model_copy(update={"enabled": on})}
-                    )
-                    row_cfg = scenario_cfg.model_copy(update={"lyapunov": section})
                     with torch.no_grad():
-                        traj = rollout(contender.controller, x0.to(contender.dtype), lead, row_cfg)
+                        traj = rollout(
+                            contender.controller,
+                            own.plant_with(on),
+                            x0.to(contender.dtype),
+                            lead,
+                        )
                     label = contender.label
                     if on:
-                        label += f" + shield ({section.candidate} V)"
+                        label += f" + shield ({own.config.lyapunov.candidate} V)"
                     # Judged under the scenario's own candidates, the same for every row.
-                    rows.append({"scenario": name, "controller": label, **_row(traj, scenario_cfg)})
+                    measured = measure(traj, METRICS, base.judges)
+                    rows.append({"scenario": name, "controller": label, **measured})
                     bar.update()
             human = human_follower_row(scenario_cfg.scenario.name)
             if human is not None:
@@ -312,6 +274,11 @@ def write_outputs(rows: Sequence[Mapping[str, Any]], out: str | Path) -> dict[st
     written into a staging folder beside it, then each renamed into place. Returns the paths
     by kind; a folder that cannot be written is an `InputError`."""
     out = Path(out)
+    names = {kind: f"comparison.{kind}" for kind in ("md", "csv", "png")}
     with staged_folder(out) as stage:
-        staged = write_comparison(rows, stage, COLUMNS, PLOT_KEYS)
-    return {kind: out / path.name for kind, path in staged.items()}
+        with atomic_path(stage / names["md"]) as tmp:
+            tmp.write_text(markdown(rows, COLUMNS) + "\n", encoding="utf-8")
+        with atomic_path(stage / names["csv"]) as tmp:
+            frame(rows, COLUMNS).to_csv(tmp, index=False)
+        plot_comparison(rows, stage / names["png"], PLOT_KEYS)
+    return {kind: out / name for kind, name in names.items()}

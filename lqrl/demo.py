@@ -3,7 +3,7 @@
 1. The policy circuit's gradient by each diff method, side by side (cheap, complex128).
 2. Train three agents: the paper's configuration (configs/paper.json, Table III: finite
    differences, plain gradient steps, the paper's V), the embedded default (autograd, Adam,
-   the certified V) and the same default with the classical MLP policy (the DRL row).
+   the certified V) and the same default with the classical MLP policy.
 3. Simulate both quantum agents on the paper scenario: log, Fig. 4 plots, video, metrics.
 4. Table II: the classical controllers and the three agents on the paper scenario, without
    and with the shield, printed and written as comparison.md/.csv/.png.
@@ -21,10 +21,11 @@ import sys
 import time
 import uuid
 from pathlib import Path
+from typing import Any
 
 import torch
 
-from lqrl.config import Config, apply_overrides, load_config
+from lqrl.config import Config, load_config, update_config
 from lqrl.errors import InputError
 from lqrl.quantum import DIFF_METHODS, VQC
 
@@ -42,7 +43,7 @@ def circuit_report(seed: int = 0, batch: int = 64) -> str:
         "Policy circuit: 3 qubits, R_y(pi tanh x) encoding, 2 layers of R_x R_y R_z + CNOT ring, "
         "<Z_0>",
         f"Gradient of sum <Z_0> over {batch} inputs, to weights and inputs (complex128):",
-        f"  {'method':<16} {'max |diff| vs backprop':>23} {'wall ms':>9}",
+        f"  {'method':<16} {'max |diff| vs autograd':>23} {'wall ms':>9}",
     ]
     reference = None
     for method in DIFF_METHODS:
@@ -75,11 +76,6 @@ def demo_configs(
             f"{PAPER_CONFIG}: not found; the demo trains the paper's configuration from a clone "
             "of the repository (make demo)"
         )
-    overrides = [f"train.seed={seed}"]
-    if episodes is not None:
-        overrides.append(f"train.episodes={episodes}")
-    if duration is not None:
-        overrides.append(f"plant.duration={duration!r}")
     default = Config()
     runs = {
         "paper": ("the paper's configuration (configs/paper.json)", load_config(PAPER_CONFIG)),
@@ -88,10 +84,16 @@ def demo_configs(
     }
     resolved = {}
     for name, (text, cfg) in runs.items():
-        extra = ["policy.kind=mlp"] if name == "mlp" else []
-        if duration is not None and cfg.train.duration is not None:
-            extra.append(f"train.duration={min(duration, cfg.train.duration)!r}")
-        cfg = apply_overrides(cfg, [*overrides, *extra])
+        changes: dict[str, Any] = {"train": {"seed": seed}}
+        if episodes is not None:
+            changes["train"]["episodes"] = episodes
+        if duration is not None:
+            changes["plant"] = {"duration": duration}
+            if cfg.train.duration is not None:
+                changes["train"]["duration"] = min(duration, cfg.train.duration)
+        if name == "mlp":
+            changes["policy"] = {"kind": "mlp"}
+        cfg = update_config(cfg, changes)
         method = f"{cfg.train.grad}, {cfg.train.optimizer}, {cfg.lyapunov.candidate} V"
         resolved[name] = (f"{text}: {cfg.train.episodes} episode(s), {method}", cfg)
     return resolved
@@ -114,7 +116,7 @@ def _train_run(cfg: Config, target: Path) -> str:
         shutil.rmtree(stage, ignore_errors=True)
     last = result.log.iloc[-1]
     summary = f"final J {last['J']:.6g}, {last['wall_s']:.1f} s"
-    return summary + (f" ({result.stopped})" if result.stopped else "")
+    return summary + (f" ({result.note})" if result.note else "")
 
 
 def run_demo(
@@ -126,10 +128,11 @@ def run_demo(
     video: bool = True,
 ) -> None:
     """Run the demo (module docstring) into `out`, printing each stage and the final table."""
-    from lqrl.analysis import comparison_markdown
+    from lqrl.agents import load_agent
     from lqrl.compare import COLUMNS, classical_contenders, compare, load_contenders, write_outputs
+    from lqrl.experiment import Experiment
+    from lqrl.results import markdown
     from lqrl.sim.run import simulate
-    from lqrl.train.trainer import load_agent
 
     began = time.perf_counter()
     out = Path(out)
@@ -147,25 +150,28 @@ def run_demo(
         for name in ("paper", "default"):
             print(f"\n[4/5] simulating the {name} agent on the paper scenario", flush=True)
             policy, cfg = load_agent(out / name)
-            sim_cfg = apply_overrides(cfg, ['scenario.name="paper"'])
+            sim_cfg = update_config(cfg, {"scenario": {"name": "paper"}})
             result = simulate(
                 policy,
-                sim_cfg,
+                Experiment(sim_cfg),
                 out / f"sim-{name}",
                 video=video,
                 progress=sys.stderr.isatty(),
-                dtype=policy.theta().dtype,
+                dtype=policy.dtype,
             )
             shown = ", ".join(path.name for path in result.paths.values())
             rmse = result.metrics["rmse_z"]
             print(f"  RMSE_z {rmse:.4g} m; wrote {out / f'sim-{name}'}: {shown}")
         print("\n[5/5] comparing on the paper scenario (Table II)", flush=True)
         base = Config()  # the plant, reward and the classical rows' (certified) candidate
-        contenders = [*classical_contenders(base), *load_contenders(out / n for n in runs)]
+        contenders = [
+            *classical_contenders(Experiment(base)),
+            *load_contenders(out / n for n in runs),
+        ]
         rows = compare(contenders, ["paper"], base, duration=duration)
         paths = write_outputs(rows, out)
     finally:
         torch.set_num_threads(threads)
-    print(comparison_markdown(rows, COLUMNS))
+    print(markdown(rows, COLUMNS))
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     print(f"demo took {time.perf_counter() - began:.0f} s")

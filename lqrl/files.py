@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import uuid
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
+from typing import Any
 
 from lqrl.errors import InputError
 
-__all__ = ["atomic_path", "staged_folder"]
+__all__ = ["atomic_path", "staged_folder", "write_json"]
 
 
 @contextlib.contextmanager
@@ -61,3 +63,11 @@ def staged_folder(out: str | Path) -> Iterator[Path]:
             for folder in created:  # deepest first; only the empty ones made here
                 if folder.is_dir() and not any(folder.iterdir()):
                     folder.rmdir()
+
+
+def write_json(values: Mapping[str, Any], path: str | Path) -> Path:
+    """Write `values` as an indented JSON object to `path` atomically; returns `path`."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(dict(values), indent=2) + "\n", encoding="utf-8")
+    return path

@@ -52,10 +52,10 @@ def test_demo_reports_agreeing_gradients(tmp_path, capsys):
     rows = {
         line.split()[0]: float(line.split()[1])
         for line in lines
-        if line.strip().startswith(("backprop", "parameter-shift", "finite-diff"))
+        if line.strip().startswith(("autograd", "param-shift", "finite-diff"))
     }
-    assert set(rows) == {"backprop", "parameter-shift", "finite-diff"}
-    assert rows["parameter-shift"] < 1e-12 and rows["finite-diff"] < 1e-6
+    assert set(rows) == {"autograd", "param-shift", "finite-diff"}
+    assert rows["param-shift"] < 1e-12 and rows["finite-diff"] < 1e-6
     for run in ("paper", "default", "mlp"):
         assert (out / run / "agent.pt").is_file()
     for run in ("sim-paper", "sim-default"):

@@ -12,7 +12,7 @@ import torch
 from lqrl.cli import main
 from lqrl.compare import HUMAN, human_follower_row, load_contenders
 from lqrl.config import Config, apply_overrides
-from lqrl.train.trainer import train
+from lqrl.train import train
 
 DATA = Path(__file__).resolve().parents[1] / "lqrl" / "data" / "ngsim_i80"
 
@@ -35,7 +35,7 @@ def agents(tmp_path_factory):
 def test_agents_are_labelled_from_their_checkpoint_and_ordered(agents):
     labels = [c.label for c in load_contenders([agents / "quantum", agents / "mlp" / "agent.pt"])]
     assert labels == [
-        "DRL mlp, certified V, autograd (mlp)",
+        "classical MLP, certified V, autograd (mlp)",
         "LQRL quantum, certified V, autograd (quantum)",
     ]
 

@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from lqrl.config import Config, apply_overrides, config_from_dict, load_config
+from lqrl.cli import main
+from lqrl.config import Config, apply_overrides, config_from_dict, load_config, update_config
 from lqrl.errors import InputError
 
 
@@ -79,3 +80,26 @@ def test_bad_files(tmp_path) -> None:
         load_config(typo)
     with pytest.raises(InputError, match=r"config: lyapunov\.lam"):
         config_from_dict({"lyapunov": {"lam": -1}})
+
+
+def test_update_config_validates_the_result() -> None:
+    cfg = update_config(Config(), {"plant": {"duration": 5.0, "init": {"ranges": {"z0": [-1, 1]}}}})
+    assert cfg.plant.duration == 5.0 and cfg.plant.init.ranges.z0 == (-1.0, 1.0)
+    assert cfg.plant.init.ranges.v_e0 == (20.0, 20.0)  # a section given in part is merged
+    with pytest.raises(InputError, match=r"^config: plant\.duration: .*less than or equal to 3600"):
+        update_config(Config(), {"plant": {"duration": 5000.0}})
+    with pytest.raises(InputError, match=r"plant\.dtt: unknown field"):
+        update_config(Config(), {"plant": {"dtt": 1.0}})
+
+
+def test_training_episodes_are_checked_like_the_plant_s() -> None:
+    with pytest.raises(InputError, match=r"train\.init: the initial gap .* = -17 m must be > 0"):
+        apply_overrides(Config(), ["train.init.z0=[-40, 2]"])
+    with pytest.raises(InputError, match=r"train\.duration 0\.01 s is shorter than one step"):
+        apply_overrides(Config(), ["train.duration=0.01"])
+
+
+def test_gradcheck_steps_past_the_duration_limit_are_refused(capsys) -> None:
+    assert main(["gradcheck", "--steps", "100000"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "gradcheck --steps: train.duration" in err

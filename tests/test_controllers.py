@@ -7,20 +7,15 @@ import torch
 
 from lqrl.cli import main
 from lqrl.config import Config
-from lqrl.policies import (
-    LinearController,
-    LQRController,
-    PIDController,
-    ZeroController,
-    classical_controllers,
-)
+from lqrl.control import LinearController, LQRController, PIDController, ZeroController
+from lqrl.experiment import Experiment
 
 F64 = torch.float64
 
 
 def test_one_interface() -> None:
     x = torch.tensor([[1.0, -0.5, 20.0], [0.0, 0.0, 10.0]], dtype=F64)
-    for name, ctl in classical_controllers(Config()).items():
+    for name, ctl in Experiment(Config()).controllers().items():
         memory = ctl.initial_memory(x)
         u, memory = ctl.step(x, memory)
         assert u.shape == (2,) and u.dtype == F64, name
@@ -31,7 +26,7 @@ def test_one_interface() -> None:
 def test_linear_laws() -> None:
     x = torch.tensor([[2.0, -1.0, 20.0]], dtype=F64)
     assert LinearController(0.4, 0.8)(x).item() == pytest.approx(0.4 * 2 - 0.8)
-    lqr = LQRController(Config())
+    lqr = LQRController(Experiment(Config()).lqr)
     assert (round(lqr.k_z, 2), round(lqr.k_vr, 2)) == (2.83, 0.76)
     assert "k_z=2.827" in repr(lqr)
 
@@ -66,6 +61,7 @@ def test_cli_markdown_table_with_shield_on_a_recorded_profile(capsys) -> None:
     assert main(["controllers", "--scenario", "ngsim:i80_121", "--shield"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("| controller | RMSE_z [m] |") and len(out) == 6
+    assert out[1] == "|---|---:|---:|---:|---:|---:|---:|---:|"
     assert all(line.rstrip().endswith("| 0 |") for line in out[2:])  # no collisions
 
 

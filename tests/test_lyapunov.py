@@ -2,31 +2,28 @@
 
 import numpy as np
 import pytest
-import scipy.linalg
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lqrl.config import Config, apply_overrides
-from lqrl.envs import Plant, PlantState, make_episodes, rollout
+from lqrl.control import LinearController, LQRController, MemorylessController
+from lqrl.envs import PlantState, rollout
 from lqrl.errors import InputError
-from lqrl.lyapunov import (
-    CertifiedCandidate,
-    PaperCandidate,
-    Shield,
-    continuous_lyapunov,
-    error_dynamics,
-    lqr_gain,
-    make_candidate,
-    solve_dare,
-)
-from lqrl.policies import Controller, LinearController, LQRController
+from lqrl.experiment import Experiment
+from lqrl.lyapunov import Candidate, CertifiedCandidate, PaperCandidate
+from lqrl.shield import Shield
+from tests.helpers import episodes, metric, run
 
 # The paper's own candidate (eq. 5-8); the embedded default uses the certified one.
 PAPER = apply_overrides(Config(), ["lyapunov.candidate=paper"])
 
 F64 = torch.float64
 CERTIFIED = apply_overrides(Config(), ["lyapunov.candidate=certified"])
+
+
+def make_candidate(cfg: Config) -> Candidate:
+    return Experiment(cfg).candidate
 
 
 def _paper() -> PaperCandidate:
@@ -69,8 +66,7 @@ def test_derivative_matches_finite_difference_of_v_along_a_trajectory(cfg: Confi
     errors = []
     for dt in (0.01, 0.005):
         c = apply_overrides(cfg, [f"plant.dt={dt}", "plant.duration=20"])
-        x0, lead = make_episodes(c, dtype=F64)
-        traj = rollout(LinearController(0.3, 0.6), x0, lead, c)
+        traj = run(LinearController(0.3, 0.6), c)
         cand = make_candidate(c)
         v = cand.value(torch.cat((traj.state(), traj.x_final[None]), 0))
         errors.append(((v[1:] - v[:-1]) / dt - traj.V_dot).abs().max().item())
@@ -88,20 +84,37 @@ def test_paper_candidate_cannot_decay_while_following() -> None:
     assert not bool(cand.decreasing(x, torch.tensor([edge + 1e-9], dtype=F64), a_l))
 
 
-def test_riccati_and_lyapunov_solvers_match_scipy() -> None:
-    cfg = PAPER
-    a, b, _ = error_dynamics(cfg.plant.h)
-    a_d, b_d = np.eye(2) + 0.05 * a, 0.05 * b
+def _value_iteration(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The discrete Riccati solution by value iteration from P = Q: an independent solver."""
+    p = q.copy()
+    for _ in range(200_000):
+        gain = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+        p_next = q + a.T @ p @ a - a.T @ p @ b @ gain
+        if np.max(np.abs(p_next - p)) <= 1e-14 * np.max(np.abs(p_next)):
+            return p_next
+        p = p_next
+    raise AssertionError("value iteration did not converge")
+
+
+def test_lqr_and_certificate_match_independent_solutions() -> None:
+    """The LQR gain against value iteration written out here, the certificate's P against
+    the Lyapunov equation it must solve; Table III gives (2.83, 0.76)."""
+    experiment = Experiment(CERTIFIED)
+    a, b, _ = experiment.dynamics.error_matrices()
+    dt = CERTIFIED.plant.dt
+    a_d, b_d = np.eye(2) + dt * a, dt * b
     q, r = np.diag([1.0, 0.0]), np.array([[0.1]])
-    np.testing.assert_allclose(
-        solve_dare(a_d, b_d, q, r), scipy.linalg.solve_discrete_are(a_d, b_d, q, r), rtol=1e-9
-    )
-    k_z, k_vr = lqr_gain(cfg.plant, cfg.reward)
-    assert (round(k_z, 2), round(k_vr, 2)) == (2.83, 0.76)
-    a_cl = a + b @ np.array([[k_z, k_vr]])
-    q_l = np.array([[2.0, 0.3], [0.3, 0.5]])
-    p = continuous_lyapunov(a_cl, q_l)
-    np.testing.assert_allclose(p, scipy.linalg.solve_continuous_lyapunov(a_cl.T, -q_l), rtol=1e-10)
+    p = _value_iteration(a_d, b_d, q, r)
+    k = -np.linalg.solve(r + b_d.T @ p @ b_d, b_d.T @ p @ a_d)
+    np.testing.assert_allclose(experiment.lqr.gain, k, rtol=1e-9)
+    assert (round(experiment.lqr.k_z, 2), round(experiment.lqr.k_vr, 2)) == (2.83, 0.76)
+    cand = experiment.candidate
+    assert isinstance(cand, CertifiedCandidate)
+    p11, p12, p22 = cand.p
+    p_l = np.array([[p11, p12], [p12, p22]])
+    a_cl = a + b @ k
+    q_l = q + 0.1 * k.T @ k
+    np.testing.assert_allclose(a_cl.T @ p_l + p_l @ a_cl, -q_l, atol=1e-12)
 
 
 def test_certified_bound_holds_and_is_tight() -> None:
@@ -128,11 +141,11 @@ def test_certified_bound_holds_and_is_tight() -> None:
 
 
 def test_lqr_pays_no_certified_penalty_on_the_paper_scenario() -> None:
-    x0, lead = make_episodes(CERTIFIED, dtype=F64)
-    traj = rollout(LQRController(CERTIFIED), x0, lead, CERTIFIED)
+    experiment = Experiment(CERTIFIED)
+    traj = run(LQRController(experiment.lqr), CERTIFIED)
     assert traj.u.abs().max().item() < 3.0  # never saturated, so the certificate applies
     assert traj.penalty.max().item() <= 1e-12
-    assert traj.decrease_share(make_candidate(CERTIFIED)).item() == 1.0
+    assert metric(traj, "lyapunov_decrease_share", experiment) == 1.0
 
 
 def test_certified_candidate_refuses_what_it_cannot_certify() -> None:
@@ -143,7 +156,7 @@ def test_certified_candidate_refuses_what_it_cannot_certify() -> None:
 
 
 def _shield(cfg: Config) -> Shield:
-    return Shield.from_config(cfg, make_candidate(cfg))
+    return Experiment(cfg).shield
 
 
 @settings(max_examples=200, deadline=None)
@@ -173,11 +186,15 @@ def test_shield_projects_onto_the_feasible_interval(z, v_r, v_e, u, a_l, certifi
             cand.derivative(x, out_t, a_t) + cand.c * cand.value(x) - cand.budget(a_t)
         ).item() <= tol
         assert safe <= ceiling.item() + 1e-9
-        # The projection: nearest point of the feasible interval.
+        # The projection: nearest point of the feasible interval, and a control already inside
+        # it passes untouched.
         lo, hi = max(lower.item(), -3.0), min(upper.item(), ceiling.item(), 3.0)
         assert safe == pytest.approx(min(max(u, lo), hi), abs=1e-9)
-    if not bool(out.active):
-        assert safe == u
+        margin = 1e-9 * (1 + abs(u))
+        if lo + margin < u < hi - margin:
+            assert safe == u and not bool(out.active)
+        elif u < lo - margin or u > hi + margin:
+            assert bool(out.active) and safe != u
 
 
 def test_shield_is_differentiable() -> None:
@@ -195,7 +212,7 @@ def test_shield_is_differentiable() -> None:
     torch.testing.assert_close(gu, (~out.active).to(F64))
 
 
-class _RandomPolicy(Controller):
+class _RandomPolicy(MemorylessController):
     """u uniform in [u_min, u_max], seeded, drawn on the CPU."""
 
     def __init__(self, seed: int) -> None:
@@ -209,14 +226,14 @@ class _RandomPolicy(Controller):
 @pytest.mark.parametrize("candidate", ["paper", "certified"])
 def test_shield_keeps_a_random_policy_collision_free_under_hard_braking(candidate: str) -> None:
     cfg = apply_overrides(PAPER, ["scenario.name=hard-brake", f"lyapunov.candidate={candidate}"])
-    x0, lead = make_episodes(cfg, batch=1000, dtype=F64)
+    experiment, x0, lead = episodes(cfg, 1000)
     assert -lead.a_l.min().item() > 4.9  # the draws reach the hardest braking configured
-    unshielded = rollout(_RandomPolicy(0), x0, lead, cfg)
+    unshielded = rollout(_RandomPolicy(0), experiment.plant_with(False), x0, lead)
     assert unshielded.collided[-1].sum().item() > 100  # the test is not vacuous
-    traj = rollout(_RandomPolicy(0), x0, lead, cfg, shield=True)
+    traj = rollout(_RandomPolicy(0), experiment.plant_with(True), x0, lead)
     assert traj.collided[-1].sum().item() == 0
     d_min, b_e, dt = 2.0, 3.0, 0.05
-    assert traj.min_gap().min().item() >= d_min - dt**2 * b_e / 8
+    assert metric(traj, "min_gap") >= d_min - dt**2 * b_e / 8
     assert bool(traj.shield_active.any())
 
 
@@ -226,7 +243,7 @@ def test_barrier_is_invariant_under_full_braking() -> None:
     from H >= 0 no episode collides."""
     cfg = PAPER
     shield = _shield(cfg)
-    plant = Plant.from_config(cfg)
+    plant = Experiment(cfg).plant
     gen = torch.Generator().manual_seed(5)
     n = 20_000
     state = PlantState(
@@ -256,15 +273,30 @@ def test_a_barrier_no_harsher_than_the_ego_leaves_the_lqr_alone_near_equilibrium
     cfg = apply_overrides(
         Config(), ["lyapunov.shield.enabled=true", "lyapunov.shield.lead_decel=3.0"]
     )
-    x0, lead = make_episodes(cfg, dtype=torch.float64)
-    shielded = rollout(LQRController(cfg), x0, lead, cfg)
-    plain = rollout(LQRController(cfg), x0, lead, cfg, shield=False)
+    experiment, x0, lead = episodes(cfg)
+    lqr = LQRController(experiment.lqr)
+    shielded = rollout(lqr, experiment.plant, x0, lead)
+    plain = rollout(lqr, experiment.plant_with(False), x0, lead)
     assert not shielded.shield_active.any()
     torch.testing.assert_close(shielded.u, plain.u, rtol=0, atol=0)
     default = apply_overrides(Config(), ["lyapunov.shield.enabled=true"])
-    assert rollout(LQRController(default), x0, lead, default).shield_active.float().mean() > 0.5
+    assert run(lqr, default).shield_active.float().mean() > 0.5
 
 
 def test_certified_candidate_needs_a_control_cost() -> None:
     with pytest.raises(InputError, match=r"reward\.w_a must be > 0, got 0\.0"):
-        CertifiedCandidate.from_config(apply_overrides(Config(), ["reward.w_a=0"]))
+        make_candidate(apply_overrides(Config(), ["reward.w_a=0"]))
+
+
+def test_a_control_on_the_edge_of_the_condition_meets_it() -> None:
+    """The decrease share does not hang on round-off: a control the shield put exactly on the
+    edge meets the condition whichever way its last bit falls."""
+    cand = make_candidate(CERTIFIED)
+    x = torch.tensor([[3.0, -1.0, 20.0]], dtype=F64)
+    a_l = torch.tensor([0.4], dtype=F64)
+    offset, slope = cand.affine_derivative(x, a_l)
+    edge = (cand.budget(a_l) - cand.c * cand.value(x) - offset) / slope
+    for u in (edge, torch.nextafter(edge, edge + 1), torch.nextafter(edge, edge - 1)):
+        assert bool(cand.decreasing(x, u, a_l))
+    beyond = edge + 1e-6 * torch.sign(slope)
+    assert not bool(cand.decreasing(x, beyond, a_l))

@@ -7,10 +7,13 @@ import numpy as np
 import pytest
 import torch
 
+from lqrl.agents import load_theta, save_theta
 from lqrl.config import Config, apply_overrides
-from lqrl.envs import make_episodes, rollout
+from lqrl.envs import rollout
 from lqrl.errors import InputError
-from lqrl.policies import MLPPolicy, QuantumPolicy, RowBatched, make_policy
+from lqrl.experiment import Experiment
+from lqrl.policies import MLPPolicy, QuantumPolicy, RowBatched
+from lqrl.quantum import DiffMethod
 
 
 def _quantum(**kw) -> QuantumPolicy:
@@ -84,25 +87,37 @@ def test_row_batched_rows_equal_the_policy_at_each_theta(make) -> None:
 def test_diff_method_passes_through_and_gradients_agree() -> None:
     x = torch.randn(16, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
     grads = {}
-    for method in ("backprop", "parameter-shift", "finite-diff"):
+    for method in DiffMethod:
         policy = _quantum(diff_method=method)
         assert policy.vqc.diff_method == method
         xx = x.clone().requires_grad_()
         params = [p for _, p in policy.theta_parameters()]
         grads[method] = torch.autograd.grad(policy(xx).sum(), [*params, xx])
-    for method in ("parameter-shift", "finite-diff"):
-        tol = 1e-12 if method == "parameter-shift" else 1e-7
-        for a, b in zip(grads[method], grads["backprop"], strict=True):
+    for method in (DiffMethod.PARAM_SHIFT, DiffMethod.FINITE_DIFF):
+        tol = 1e-12 if method == DiffMethod.PARAM_SHIFT else 1e-7
+        for a, b in zip(grads[method], grads[DiffMethod.AUTOGRAD], strict=True):
             torch.testing.assert_close(a, b, atol=tol, rtol=0)
 
 
 @pytest.mark.parametrize("kind", ["quantum", "mlp"])
 def test_learned_policies_drive_a_rollout(kind) -> None:
-    cfg = apply_overrides(Config(), [f"policy.kind={kind}", "plant.duration=1.0"])
-    policy = make_policy(cfg, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-    x0, lead = make_episodes(cfg, batch=3, dtype=torch.float64)
-    traj = rollout(policy, x0, lead, cfg)
-    assert traj.u.shape == (20, 3) and bool(torch.isfinite(traj.reward).all())
+    """Each step applies the policy to the state it observed (clipped to the limits), and the
+    plant moves on by eq. 2-4; the reward is eq. 9 of that control."""
+    cfg = apply_overrides(
+        Config(), [f"policy.kind={kind}", "plant.duration=1.0", "plant.init.ranges.z0=[-8, 8]"]
+    )
+    experiment = Experiment(cfg)
+    policy = experiment.policy(dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    x0, lead = experiment.evaluation.draw(3, dtype=torch.float64)
+    traj = rollout(policy, experiment.plant, x0, lead)
+    with torch.no_grad():
+        commanded = policy(traj.state().reshape(-1, 3)).reshape(20, 3)
+    torch.testing.assert_close(traj.u, commanded.clamp(-3.0, 3.0), rtol=0, atol=1e-12)
+    assert traj.u.std() > 0.05  # the episodes differ: not a constant law
+    next_z = traj.z[:-1] + 0.05 * (traj.v_r[:-1] - 1.2 * traj.u[:-1])
+    torch.testing.assert_close(traj.z[1:], next_z)
+    torch.testing.assert_close(traj.v_r[1:], traj.v_r[:-1] + 0.05 * (traj.a_l[:-1] - traj.u[:-1]))
+    torch.testing.assert_close(traj.reward, -(traj.z**2 + 0.1 * traj.u**2))
 
 
 @pytest.mark.parametrize("make", [_quantum, _mlp])
@@ -110,11 +125,27 @@ def test_agent_npy_round_trip(make, tmp_path) -> None:
     policy = make()
     theta = policy.theta() + 0.5
     policy.set_theta(theta)
-    policy.save(tmp_path / "agent.npy")
+    save_theta(policy, tmp_path / "agent.npy")
     assert np.load(tmp_path / "agent.npy", allow_pickle=False).dtype == np.float64
     other = make()
-    other.load(tmp_path / "agent.npy")
+    load_theta(other, tmp_path / "agent.npy")
     assert torch.equal(other.theta(), theta)
+
+
+def test_mlp_theta_is_every_weight_then_every_bias() -> None:
+    """agent.npy's layout for the MLP: weights of each layer, then biases."""
+    policy = _mlp()
+    assert policy.parameter_names == (
+        "net.0.weight",
+        "net.2.weight",
+        "net.4.weight",
+        "net.0.bias",
+        "net.2.bias",
+        "net.4.bias",
+    )
+    theta = policy.theta()
+    torch.testing.assert_close(theta[:24], policy.net[0].weight.detach().reshape(-1))
+    torch.testing.assert_close(theta[-1:], policy.net[4].bias.detach())
 
 
 def _write_bad(kind: str, path) -> None:
@@ -150,7 +181,7 @@ def test_a_bad_agent_file_is_one_clear_input_error(kind, tmp_path) -> None:
     policy = _quantum()
     before = policy.theta()
     with pytest.raises(InputError, match=r"agent\.npy: ") as err:
-        policy.load(path)
+        load_theta(policy, path)
     assert "\n" not in str(err.value)
     assert torch.equal(policy.theta(), before)
 
@@ -158,7 +189,7 @@ def test_a_bad_agent_file_is_one_clear_input_error(kind, tmp_path) -> None:
 def test_missing_agent_file_and_bad_theta_shape() -> None:
     policy = _quantum()
     with pytest.raises(InputError, match="no such agent file"):
-        policy.load("/nonexistent/agent.npy")
+        load_theta(policy, "/nonexistent/agent.npy")
     with pytest.raises(
         InputError, match=r"expected a vector of 20 values \(vqc.weights \[2, 3, 3\]"
     ):

@@ -4,9 +4,8 @@ import pytest
 import torch
 
 from lqrl.config import Config, apply_overrides
-from lqrl.envs import make_episodes
-from lqrl.policies import make_policy
-from lqrl.quantum import circuit
+from lqrl.experiment import Experiment
+from lqrl.quantum import DiffMethod, circuit
 from lqrl.train import gradient, objective
 from lqrl.train import gradients as gradients_module
 
@@ -26,9 +25,10 @@ def _setup(kind: str = "quantum", steps: int = 40, batch: int = 4):
         ],
     )
     gen = torch.Generator().manual_seed(0)
-    policy = make_policy(cfg, dtype=torch.float64, generator=gen)
-    x0, lead = make_episodes(cfg, batch=batch, generator=gen, dtype=torch.float64)
-    return cfg, policy, x0, lead
+    experiment = Experiment(cfg)
+    policy = experiment.policy(dtype=torch.float64, generator=gen)
+    x0, lead = experiment.evaluation.draw(batch, gen, torch.float64)
+    return experiment.plant, policy, x0, lead
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -36,9 +36,9 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 def test_three_methods_agree_on_a_short_horizon() -> None:
-    cfg, policy, x0, lead = _setup()
+    plant, policy, x0, lead = _setup()
     grads = {
-        m: gradient(m, policy, x0, lead, cfg, fd_step=1e-5)
+        m: gradient(m, policy, plant, x0, lead, fd_step=1e-5)
         for m in ("autograd", "param-shift", "fd")
     }
     ref = grads["autograd"]
@@ -46,39 +46,39 @@ def test_three_methods_agree_on_a_short_horizon() -> None:
     assert _rel(grads["param-shift"].grad, ref.grad) < 1e-8
     assert _rel(grads["fd"].grad, ref.grad) < 1e-4
     with torch.no_grad():
-        J, _ = objective(policy, x0, lead, cfg)
+        J, _ = objective(policy, plant, x0, lead)
     for g in grads.values():
         assert g.J == pytest.approx(float(J), rel=1e-12)
     # The policy's own circuit method is left as it was.
-    assert policy.vqc.diff_method == "backprop"
+    assert policy.vqc.diff_method == DiffMethod.AUTOGRAD
 
 
 def test_mlp_gradients_agree() -> None:
-    cfg, policy, x0, lead = _setup("mlp", steps=20)
-    ref = gradient("autograd", policy, x0, lead, cfg)
-    fd = gradient("fd", policy, x0, lead, cfg, fd_step=1e-5)
+    plant, policy, x0, lead = _setup("mlp", steps=20)
+    ref = gradient("autograd", policy, plant, x0, lead)
+    fd = gradient("fd", policy, plant, x0, lead, fd_step=1e-5)
     assert _rel(fd.grad, ref.grad) < 1e-4
 
 
 def test_fd_is_one_batched_rollout_and_spsa_points_uphill(monkeypatch) -> None:
-    cfg, policy, x0, lead = _setup(steps=20)
+    plant, policy, x0, lead = _setup(steps=20)
     calls = []
     real = gradients_module.objective
 
-    def counting(controller, x, lead_, cfg_):
+    def counting(controller, plant_, x, lead_):
         calls.append(x.shape[0])
-        return real(controller, x, lead_, cfg_)
+        return real(controller, plant_, x, lead_)
 
     monkeypatch.setattr(gradients_module, "objective", counting)
-    gradient("fd", policy, x0, lead, cfg)
+    gradient("fd", policy, plant, x0, lead)
     assert calls == [(2 * policy.n_params + 1) * x0.shape[0]]
-    ref = gradient("autograd", policy, x0, lead, cfg).grad
+    ref = gradient("autograd", policy, plant, x0, lead).grad
     spsa = gradient(
         "fd",
         policy,
+        plant,
         x0,
         lead,
-        cfg,
         fd_mode="spsa",
         spsa_samples=64,
         generator=torch.Generator().manual_seed(1),
@@ -88,7 +88,7 @@ def test_fd_is_one_batched_rollout_and_spsa_points_uphill(monkeypatch) -> None:
 
 @pytest.mark.parametrize("method", ["autograd", "param-shift", "fd"])
 def test_circuit_evaluations_are_counted(method, monkeypatch) -> None:
-    cfg, policy, x0, lead = _setup(steps=10, batch=3)
+    plant, policy, x0, lead = _setup(steps=10, batch=3)
     rows = []
     for name in ("expval_fused", "expval_gates"):
         real = getattr(circuit, name)
@@ -99,5 +99,5 @@ def test_circuit_evaluations_are_counted(method, monkeypatch) -> None:
             return out
 
         monkeypatch.setattr(circuit, name, counting)
-    result = gradient(method, policy, x0, lead, cfg)
+    result = gradient(method, policy, plant, x0, lead)
     assert result.circuit_evals == sum(rows)

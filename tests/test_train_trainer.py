@@ -8,20 +8,13 @@ import pandas as pd
 import pytest
 import torch
 
+from lqrl.agents import load_agent, load_checkpoint, load_theta
 from lqrl.cli import main
 from lqrl.config import Config, apply_overrides, load_config
-from lqrl.envs import make_episodes
 from lqrl.errors import InputError
-from lqrl.policies import make_policy
-from lqrl.train import objective
+from lqrl.experiment import Experiment
+from lqrl.train import LOG_COLUMNS, StopReason, objective, train
 from lqrl.train import trainer as trainer_module
-from lqrl.train.trainer import (
-    LOG_COLUMNS,
-    load_agent,
-    load_checkpoint,
-    train,
-    training_config,
-)
 
 SHORT = ["train.duration=2.0", "train.batch=4", "train.episodes=5"]
 
@@ -35,10 +28,10 @@ def _cfg(*extra: str):
 
 def _fixed_J(policy, cfg) -> float:
     """J on a fixed batch of 16 training-like episodes (not the ones training drew)."""
-    episodes = training_config(cfg)
-    x0, lead = make_episodes(episodes, 16, torch.Generator().manual_seed(123), policy.theta().dtype)
+    experiment = Experiment(cfg)
+    x0, lead = experiment.training.draw(16, torch.Generator().manual_seed(123), policy.dtype)
     with torch.no_grad():
-        return float(objective(policy, x0, lead, episodes)[0])
+        return float(objective(policy, experiment.plant_with(False), x0, lead)[0])
 
 
 @pytest.mark.parametrize(
@@ -47,9 +40,9 @@ def _fixed_J(policy, cfg) -> float:
 )
 def test_five_episodes_improve_J(method, kind) -> None:
     cfg = _cfg(f"train.grad={method}", f"policy.kind={kind}")
-    start = make_policy(cfg, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    start = Experiment(cfg).policy(dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     result = train(cfg, progress=False)
-    assert result.stopped is None and len(result.log) == 5
+    assert result.stop is StopReason.COMPLETED and result.note is None and len(result.log) == 5
     assert _fixed_J(result.policy, cfg) > _fixed_J(start, cfg)
 
 
@@ -77,10 +70,11 @@ def test_interrupt_then_resume_equals_an_uninterrupted_run(method, tmp_path) -> 
             raise KeyboardInterrupt
 
     cut = train(cfg, tmp_path / "cut", progress=False, on_episode=interrupt)
-    assert cut.stopped.startswith("interrupted after episode 2")
+    assert cut.stop is StopReason.INTERRUPTED
+    assert cut.note.startswith("interrupted after episode 2")
     assert load_checkpoint(tmp_path / "cut/agent.pt")["episode"] == 2
     resumed = train(cfg, tmp_path / "cut", resume=True, progress=False)
-    assert resumed.stopped is None
+    assert resumed.stop is StopReason.COMPLETED
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     assert (whole / "agent.npy").read_bytes() == (cut / "agent.npy").read_bytes()
     pd.testing.assert_frame_equal(
@@ -104,8 +98,8 @@ def test_files_round_trip(tmp_path) -> None:
     policy, saved_cfg = load_agent(tmp_path)
     assert saved_cfg == cfg
     assert torch.equal(policy.theta(), result.policy.theta())
-    fresh = make_policy(cfg, dtype=torch.float64)
-    fresh.load(tmp_path / "agent.npy")
+    fresh = Experiment(cfg).policy(dtype=torch.float64)
+    load_theta(fresh, tmp_path / "agent.npy")
     assert torch.equal(fresh.theta(), result.policy.theta())
     checkpoint = load_checkpoint(tmp_path / "agent.pt")
     assert checkpoint["method"] == "param-shift" and checkpoint["seed"] == 0
@@ -130,7 +124,8 @@ def test_non_finite_gradient_stops_and_keeps_the_last_good_checkpoint(tmp_path, 
 
     monkeypatch.setattr(trainer_module, "gradient", poisoned)
     result = train(_cfg(), tmp_path, progress=False)
-    assert "episode 3" in result.stopped and "not finite" in result.stopped
+    assert result.stop is StopReason.NOT_FINITE
+    assert "episode 3" in result.note and "not finite" in result.note
     assert len(result.log) == 2
     assert load_checkpoint(tmp_path / "agent.pt")["episode"] == 2
     assert torch.equal(load_agent(tmp_path)[0].theta(), result.policy.theta())
@@ -250,9 +245,11 @@ def test_an_interrupt_inside_a_gradient_resumes_to_the_uninterrupted_run(
     monkeypatch.setattr(trainer_module, "gradient", interrupted)
     cut = train(cfg, tmp_path / "cut", progress=False)
     monkeypatch.setattr(trainer_module, "gradient", real)
-    assert cut.stopped.startswith("interrupted after episode 2")
+    assert cut.stop is StopReason.INTERRUPTED
+    assert cut.note.startswith("interrupted after episode 2")
     assert load_checkpoint(tmp_path / "cut/agent.pt")["episode"] == 2
-    assert train(cfg, tmp_path / "cut", resume=True, progress=False).stopped is None
+    resumed = train(cfg, tmp_path / "cut", resume=True, progress=False)
+    assert resumed.stop is StopReason.COMPLETED
     whole, cut_dir = tmp_path / "whole", tmp_path / "cut"
     assert (whole / "agent.npy").read_bytes() == (cut_dir / "agent.npy").read_bytes()
     pd.testing.assert_frame_equal(

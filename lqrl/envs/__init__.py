@@ -1,18 +1,23 @@
-"""The ACC plant (eq. 1-4), lead scenarios and recorded profiles, rollouts, the Gymnasium env.
+"""The ACC task: the model of eq. 1-4 (`dynamics`), the reward (eq. 9), the plant, lead
+scenarios and recorded profiles, rollouts, the scene renderer and the Gymnasium env.
 
 Importing this package registers the Gymnasium environment `lqrl/ACC-v0`.
 """
 
 import gymnasium
 
+from lqrl.envs.dynamics import ErrorDynamics
 from lqrl.envs.plant import Plant, PlantState, StepLog
-from lqrl.envs.rollout import Controller, Trajectory, evaluate, format_table, rollout
+from lqrl.envs.reward import Reward
+from lqrl.envs.rollout import Controller, Trajectory, rollout
 from lqrl.envs.scenarios import (
     SCENARIOS,
+    Episodes,
+    InitialStates,
     LeadProfile,
     Recording,
+    Scenario,
     load_recordings,
-    make_episodes,
     ngsim_recordings,
     paper_lead,
     recorded_lead,
@@ -22,22 +27,24 @@ from lqrl.envs.scenarios import (
 ENV_ID = "lqrl/ACC-v0"
 
 if ENV_ID not in gymnasium.registry:
-    gymnasium.register(id=ENV_ID, entry_point="lqrl.envs.gym_env:ACCEnv")
+    gymnasium.register(id=ENV_ID, entry_point="lqrl.experiment:make_env")
 
 __all__ = [
     "ENV_ID",
     "SCENARIOS",
     "Controller",
+    "Episodes",
+    "ErrorDynamics",
+    "InitialStates",
     "LeadProfile",
     "Plant",
     "PlantState",
     "Recording",
+    "Reward",
+    "Scenario",
     "StepLog",
     "Trajectory",
-    "evaluate",
-    "format_table",
     "load_recordings",
-    "make_episodes",
     "ngsim_recordings",
     "paper_lead",
     "recorded_lead",

@@ -1,10 +1,12 @@
 """`lqrl/ACC-v0`: the ACC plant as a Gymnasium environment, one episode at a time.
 
-It steps the same `Plant` as the batched rollout (float64, batch of one). Action: Box(-1, 1)
-of shape (1,), rescaled linearly to u in [u_min, u_max] m/s^2. Observation: x = (z, v_r, v_e)
-[m, m/s, m/s] as float32, clipped to finite bounds. Reward: eq. 9 per step. An episode
-terminates on collision and is truncated at the end of the scenario. `info` carries V, V_dot,
-collided, the gap d, lead speed v_l, time t, applied u, a_l and the shield's flags.
+It steps the same `Plant` as the batched rollout (float64, batch of one) on episodes drawn from
+an `Episodes` set; `gymnasium.make("lqrl/ACC-v0", config=cfg)` builds both from a config
+(`lqrl.experiment.make_env`). Action: Box(-1, 1) of shape (1,), rescaled linearly
+to u in [u_min, u_max] m/s^2. Observation: x = (z, v_r, v_e) [m, m/s, m/s] as float32, clipped to
+finite bounds. Reward: eq. 9 per step. An episode terminates on collision and is truncated at the
+end of the scenario. `info` carries V, V_dot, collided, the gap d, lead speed v_l, time t, applied
+u, a_l and the shield's flags. `render()` draws the scene with `lqrl.envs.render.Renderer`.
 
 `reset(seed=..., options=...)` is deterministic in the seed; options may give `x0` (a length-3
 sequence, synthetic scenarios only) and, for a multi-profile recorded scenario, `episode` (the
@@ -13,20 +15,22 @@ profile's index; otherwise one is drawn).
 
 from __future__ import annotations
 
+from types import SimpleNamespace
 from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 import torch
 
-from lqrl.config import Config
 from lqrl.envs.plant import Plant, PlantState
-from lqrl.envs.scenarios import LeadProfile, make_episodes
+from lqrl.envs.scenarios import Episodes, LeadProfile
 
 __all__ = ["ACCEnv"]
 
 _OBS_HIGH = np.array([1.0e4, 200.0, 200.0], dtype=np.float32)
 _OBS_LOW = np.array([-1.0e4, -200.0, 0.0], dtype=np.float32)
+_FRAME = (480, 128)
+"""render()'s (width, height) in px."""
 
 
 class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -34,18 +38,20 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 20}
 
-    def __init__(self, config: Config | None = None, render_mode: str | None = None) -> None:
+    def __init__(self, plant: Plant, episodes: Episodes, render_mode: str | None = None) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
-        self.config = config if config is not None else Config()
+        self.plant = plant
+        self.episodes = episodes
         self.render_mode = render_mode
-        self.metadata = {**self.metadata, "render_fps": round(1.0 / self.config.plant.dt)}
-        self.plant = Plant.from_config(self.config)
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / plant.dt)}
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.observation_space = gym.spaces.Box(_OBS_LOW, _OBS_HIGH, dtype=np.float32)
         self._lead: LeadProfile | None = None
         self._state: PlantState | None = None
         self._k = 0
+        self._scene: dict[str, float | bool] = {}
+        self._renderer: Any = None
 
     def _observation(self) -> np.ndarray:
         assert self._state is not None
@@ -58,7 +64,7 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
         super().reset(seed=seed)
         options = options or {}
         generator = torch.Generator().manual_seed(int(self.np_random.integers(2**62)))
-        x0, lead = make_episodes(self.config, generator=generator, dtype=torch.float64)
+        x0, lead = self.episodes.draw(generator=generator, dtype=torch.float64)
         if lead.batch > 1:
             episode = options.get("episode", int(self.np_random.integers(lead.batch)))
             lead, x0 = lead.select(episode), x0[[episode]]
@@ -70,6 +76,8 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
             x0 = torch.as_tensor(options["x0"], dtype=torch.float64).reshape(1, 3)
         self._lead, self._k = lead, 0
         self._state = self.plant.initial(x0)
+        self._renderer = None
+        self._scene = {"x_e": 0.0, "u": 0.0, "V_dot": 0.0, "shield_active": False}
         return self._observation(), self._info_state()
 
     def _info_state(self) -> dict[str, Any]:
@@ -87,6 +95,7 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
         a = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
         u = self.plant.u_min + 0.5 * (a + 1.0) * (self.plant.u_max - self.plant.u_min)
         lead, k = self._lead, self._k
+        v_e = float(self._state.v_e[0])
         log, self._state = self.plant.step(
             self._state,
             torch.tensor([u], dtype=torch.float64),
@@ -104,24 +113,29 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
             "shield_active": bool(log.shield_active[0]),
             "shield_feasible": bool(log.shield_feasible[0]),
         }
+        self._scene = {
+            "x_e": float(self._scene["x_e"]) + v_e * self.plant.dt,
+            "u": info["u"],
+            "V_dot": info["V_dot"],
+            "shield_active": info["shield_active"],
+        }
         terminated = info["collided"]
         truncated = self._k >= lead.steps or not bool(lead.valid[self._k, 0])
         return self._observation(), float(log.reward[0]), terminated, truncated, info
 
     def render(self) -> np.ndarray | None:
-        """A 120 x 480 RGB picture: road, ego (blue) and lead (green) to scale, 4 px per m."""
+        """The scene now as RGB pixels [128, 480, 3], to a scale fixed per episode that fits
+        twice the starting gap."""
         if self.render_mode != "rgb_array" or self._state is None:
             return None
-        height, width, scale = 120, 480, 4.0
-        image = np.full((height, width, 3), (90, 90, 90), dtype=np.uint8)
-        image[:20], image[-20:] = (40, 120, 40), (40, 120, 40)
-        image[58:62, ::24] = (230, 230, 230)
-        car = int(4.5 * scale)
-        ego_x = 40
-        lead_x = ego_x + car + round(max(float(self._state.d[0]), 0.0) * scale)
-        image[45:75, ego_x : ego_x + car] = (40, 90, 220)
-        if lead_x < width:
-            image[45:75, lead_x : min(lead_x + car, width)] = (40, 200, 80)
-        if bool(self._state.collided[0]):
-            image[:6] = (220, 40, 40)
-        return image
+        from lqrl.envs.render import Renderer
+
+        state = self._state
+        if self._renderer is None:
+            self._renderer = Renderer(*_FRAME, 2.0 * float(state.d[0]))
+        row = SimpleNamespace(
+            **self._info_state(),
+            v_e=float(state.v_e[0]),
+            **self._scene,
+        )
+        return self._renderer.draw(row)

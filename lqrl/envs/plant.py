@@ -1,9 +1,9 @@
 """The ACC plant (eq. 1-4): one batched, differentiable Euler step, shared by rollout and env.
 
-The plant integrates the physical quantities gap d [m], lead speed v_l [m/s] and ego speed
-v_e [m/s]; the paper's state x = (z, v_r, v_e), z = d - (d0 + h v_e), v_r = v_l - v_e (eq. 1), is
-derived from them. Euler on (d, v_e) is Euler on eq. 2-4 exactly: d' = d + dt (v_l - v_e) and
-v_e' = v_e + dt u give z' = z + dt (v_r - h u) (eq. 2) and v_r' = v_r + dt (a_l - u) (eq. 3).
+The plant integrates the physical gap d and speeds v_l, v_e with the Euler steps of
+`ErrorDynamics` (explicit Euler on them is explicit Euler on eq. 2-4 exactly) and derives the
+paper's state x = (z, v_r, v_e) from them (eq. 1). Each step also books what the task defines
+on it: the reward (eq. 9), and V, V_dot and the penalty (eq. 8) of the Lyapunov candidate.
 
 Physical limits the linear model ignores: neither car reverses (a lead profile that would is
 stopped at 0 and its effective a_l is logged; the ego's speed is floored at 0), and a collision
@@ -13,14 +13,41 @@ stopped at 0 and its effective a_l is logged; the ego's speed is floored at 0), 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Protocol
 
 import torch
 from torch import Tensor
 
-from lqrl.config import Config, RewardConfig
-from lqrl.lyapunov import Candidate, Shield, make_candidate
+from lqrl.envs.dynamics import ErrorDynamics
+from lqrl.envs.reward import Reward
 
-__all__ = ["Plant", "PlantState", "StepLog"]
+__all__ = ["Filtered", "LyapunovFunction", "Plant", "PlantState", "SafetyFilter", "StepLog"]
+
+
+class LyapunovFunction(Protocol):
+    """What the plant books of a Lyapunov candidate (`lqrl.lyapunov`), per state x [B, 3]:
+    V, V_dot and the penalty of eq. 8 given them."""
+
+    def value(self, x: Tensor) -> Tensor: ...
+
+    def derivative(self, x: Tensor, u: Tensor, a_l: Tensor) -> Tensor: ...
+
+    def penalty_of(self, value: Tensor, derivative: Tensor, a_l: Tensor) -> Tensor: ...
+
+
+class Filtered(Protocol):
+    """A safety filter's answer: the control it lets through, whether it changed it (`active`)
+    and whether every constraint it enforces could be met (`feasible`), tensors [B]."""
+
+    u: Tensor
+    active: Tensor
+    feasible: Tensor
+
+
+class SafetyFilter(Protocol):
+    """A filter between the controller and the plant (`lqrl.shield.Shield`)."""
+
+    def project(self, x: Tensor, u: Tensor, a_l: Tensor) -> Filtered: ...
 
 
 @dataclass(frozen=True)
@@ -38,9 +65,9 @@ class PlantState:
 @dataclass(frozen=True)
 class StepLog:
     """What one step logs, tensors [B] (SI units): the state the control was applied in, the
-    applied control, the effective lead acceleration, V and V_dot of the configured candidate,
+    applied control, the effective lead acceleration, V and V_dot of the plant's candidate,
     the penalty (eq. 8), the reward (eq. 9), whether the step counted (`alive`), the collision flag
-    after the step and the shield's flags (False when the shield is off)."""
+    after the step and the shield's flags (False when there is no shield)."""
 
     z: Tensor
     v_r: Tensor
@@ -61,53 +88,34 @@ class StepLog:
 
 @dataclass(frozen=True)
 class Plant:
-    """The configured plant: limits, Lyapunov candidate, optional shield and reward (eq. 9).
+    """The plant of eq. 1-4 at time step dt [s] with the control limits u_min, u_max [m/s^2],
+    the reward (eq. 9), the Lyapunov candidate it books and an optional safety filter.
 
-    The reward of a counted step is r_t = -w_z z^2 - w_a u^2 - w_j (u - u_prev)^2 (u_prev = 0
-    before the first step); a step after a collision gives -collision_penalty, a step past the
-    end of a recorded profile gives 0. A return is the plain sum of r_t over steps (no dt).
+    A step past the end of a recorded profile gives reward 0 and counts for nothing.
     """
 
+    dynamics: ErrorDynamics
     dt: float
-    h: float
-    d0: float
     u_min: float
     u_max: float
-    candidate: Candidate
-    reward: RewardConfig
-    shield: Shield | None
-
-    @classmethod
-    def from_config(cls, cfg: Config, shield: bool | None = None) -> Plant:
-        """The plant of `cfg`; `shield` overrides `cfg.lyapunov.shield.enabled`."""
-        candidate = make_candidate(cfg)
-        use_shield = cfg.lyapunov.shield.enabled if shield is None else shield
-        p = cfg.plant
-        return cls(
-            dt=p.dt,
-            h=p.h,
-            d0=p.d0,
-            u_min=p.u_min,
-            u_max=p.u_max,
-            candidate=candidate,
-            reward=cfg.reward,
-            shield=Shield.from_config(cfg, candidate) if use_shield else None,
-        )
+    reward: Reward
+    candidate: LyapunovFunction
+    shield: SafetyFilter | None = None
 
     def initial(self, x0: Tensor) -> PlantState:
         """The plant state at x0 = [B, 3] (z0, v_r0, v_e0)."""
-        z, v_r, v_e = x0.unbind(-1)
+        v_e = x0[..., 2]
         return PlantState(
-            d=z + self.d0 + self.h * v_e,
-            v_l=v_r + v_e,
+            d=self.dynamics.gap(x0),
+            v_l=self.dynamics.lead_speed(x0),
             v_e=v_e,
-            u_prev=torch.zeros_like(z),
-            collided=torch.zeros_like(z, dtype=torch.bool),
+            u_prev=torch.zeros_like(v_e),
+            collided=torch.zeros_like(v_e, dtype=torch.bool),
         )
 
     def observe(self, s: PlantState) -> Tensor:
         """x = [B, 3] = (z, v_r, v_e) (eq. 1)."""
-        return torch.stack((s.d - self.d0 - self.h * s.v_e, s.v_l - s.v_e, s.v_e), dim=-1)
+        return self.dynamics.observe(s.d, s.v_l, s.v_e)
 
     def step(
         self,
@@ -122,34 +130,29 @@ class Plant:
         `a_l` is the lead's acceleration over the step; a replayed lead gives its next speed
         `v_l_next` instead of integrating a_l. `valid` marks episodes still inside their profile.
         """
-        dt = self.dt
+        dt, model = self.dt, self.dynamics
         x = self.observe(s)
-        if v_l_next is None:
-            integrated = s.v_l + dt * a_l
-            a_l = torch.where(integrated < 0, -s.v_l / dt, a_l)
-            v_l_next = torch.clamp(integrated, min=0.0)
         alive = ~s.collided if valid is None else ~s.collided & valid
         u = torch.clamp(u_raw, self.u_min, self.u_max)
+        if v_l_next is None:
+            a_l, v_l_next = model.next_lead(s.v_l, a_l, dt)
         no = torch.zeros_like(alive)
         active, feasible = no, no
         if self.shield is not None:
             shielded = self.shield.project(x, u, a_l)
             u, active, feasible = shielded.u, shielded.active & alive, shielded.feasible
         u = torch.where(alive, u, torch.zeros_like(u))
+        d_next = model.next_gap(s.d, s.v_l - s.v_e, dt)
+        v_e_next = model.next_speed(s.v_e, u, dt)
 
-        value = self.candidate.value(x)
-        derivative = self.candidate.derivative(x, u, a_l)
-        penalty = self.candidate.penalty(x, u, a_l)
-        w = self.reward
         z = x[..., 0]
-        r = -(w.w_z * z**2 + w.w_a * u**2 + w.w_j * (u - s.u_prev) ** 2)
-        frozen = torch.full_like(r, -w.collision_penalty)
+        r = self.reward(z, u, s.u_prev)
+        frozen = torch.full_like(r, -self.reward.collision_penalty)
         if valid is not None:
             frozen = torch.where(valid, frozen, torch.zeros_like(r))
-        reward = torch.where(alive, r, frozen)
-
-        d_next = s.d + dt * (s.v_l - s.v_e)
-        v_e_next = torch.clamp(s.v_e + dt * u, min=0.0)
+        value = self.candidate.value(x)
+        derivative = self.candidate.derivative(x, u, a_l)
+        penalty = self.candidate.penalty_of(value, derivative, a_l)
         collided = s.collided | (alive & (d_next <= 0))
         nxt = replace(
             s,
@@ -170,7 +173,7 @@ class Plant:
             V=value,
             V_dot=derivative,
             penalty=torch.where(alive, penalty, torch.zeros_like(penalty)),
-            reward=reward,
+            reward=torch.where(alive, r, frozen),
             alive=alive,
             collided=collided,
             shield_active=active,

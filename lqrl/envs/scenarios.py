@@ -4,6 +4,10 @@ A scenario becomes a `LeadProfile` on the step grid t_k = k dt: the lead's accel
 [T, B] [m/s^2] and, for recorded traffic, the speeds v_l [T + 1, B] [m/s] to replay. Synthetic
 profiles give only a_l; the plant integrates v_l from the episode's initial state.
 
+A `Scenario` is the resolved `ScenarioConfig` (its recordings read and checked once); `Episodes`
+pairs it with the initial states and the duration of one set of episodes (the evaluation's or the
+training's) and draws them: `Episodes.draw(batch, generator) -> (x0, lead)`.
+
 Names (`ScenarioConfig.name`):
 
 - `paper`: a_l(t) = 0.8 sin(0.2 t) - 0.5 sin(0.05 t) (eq. 17), the same for every episode.
@@ -42,15 +46,18 @@ import pandas as pd
 import torch
 from torch import Tensor
 
-from lqrl.config import Config, ScenarioConfig
+from lqrl.config import ScenarioConfig
+from lqrl.envs.dynamics import ErrorDynamics
 from lqrl.errors import InputError
 
 __all__ = [
     "SCENARIOS",
+    "Episodes",
+    "InitialStates",
     "LeadProfile",
     "Recording",
+    "Scenario",
     "load_recordings",
-    "make_episodes",
     "ngsim_recordings",
     "paper_lead",
     "recorded_lead",
@@ -264,7 +271,46 @@ def recorded_lead(
     )
 
 
-def _recordings(cfg: ScenarioConfig) -> list[Recording] | None:
+@dataclass(frozen=True)
+class Scenario:
+    """A lead scenario resolved from its config section: a synthetic generator (`SCENARIOS`) with
+    the section's parameters, or recorded profiles read and checked once.
+
+    `from_config` refuses (`InputError`) an unknown name, an unreadable or malformed CSV, an
+    unknown profile, and a profile for a synthetic scenario or one that contradicts
+    `ngsim:<id>`.
+    """
+
+    config: ScenarioConfig
+    recordings: tuple[Recording, ...] | None
+
+    @classmethod
+    def from_config(cls, cfg: ScenarioConfig) -> Scenario:
+        return cls(cfg, _recordings(cfg))
+
+    @property
+    def name(self) -> str:
+        return self.config.name
+
+    @property
+    def recorded(self) -> bool:
+        """Whether the lead replays recorded traffic (then episodes are the profiles)."""
+        return self.recordings is not None
+
+    @property
+    def draws(self) -> bool:
+        """Whether the lead profile is drawn at random per episode."""
+        return self.name in ("hard-brake", "random")
+
+    def lead(
+        self, v_l0: Tensor, duration: float, dt: float, gen: torch.Generator
+    ) -> tuple[Tensor, Tensor]:
+        """Synthetic scenarios: (t [T], a_l [T, B]) in float64 for leads starting at v_l0 [B]."""
+        t = time_grid(duration, dt, torch.float64, torch.device("cpu"))
+        return t, SCENARIOS[self.name](t, v_l0, self.config, gen)
+
+
+def _recordings(cfg: ScenarioConfig) -> tuple[Recording, ...] | None:
     """The recordings a scenario name refers to, or None for a synthetic scenario."""
     name = cfg.name
     if name in SCENARIOS:
@@ -275,7 +321,7 @@ def _recordings(cfg: ScenarioConfig) -> list[Recording] | None:
             )
         return None
     if name == "ngsim":
-        return ngsim_recordings(cfg.profile)
+        return tuple(ngsim_recordings(cfg.profile))
     if name.startswith("ngsim:"):
         named = name.removeprefix("ngsim:")
         if cfg.profile is not None and cfg.profile != named:
@@ -283,9 +329,9 @@ def _recordings(cfg: ScenarioConfig) -> list[Recording] | None:
                 f"scenario.profile {cfg.profile!r} contradicts scenario.name {name!r} "
                 "(give the profile once)"
             )
-        return ngsim_recordings(named)
+        return tuple(ngsim_recordings(named))
     if name.lower().endswith(".csv") or Path(name).is_file():
-        return load_recordings(name, cfg.profile)
+        return tuple(load_recordings(name, cfg.profile))
     known = ", ".join(SCENARIOS)
     raise InputError(
         f"scenario.name: unknown scenario {name!r} (choose from {known}, ngsim, "
@@ -293,61 +339,73 @@ def _recordings(cfg: ScenarioConfig) -> list[Recording] | None:
     )
 
 
-def _initial_states(cfg: Config, batch: int, gen: torch.Generator) -> Tensor:
-    init = cfg.plant.init
-    if init.ranges is None:
-        x0 = torch.tensor([init.z0, init.v_r0, init.v_e0], dtype=torch.float64)
-        return x0.expand(batch, 3)
-    ranges = init.ranges
-    return torch.stack(
-        [
-            _uniform(ranges.z0, batch, gen),
-            _uniform(ranges.v_r0, batch, gen),
-            _uniform(ranges.v_e0, batch, gen),
-        ],
-        dim=-1,
-    )
+@dataclass(frozen=True)
+class InitialStates:
+    """Where episodes start: the fixed x0 = (z0 [m], v_r0 [m/s], v_e0 [m/s]), or, when `ranges`
+    is given, uniform draws in [low, high] per component and episode."""
+
+    fixed: tuple[float, float, float]
+    ranges: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] | None = None
+
+    def draw(self, batch: int, gen: torch.Generator) -> Tensor:
+        """x0 [batch, 3] in float64 on the CPU (a fixed start draws nothing)."""
+        if self.ranges is None:
+            return torch.tensor(self.fixed, dtype=torch.float64).expand(batch, 3)
+        return torch.stack([_uniform(bounds, batch, gen) for bounds in self.ranges], dim=-1)
 
 
-def make_episodes(
-    cfg: Config,
-    batch: int | None = None,
-    generator: torch.Generator | None = None,
-    dtype: torch.dtype = torch.float32,
-    device: torch.device | str = "cpu",
-) -> tuple[Tensor, LeadProfile]:
-    """Initial states x0 [B, 3] = (z0, v_r0, v_e0) and the lead profile for B episodes.
+@dataclass(frozen=True)
+class Episodes:
+    """One set of episodes: a scenario, their initial states, their length [s] (synthetic
+    scenarios; recordings run their full length) and the plant's step dt [s]."""
 
-    Synthetic scenarios: B = `batch` (default 1) episodes of the configured duration, x0 from
-    `cfg.plant.init` (sampled per episode when it has ranges). Recorded scenarios: one episode
-    per profile, tiled when `batch` is a multiple of their number, x0 = (0, 0, v_l(0)).
-    `generator` (default: seeded with `cfg.scenario.seed`) draws the initial states first, then
-    the scenario.
-    """
-    device = torch.device(device)
-    gen = generator if generator is not None else torch.Generator().manual_seed(cfg.scenario.seed)
-    recordings = _recordings(cfg.scenario)
-    if recordings is not None:
-        lead = recorded_lead(recordings, cfg.plant.dt, dtype, device)
-        if batch is not None and batch != lead.batch:
-            if batch % lead.batch:
-                raise InputError(
-                    f"batch {batch}: must be a multiple of the {lead.batch} recorded profile(s)"
-                )
-            lead = lead.select(torch.arange(batch) % lead.batch)
-        assert lead.v_l is not None
-        v0 = lead.v_l[0]
-        x0 = torch.stack((torch.zeros_like(v0), torch.zeros_like(v0), v0), dim=-1)
-        return x0, lead
-    n = 1 if batch is None else batch
-    x0 = _initial_states(cfg, n, gen)
-    t = time_grid(cfg.plant.duration, cfg.plant.dt, torch.float64, torch.device("cpu"))
-    a_l = SCENARIOS[cfg.scenario.name](t, x0[:, 1] + x0[:, 2], cfg.scenario, gen)
-    lead = LeadProfile(
-        dt=cfg.plant.dt,
-        a_l=a_l.to(dtype=dtype, device=device),
-        v_l=None,
-        valid=torch.ones(a_l.shape, dtype=torch.bool, device=device),
-        names=(cfg.scenario.name,) * n,
-    )
-    return x0.to(dtype=dtype, device=device), lead
+    scenario: Scenario
+    init: InitialStates
+    duration: float
+    dt: float
+
+    def draw(
+        self,
+        batch: int | None = None,
+        generator: torch.Generator | None = None,
+        dtype: torch.dtype = torch.float32,
+        device: torch.device | str = "cpu",
+    ) -> tuple[Tensor, LeadProfile]:
+        """Initial states x0 [B, 3] = (z0, v_r0, v_e0) and the lead profile for B episodes.
+
+        Synthetic scenarios: B = `batch` (default 1) episodes, x0 from `init`. Recorded
+        scenarios: one episode per profile, tiled when `batch` is a multiple of their number,
+        x0 = (0, 0, v_l(0)). `generator` (default: seeded with the scenario's seed) draws the
+        initial states first, then the scenario.
+        """
+        device = torch.device(device)
+        seed = self.scenario.config.seed
+        gen = generator if generator is not None else torch.Generator().manual_seed(seed)
+        recordings = self.scenario.recordings
+        if recordings is not None:
+            lead = recorded_lead(list(recordings), self.dt, dtype, device)
+            if batch is not None and batch != lead.batch:
+                if batch % lead.batch:
+                    raise InputError(
+                        f"batch {batch}: must be a multiple of the {lead.batch} recorded profile(s)"
+                    )
+                lead = lead.select(torch.arange(batch) % lead.batch)
+            assert lead.v_l is not None
+            v0 = lead.v_l[0]
+            x0 = torch.stack((torch.zeros_like(v0), torch.zeros_like(v0), v0), dim=-1)
+            return x0, lead
+        n = 1 if batch is None else batch
+        x0 = self.init.draw(n, gen)
+        _, a_l = self.scenario.lead(ErrorDynamics.lead_speed(x0), self.duration, self.dt, gen)
+        lead = LeadProfile(
+            dt=self.dt,
+            a_l=a_l.to(dtype=dtype, device=device),
+            v_l=None,
+            valid=torch.ones(a_l.shape, dtype=torch.bool, device=device),
+            names=(self.name,) * n,
+        )
+        return x0.to(dtype=dtype, device=device), lead
+
+    @property
+    def name(self) -> str:
+        return self.scenario.name

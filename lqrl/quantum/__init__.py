@@ -9,12 +9,13 @@ from lqrl.quantum.circuit import CircuitSpec, expval_fused, expval_gates, run_ga
 from lqrl.quantum.gates import cnot, cz, hadamard, pauli_z, rx, ry, rz
 from lqrl.quantum.gradients import finite_diff, parameter_shift
 from lqrl.quantum.qasm import to_qasm
-from lqrl.quantum.vqc import DIFF_METHODS, VQC
+from lqrl.quantum.vqc import DIFF_METHODS, VQC, DiffMethod
 
 __all__ = [
     "DIFF_METHODS",
     "VQC",
     "CircuitSpec",
+    "DiffMethod",
     "cnot",
     "cz",
     "expval_fused",

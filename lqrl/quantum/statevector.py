@@ -107,18 +107,6 @@ def apply_rz(state: Tensor, theta: Tensor | float, wire: int, n_qubits: int) -> 
 APPLY_ROTATION = {"rx": apply_rx, "ry": apply_ry, "rz": apply_rz}
 
 
-def apply_matrix(state: Tensor, matrix: Tensor, wire: int, n_qubits: int) -> Tensor:
-    """Any single-qubit matrix [*b, 2, 2] on one wire; [*b] broadcasts against the batch."""
-    axis = _axis(state, wire, n_qubits)
-    if matrix.shape[-2:] != (2, 2):
-        raise ValueError(f"a single-qubit matrix has shape [*b, 2, 2], got {tuple(matrix.shape)}")
-    m = matrix.reshape(matrix.shape + (1,) * (n_qubits - 1))
-    a0, a1 = _halves(state, axis)
-    return torch.stack(
-        (m[..., 0, 0] * a0 + m[..., 0, 1] * a1, m[..., 1, 0] * a0 + m[..., 1, 1] * a1), axis
-    )
-
-
 def apply_h(state: Tensor, wire: int, n_qubits: int) -> Tensor:
     """Hadamard on one wire."""
     axis = _axis(state, wire, n_qubits)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from enum import StrEnum
 from functools import partial
 
 import torch
@@ -13,7 +14,24 @@ from lqrl.quantum import circuit, gradients, qasm
 from lqrl.quantum import statevector as sv
 from lqrl.quantum.gates import complex_dtype, real_dtype
 
-DIFF_METHODS = ("backprop", "parameter-shift", "finite-diff")
+
+class DiffMethod(StrEnum):
+    """How the circuit's <Z> is differentiated when autograd asks for its gradient.
+
+    The trainer's `--grad autograd` and `--grad param-shift` (`lqrl.config.GradMethod`) are these
+    two names; `finite-diff` differentiates the circuit alone by central differences of its
+    angles, which is not the trainer's `fd` (black-box differences of the whole objective).
+    """
+
+    AUTOGRAD = "autograd"
+    """Backpropagation through the simulated statevector."""
+    PARAM_SHIFT = "param-shift"
+    """The exact +-pi/2 shift rule: only expectation values of shifted circuits, as on hardware."""
+    FINITE_DIFF = "finite-diff"
+    """Central differences of every angle, step `fd_step`."""
+
+
+DIFF_METHODS = tuple(DiffMethod)
 # The dense fused observable costs 4^n per input against roughly (gates x 2^n) gate by gate.
 FUSE_MAX_QUBITS = 5
 
@@ -30,8 +48,9 @@ class VQC(nn.Module):
         n_qubits, n_layers, entangler, readout, encoding, reupload: see `CircuitSpec`.
         input_scale: scale of each input (a float for all, or one per qubit), in the inputs' units.
         encoding_scale: the tanh's amplitude a, in rad (pi by default: phi spans (-pi, pi)).
-        diff_method: "backprop" (autograd through the simulation), "parameter-shift" (exact
-            shift rule, what hardware allows) or "finite-diff" (central differences).
+        diff_method: a `DiffMethod`: "autograd" (backpropagation through the simulation),
+            "param-shift" (exact shift rule, what hardware allows) or "finite-diff" (central
+            differences).
         fuse: evaluate with the fused observable psi^H (U^H Z U) psi (True), gate by gate
             (False), or choose (None: fused when there is no re-uploading and at most
             `FUSE_MAX_QUBITS` qubits). Both give the same numbers.
@@ -54,7 +73,7 @@ class VQC(nn.Module):
         reupload: bool = False,
         input_scale: float | Sequence[float] = 1.0,
         encoding_scale: float = math.pi,
-        diff_method: str = "backprop",
+        diff_method: str = DiffMethod.AUTOGRAD,
         fuse: bool | None = None,
         fd_step: float | None = None,
         dtype: torch.dtype = torch.complex64,
@@ -64,7 +83,8 @@ class VQC(nn.Module):
         super().__init__()
         self.spec = circuit.CircuitSpec(n_qubits, n_layers, entangler, readout, encoding, reupload)
         if diff_method not in DIFF_METHODS:
-            raise ValueError(f"diff_method must be one of {DIFF_METHODS}, got {diff_method!r}")
+            allowed = ", ".join(DIFF_METHODS)
+            raise ValueError(f"diff_method must be one of {allowed}, got {diff_method!r}")
         if fuse and reupload:
             raise ValueError(
                 "fuse=True needs reupload=False: re-uploading makes the trainable "
@@ -78,7 +98,7 @@ class VQC(nn.Module):
             raise ValueError(
                 f"input_scale must be > 0, one value or {n_qubits}, got {input_scale!r}"
             )
-        self.diff_method = diff_method
+        self.diff_method = DiffMethod(diff_method)
         self.fuse = fuse
         self.fd_step = fd_step
         self.encoding_scale = float(encoding_scale)
@@ -114,9 +134,9 @@ class VQC(nn.Module):
         evaluate = partial(
             circuit.expval_fused if self.uses_fused else circuit.expval_gates, self.spec
         )
-        if self.diff_method == "backprop":
+        if self.diff_method == DiffMethod.AUTOGRAD:
             return evaluate(phi, self.weights)
-        if self.diff_method == "parameter-shift":
+        if self.diff_method == DiffMethod.PARAM_SHIFT:
             return gradients.parameter_shift(evaluate, phi, self.weights)
         step = self.fd_step
         if step is None:
@@ -152,5 +172,5 @@ class VQC(nn.Module):
         return (
             f"n_qubits={s.n_qubits}, n_layers={s.n_layers}, entangler={s.entangler!r}, "
             f"readout={s.readout}, encoding={s.encoding!r}, reupload={s.reupload}, "
-            f"diff_method={self.diff_method!r}, fused={self.uses_fused}"
+            f"diff_method='{self.diff_method}', fused={self.uses_fused}"
         )

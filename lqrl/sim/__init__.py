@@ -1,6 +1,6 @@
-"""Simulation outputs: the rollout log (`lqrl.sim.log`), the Pygame renderer and MP4 writer
-(`lqrl.sim.video`, which imports pygame), and `lqrl.sim.run.simulate`, which writes all of a
-run's files. Only the log is imported here, so reading logs never loads pygame.
+"""Simulation outputs: the rollout log (`lqrl.sim.log`), the MP4 writer (`lqrl.sim.video`,
+which imports pygame) and `lqrl.sim.run.simulate`, which writes all of a run's files. Only the
+log is imported here, so reading logs never loads pygame.
 """
 
 from lqrl.sim.log import (
@@ -8,6 +8,7 @@ from lqrl.sim.log import (
     LOG_COLUMNS,
     LOG_UNITS,
     check_log,
+    log_trajectory,
     read_log,
     time_step,
     trajectory_log,
@@ -19,6 +20,7 @@ __all__ = [
     "LOG_COLUMNS",
     "LOG_UNITS",
     "check_log",
+    "log_trajectory",
     "read_log",
     "time_step",
     "trajectory_log",

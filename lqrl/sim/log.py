@@ -14,7 +14,9 @@ Columns (SI units), as the paper's appendix C lists them plus the gap, lead spee
 
 The log holds the steps that counted: a collision ends it (its last row has collided = 1) and a
 recorded profile's padding past its end is dropped. On disk it is a CSV with these headers,
-floats written to round-trip exactly and the flags as 0/1.
+floats written to round-trip exactly and the flags as 0/1. `log_trajectory` reads a log back into
+a one-episode `Trajectory`, so a log is measured by the same metrics as a rollout
+(`lqrl.results.metrics`).
 """
 
 from __future__ import annotations
@@ -23,8 +25,9 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import torch
 
-from lqrl.envs import Trajectory
+from lqrl.envs import ErrorDynamics, Trajectory
 from lqrl.errors import InputError
 from lqrl.files import atomic_path
 
@@ -33,6 +36,7 @@ __all__ = [
     "LOG_COLUMNS",
     "LOG_UNITS",
     "check_log",
+    "log_trajectory",
     "read_log",
     "time_step",
     "trajectory_log",
@@ -169,3 +173,39 @@ def read_log(path: str | Path) -> pd.DataFrame:
         raise InputError(f"{path}: cannot read as CSV ({str(err).splitlines()[0]})") from None
     frame.columns = [str(c).strip() for c in frame.columns]
     return check_log(frame, str(path))
+
+
+def log_trajectory(log: pd.DataFrame) -> Trajectory:
+    """A validated log as a one-episode `Trajectory` [N, 1], every step counted.
+
+    The gap after the last step is the plant's Euler step from the last row, exact for a
+    float64 rollout; what a log does not record is NaN (reward, penalty, the state after the
+    last step) or False (shield feasibility).
+    """
+    log = check_log(log)
+
+    def column(name: str) -> torch.Tensor:
+        return torch.tensor(log[name].to_numpy(np.float64))[:, None]
+
+    def flag(name: str) -> torch.Tensor:
+        values = log[name] if name in log.columns else np.zeros(len(log), bool)
+        return torch.tensor(np.asarray(values, dtype=bool))[:, None]
+
+    dt = time_step(log)
+    values = {name: column(name) for name in ("t", "z", "v_r", "v_e", "d", "v_l", "u", "a_l")}
+    nan = torch.full_like(values["z"], float("nan"))
+    return Trajectory(
+        **values,
+        V=column("V"),
+        V_dot=column("V_dot"),
+        penalty=nan,
+        reward=nan,
+        alive=torch.ones_like(values["z"], dtype=torch.bool),
+        collided=flag("collided").cumsum(0) > 0,
+        shield_active=flag("shield_active"),
+        shield_feasible=torch.zeros_like(values["z"], dtype=torch.bool),
+        x_final=torch.full((1, 3), float("nan"), dtype=torch.float64),
+        d_final=ErrorDynamics.next_gap(values["d"][-1], values["v_l"][-1] - values["v_e"][-1], dt),
+        dt=dt,
+        names=("log",),
+    )

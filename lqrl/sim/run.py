@@ -14,14 +14,12 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from lqrl.analysis import metrics as log_metrics
-from lqrl.analysis import write_json, write_plots
-from lqrl.config import Config
-from lqrl.envs import Controller, LeadProfile, make_episodes, rollout
+from lqrl.envs import Controller, rollout
 from lqrl.errors import InputError
-from lqrl.files import staged_folder
-from lqrl.lyapunov import make_candidate
-from lqrl.sim.log import trajectory_log, write_log
+from lqrl.experiment import Experiment
+from lqrl.files import staged_folder, write_json
+from lqrl.results import ANALYZE, measure, write_plots
+from lqrl.sim.log import log_trajectory, trajectory_log, write_log
 
 __all__ = ["FILES", "SimulationResult", "simulate"]
 
@@ -37,27 +35,16 @@ FILES = {
 
 @dataclass(frozen=True)
 class SimulationResult:
-    """The run's log, its metrics (`lqrl.analysis.metrics`) and the files written, by kind."""
+    """The run's log, its metrics (`lqrl.results.ANALYZE`) and the files written, by kind."""
 
     log: pd.DataFrame
     metrics: dict[str, float | bool]
     paths: dict[str, Path]
 
 
-def _single_episode(cfg: Config, dtype: torch.dtype) -> tuple[torch.Tensor, LeadProfile]:
-    x0, lead = make_episodes(cfg, dtype=dtype)
-    if lead.batch != 1:
-        profiles = ", ".join(lead.names)
-        raise InputError(
-            f"scenario {cfg.scenario.name!r} has {lead.batch} profiles and a run is one episode: "
-            f"pick one with --profile (profiles: {profiles})"
-        )
-    return x0, lead
-
-
 def simulate(
     controller: Controller,
-    cfg: Config,
+    experiment: Experiment,
     out: str | Path,
     *,
     video: bool = True,
@@ -66,14 +53,15 @@ def simulate(
     progress: bool = True,
     dtype: torch.dtype = torch.float64,
 ) -> SimulationResult:
-    """Run `controller` on one episode of `cfg`'s scenario and write `FILES` into `out`.
+    """Run `controller` on one evaluation episode of `experiment` and write `FILES` into `out`.
 
-    The rollout uses `cfg` as given (shield, duration, seed; float64 by default); the metrics
-    judge the decrease by `cfg`'s candidate, and config.json records `cfg`, so `lqrl analyze`
-    of the log finds them again. `video=False` skips the MP4 and removes one an earlier run left
-    in `out`, so the folder never mixes runs. `size` is the video's (width, height) in px,
-    multiples of 16. Bad input (scenario, profile, an `out` that is a file or cannot be
-    written) raises `InputError` before anything is written.
+    The rollout uses the experiment's plant (shielded or not, as configured) in `dtype`; the
+    metrics are those of the log read back, so `lqrl analyze` of the log gives them again, and
+    config.json records the experiment's config. `video=False` skips the MP4 and removes one an
+    earlier run left in `out`, so the folder never mixes runs. `size` is the video's (width,
+    height) in px, multiples of 16. Bad input (a scenario of several profiles, an `out` that is a
+    file, holds a training run or cannot be written) raises `InputError` before anything is
+    written.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -85,18 +73,25 @@ def simulate(
         )
     if video and (fps < 1 or size[0] % 16 or size[1] % 16):
         raise InputError(f"video: fps must be >= 1 and the size multiples of 16, got {fps}, {size}")
-    x0, lead = _single_episode(cfg, dtype)
-    shield = cfg.lyapunov.shield.enabled
+    x0, lead = experiment.evaluation.draw(dtype=dtype)
+    if lead.batch != 1:
+        profiles = ", ".join(lead.names)
+        raise InputError(
+            f"scenario {experiment.evaluation.name!r} has {lead.batch} profiles and a run is one "
+            f"episode: pick one with --profile (profiles: {profiles})"
+        )
+    plant = experiment.plant
     with torch.no_grad():
-        traj = rollout(controller, x0, lead, cfg, shield=shield)
-    log = trajectory_log(traj, shield=shield)
-    values = log_metrics(log, make_candidate(cfg))
+        traj = rollout(controller, plant, x0, lead)
+    log = trajectory_log(traj, shield=plant.shield is not None)
+    logged = log_trajectory(log)
+    values = measure(logged, ANALYZE, experiment.judges)
 
     with staged_folder(out) as stage:
         write_log(log, stage / FILES["log"])
-        write_plots(log, stage / FILES["plots"])
+        write_plots(logged, stage / FILES["plots"])
         write_json(values, stage / FILES["metrics"])
-        write_json(cfg.model_dump(mode="json"), stage / FILES["config"])
+        write_json(experiment.config.model_dump(mode="json"), stage / FILES["config"])
         if video:
             from lqrl.sim.video import write_video
 

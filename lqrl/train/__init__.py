@@ -1,15 +1,20 @@
 """Training (section III-F): the rollout objective (eq. 9-10), its three gradient estimators
 (autograd, parameter-shift, finite differences) and the trainer behind `lqrl train`."""
 
-from lqrl.train.gradients import METHODS, Gradient, gradient
-from lqrl.train.objective import Summary, episode_objective, objective, summarize
+from lqrl.train.gradients import METHODS, Gradient, compare_methods, gradient
+from lqrl.train.objective import episode_objective, objective
+from lqrl.train.trainer import LOG_COLUMNS, StopReason, TrainResult, evaluate_policy, train
 
 __all__ = [
+    "LOG_COLUMNS",
     "METHODS",
     "Gradient",
-    "Summary",
+    "StopReason",
+    "TrainResult",
+    "compare_methods",
     "episode_objective",
+    "evaluate_policy",
     "gradient",
     "objective",
-    "summarize",
+    "train",
 ]

@@ -11,29 +11,31 @@ gradients).
   Delta_s (`spsa`, 2S + 1 rows), all rows simulated as ONE rollout of K x B episodes
   (`RowBatched`). No backpropagation.
 
-Each returns the gradient as a flat vector [P] in theta's order, J at theta, the unperturbed
-trajectory and the number of circuit evaluations it cost (one per <Z> row).
+The names are one vocabulary with the circuit's (`lqrl.config.GradMethod`,
+`lqrl.quantum.DiffMethod`): `autograd` and `param-shift` run the circuit under the diff method of
+the same name. Each returns the gradient as a flat vector [P] in theta's order, J at theta, the
+unperturbed trajectory and the number of circuit evaluations it cost (one per <Z> row).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from lqrl.config import Config
-from lqrl.envs import LeadProfile, Trajectory
+from lqrl.config import GradMethod
+from lqrl.envs import LeadProfile, Plant, Trajectory
 from lqrl.errors import InputError
 from lqrl.policies import LearnedPolicy, QuantumPolicy, RowBatched
-from lqrl.train.objective import episode_objective, objective, slice_episodes
+from lqrl.quantum import DiffMethod
+from lqrl.train.objective import episode_objective, objective
 
 __all__ = ["METHODS", "Gradient", "compare_methods", "gradient"]
 
-METHODS = ("autograd", "param-shift", "fd")
-_CIRCUIT_DIFF = {"autograd": "backprop", "param-shift": "parameter-shift"}
+METHODS = tuple(GradMethod)
 
 
 @dataclass(frozen=True)
@@ -49,9 +51,9 @@ class Gradient:
 def gradient(
     method: str,
     policy: LearnedPolicy,
+    plant: Plant,
     x0: Tensor,
     lead: LeadProfile,
-    cfg: Config,
     *,
     fd_mode: str = "central",
     fd_step: float = 1e-4,
@@ -60,49 +62,53 @@ def gradient(
 ) -> Gradient:
     """dJ/dtheta at the policy's current theta by `method` (see the module docstring).
 
-    x0 [B, 3] and `lead` are the batch of episodes; `generator` draws SPSA's directions.
+    x0 [B, 3] and `lead` are the batch of episodes on `plant`; `generator` draws SPSA's
+    directions.
     """
     if method not in METHODS:
         raise InputError(f"gradient method must be one of {', '.join(METHODS)}, got {method!r}")
-    if method == "fd":
-        return _finite_differences(policy, x0, lead, cfg, fd_mode, fd_step, spsa_samples, generator)
-    return _backprop(method, policy, x0, lead, cfg)
+    method = GradMethod(method)
+    if method == GradMethod.FD:
+        return _finite_differences(
+            policy, plant, x0, lead, fd_mode, fd_step, spsa_samples, generator
+        )
+    return _backprop(method, policy, plant, x0, lead)
 
 
 def _backprop(
-    method: str, policy: LearnedPolicy, x0: Tensor, lead: LeadProfile, cfg: Config
+    method: GradMethod, policy: LearnedPolicy, plant: Plant, x0: Tensor, lead: LeadProfile
 ) -> Gradient:
     steps, batch = lead.steps, x0.shape[0]
     if isinstance(policy, QuantumPolicy):
         previous = policy.vqc.diff_method
-        policy.vqc.diff_method = _CIRCUIT_DIFF[method]
+        policy.vqc.diff_method = DiffMethod(method.value)
         try:
-            J, traj = objective(policy, x0, lead, cfg)
+            J, traj = objective(policy, plant, x0, lead)
             grads = torch.autograd.grad(J, [p for _, p in policy.theta_parameters()])
         finally:
             policy.vqc.diff_method = previous
         evals = steps * batch
-        if method == "param-shift":
+        if method == GradMethod.PARAM_SHIFT:
             k_w, k_phi = policy.vqc.weights.numel(), policy.vqc.n_qubits
             # Every step shifts each weight twice per episode; from the second step on the
             # state depends on theta, so each encoding angle is shifted too (the first step's
             # state x0 is a constant and needs no input gradient).
             evals += batch * 2 * (k_w + (steps - 1) * (k_w + k_phi))
-    elif method == "param-shift":
+    elif method == GradMethod.PARAM_SHIFT:
         raise InputError("--grad param-shift differentiates a circuit; the mlp policy has none")
     else:
-        J, traj = objective(policy, x0, lead, cfg)
+        J, traj = objective(policy, plant, x0, lead)
         grads = torch.autograd.grad(J, [p for _, p in policy.theta_parameters()])
         evals = 0
     flat = torch.cat([g.reshape(-1) for g in grads])
-    return Gradient(flat, float(J.detach()), _detached(traj), evals)
+    return Gradient(flat, float(J.detach()), traj.detach(), evals)
 
 
 def _finite_differences(
     policy: LearnedPolicy,
+    plant: Plant,
     x0: Tensor,
     lead: LeadProfile,
-    cfg: Config,
     mode: str,
     step: float,
     samples: int,
@@ -123,9 +129,9 @@ def _finite_differences(
     with torch.no_grad():
         _, traj = objective(
             RowBatched(policy, rows),
+            plant,
             x0.repeat(k, 1),
             lead.select(torch.arange(k * batch) % batch),
-            cfg,
         )
         per_row = episode_objective(traj).reshape(k, batch).mean(1)
     m = directions.shape[0]
@@ -134,26 +140,14 @@ def _finite_differences(
     # (Delta_s has +-1 entries, so 1/Delta = Delta).
     grad = slopes if mode == "central" else (slopes[:, None] * directions).mean(0)
     evals = k * batch * lead.steps if isinstance(policy, QuantumPolicy) else 0
-    centre = slice_episodes(traj, slice(0, batch))
-    return Gradient(grad, float(per_row[0]), centre, evals)
-
-
-def _detached(traj: Trajectory) -> Trajectory:
-    return replace(
-        traj,
-        **{
-            f.name: getattr(traj, f.name).detach()
-            for f in fields(traj)
-            if isinstance(getattr(traj, f.name), Tensor)
-        },
-    )
+    return Gradient(grad, float(per_row[0]), traj.select(slice(0, batch)), evals)
 
 
 def compare_methods(
     policy: LearnedPolicy,
+    plant: Plant,
     x0: Tensor,
     lead: LeadProfile,
-    cfg: Config,
     *,
     fd_step: float = 1e-4,
 ) -> list[dict[str, Any]]:
@@ -163,21 +157,23 @@ def compare_methods(
     to autograd's largest component (max_i |g_i - g_ref,i| / max_i |g_ref,i|), wall time [s]
     and circuit evaluations. param-shift is left out for a policy without a circuit.
     """
-    methods = [m for m in METHODS if m != "param-shift" or isinstance(policy, QuantumPolicy)]
+    methods = [
+        m for m in METHODS if m != GradMethod.PARAM_SHIFT or isinstance(policy, QuantumPolicy)
+    ]
     # One untimed pass first, so no method's wall time carries the first call's set-up cost.
     for method in methods:
-        gradient(method, policy, x0, lead, cfg, fd_step=fd_step)
+        gradient(method, policy, plant, x0, lead, fd_step=fd_step)
     rows, reference = [], None
     for method in methods:
         start = time.perf_counter()
-        result = gradient(method, policy, x0, lead, cfg, fd_step=fd_step)
+        result = gradient(method, policy, plant, x0, lead, fd_step=fd_step)
         wall = time.perf_counter() - start
         reference = result.grad if reference is None else reference
         scale = float(reference.abs().max())
         deviation = float((result.grad - reference).abs().max())
         rows.append(
             {
-                "method": method,
+                "method": str(method),
                 "J": result.J,
                 "grad_norm": float(result.grad.norm()),
                 "max_rel_diff": deviation / scale if scale > 0 else deviation,

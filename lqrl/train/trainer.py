@@ -6,26 +6,25 @@ directions), rolls them out together for `train.duration` s, estimates dJ/dtheta
 `train.grad` and takes one Adam or SGD (eq. 16) step that increases J, the gradient's norm
 clipped to `train.clip`.
 
-Outputs in the run directory, each written to a temporary name and renamed:
-`agent.npy` (theta, float64), `agent.pt` (the resumable checkpoint: policy and optimiser state
-dicts, generator state, resolved config, seed, gradient method, package version, git commit,
-the log so far; read with weights_only=True), `training_log.csv` (one row per episode) and
-`config.json` (the resolved config). A checkpoint is written after every episode, so the files
-on disk are always those of the last complete one: a non-finite J or gradient stops training
-and leaves them as they are, Ctrl-C leaves a checkpoint that `resume=True` continues to the
-same result as an uninterrupted run.
+Outputs in the run directory, each written to a temporary name and renamed (`lqrl.agents`):
+`agent.npy` (theta, float64), `agent.pt` (the resumable checkpoint: theta, optimiser state,
+generator state, resolved config, seed, gradient method, package version, git commit, the log so
+far; read with weights_only=True), `training_log.csv` (one row per episode) and `config.json`
+(the resolved config). A checkpoint is written after every episode, so the files on disk are
+always those of the last complete one: a non-finite J or gradient stops training and leaves them
+as they are, Ctrl-C leaves a checkpoint that `resume=True` continues to the same result as an
+uninterrupted run. Why training stopped is a `StopReason`.
 """
 
 from __future__ import annotations
 
 import copy
 import math
-import pickle
 import subprocess
 import time
-import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -34,26 +33,25 @@ import torch
 from tqdm import tqdm
 
 from lqrl import __version__
-from lqrl.config import Config, config_from_dict
-from lqrl.envs import evaluate, make_episodes
+from lqrl.agents import (
+    CHECKPOINT_FORMAT,
+    DTYPES,
+    load_checkpoint,
+    policy_from_checkpoint,
+    save_checkpoint,
+    save_theta,
+)
+from lqrl.config import Config, GradMethod
 from lqrl.errors import InputError
+from lqrl.experiment import Experiment
 from lqrl.files import atomic_path
-from lqrl.policies import LearnedPolicy, LQRController, ZeroController, make_policy
+from lqrl.policies import LearnedPolicy
+from lqrl.quantum import DiffMethod
+from lqrl.results import evaluate, measure
 from lqrl.train.gradients import gradient
-from lqrl.train.objective import summarize
 
-__all__ = [
-    "CHECKPOINT_FORMAT",
-    "LOG_COLUMNS",
-    "TrainResult",
-    "evaluate_policy",
-    "load_agent",
-    "load_checkpoint",
-    "train",
-    "training_config",
-]
+__all__ = ["LOG_COLUMNS", "StopReason", "TrainResult", "evaluate_policy", "train"]
 
-CHECKPOINT_FORMAT = "lqrl-agent/1"
 LOG_COLUMNS = (
     "episode",
     "J",
@@ -65,35 +63,45 @@ LOG_COLUMNS = (
     "wall_s",
     "circuit_evals",
 )
-"""training_log.csv: per episode, at theta before its update and as batch means: J (eq. 10),
-return (sum r_t), L_stab (sum of eq. 8), the share of steps violating the decrease condition,
-RMSE_z [m], the gradient's norm before clipping; wall_s [s] and circuit_evals run totals."""
+"""training_log.csv: per episode, at theta before its update, over the episode's batch: J (eq. 10)
+and the metrics `return`, `L_stab`, `violation_share` and `rmse_z` (`lqrl.results.METRICS`), the
+gradient's norm before clipping; wall_s [s] and circuit_evals run totals."""
 
-_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+_MEASURED = ("return", "L_stab", "violation_share", "rmse_z")
+
+
+class StopReason(Enum):
+    """Why `train` returned."""
+
+    COMPLETED = "completed"
+    """Every configured episode ran."""
+    INTERRUPTED = "interrupted"
+    """Ctrl-C: the files hold the last complete episode; `--resume` continues."""
+    NOT_FINITE = "not finite"
+    """J or its gradient was NaN or Inf: the files hold the last good episode."""
 
 
 @dataclass(frozen=True)
 class TrainResult:
-    """The trained policy, its log, the resolved config and why training stopped early (None:
-    it ran every episode; otherwise a one-line reason)."""
+    """The trained policy, its log, the resolved config, why training stopped and, unless it
+    completed, a one-line account of it."""
 
     policy: LearnedPolicy
     log: pd.DataFrame
     config: Config
-    stopped: str | None
+    stop: StopReason
+    note: str | None = None
 
 
-def training_config(cfg: Config) -> Config:
-    """The config of training episodes: `train.init` and `train.duration` in the plant's place."""
-    data = cfg.model_dump()
-    if cfg.train.init is not None:
-        data["plant"]["init"]["ranges"] = data["train"]["init"]
-    if cfg.train.duration is not None:
-        data["plant"]["duration"] = cfg.train.duration
-    try:
-        return config_from_dict(data)
-    except InputError as err:
-        raise InputError(f"train.init/train.duration as the plant's: {err}") from None
+def evaluate_policy(
+    policy: LearnedPolicy, experiment: Experiment, device: str = "cpu"
+) -> list[dict[str, Any]]:
+    """`lqrl.results.evaluate` rows for the policy ("lqrl"), the LQR and the zero controller
+    on the experiment's evaluation episodes and plant."""
+    x0, lead = experiment.evaluation.draw(dtype=policy.dtype, device=device)
+    controllers = {"lqrl": policy, "lqr": experiment.controller("lqr")}
+    controllers["zero"] = experiment.controller("zero")
+    return evaluate(controllers, experiment.plant, x0, lead, experiment.judges)
 
 
 def _git_commit() -> str | None:
@@ -111,77 +119,20 @@ def _git_commit() -> str | None:
     return done.stdout.strip() or None
 
 
-def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
+def _write_text(path: Path, text: str) -> None:
     try:
         with atomic_path(path) as tmp:
-            write(tmp)
+            tmp.write_text(text, encoding="utf-8")
     except OSError as err:
         raise InputError(f"{path}: cannot write ({err.strerror or err})") from None
 
 
 def _write_run(out: Path, checkpoint: dict[str, Any], policy: LearnedPolicy) -> None:
     """agent.pt, agent.npy and training_log.csv of one checkpoint (the policy holds its theta)."""
-    _write_atomic(out / "agent.pt", lambda p: torch.save(checkpoint, p))
-    policy.save(out / "agent.npy")
+    save_checkpoint(checkpoint, out / "agent.pt")
+    save_theta(policy, out / "agent.npy")
     log = pd.DataFrame(checkpoint["log"], columns=list(LOG_COLUMNS))
-    _write_atomic(out / "training_log.csv", lambda p: log.to_csv(p, index=False))
-
-
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """An agent.pt written by `train` (weights_only=True); anything else is an `InputError`."""
-    path = Path(path)
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such checkpoint") from None
-    except (
-        OSError,
-        RuntimeError,
-        EOFError,
-        ValueError,
-        # A non-zip file goes to the legacy unpickler, which fails in whatever way its bytes
-        # happen to lead it: an unknown opcode, a missing memo key, a bad index.
-        KeyError,
-        IndexError,
-        TypeError,
-        pickle.UnpicklingError,
-        zipfile.BadZipFile,
-    ):
-        raise InputError(f"{path}: not a readable lqrl checkpoint (truncated or foreign)") from None
-    if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
-        raise InputError(f"{path}: not an lqrl agent checkpoint (expected {CHECKPOINT_FORMAT})")
-    return checkpoint
-
-
-def _policy_from_checkpoint(
-    checkpoint: dict[str, Any], path: Path, device: str = "cpu"
-) -> tuple[LearnedPolicy, Config]:
-    cfg = config_from_dict(checkpoint["config"])
-    policy = make_policy(cfg, dtype=_DTYPES[cfg.train.dtype]).to(device)
-    try:
-        policy.load_state_dict(checkpoint["policy"])
-    except (KeyError, RuntimeError) as err:
-        reason = str(err).splitlines()[0]
-        raise InputError(f"{path}: policy state does not match its config ({reason})") from None
-    return policy, cfg
-
-
-def load_agent(path: str | Path, device: str = "cpu") -> tuple[LearnedPolicy, Config]:
-    """The trained policy and its config from a run directory or its agent.pt."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "agent.pt"
-    return _policy_from_checkpoint(load_checkpoint(path), path, device)
-
-
-def evaluate_policy(
-    policy: LearnedPolicy, cfg: Config, device: str = "cpu"
-) -> list[dict[str, Any]]:
-    """`lqrl.envs.evaluate` rows for the policy, the LQR and the zero controller on the
-    configured evaluation episodes (`plant.init`, `scenario`; one episode unless ranges)."""
-    x0, lead = make_episodes(cfg, dtype=policy.theta().dtype, device=device)
-    controllers = {"lqrl": policy, "lqr": LQRController(cfg), "zero": ZeroController()}
-    return evaluate(controllers, x0, lead, cfg)
+    _write_text(out / "training_log.csv", log.to_csv(index=False))
 
 
 def _check_resumable(cfg: Config, saved: Config, path: Path) -> None:
@@ -222,16 +173,17 @@ def train(
     """
     tc = cfg.train
     method = tc.grad
-    if method == "param-shift" and cfg.policy.kind != "quantum":
+    if method == GradMethod.PARAM_SHIFT and cfg.policy.kind != "quantum":
         raise InputError(
             "train.grad=param-shift differentiates a circuit; policy.kind=mlp has none"
         )
-    dtype = _DTYPES[tc.dtype]
-    episodes_cfg = training_config(cfg)
-    # Bad scenario settings (an unreadable CSV, a batch that does not tile the recordings)
-    # surface here, before anything is written; a throwaway generator keeps the run's draws.
+    dtype = DTYPES[tc.dtype]
+    experiment = Experiment(cfg)
+    plant, episodes = experiment.plant_with(shield=False), experiment.training
+    # A batch that does not tile the recordings surfaces here, before anything is written; a
+    # throwaway generator keeps the run's draws.
     try:
-        make_episodes(episodes_cfg, tc.batch, torch.Generator().manual_seed(0), dtype)
+        episodes.draw(tc.batch, torch.Generator().manual_seed(0), dtype)
     except InputError as err:
         raise InputError(f"train.batch / scenario: {err}") from None
     out_dir = Path(out) if out is not None else None
@@ -243,8 +195,8 @@ def train(
         raise InputError(f"{out_dir}: already holds a run; pass --resume or choose another --out")
 
     generator = torch.Generator().manual_seed(tc.seed)
-    diff_method = "parameter-shift" if method == "param-shift" else "backprop"
-    policy = make_policy(cfg, diff_method=diff_method, dtype=dtype, generator=generator).to(device)
+    circuit = DiffMethod.PARAM_SHIFT if method == GradMethod.PARAM_SHIFT else DiffMethod.AUTOGRAD
+    policy = experiment.policy(diff_method=circuit, dtype=dtype, generator=generator).to(device)
     params = [p for _, p in policy.theta_parameters()]
     if tc.optimizer == "adam":
         optimizer: torch.optim.Optimizer = torch.optim.Adam(params, lr=tc.lr)
@@ -255,7 +207,7 @@ def train(
         "format": CHECKPOINT_FORMAT,
         "version": __version__,
         "git_commit": _git_commit(),
-        "method": method,
+        "method": str(method),
         "seed": tc.seed,
         "config": cfg.model_dump(mode="json"),
     }
@@ -265,9 +217,9 @@ def train(
         if out_dir is None:
             raise InputError("--resume needs --out, the run directory to continue")
         saved = load_checkpoint(out_dir / "agent.pt")
-        _, saved_cfg = _policy_from_checkpoint(saved, out_dir / "agent.pt", device)
+        saved_policy, saved_cfg = policy_from_checkpoint(saved, out_dir / "agent.pt")
         _check_resumable(cfg, saved_cfg, out_dir / "agent.pt")
-        policy.load_state_dict(saved["policy"])
+        policy.set_theta(saved_policy.theta())
         optimizer.load_state_dict(saved["optimizer"])
         generator.set_state(saved["generator"])
         rows = list(saved["log"])
@@ -279,7 +231,6 @@ def train(
             **checkpoint,
             "episode": episode,
             "theta": policy.theta().cpu(),
-            "policy": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
             "optimizer": copy.deepcopy(optimizer.state_dict()),
             "generator": generator.get_state(),
             "log": copy.deepcopy(rows),
@@ -292,13 +243,12 @@ def train(
             out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise InputError(f"--out {out_dir}: cannot create ({err.strerror or err})") from None
-        text = cfg.model_dump_json(indent=2) + "\n"
-        _write_atomic(out_dir / "config.json", lambda p: p.write_text(text, encoding="utf-8"))
+        _write_text(out_dir / "config.json", cfg.model_dump_json(indent=2) + "\n")
     good = snapshot(start, wall_before)
     if out_dir is not None and not resume:
         _write_run(out_dir, good, policy)
 
-    stopped: str | None = None
+    stop, note = StopReason.COMPLETED, None
     began = time.perf_counter()
     bar = tqdm(
         total=tc.episodes,
@@ -309,40 +259,36 @@ def train(
     )
     try:
         for episode in range(start, tc.episodes):
-            x0, lead = make_episodes(episodes_cfg, tc.batch, generator, dtype, device)
+            x0, lead = episodes.draw(tc.batch, generator, dtype, device)
             est = gradient(
                 method,
                 policy,
+                plant,
                 x0,
                 lead,
-                episodes_cfg,
                 fd_mode=tc.fd_mode,
                 fd_step=tc.fd_step,
                 spsa_samples=tc.spsa_samples,
                 generator=generator,
             )
-            norm = float(est.grad.norm())
+            # The optimisers minimise: descend -J.
+            for p, g in zip(params, policy.unflatten(est.grad), strict=True):
+                p.grad = -g
+            norm = float(torch.nn.utils.clip_grad_norm_(params, tc.clip or math.inf))
             if not (math.isfinite(est.J) and math.isfinite(norm)):
-                stopped = (
+                stop = StopReason.NOT_FINITE
+                note = (
                     f"episode {episode + 1}: J = {est.J} or its gradient (norm {norm}) is not "
                     f"finite; stopped, keeping the checkpoint of episode {episode}"
                 )
                 break
-            scale = 1.0 if tc.clip is None or norm <= tc.clip else tc.clip / norm
-            optimizer.zero_grad(set_to_none=False)
-            # The optimisers minimise: descend -J.
-            for p, g in zip(params, policy.unflatten(est.grad[None]), strict=True):
-                p.grad = -scale * g[0]
             optimizer.step()
             evals += est.circuit_evals
-            summary = summarize(est.traj, episodes_cfg)
+            measured = measure(est.traj, _MEASURED, experiment.judges)
             row = {
                 "episode": episode + 1,
-                "J": summary.J,
-                "return": summary.ret,
-                "L_stab": summary.stab,
-                "violation_share": summary.violation,
-                "rmse_z": summary.rmse_z,
+                "J": est.J,
+                **measured,
                 "grad_norm": norm,
                 "wall_s": wall_before + time.perf_counter() - began,
                 "circuit_evals": evals,
@@ -352,17 +298,18 @@ def train(
             if out_dir is not None:
                 _write_run(out_dir, good, policy)
             bar.update()
-            bar.set_postfix(J=f"{summary.J:.4g}", rmse_z=f"{summary.rmse_z:.3g}")
+            bar.set_postfix(J=f"{est.J:.4g}", rmse_z=f"{measured['rmse_z']:.3g}")
             if on_episode is not None:
                 on_episode(episode + 1, row)
     except KeyboardInterrupt:
-        stopped = f"interrupted after episode {good['episode']}; continue with --resume"
+        stop = StopReason.INTERRUPTED
+        note = f"interrupted after episode {good['episode']}; continue with --resume"
         # An interrupt inside an update may leave theta half-stepped: back to the last good one,
         # and rewrite the files as one set (the interrupt may have come between two of them).
-        policy.load_state_dict(good["policy"])
+        policy.set_theta(good["theta"])
         if out_dir is not None:
             _write_run(out_dir, good, policy)
     finally:
         bar.close()
     log = pd.DataFrame(good["log"], columns=list(LOG_COLUMNS))
-    return TrainResult(policy=policy, log=log, config=cfg, stopped=stopped)
+    return TrainResult(policy=policy, log=log, config=cfg, stop=stop, note=note)

@@ -7,7 +7,8 @@ from gymnasium.utils.env_checker import check_env
 
 import lqrl.envs
 from lqrl.config import Config, apply_overrides
-from lqrl.envs.gym_env import ACCEnv
+from lqrl.envs.render import EGO_COLOR, LEAD_COLOR
+from lqrl.experiment import make_env
 
 
 def test_registered_and_passes_check_env() -> None:
@@ -21,7 +22,7 @@ def test_registered_and_passes_check_env() -> None:
 
 def test_reset_is_deterministic_in_the_seed() -> None:
     cfg = apply_overrides(Config(), ["scenario.name=random", "plant.init.ranges.z0=[-3, 3]"])
-    env = ACCEnv(cfg)
+    env = make_env(cfg)
 
     def run(seed: int) -> list[float]:
         obs, _ = env.reset(seed=seed)
@@ -36,7 +37,7 @@ def test_reset_is_deterministic_in_the_seed() -> None:
 
 
 def test_action_rescaling_reward_and_info() -> None:
-    env = ACCEnv(apply_overrides(Config(), ["lyapunov.candidate=paper"]))
+    env = make_env(apply_overrides(Config(), ["lyapunov.candidate=paper"]))
     obs, info = env.reset(seed=0, options={"x0": [1.0, 0.5, 20.0]})
     np.testing.assert_allclose(obs, [1.0, 0.5, 20.0])
     assert info["d"] == pytest.approx(1.0 + 5.0 + 1.2 * 20.0)
@@ -49,14 +50,14 @@ def test_action_rescaling_reward_and_info() -> None:
 
 
 def test_episode_ends_on_collision_or_at_the_end() -> None:
-    env = ACCEnv(apply_overrides(Config(), ["scenario.name=hard-brake"]))
+    env = make_env(apply_overrides(Config(), ["scenario.name=hard-brake"]))
     env.reset(seed=1)
     for _ in range(600):
         *_, terminated, truncated, info = env.step(np.array([0.0], dtype=np.float32))
         if terminated or truncated:
             break
     assert terminated and info["collided"] and info["d"] <= 0
-    env = ACCEnv()
+    env = make_env()
     env.reset(seed=0)
     steps = 0
     while True:
@@ -67,9 +68,24 @@ def test_episode_ends_on_collision_or_at_the_end() -> None:
     assert truncated and not terminated and steps == 600
 
 
-def test_render_rgb_array() -> None:
-    env = ACCEnv(render_mode="rgb_array")
-    env.reset(seed=0)
+def _car_columns(frame: np.ndarray, color: tuple[int, int, int]) -> np.ndarray:
+    return np.nonzero((frame == color).all(-1).any(0))[0]
+
+
+def test_render_draws_the_scene_with_the_video_renderer() -> None:
+    """The same picture as the video: ego and lead in their colours, the lead ahead by the gap
+    to the renderer's scale, and the gap shrinking on screen as the ego closes in."""
+    env = make_env(render_mode="rgb_array")
+    _, info = env.reset(seed=0, options={"x0": [0.0, -3.0, 20.0]})
     frame = env.render()
-    assert frame.shape == (120, 480, 3) and frame.dtype == np.uint8
-    assert (frame == (40, 90, 220)).all(-1).any() and (frame == (40, 200, 80)).all(-1).any()
+    assert frame.shape == (128, 480, 3) and frame.dtype == np.uint8
+    ego, lead = _car_columns(frame, EGO_COLOR), _car_columns(frame, LEAD_COLOR)
+    scale = env._renderer.scale
+    assert lead.min() - ego.max() - 1 == pytest.approx(info["d"] * scale, abs=1.5)
+    for _ in range(40):
+        *_, info = env.step(np.array([0.0], dtype=np.float32))
+    later = env.render()
+    closer = _car_columns(later, LEAD_COLOR).min() - _car_columns(later, EGO_COLOR).max() - 1
+    assert closer == pytest.approx(info["d"] * scale, abs=1.5)
+    assert closer < lead.min() - ego.max() - 1
+    assert make_env().render() is None

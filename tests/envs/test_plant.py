@@ -5,8 +5,10 @@ import pytest
 import torch
 
 from lqrl.config import Config, apply_overrides
-from lqrl.envs import make_episodes, paper_lead, rollout
-from lqrl.policies import Controller, LinearController, LQRController, ZeroController
+from lqrl.control import LinearController, LQRController, MemorylessController, ZeroController
+from lqrl.envs import paper_lead, rollout
+from lqrl.experiment import Experiment
+from tests.helpers import episodes, metric, run
 
 # The paper's own candidate (eq. 5-8); the embedded default uses the certified one.
 PAPER = apply_overrides(Config(), ["lyapunov.candidate=paper"])
@@ -14,7 +16,7 @@ PAPER = apply_overrides(Config(), ["lyapunov.candidate=paper"])
 F64 = torch.float64
 
 
-class _Constant(Controller):
+class _Constant(MemorylessController):
     def __init__(self, u: float) -> None:
         super().__init__()
         self.u = u
@@ -24,7 +26,7 @@ class _Constant(Controller):
 
 
 def _constant_lead(cfg: Config, a_l: float):
-    x0, lead = make_episodes(cfg, dtype=F64)
+    _, x0, lead = episodes(cfg)
     return x0, type(lead)(
         dt=lead.dt, a_l=torch.full_like(lead.a_l, a_l), v_l=None, valid=lead.valid, names=lead.names
     )
@@ -39,7 +41,7 @@ def test_euler_equals_analytic_solution_to_first_order(dt: float) -> None:
     )
     u, a_l, h = 0.3, -0.4, 1.2
     x0, lead = _constant_lead(cfg, a_l)
-    traj = rollout(_Constant(u), x0, lead, cfg)
+    traj = rollout(_Constant(u), Experiment(cfg).plant, x0, lead)
     t = lead.steps * dt
     z_exact = 1.5 + (2.0 - h * u) * t + (a_l - u) * t**2 / 2
     assert not bool(traj.collided.any())
@@ -50,9 +52,7 @@ def test_euler_equals_analytic_solution_to_first_order(dt: float) -> None:
 
 
 def test_state_is_eq_1() -> None:
-    cfg = PAPER
-    x0, lead = make_episodes(apply_overrides(cfg, ["scenario.name=random"]), batch=4, dtype=F64)
-    traj = rollout(LinearController(0.5, 0.5), x0, lead, cfg)
+    traj = run(LinearController(0.5, 0.5), apply_overrides(PAPER, ["scenario.name=random"]), 4)
     torch.testing.assert_close(traj.z, traj.d - (5.0 + 1.2 * traj.v_e))
     torch.testing.assert_close(traj.v_r, traj.v_l - traj.v_e)
     torch.testing.assert_close(traj.t[:, 0], torch.arange(600, dtype=F64) * 0.05)
@@ -69,21 +69,22 @@ def test_batch_equals_loop() -> None:
             "lyapunov.shield.enabled=true",
         ],
     )
-    x0, lead = make_episodes(cfg, batch=5, dtype=F64)
-    batched = rollout(LinearController(0.8, 0.9), x0, lead, cfg)
+    experiment, x0, lead = episodes(cfg, 5)
+    plant = experiment.plant
+    batched = rollout(LinearController(0.8, 0.9), plant, x0, lead)
     for i in range(5):
-        single = rollout(LinearController(0.8, 0.9), x0[[i]], lead.select(i), cfg)
+        single = rollout(LinearController(0.8, 0.9), plant, x0[[i]], lead.select(i))
         for name in ("z", "v_r", "v_e", "u", "a_l", "V", "V_dot", "reward", "shield_active"):
             torch.testing.assert_close(getattr(single, name)[:, 0], getattr(batched, name)[:, i])
 
 
 def test_rollout_is_differentiable_in_gains_and_initial_state() -> None:
     cfg = apply_overrides(PAPER, ["plant.duration=10", "plant.init.z0=2"])
-    x0, lead = make_episodes(cfg, dtype=F64)
+    experiment, x0, lead = episodes(cfg)
     gains = torch.tensor([0.5, 0.7], dtype=F64, requires_grad=True)
     x0 = x0.clone().requires_grad_()
 
-    class Linear(Controller):
+    class Linear(MemorylessController):
         def __init__(self, k: torch.Tensor) -> None:
             super().__init__()
             self.k = k
@@ -92,7 +93,7 @@ def test_rollout_is_differentiable_in_gains_and_initial_state() -> None:
             return x[..., 0] * self.k[0] + x[..., 1] * self.k[1]
 
     def objective(k: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
-        traj = rollout(Linear(k), start, lead, cfg)
+        traj = rollout(Linear(k), experiment.plant, start, lead)
         return traj.returns().sum() - traj.penalty.sum()
 
     dk, dx = torch.autograd.grad(objective(gains, x0), (gains, x0))
@@ -112,17 +113,15 @@ def test_rollout_is_differentiable_in_gains_and_initial_state() -> None:
 
 
 def test_float32_follows_x0() -> None:
-    cfg = PAPER
-    x0, lead = make_episodes(cfg)
-    traj = rollout(LQRController(cfg), x0, lead, cfg)
+    experiment = Experiment(PAPER)
+    traj = run(LQRController(experiment.lqr), PAPER, dtype=torch.float32)
     assert traj.z.dtype == torch.float32 and traj.z.shape == (600, 1)
-    assert traj.rmse_z().item() == pytest.approx(0.0217, abs=2e-4)
+    assert metric(traj, "rmse_z") == pytest.approx(0.0217, abs=2e-4)
 
 
 def test_speeds_never_go_below_zero() -> None:
     cfg = apply_overrides(PAPER, ["scenario.name=hard-brake", "plant.duration=40"])
-    x0, lead = make_episodes(cfg, batch=8, dtype=F64)
-    traj = rollout(_Constant(-3.0), x0, lead, cfg)
+    traj = run(_Constant(-3.0), cfg, 8)
     assert traj.v_l.min().item() == 0.0 and traj.v_e.min().item() == 0.0
     stopped = traj.v_l == 0
     assert bool((traj.a_l[stopped] == 0).all())  # a stopped lead stays stopped
@@ -131,8 +130,7 @@ def test_speeds_never_go_below_zero() -> None:
 
 def test_collision_is_flagged_and_freezes_the_episode() -> None:
     cfg = apply_overrides(PAPER, ["scenario.name=hard-brake"])
-    x0, lead = make_episodes(cfg, batch=4, dtype=F64)
-    traj = rollout(ZeroController(), x0, lead, cfg)
+    traj = run(ZeroController(), cfg, 4)
     assert bool(traj.collided[-1].all())
     for i in range(4):
         k = int(torch.nonzero(traj.collided[:, i])[0])
@@ -141,13 +139,12 @@ def test_collision_is_flagged_and_freezes_the_episode() -> None:
         assert not traj.alive[k + 1 :, i].any()
         assert bool((traj.reward[k + 1 :, i] == -cfg.reward.collision_penalty).all())
         assert bool((traj.penalty[k + 1 :, i] == 0).all())
-    assert bool((traj.min_gap() <= 0).all())
+    assert bool((torch.minimum(traj.d.min(0).values, traj.d_final) <= 0).all())
+    assert metric(traj, "min_gap") <= 0 and metric(traj, "collisions") == 4
 
 
 def test_reward_is_eq_9_with_jerk() -> None:
-    cfg = apply_overrides(PAPER, ["reward.w_j=0.5"])
-    x0, lead = make_episodes(cfg, dtype=F64)
-    traj = rollout(LinearController(1.0, 1.0), x0, lead, cfg)
+    traj = run(LinearController(1.0, 1.0), apply_overrides(PAPER, ["reward.w_j=0.5"]))
     u = traj.u[:, 0]
     u_prev = torch.cat((torch.zeros(1, dtype=F64), u[:-1]))
     expected = -(traj.z[:, 0] ** 2 + 0.1 * u**2 + 0.5 * (u - u_prev) ** 2)
@@ -158,11 +155,10 @@ def test_zero_control_and_lqr_reproduce_the_quoted_figures() -> None:
     """Paper scenario, 30 s, dt 0.05, v0 20, z0 = v_r0 = 0, w_z 1, w_a 0.1 (the issue's figures,
     computed independently): zero control RMSE_z 41.27 m; LQR 0.022 m, return -32.9."""
     cfg = PAPER
-    x0, lead = make_episodes(cfg, dtype=F64)
-    zero = rollout(ZeroController(), x0, lead, cfg)
-    assert zero.rmse_z().item() == pytest.approx(41.27, abs=0.05)
-    lqr = rollout(LQRController(cfg), x0, lead, cfg)
-    assert lqr.rmse_z().item() == pytest.approx(0.022, abs=5e-4)
+    zero = run(ZeroController(), cfg)
+    assert metric(zero, "rmse_z") == pytest.approx(41.27, abs=0.05)
+    lqr = run(LQRController(Experiment(cfg).lqr), cfg)
+    assert metric(lqr, "rmse_z") == pytest.approx(0.022, abs=5e-4)
     assert lqr.returns().item() == pytest.approx(-32.9, abs=0.05)
     assert not bool(lqr.collided.any())
 
@@ -189,9 +185,8 @@ def test_no_controller_beats_the_preview_optimum() -> None:
     cfg = PAPER
     best = _preview_optimum(cfg)
     assert best == pytest.approx(-32.16, abs=0.01)
-    x0, lead = make_episodes(cfg, dtype=F64)
-    cth = rollout(LinearController(0.5 / 1.2, 1 / 1.2), x0, lead, cfg)
-    assert cth.rmse_z().item() < 1e-9
+    cth = run(LinearController(0.5 / 1.2, 1 / 1.2), cfg)
+    assert metric(cth, "rmse_z") < 1e-9
     assert cth.returns().item() == pytest.approx(-32.6, abs=0.05)
     for gains in [(2.83, 0.76), (0.4, 0.8), (3.0, 1.0), (0.5 / 1.2, 1 / 1.2)]:
-        assert rollout(LinearController(*gains), x0, lead, cfg).returns().item() < best
+        assert run(LinearController(*gains), cfg).returns().item() < best

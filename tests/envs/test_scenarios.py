@@ -8,12 +8,13 @@ import pytest
 import torch
 
 from lqrl.config import Config, apply_overrides
-from lqrl.envs import SCENARIOS, load_recordings, make_episodes, ngsim_recordings, rollout
+from lqrl.control import LQRController, MemorylessController
+from lqrl.envs import SCENARIOS, load_recordings, ngsim_recordings, rollout
 from lqrl.errors import InputError
-from lqrl.policies import Controller, LQRController
+from lqrl.experiment import Experiment
 
 
-class _Brake(Controller):
+class _Brake(MemorylessController):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.full_like(x[..., 0], -3.0)
 
@@ -23,7 +24,19 @@ F64 = torch.float64
 
 def _episodes(name: str, batch: int | None = 16, *extra: str):
     cfg = apply_overrides(Config(), [f"scenario.name={name}", *extra])
-    return cfg, *make_episodes(cfg, batch=batch, dtype=F64)
+    return cfg, *Experiment(cfg).evaluation.draw(batch, dtype=F64)
+
+
+def _draw(cfg: Config, batch: int | None):
+    return Experiment(cfg).evaluation.draw(batch, dtype=F64)
+
+
+def _rollout(controller, cfg: Config, x0, lead):
+    return rollout(controller, Experiment(cfg).plant, x0, lead)
+
+
+def _lqr(cfg: Config) -> LQRController:
+    return LQRController(Experiment(cfg).lqr)
 
 
 def test_paper_lead_is_eq_17() -> None:
@@ -38,9 +51,9 @@ def test_synthetic_scenarios_are_plausible_and_seeded(name: str) -> None:
     cfg, _, lead = _episodes(name)
     assert lead.a_l.shape == (600, 16) and lead.v_l is None and bool(lead.valid.all())
     assert lead.a_l.abs().max().item() <= 5.0  # within what a car can do
-    again = make_episodes(cfg, batch=16, dtype=F64)[1]
+    again = _draw(cfg, 16)[1]
     torch.testing.assert_close(again.a_l, lead.a_l)
-    other = make_episodes(apply_overrides(cfg, ["scenario.seed=1"]), batch=16, dtype=F64)[1]
+    other = _draw(apply_overrides(cfg, ["scenario.seed=1"]), 16)[1]
     if name in ("hard-brake", "random"):
         assert not torch.equal(other.a_l, lead.a_l)
         assert not torch.equal(lead.a_l[:, 0], lead.a_l[:, 1])  # episodes differ
@@ -50,14 +63,14 @@ def test_hard_brake_stops_the_lead_within_the_configured_deceleration() -> None:
     cfg, x0, lead = _episodes("hard-brake", 64)
     decel = -lead.a_l.min(0).values
     assert decel.min().item() >= 3.0 and decel.max().item() <= 5.0
-    stopped = rollout(_Brake(), x0, lead, cfg)  # brakes at once: no collision, so nothing frozen
+    stopped = _rollout(_Brake(), cfg, x0, lead)  # brakes at once: no collision, so nothing frozen
     assert not bool(stopped.collided.any())
     assert bool((stopped.v_l[-1] == 0).all())  # every lead has come to a stop and stays
 
 
 def test_stop_and_go_reaches_a_stop_and_returns() -> None:
     cfg, x0, lead = _episodes("stop-and-go", 1, "plant.duration=32")
-    traj = rollout(LQRController(cfg), x0, lead, cfg)
+    traj = _rollout(_lqr(cfg), cfg, x0, lead)
     assert traj.v_l.min().item() < 0.05
     assert traj.v_l[-1, 0].item() > 19.0
     assert lead.a_l.abs().max().item() == pytest.approx(2.0, abs=1e-3)
@@ -82,7 +95,7 @@ def test_ngsim_profiles_replay_the_vendored_data() -> None:
     np.testing.assert_allclose(lead.v_l[::2, 0][:621].numpy(), recs[0].v_l, atol=1e-12)
     torch.testing.assert_close(x0[:, 2], lead.v_l[0])
     assert bool((x0[:, :2] == 0).all())
-    traj = rollout(LQRController(cfg), x0, lead, cfg)
+    traj = _rollout(_lqr(cfg), cfg, x0, lead)
     assert not bool(traj.alive[steps[-1] :, -1].any())
     assert traj.reward[steps[-1] :, -1].abs().sum().item() == 0.0
 
@@ -120,7 +133,7 @@ def test_user_csv_is_interpolated_onto_dt(tmp_path) -> None:
     assert lead.v_l[2, 0].item() == pytest.approx(0.5 * (v[0] + v[1]))  # t = 0.1 s, mid-sample
     assert lead.v_l[4, 0].item() == pytest.approx(v[1])
     torch.testing.assert_close(lead.a_l[:, 0], (lead.v_l[1:, 0] - lead.v_l[:-1, 0]) / 0.05)
-    traj = rollout(LQRController(cfg), x0, lead, cfg)
+    traj = _rollout(_lqr(cfg), cfg, x0, lead)
     torch.testing.assert_close(traj.v_l[:, 0], lead.v_l[:-1, 0])
 
 
@@ -166,9 +179,9 @@ def test_initial_state_sampling_is_seeded_and_in_range() -> None:
     cfg = apply_overrides(
         Config(), ["plant.init.ranges.z0=[-2, 2]", "plant.init.ranges.v_e0=[15, 25]"]
     )
-    x0, _ = make_episodes(cfg, batch=500, dtype=F64)
+    x0, _ = _draw(cfg, 500)
     assert x0[:, 0].min().item() >= -2 and x0[:, 0].max().item() <= 2
     assert x0[:, 2].min().item() >= 15 and x0[:, 2].max().item() <= 25
     assert bool((x0[:, 1] == 0).all())
-    torch.testing.assert_close(make_episodes(cfg, batch=500, dtype=F64)[0], x0)
+    torch.testing.assert_close(_draw(cfg, 500)[0], x0)
     assert math.isclose(x0[:, 2].mean().item(), 20, abs_tol=0.5)

@@ -38,8 +38,8 @@ CASES = [
 def test_parameter_shift_equals_backprop(kwargs):
     n = kwargs.get("n_qubits", 3)
     x = torch.randn(6, n, generator=torch.Generator().manual_seed(1), dtype=F64) * 2
-    ref = _grads(_model("backprop", **kwargs), x)
-    got = _grads(_model("parameter-shift", **kwargs), x)
+    ref = _grads(_model("autograd", **kwargs), x)
+    got = _grads(_model("param-shift", **kwargs), x)
     for a, b in zip(ref, got, strict=True):
         torch.testing.assert_close(b, a, rtol=0, atol=1e-9)
     assert ref[1].abs().max() > 1e-2 and ref[2].abs().max() > 1e-2  # a gradient worth comparing
@@ -48,14 +48,14 @@ def test_parameter_shift_equals_backprop(kwargs):
 @pytest.mark.parametrize("kwargs", CASES[:3], ids=["fused", "gates", "reupload"])
 def test_finite_diff_equals_backprop(kwargs):
     x = torch.randn(6, 3, generator=torch.Generator().manual_seed(2), dtype=F64) * 2
-    ref = _grads(_model("backprop", **kwargs), x)
+    ref = _grads(_model("autograd", **kwargs), x)
     got = _grads(_model("finite-diff", **kwargs), x)
     for a, b in zip(ref, got, strict=True):
         torch.testing.assert_close(b, a, rtol=0, atol=1e-5)
 
 
 def test_backprop_matches_numerical_derivative():
-    model = _model("backprop", seed=3)
+    model = _model("autograd", seed=3)
     x = torch.randn(4, 3, generator=torch.Generator().manual_seed(4), dtype=F64)
     _, grad_w, _ = _grads(model, x)
     weight = torch.linspace(-1, 2, 4, dtype=F64)
@@ -121,10 +121,10 @@ def test_shift_gradients_flow_through_a_recurrence():
         total.backward()
         return model.weights.grad.clone(), x.grad.clone()
 
-    ref = unroll(_model("backprop", seed=8))
-    for method in ("parameter-shift", "finite-diff"):
+    ref = unroll(_model("autograd", seed=8))
+    for method in ("param-shift", "finite-diff"):
         got = unroll(_model(method, seed=8))
-        tol = 1e-9 if method == "parameter-shift" else 1e-5
+        tol = 1e-9 if method == "param-shift" else 1e-5
         for a, b in zip(ref, got, strict=True):
             torch.testing.assert_close(b, a, rtol=0, atol=tol)
 
@@ -132,10 +132,10 @@ def test_shift_gradients_flow_through_a_recurrence():
 def test_single_precision_gradients_are_close():
     x = torch.randn(8, 3, generator=torch.Generator().manual_seed(9))
     grads = {}
-    for method in ("backprop", "parameter-shift", "finite-diff"):
+    for method in ("autograd", "param-shift", "finite-diff"):
         model = VQC(diff_method=method, generator=torch.Generator().manual_seed(0))
         xx = x.clone().requires_grad_()
         model(xx).sum().backward()
         grads[method] = model.weights.grad
-    torch.testing.assert_close(grads["parameter-shift"], grads["backprop"], rtol=0, atol=1e-5)
-    torch.testing.assert_close(grads["finite-diff"], grads["backprop"], rtol=0, atol=1e-3)
+    torch.testing.assert_close(grads["param-shift"], grads["autograd"], rtol=0, atol=1e-5)
+    torch.testing.assert_close(grads["finite-diff"], grads["autograd"], rtol=0, atol=1e-3)

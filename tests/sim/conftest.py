@@ -4,17 +4,17 @@ import pytest
 import torch
 
 from lqrl.config import Config, load_config
-from lqrl.envs import Trajectory, make_episodes, rollout
-from lqrl.policies import classical_controllers
+from lqrl.envs import Trajectory, rollout
+from lqrl.experiment import Experiment
 
 
 def run(controller: str, overrides: list[str]) -> tuple[Config, Trajectory]:
     """The config and the float64 trajectory of one classical controller."""
-    cfg = load_config(None, overrides)
-    x0, lead = make_episodes(cfg, dtype=torch.float64)
+    experiment = Experiment(load_config(None, overrides))
+    x0, lead = experiment.evaluation.draw(dtype=torch.float64)
     with torch.no_grad():
-        traj = rollout(classical_controllers(cfg)[controller], x0, lead, cfg)
-    return cfg, traj
+        traj = rollout(experiment.controller(controller), experiment.plant, x0, lead)
+    return experiment.config, traj
 
 
 CRASH = [

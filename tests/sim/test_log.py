@@ -5,9 +5,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lqrl.analysis import metrics
 from lqrl.errors import InputError
-from lqrl.sim import LOG_COLUMNS, read_log, trajectory_log, write_log
+from lqrl.results import ANALYZE, measure
+from lqrl.sim import LOG_COLUMNS, log_trajectory, read_log, trajectory_log, write_log
+from tests.helpers import metric
 from tests.sim.conftest import run
 
 
@@ -37,12 +38,12 @@ def test_a_collision_ends_the_log_and_shows_in_the_metrics(crash):
     log = trajectory_log(traj)
     assert bool(traj.collided[-1, 0]) and len(log) < traj.z.shape[0]
     assert log["collided"].tolist() == [False] * (len(log) - 1) + [True]
-    values = metrics(log)
+    values = measure(log_trajectory(log), ANALYZE[:-1])
     assert values["collided"] is True
-    assert values["min_gap"] == pytest.approx(float(traj.min_gap()[0]), abs=1e-12)
+    assert values["min_gap"] == pytest.approx(metric(traj, "min_gap"), abs=1e-12)
     assert values["min_gap"] <= 0.0
-    assert values["rmse_z"] == pytest.approx(float(traj.rmse_z()[0]), rel=1e-12)
-    assert values["mean_abs_u"] == pytest.approx(float(traj.mean_abs_u()[0]), abs=1e-12)
+    for key in ("rmse_z", "mean_abs_u", "jerk_rms", "max_abs_z", "duration", "final_V"):
+        assert values[key] == pytest.approx(metric(traj, key), rel=1e-12, abs=1e-12), key
 
 
 def _log_text(rows: list[str]) -> str:

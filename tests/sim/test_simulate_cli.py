@@ -11,8 +11,8 @@ import torch
 
 import lqrl.sim.video
 from lqrl.cli import main
-from lqrl.envs import evaluate, make_episodes
-from lqrl.policies import classical_controllers
+from lqrl.experiment import Experiment
+from lqrl.results import evaluate
 from lqrl.sim import LOG_COLUMNS
 from tests.sim.conftest import CRASH, run
 
@@ -42,8 +42,10 @@ def test_simulate_writes_the_log_plots_metrics_and_video(tmp_path, capsys):
     # The decrease share is the certified candidate's own condition, as `evaluate` counts it;
     # analyze finds the candidate again in the config.json beside the log.
     metrics = json.loads((out / "metrics.json").read_text())
-    x0, lead = make_episodes(cfg, dtype=torch.float64)
-    row = evaluate({"cth": classical_controllers(cfg)["cth"]}, x0, lead, cfg)[0]
+    experiment = Experiment(cfg)
+    x0, lead = experiment.evaluation.draw(dtype=torch.float64)
+    controllers = {"cth": experiment.controller("cth")}
+    row = evaluate(controllers, experiment.plant, x0, lead, experiment.judges)[0]
     assert metrics["lyapunov_decrease_share"] == pytest.approx(row["decrease_certified"])
     assert metrics["rmse_z"] == pytest.approx(row["rmse_z"], rel=1e-12)
     capsys.readouterr()
@@ -105,9 +107,10 @@ def test_a_failure_while_writing_leaves_nothing_behind(tmp_path, monkeypatch):
 
 
 def test_simulate_runs_a_trained_agent_as_a_direct_rollout_does(tmp_path):
-    from lqrl.config import load_config
+    from lqrl.agents import load_agent
+    from lqrl.config import load_config, update_config
     from lqrl.envs import rollout
-    from lqrl.train.trainer import load_agent, train
+    from lqrl.train import train
 
     cfg = load_config(None, ["train.episodes=1", "train.batch=1", "train.duration=1"])
     train(cfg, tmp_path / "agent", progress=False)
@@ -115,12 +118,10 @@ def test_simulate_runs_a_trained_agent_as_a_direct_rollout_does(tmp_path):
     argv = ["simulate", "--agent", str(tmp_path / "agent" / "agent.pt"), "--duration", "2"]
     assert main([*argv, "--no-video", "--out", str(out)]) == 0
     policy, trained = load_agent(tmp_path / "agent")
-    trained = trained.model_copy(
-        update={"plant": trained.plant.model_copy(update={"duration": 2.0})}
-    )
-    x0, lead = make_episodes(trained, dtype=torch.float64)
+    experiment = Experiment(update_config(trained, {"plant": {"duration": 2.0}}))
+    x0, lead = experiment.evaluation.draw(dtype=torch.float64)
     with torch.no_grad():
-        traj = rollout(policy, x0, lead, trained)
+        traj = rollout(policy, experiment.plant, x0, lead)
     log = pd.read_csv(out / "simulation_log.csv")
     np.testing.assert_array_equal(log["u"].to_numpy(), traj.u[:, 0].numpy())
     assert len(log) == 40

@@ -7,8 +7,9 @@ import pandas as pd
 import pygame
 import pytest
 
+from lqrl.envs.render import Renderer
 from lqrl.sim import LOG_COLUMNS
-from lqrl.sim.video import Renderer, frame_times, render_frames, write_video
+from lqrl.sim.video import frame_times, render_frames, write_video
 
 WIDTH, HEIGHT = 480, 128
 

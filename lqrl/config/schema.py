@@ -1,34 +1,31 @@
-"""Validated configuration: one pydantic model per section; `Config()` is the embedded default.
+"""The configuration schema: one pydantic model per section; `Config()` is the embedded default.
 
 The embedded default keeps the paper's Table III (appendix A: dt 0.05 s, h 1.2 s, d0 5 m,
 u in [-3, 3] m/s^2, beta 0.6, gamma 0.05, lambda 2.0, c 0.05, 30 s) where it works and changes
 what training needs to reach LQR-level control: the certified Lyapunov candidate, and the
 optimiser, learning rate, clipping, episodes, batch, sampled starts and horizon of the `train`
-section (the README lists each). configs/paper.json holds Table III exactly. Configs live on disk
-as JSON;
-any field can be overridden with `--set section.field=value`. Every numeric field has a range and
-every section forbids unknown keys, so a typo or an out-of-range value is refused with one line
-naming the field and what is allowed (`InputError`), never a traceback.
+section (the README lists each). configs/paper.json holds Table III exactly. Every numeric field
+has a range and every section forbids unknown keys, so a typo or an out-of-range value is refused
+naming the field and what is allowed. Loading from JSON, the one-line error text and the `--set`
+language live beside this module (`lqrl.config.loading`, `lqrl.config.overrides`); turning a
+config into objects is `lqrl.experiment`'s job.
 
 A new section is a new `_Section` subclass and one more field on `Config`.
 """
 
 from __future__ import annotations
 
-import json
 import math
-from collections.abc import Iterable, Mapping
-from pathlib import Path
+from enum import StrEnum
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-
-from lqrl.errors import InputError
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 __all__ = [
     "CTHGains",
     "Config",
     "ControllersConfig",
+    "GradMethod",
     "HardBrakeConfig",
     "InitRanges",
     "InitialCondition",
@@ -42,11 +39,20 @@ __all__ = [
     "ShieldConfig",
     "StopAndGoConfig",
     "TrainConfig",
-    "apply_overrides",
-    "config_from_dict",
-    "format_validation_error",
-    "load_config",
 ]
+
+
+class GradMethod(StrEnum):
+    """How the trainer obtains dJ/dtheta (section III-F); `lqrl.train.gradients` has the detail.
+
+    `autograd` and `param-shift` backpropagate through the rollout and differentiate the circuit
+    by the quantum engine's method of the same name (`lqrl.quantum.DiffMethod`); `fd` is the
+    paper's black-box finite differences of J over theta and never differentiates anything.
+    """
+
+    AUTOGRAD = "autograd"
+    PARAM_SHIFT = "param-shift"
+    FD = "fd"
 
 
 class _Section(BaseModel):
@@ -108,18 +114,27 @@ class PlantConfig(_Section):
 
     @model_validator(mode="after")
     def _consistent(self) -> PlantConfig:
-        if self.duration < self.dt:
-            raise ValueError(f"duration {self.duration} s is shorter than one step dt {self.dt} s")
+        _check_duration("duration", self.duration, self.dt)
         lows = self.init.ranges
         z0 = lows.z0[0] if lows else self.init.z0
         v_e0 = lows.v_e0[0] if lows else self.init.v_e0
-        gap = z0 + self.d0 + self.h * v_e0
-        if gap <= 0:
-            raise ValueError(
-                f"init: the initial gap d = z0 + d0 + h v_e0 = {gap:g} m must be > 0 "
-                "(the episode would start collided)"
-            )
+        _check_initial_gap("init", z0, v_e0, self)
         return self
+
+
+def _check_duration(name: str, duration: float, dt: float) -> None:
+    if duration < dt:
+        raise ValueError(f"{name} {duration} s is shorter than one step dt {dt} s")
+
+
+def _check_initial_gap(name: str, z0: float, v_e0: float, plant: PlantConfig) -> None:
+    """The lowest initial gap d = z0 + d0 + h v_e0 (eq. 1) must be positive."""
+    gap = z0 + plant.d0 + plant.h * v_e0
+    if gap <= 0:
+        raise ValueError(
+            f"{name}: the initial gap d = z0 + d0 + h v_e0 = {gap:g} m must be > 0 "
+            "(the episode would start collided)"
+        )
 
 
 class HardBrakeConfig(_Section):
@@ -285,9 +300,7 @@ class TrainConfig(_Section):
     configs/paper.json; these defaults are what reaching the LQR's return needs.
     """
 
-    grad: Literal["autograd", "param-shift", "fd"] = Field(
-        "autograd", description="gradient estimator of dJ/dtheta"
-    )
+    grad: GradMethod = Field(GradMethod.AUTOGRAD, description="gradient estimator of dJ/dtheta")
     episodes: int = Field(30, ge=1, le=1_000_000, description="training episodes (updates)")
     batch: int = Field(32, ge=1, le=65_536, description="rollouts per update")
     optimizer: Literal["adam", "sgd"] = "adam"
@@ -330,6 +343,11 @@ class Config(_Section):
                 f"controllers.pid.kd {kd} must be < 1 / plant.h = {1.0 / h:.4g} s^-1 (the "
                 "derivative of z feeds back -h kd u_prev, which oscillates at gain >= 1)"
             )
+        train = self.train
+        if train.init is not None:
+            _check_initial_gap("train.init", train.init.z0[0], train.init.v_e0[0], self.plant)
+        if train.duration is not None:
+            _check_duration("train.duration", train.duration, self.plant.dt)
         shield = self.lyapunov.shield
         if shield.lead_decel < -self.plant.u_min:
             raise ValueError(
@@ -338,91 +356,3 @@ class Config(_Section):
                 "to brake at least as hard as the ego can)"
             )
         return self
-
-
-def _fields_at(loc: tuple[int | str, ...]) -> list[str]:
-    """The field names of the section at `loc` (a path into `Config`)."""
-    model: type[BaseModel] = Config
-    for part in loc:
-        annotation = model.model_fields[str(part)].annotation
-        model = next(a for a in (annotation, *getattr(annotation, "__args__", ())) if _is_model(a))
-    return list(model.model_fields)
-
-
-def _is_model(annotation: Any) -> bool:
-    return isinstance(annotation, type) and issubclass(annotation, BaseModel)
-
-
-def format_validation_error(err: ValidationError) -> str:
-    """One line: each failing field's dotted path and what is allowed, joined by '; '."""
-    parts = []
-    for item in err.errors():
-        path = ".".join(str(p) for p in item["loc"])
-        if item["type"] == "extra_forbidden":
-            allowed = ", ".join(_fields_at(item["loc"][:-1]))
-            parts.append(f"{path}: unknown field (allowed: {allowed})")
-            continue
-        message = item["msg"].removeprefix("Value error, ")
-        given = item.get("input")
-        shown = "" if isinstance(given, dict) else f" (got {json.dumps(given, default=str)})"
-        parts.append(f"{path}: {message}{shown}" if path else f"{message}")
-    return "; ".join(parts)
-
-
-def config_from_dict(data: Mapping[str, Any]) -> Config:
-    """Validate a plain dict into a `Config`; bad input raises `InputError` with one line."""
-    try:
-        return Config.model_validate(dict(data))
-    except ValidationError as err:
-        raise InputError(f"config: {format_validation_error(err)}") from None
-
-
-def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Config:
-    """Read a JSON config (or the default when `path` is None), then apply `--set` overrides."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as err:
-            raise InputError(f"{path}: cannot read config ({err.strerror})") from None
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise InputError(f"{path}: invalid JSON at line {err.lineno}: {err.msg}") from None
-        if not isinstance(data, dict):
-            raise InputError(f"{path}: a config is a JSON object, got {type(data).__name__}")
-        try:
-            Config.model_validate(data)
-        except ValidationError as err:
-            raise InputError(f"{path}: {format_validation_error(err)}") from None
-    return apply_overrides(config_from_dict(data), overrides)
-
-
-def apply_overrides(config: Config, overrides: Iterable[str]) -> Config:
-    """Apply `a.b=value` overrides; value parsed as JSON, else taken as a string."""
-    data = config.model_dump()
-    for item in overrides:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise InputError(f"--set {item!r}: expected section.field=value")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        *parents, leaf = key.split(".")
-        node = data
-        for depth, part in enumerate(parents):
-            child = node.get(part)
-            if child is None and part not in node:
-                raise InputError(f"--set {key}: unknown field {'.'.join(parents[: depth + 1])}")
-            if child is None:
-                child = node[part] = {}
-            if not isinstance(child, dict):
-                raise InputError(f"--set {key}: {'.'.join(parents[: depth + 1])} is not a section")
-            node = child
-        node[leaf] = value
-    try:
-        return Config.model_validate(data)
-    except ValidationError as err:
-        raise InputError(f"--set: {format_validation_error(err)}") from None

@@ -1,26 +1,32 @@
-"""Table I metrics on a hand-made log against hand-computed numbers, the Fig. 4 plots, the
-comparison table, and `lqrl analyze`."""
+"""The results layer: Table I metrics on a hand-made log against hand-computed numbers, the
+same registry on rollouts, the Fig. 4 plots, the one table formatter, and `lqrl analyze`."""
 
 import json
 import math
 
 import imageio.v2 as imageio
+import numpy as np
 import pandas as pd
 import pytest
 
-from lqrl.analysis import (
+from lqrl.cli import main
+from lqrl.compare import write_outputs
+from lqrl.config import Config, LyapunovConfig, apply_overrides
+from lqrl.control import ZeroController
+from lqrl.errors import InputError
+from lqrl.experiment import Experiment
+from lqrl.results import (
+    ANALYZE,
     METRICS,
-    comparison_markdown,
-    format_metrics,
-    metrics,
-    write_comparison,
+    check_candidate,
+    markdown,
+    measure,
+    simulation_figure,
+    text_view,
     write_plots,
 )
-from lqrl.cli import main
-from lqrl.config import Config, LyapunovConfig
-from lqrl.errors import InputError
-from lqrl.lyapunov import make_candidate
-from lqrl.sim import write_log
+from lqrl.sim import log_trajectory, write_log
+from tests.helpers import run
 
 KEYS = [
     "rmse_z",
@@ -70,41 +76,82 @@ EXPECTED = {
 }
 
 
-PAPER = make_candidate(Config(lyapunov=LyapunovConfig(candidate="paper")))
+PAPER = Experiment(Config(lyapunov=LyapunovConfig(candidate="paper")))
 
 
 def test_metrics_of_a_hand_made_log():
-    values = metrics(hand_made_log(), PAPER)
-    assert list(values) == KEYS == [key for key, *_ in METRICS]
+    values = measure(log_trajectory(hand_made_log()), ANALYZE, PAPER.judges)
+    assert list(values) == KEYS == list(ANALYZE)
     assert values == pytest.approx(EXPECTED, rel=1e-12)
-    slower = make_candidate(Config(lyapunov=LyapunovConfig(candidate="paper", c=0.02)))
-    assert metrics(hand_made_log(), slower)["lyapunov_decrease_share"] == 0.75  # -0.21, -0.2415
+    slower = Experiment(Config(lyapunov=LyapunovConfig(candidate="paper", c=0.02)))
+    traj = log_trajectory(hand_made_log())
+    assert measure(traj, ["lyapunov_decrease_share"], slower.judges) == {
+        "lyapunov_decrease_share": 0.75  # -0.21, -0.2415
+    }
+
+
+def test_the_registry_pools_a_batch_of_episodes():
+    """Means over all counted steps of all episodes, extremes and counts over episodes, against
+    the same figures worked out from the trajectory's tensors."""
+    cfg = apply_overrides(Config(), ["scenario.name=hard-brake", "plant.duration=12"])
+    experiment = Experiment(cfg)
+    traj = run(ZeroController(), cfg, 6)
+    alive = traj.alive
+    assert not alive.all() and alive.any(0).all()  # collisions cut some episodes short
+    values = measure(traj, METRICS, experiment.judges)
+    assert values["episodes"] == 6
+    assert values["rmse_z"] == pytest.approx(float(traj.z[alive].pow(2).mean().sqrt()))
+    assert values["mean_abs_u"] == 0.0
+    assert values["collisions"] == int(traj.collided[-1].sum()) > 0 and values["collided"]
+    assert values["min_gap"] == pytest.approx(float(traj.d_final.min()))
+    assert values["return"] == pytest.approx(float(traj.reward.sum(0).mean()))
+    assert values["max_abs_z"] == pytest.approx(float(traj.z[alive].abs().max()))
+    assert values["duration"] == pytest.approx(float(alive.sum()) / 6 * 0.05)
+    paper = experiment.judges.paper.decreasing(traj.state(), traj.u, traj.a_l)
+    assert values["decrease_paper"] == pytest.approx(float(paper[alive].double().mean()))
+    assert values["violation_share"] == pytest.approx(1 - values["lyapunov_decrease_share"])
 
 
 def test_a_log_of_another_candidate_is_refused():
     log = hand_made_log()
     log.loc[2, "V"] = 3.0
     with pytest.raises(InputError, match=r"row 3: V = 3 is not the V of the config's Paper"):
-        metrics(log, PAPER, source="run.csv")
-    certified = make_candidate(Config(lyapunov=LyapunovConfig(candidate="certified")))
+        check_candidate(log_trajectory(log), PAPER.candidate, source="run.csv")
+    certified = Experiment(Config(lyapunov=LyapunovConfig(candidate="certified")))
     with pytest.raises(InputError, match="CertifiedCandidate"):
-        metrics(hand_made_log(), certified)
+        check_candidate(log_trajectory(hand_made_log()), certified.candidate)
 
 
 def test_the_table_names_every_metric_with_its_unit():
-    text = format_metrics(EXPECTED)
+    text = text_view(EXPECTED, ANALYZE)
     assert "RMSE_z" in text and "1.5 m" in text and "jerk RMS" in text and "50.0%" in text
     assert len(text.splitlines()) == len(KEYS)
 
 
-def test_plots_are_a_png_with_three_panels(tmp_path):
+def test_plots_are_fig_4_of_the_log(tmp_path):
+    """Three panels holding the log's z, v_r and v_e, V_dot and u; the shield's steps shaded,
+    the collision marked at the end of its step; one PNG and nothing else written."""
     log = hand_made_log()
     log["shield_active"] = [False, True, True, False]
     log.loc[3, "collided"] = True
-    path = write_plots(log, tmp_path / "simulation_plots.png")
+    traj = log_trajectory(log)
+    fig = simulation_figure(traj)
+    ax_z, ax_v, ax_l, ax_u = fig.axes
+    np.testing.assert_array_equal(ax_z.lines[0].get_ydata(), log["z"])
+    np.testing.assert_array_equal(ax_v.lines[0].get_ydata(), log["v_r"])
+    np.testing.assert_array_equal(ax_v.lines[1].get_ydata(), log["v_e"])
+    np.testing.assert_array_equal(ax_l.lines[0].get_ydata(), log["V_dot"])
+    np.testing.assert_array_equal(ax_u.lines[0].get_ydata(), log["u"])
+    collision = [line for line in ax_z.lines if line.get_linestyle() == "--"]
+    assert len(collision) == 1 and collision[0].get_xdata()[0] == pytest.approx(0.4)
+    assert any(c.get_label() == "shield active" for c in ax_l.collections)
+    assert "collision" in [text.get_text() for text in ax_z.texts]
+    path = write_plots(traj, tmp_path / "simulation_plots.png")
     image = imageio.imread(path)
-    assert image.shape[0] > 300 and image.shape[1] > 300 and image.std() > 0
+    assert image.shape[:2] == (800, 800) and image.std() > 0
     assert [p.name for p in tmp_path.iterdir()] == ["simulation_plots.png"]
+    plain = simulation_figure(log_trajectory(hand_made_log()))
+    assert not plain.axes[2].collections and not plain.axes[0].texts
 
 
 def test_comparison_markdown_csv_and_bar_plot(tmp_path):
@@ -116,12 +163,17 @@ def test_comparison_markdown_csv_and_bar_plot(tmp_path):
         {"scenario": "ngsim", "controller": "human", "mean_abs_u": 0.5, "min_gap": 8.0,
          "jerk_rms": 1.25},
     ]  # fmt: skip
-    table = comparison_markdown(rows).splitlines()
+    keys = ["scenario", "controller", "rmse_z", "mean_abs_u", "min_gap", "collisions", "return"]
+    keys += ["lyapunov_decrease_share", "jerk_rms"]
+    table = markdown(rows, keys).splitlines()
     assert table[0].startswith("| scenario | controller | RMSE_z [m] |")
+    assert table[1] == "|---|---|---:|---:|---:|---:|---:|---:|---:|"
     assert table[3] == "| paper | lqr | 0.0217 | 0.624 | 19.30 | 0 | -300.0 | 37.0% | n/a |"
     assert table[4] == "| ngsim | human | n/a | 0.500 | 8.00 | n/a | n/a | n/a | 1.250 |"
-    paths = write_comparison(rows, tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == [
+    out = tmp_path / "cmp"
+    paths = write_outputs(rows, out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cmp"]
+    assert sorted(p.name for p in out.iterdir()) == [
         "comparison.csv",
         "comparison.md",
         "comparison.png",

@@ -1,0 +1,51 @@
+"""Configuration: the pydantic schema (`schema`), JSON loading and validated updates
+(`loading`), the command line's `--set` language (`overrides`) and the one-line refusals they
+share (`validation`)."""
+
+from lqrl.config.loading import config_from_dict, load_config, update_config
+from lqrl.config.overrides import apply_overrides
+from lqrl.config.schema import (
+    Config,
+    ControllersConfig,
+    CTHGains,
+    GradMethod,
+    HardBrakeConfig,
+    InitialCondition,
+    InitRanges,
+    LyapunovConfig,
+    PIDGains,
+    PlantConfig,
+    PolicyConfig,
+    RandomLeadConfig,
+    RewardConfig,
+    ScenarioConfig,
+    ShieldConfig,
+    StopAndGoConfig,
+    TrainConfig,
+)
+from lqrl.config.validation import format_validation_error
+
+__all__ = [
+    "CTHGains",
+    "Config",
+    "ControllersConfig",
+    "GradMethod",
+    "HardBrakeConfig",
+    "InitRanges",
+    "InitialCondition",
+    "LyapunovConfig",
+    "PIDGains",
+    "PlantConfig",
+    "PolicyConfig",
+    "RandomLeadConfig",
+    "RewardConfig",
+    "ScenarioConfig",
+    "ShieldConfig",
+    "StopAndGoConfig",
+    "TrainConfig",
+    "apply_overrides",
+    "config_from_dict",
+    "format_validation_error",
+    "load_config",
+    "update_config",
+]

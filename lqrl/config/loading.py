@@ -1,0 +1,60 @@
+"""Configs from JSON and plain data, validated, with every refusal as one line.
+
+`load_config` reads a JSON file, `config_from_dict` validates plain data, `update_config` returns a
+config with some fields changed and validated again (pydantic's `model_copy(update=...)` would skip
+validation); all raise `InputError` with one line (`lqrl.config.validation`).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from lqrl.config.overrides import apply_overrides
+from lqrl.config.schema import Config
+from lqrl.config.validation import validated
+from lqrl.errors import InputError
+
+__all__ = ["config_from_dict", "load_config", "update_config"]
+
+
+def config_from_dict(data: Mapping[str, Any]) -> Config:
+    """Validate a plain dict into a `Config`; bad input raises `InputError` with one line."""
+    return validated(data, "config")
+
+
+def _merged(base: dict[str, Any], changes: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in changes.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict | None):
+            out[key] = _merged(out.get(key) or {}, value)
+        else:
+            out[key] = value
+    return out
+
+
+def update_config(config: Config, changes: Mapping[str, Any], source: str = "config") -> Config:
+    """`config` with the nested `changes` applied, e.g. {"plant": {"duration": 5.0}}, validated
+    again as a whole; a section given as None is replaced, a mapping merged into it."""
+    return validated(_merged(config.model_dump(), changes), source)
+
+
+def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Config:
+    """Read a JSON config (or the default when `path` is None), then apply `--set` overrides."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        path = Path(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as err:
+            raise InputError(f"{path}: cannot read config ({err.strerror})") from None
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise InputError(f"{path}: invalid JSON at line {err.lineno}: {err.msg}") from None
+        if not isinstance(data, dict):
+            raise InputError(f"{path}: a config is a JSON object, got {type(data).__name__}")
+        validated(data, str(path))
+    return apply_overrides(config_from_dict(data), overrides)

@@ -1,0 +1,51 @@
+"""The `--set section.field=value` language of the command line.
+
+A value is parsed as JSON (numbers, booleans, null, lists, quoted strings) and taken as a plain
+string when it is not JSON, so `--set scenario.name=hard-brake` needs no quotes. Library code
+never speaks this language: it changes configs with `lqrl.config.update_config`.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from typing import Any
+
+from lqrl.config.schema import Config
+from lqrl.config.validation import validated
+from lqrl.errors import InputError
+
+__all__ = ["apply_overrides"]
+
+
+def _parse(item: str) -> tuple[list[str], Any]:
+    key, sep, raw = item.partition("=")
+    if not sep or not key:
+        raise InputError(f"--set {item!r}: expected section.field=value")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return key.split("."), value
+
+
+def apply_overrides(config: Config, overrides: Iterable[str]) -> Config:
+    """`config` with each `a.b=value` applied in order, validated once at the end; an unknown
+    section, a field used as a section or a value out of range is one line naming it."""
+    data = config.model_dump()
+    for item in overrides:
+        path, value = _parse(item)
+        *parents, leaf = path
+        node = data
+        for depth, part in enumerate(parents):
+            named = ".".join(parents[: depth + 1])
+            if part not in node:
+                raise InputError(f"--set {'.'.join(path)}: unknown field {named}")
+            child = node[part]
+            if child is None:
+                child = node[part] = {}
+            if not isinstance(child, dict):
+                raise InputError(f"--set {'.'.join(path)}: {named} is not a section")
+            node = child
+        node[leaf] = value
+    return validated(data, "--set")

@@ -1,0 +1,14 @@
+"""The classical references: zero control, PID, the constant-time-headway law and the LQR."""
+
+from lqrl.control.base import MemorylessController
+from lqrl.control.classical import LinearController, LQRController, PIDController, ZeroController
+from lqrl.control.lqr import LQR
+
+__all__ = [
+    "LQR",
+    "LQRController",
+    "LinearController",
+    "MemorylessController",
+    "PIDController",
+    "ZeroController",
+]

@@ -1,0 +1,73 @@
+"""The classical references every learned policy is judged against: zero control (the floor),
+PID on the spacing error, the constant-time-headway law and the LQR (the optimum).
+
+Each implements the rollout's `Controller` protocol: `initial_memory(x0) -> [B, m]` and
+`step(x, memory) -> (u, memory)`, x [B, 3] = (z, v_r, v_e) (eq. 1), u [B] in m/s^2. Memory is
+explicit so that a rollout stays a pure function: PID keeps its integral and previous error there.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from lqrl.control.base import MemorylessController
+from lqrl.control.lqr import LQR
+
+__all__ = ["LQRController", "LinearController", "PIDController", "ZeroController"]
+
+
+class ZeroController(MemorylessController):
+    """u = 0: the ego keeps its speed; the floor every controller must beat."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.zeros_like(x[..., 0])
+
+
+class LinearController(MemorylessController):
+    """u = k_z z + k_vr v_r [m/s^2]: the constant-time-headway law (k1, k2), and the LQR's form."""
+
+    def __init__(self, k_z: float, k_vr: float) -> None:
+        super().__init__()
+        self.k_z = k_z
+        self.k_vr = k_vr
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.k_z * x[..., 0] + self.k_vr * x[..., 1]
+
+    def extra_repr(self) -> str:
+        return f"k_z={self.k_z:.4g}, k_vr={self.k_vr:.4g}"
+
+
+class LQRController(LinearController):
+    """The discrete LQR on (z, v_r) for the reward's weights: the optimal reference for this
+    linear plant and quadratic cost (`lqrl.control.lqr.LQR`)."""
+
+    def __init__(self, lqr: LQR) -> None:
+        super().__init__(lqr.k_z, lqr.k_vr)
+
+
+class PIDController(nn.Module):
+    """PID on the spacing error: u = kp z + ki sum(z dt) + kd (z - z_prev) / dt.
+
+    Gains kp [1/s^2], ki [1/s^3], kd [1/s]; dt [s]. Memory [B, 2] = (integral of z [m s],
+    previous z [m]); the derivative is the backward difference of the measured z (z_dot itself
+    contains u, eq. 2), zero at the first step.
+    """
+
+    def __init__(self, kp: float, ki: float, kd: float, dt: float) -> None:
+        super().__init__()
+        self.kp, self.ki, self.kd, self.dt = kp, ki, kd, dt
+
+    def initial_memory(self, x0: Tensor) -> Tensor:
+        return torch.stack((torch.zeros_like(x0[..., 0]), x0[..., 0]), dim=-1)
+
+    def step(self, x: Tensor, memory: Tensor) -> tuple[Tensor, Tensor]:
+        z = x[..., 0]
+        integral = memory[..., 0] + z * self.dt
+        derivative = (z - memory[..., 1]) / self.dt
+        u = self.kp * z + self.ki * integral + self.kd * derivative
+        return u, torch.stack((integral, z), dim=-1)
+
+    def extra_repr(self) -> str:
+        return f"kp={self.kp:.4g}, ki={self.ki:.4g}, kd={self.kd:.4g}, dt={self.dt:.4g}"

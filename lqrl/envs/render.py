@@ -1,0 +1,118 @@
+"""The scene as a picture: a headless Pygame top view of the lane, ego and lead to scale.
+
+`Renderer.draw(row)` paints one instant from the quantities a log or the Gymnasium env has:
+t, the gap d, the speeds, u, V_dot, the ego's distance travelled x_e and the flags. The video
+writer (`lqrl.sim.video`) and `ACCEnv.render` both draw with it. Pygame draws on an off-screen
+Surface: no window, no display (the SDL video driver defaults to `dummy`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any
+
+import numpy as np
+
+# Before pygame is imported: no window, and no banner on stdout.
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+import pygame
+
+__all__ = ["CAR_LENGTH", "EGO_COLOR", "LEAD_COLOR", "MIN_SPAN", "Renderer"]
+
+EGO_COLOR = (30, 90, 230)
+"""The ego car's RGB colour (blue)."""
+LEAD_COLOR = (30, 170, 60)
+"""The lead car's RGB colour (green)."""
+CAR_LENGTH = 4.5
+"""Drawn length of both cars [m]."""
+CAR_WIDTH = 1.8
+LANE_WIDTH = 3.7
+DASH, DASH_PERIOD = 3.0, 12.0  # lane-marking dash and its repeat [m]
+MIN_SPAN = 20.0
+"""The smallest gap the view is sized for [m], so close following is not a zoom-in."""
+
+BACKGROUND = (236, 236, 232)
+ROAD = (72, 72, 76)
+MARKING = (245, 245, 245)
+TEXT = (25, 25, 25)
+ALERT = (200, 30, 30)
+
+
+class Renderer:
+    """Draws one frame of the scene onto an off-screen Surface; `draw(row)` returns RGB pixels.
+
+    `max_gap` [m] sizes the scale (px per m, `scale`) so that gap fits between the cars; the
+    ego's rear sits at `ego_x` px, the cars centred on the lane.
+    """
+
+    def __init__(self, width: int, height: int, max_gap: float) -> None:
+        if width < 64 or height < 48:
+            raise ValueError(f"frame {width}x{height} px is too small (at least 64x48)")
+        pygame.font.init()
+        self.width, self.height = width, height
+        self.surface = pygame.Surface((width, height))
+        self.font = pygame.font.Font(None, max(12, height // 9))
+        margin = max(4, width // 40)
+        self.scale = (width - 2 * margin) / (max(max_gap, MIN_SPAN) + 2 * CAR_LENGTH)
+        self.ego_x = margin
+        self.line_height = self.font.get_linesize()
+        text_bottom = 2 * self.line_height + 4
+        room = height - text_bottom - self.line_height - 4  # between readout and scale bar
+        # Two lanes, the cars in the lower one. Lengths are to scale; widths too where the scale
+        # allows, but never under 6 px, so the cars stay visible when a long gap shrinks it.
+        car_w = max(6.0, CAR_WIDTH * self.scale)
+        self.lane_px = min(max(LANE_WIDTH * self.scale, 1.6 * car_w), room / 2)
+        self.car_px = (max(3, round(CAR_LENGTH * self.scale)), round(min(car_w, self.lane_px - 2)))
+        self.road_y = text_bottom + (room - 2 * self.lane_px) / 2
+
+    def _car(self, rear_px: float, color: tuple[int, int, int]) -> None:
+        length, width = self.car_px
+        top = self.road_y + self.lane_px + (self.lane_px - width) / 2
+        rect = pygame.Rect(round(rear_px), round(top), length, width)
+        pygame.draw.rect(self.surface, color, rect, border_radius=max(1, width // 4))
+
+    def _text(self, text: str, x: int, y: int, color: tuple[int, int, int] = TEXT) -> int:
+        image = self.font.render(text, True, color, BACKGROUND)
+        self.surface.blit(image, (x, y))
+        return x + image.get_width()
+
+    def draw(self, row: Any) -> np.ndarray:
+        """The frame [height, width, 3] uint8 of one row of `resample` (any object with its
+        columns as attributes, e.g. from `DataFrame.itertuples`)."""
+        s, surface = self.scale, self.surface
+        surface.fill(BACKGROUND)
+        top, bottom = round(self.road_y), round(self.road_y + 2 * self.lane_px)
+        pygame.draw.rect(surface, ROAD, pygame.Rect(0, top, self.width, bottom - top))
+        for y in (top + 2, bottom - 3):
+            pygame.draw.line(surface, MARKING, (0, y), (self.width, y), 2)
+        # Dashes fixed on the road, so they drift left at the ego's speed.
+        middle = round(self.road_y + self.lane_px)
+        first = math.floor((row.x_e - self.ego_x / s) / DASH_PERIOD) * DASH_PERIOD
+        for start in np.arange(first, row.x_e + self.width / s, DASH_PERIOD):
+            x0 = self.ego_x + (start - row.x_e) * s
+            pygame.draw.line(surface, MARKING, (x0, middle), (x0 + DASH * s, middle), 2)
+        ego_front = self.ego_x + CAR_LENGTH * s
+        self._car(self.ego_x, EGO_COLOR)
+        self._car(ego_front + max(row.d, 0.0) * s, LEAD_COLOR)
+
+        pad = 4
+        self._text(
+            f"t {row.t:6.2f} s   gap {row.d:6.1f} m   v_e {row.v_e:5.1f} m/s   "
+            f"v_l {row.v_l:5.1f} m/s",
+            pad,
+            2,
+        )
+        x = self._text(f"u {row.u:+5.2f} m/s^2   V_dot {row.V_dot:+.3g}", pad, 2 + self.line_height)
+        if row.shield_active:
+            x = self._text("   shield", x, 2 + self.line_height, ALERT)
+        if row.collided:
+            self._text("   COLLISION", x, 2 + self.line_height, ALERT)
+        # Scale bar: 10 m, or 50 m when 10 m would be under 20 px.
+        bar = 10.0 if 10.0 * s >= 20 else 50.0
+        y = self.height - self.line_height // 2 - 2
+        pygame.draw.line(surface, TEXT, (pad, y), (pad + bar * s, y), 2)
+        self._text(f"{bar:g} m", round(pad + bar * s) + 4, y - self.line_height // 2)
+        pixels = pygame.image.tobytes(surface, "RGB")
+        return np.frombuffer(pixels, np.uint8).reshape(self.height, self.width, 3)

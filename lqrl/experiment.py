@@ -1,0 +1,172 @@
+"""The one place a validated `Config` becomes objects: the model, the LQR reference, the
+Lyapunov candidate, the shield, the plant, the classical controllers, the learned policy and the
+episode sets of evaluation and training.
+
+Data flows one way (DESIGN): config -> `Experiment` -> rollout -> metrics, plots, training. Below
+this module nothing reads a config; functions take the objects built here. Construction is lazy
+where it can fail or cost (the LQR's Riccati solution, the certified candidate), so a command
+that needs neither never pays for it, and the scenario is resolved at once, so a bad CSV or
+profile is refused before anything runs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from functools import cached_property
+
+import torch
+
+from lqrl.config import Config, InitialCondition, InitRanges, LyapunovConfig
+from lqrl.control import LQR, LinearController, LQRController, PIDController, ZeroController
+from lqrl.envs import Controller, Episodes, ErrorDynamics, InitialStates, Plant, Reward, Scenario
+from lqrl.envs.gym_env import ACCEnv
+from lqrl.lyapunov import Candidate, CertifiedCandidate, Judges, PaperCandidate
+from lqrl.policies import LearnedPolicy, MLPPolicy, QuantumPolicy
+from lqrl.quantum import DiffMethod
+from lqrl.shield import Shield
+
+__all__ = ["CLASSICAL", "Experiment", "make_env"]
+
+CLASSICAL = ("zero", "pid", "cth", "lqr")
+"""The classical controllers by name, in table order."""
+
+
+def _initial_states(init: InitialCondition, ranges: InitRanges | None) -> InitialStates:
+    drawn = None if ranges is None else (ranges.z0, ranges.v_r0, ranges.v_e0)
+    return InitialStates(fixed=(init.z0, init.v_r0, init.v_e0), ranges=drawn)
+
+
+class Experiment:
+    """Every object `config` describes, each built once (see the module docstring)."""
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+        plant, train = config.plant, config.train
+        self.dynamics = ErrorDynamics(h=plant.h, d0=plant.d0)
+        self.reward = Reward(**config.reward.model_dump())
+        scenario = Scenario.from_config(config.scenario)
+        self.evaluation = Episodes(
+            scenario, _initial_states(plant.init, plant.init.ranges), plant.duration, plant.dt
+        )
+        """The evaluation episodes: `plant.init` (sampled where it has ranges), `plant.duration`."""
+        self.training = Episodes(
+            scenario,
+            _initial_states(plant.init, train.init or plant.init.ranges),
+            train.duration or plant.duration,
+            plant.dt,
+        )
+        """The training episodes: `train.init` and `train.duration` where given, else the
+        plant's."""
+
+    @cached_property
+    def lqr(self) -> LQR:
+        """The LQR reference for the plant and the reward's weights."""
+        return LQR.design(
+            self.dynamics, self.config.plant.dt, self.config.reward.w_z, self.config.reward.w_a
+        )
+
+    def make_candidate(self, section: LyapunovConfig, kind: str | None = None) -> Candidate:
+        """The candidate of a Lyapunov section on this plant: the kind it names, or `kind`
+        ("paper" or "certified") with its constants."""
+        if (kind or section.candidate) == "certified":
+            return CertifiedCandidate.for_lqr(self.dynamics, self.lqr, section.c, section.lam)
+        return PaperCandidate(self.dynamics, section.beta, section.gamma, section.c, section.lam)
+
+    @cached_property
+    def candidate(self) -> Candidate:
+        """The configured Lyapunov candidate (`lyapunov.candidate`)."""
+        return self.make_candidate(self.config.lyapunov)
+
+    @cached_property
+    def judges(self) -> Judges:
+        """The configured candidate beside both kinds with the configured constants."""
+        return Judges(self.candidate, lambda kind: self.make_candidate(self.config.lyapunov, kind))
+
+    @cached_property
+    def _unshielded(self) -> Plant:
+        plant = self.config.plant
+        return Plant(
+            dynamics=self.dynamics,
+            dt=plant.dt,
+            u_min=plant.u_min,
+            u_max=plant.u_max,
+            reward=self.reward,
+            candidate=self.candidate,
+        )
+
+    @cached_property
+    def shield(self) -> Shield:
+        """The shield for the plant, on its candidate (whether it is on is `plant`'s business)."""
+        section = self.config.lyapunov.shield
+        return Shield(self._unshielded, d_min=section.d_min, lead_decel=section.lead_decel)
+
+    def plant_with(self, shield: bool) -> Plant:
+        """The plant, behind the shield or not (training differentiates the unshielded one)."""
+        return replace(self._unshielded, shield=self.shield) if shield else self._unshielded
+
+    @cached_property
+    def plant(self) -> Plant:
+        """The configured plant: behind the shield when `lyapunov.shield.enabled`."""
+        return self.plant_with(self.config.lyapunov.shield.enabled)
+
+    def controller(self, name: str) -> Controller:
+        """A classical controller by name (`CLASSICAL`) with the configured gains."""
+        gains = self.config.controllers
+        if name == "zero":
+            return ZeroController()
+        if name == "pid":
+            return PIDController(gains.pid.kp, gains.pid.ki, gains.pid.kd, self.config.plant.dt)
+        if name == "cth":
+            return LinearController(gains.cth.k1, gains.cth.k2)
+        if name == "lqr":
+            return LQRController(self.lqr)
+        raise ValueError(f"unknown controller {name!r} (choose from {', '.join(CLASSICAL)})")
+
+    def controllers(self) -> dict[str, Controller]:
+        """Zero, PID, CTH and LQR with the configured gains, by name."""
+        return {name: self.controller(name) for name in CLASSICAL}
+
+    def policy(
+        self,
+        diff_method: str = DiffMethod.AUTOGRAD,
+        dtype: torch.dtype = torch.float32,
+        generator: torch.Generator | None = None,
+    ) -> LearnedPolicy:
+        """A fresh learned policy of `policy.kind` for the plant's limits, its initial weights
+        drawn from `generator`; `diff_method` is the quantum circuit's."""
+        pol, plant = self.config.policy, self.config.plant
+        if pol.kind == "mlp":
+            return MLPPolicy(
+                plant.u_min,
+                plant.u_max,
+                pol.input_scale,
+                hidden=pol.hidden,
+                init_gain=pol.mlp_init_gain,
+                dtype=dtype,
+                generator=generator,
+            )
+        return QuantumPolicy(
+            plant.u_min,
+            plant.u_max,
+            pol.input_scale,
+            n_layers=pol.n_layers,
+            entangler=pol.entangler,
+            encoding_scale=pol.encoding_scale,
+            init=pol.init,
+            init_spread=pol.init_spread,
+            s0=pol.s0,
+            b0=pol.b0,
+            diff_method=diff_method,
+            dtype=dtype,
+            generator=generator,
+        )
+
+    def env(self, render_mode: str | None = None) -> ACCEnv:
+        """`lqrl/ACC-v0` on the configured plant and evaluation episodes."""
+        return ACCEnv(self.plant, self.evaluation, render_mode)
+
+
+def make_env(config: Config | None = None, render_mode: str | None = None) -> ACCEnv:
+    """The entry point of `gymnasium.make("lqrl/ACC-v0", config=...)`: the env of `config`
+    (default: the embedded default)."""
+    return Experiment(config if config is not None else Config()).env(render_mode)

@@ -1,0 +1,116 @@
+"""What every learned policy shares: one flat parameter vector theta, the output squashing of
+eq. 15, and evaluation of many theta rows at once."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call
+from torch.nn.utils import parameters_to_vector, vector_to_parameters
+
+from lqrl.control.base import MemorylessController
+from lqrl.errors import InputError
+
+__all__ = ["LearnedPolicy", "RowBatched"]
+
+
+class LearnedPolicy(MemorylessController):
+    """A memoryless learned policy u = pi_theta(x) whose parameters form one flat vector theta.
+
+    theta is the concatenation of the parameters in `theta_parameters()` order (the layout of
+    agent.npy, `parameter_names`). Evaluating K rows of theta at once is `functional_call` with
+    each parameter shaped [K, 1, *shape] against states [K, B, 3]: a subclass's forward must
+    broadcast its parameters' leading axes against the states', which `RowBatched` relies on.
+    """
+
+    u_min: float
+    u_max: float
+
+    def __init__(self, u_min: float, u_max: float) -> None:
+        super().__init__()
+        if not u_min < u_max:
+            raise InputError(f"u_min {u_min} must be below u_max {u_max}")
+        self.u_min, self.u_max = float(u_min), float(u_max)
+
+    def theta_parameters(self) -> list[tuple[str, nn.Parameter]]:
+        """(name, parameter) in theta's order; default: registration order."""
+        return list(self.named_parameters())
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        return tuple(name for name, _ in self.theta_parameters())
+
+    @property
+    def parameter_shapes(self) -> tuple[tuple[int, ...], ...]:
+        return tuple(tuple(p.shape) for _, p in self.theta_parameters())
+
+    @property
+    def n_params(self) -> int:
+        """P, the length of theta."""
+        return sum(p.numel() for _, p in self.theta_parameters())
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The floating type of theta."""
+        return self.theta_parameters()[0][1].dtype
+
+    def describe_theta(self) -> str:
+        """What theta holds, e.g. 'vqc.weights [2, 3, 3], s [], b []'."""
+        return ", ".join(
+            f"{name} {list(shape)}"
+            for name, shape in zip(self.parameter_names, self.parameter_shapes, strict=True)
+        )
+
+    def theta(self) -> Tensor:
+        """The flat parameter vector [P] (a copy, detached)."""
+        return parameters_to_vector([p for _, p in self.theta_parameters()]).detach().clone()
+
+    def set_theta(self, theta: Tensor) -> None:
+        """Overwrite the parameters from a flat vector [P]."""
+        if tuple(theta.shape) != (self.n_params,):
+            raise InputError(
+                f"theta: expected a vector of {self.n_params} values ({self.describe_theta()}), "
+                f"got shape {tuple(theta.shape)}"
+            )
+        params = [p for _, p in self.theta_parameters()]
+        with torch.no_grad():
+            vector_to_parameters(theta.to(params[0]), params)
+
+    def unflatten(self, theta: Tensor) -> list[Tensor]:
+        """Rows of theta [*K, P] -> one tensor [*K, *shape] per parameter, in theta's order."""
+        sizes = [p.numel() for _, p in self.theta_parameters()]
+        parts = theta.split(sizes, dim=-1)
+        return [
+            part.reshape((*theta.shape[:-1], *shape))
+            for part, shape in zip(parts, self.parameter_shapes, strict=True)
+        ]
+
+    def squash(self, a: Tensor) -> Tensor:
+        """u = u_min + (tanh(a) + 1) (u_max - u_min) / 2: tanh rescaled linearly (eq. 15)."""
+        return self.u_min + 0.5 * (torch.tanh(a) + 1.0) * (self.u_max - self.u_min)
+
+    def rows(self, x: Tensor, theta: Tensor) -> Tensor:
+        """u [K, B] for states x [K, B, 3] under parameter rows theta [K, P]."""
+        parts = self.unflatten(theta)
+        batched = {
+            name: part[:, None] for name, part in zip(self.parameter_names, parts, strict=True)
+        }
+        return functional_call(self, batched, (x,))
+
+
+class RowBatched(MemorylessController):
+    """K parameter rows of one policy as a single controller over K x B episodes.
+
+    The rollout's batch is the flattened [K * B] (row-major: row k holds episodes
+    k*B .. k*B + B - 1); each step reshapes x to [K, B, 3] and evaluates `policy.rows`, which is
+    how finite differences run all perturbed policies in one batched rollout.
+    """
+
+    def __init__(self, policy: LearnedPolicy, theta: Tensor) -> None:
+        super().__init__()
+        self.policy = policy
+        self.theta_rows = theta
+
+    def forward(self, x: Tensor) -> Tensor:
+        k = self.theta_rows.shape[0]
+        return self.policy.rows(x.reshape(k, -1, 3), self.theta_rows).reshape(-1)

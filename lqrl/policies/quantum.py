@@ -1,0 +1,87 @@
+"""The paper's quantum policy (section III-E, eq. 14-15): a VQC read out and squashed to u."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from lqrl.errors import InputError
+from lqrl.policies.base import LearnedPolicy
+from lqrl.quantum import VQC, DiffMethod
+from lqrl.quantum.gates import complex_dtype
+
+__all__ = ["QuantumPolicy"]
+
+
+class QuantumPolicy(LearnedPolicy):
+    """u = rescale(tanh(s <Z>(x) + b)) (eq. 14-15).
+
+    The state x = (z, v_r, v_e) [m, m/s, m/s] is normalised by `input_scale` (one scale per
+    component, same units) and encoded as angles phi_i = a tanh(x_i / scale_i) (rad), one R_y
+    per qubit (3 qubits); `n_layers` layers of R_x R_y R_z + CNOT entangler follow, and the
+    readout <Z> in [-1, 1] is squashed to u in [u_min, u_max] m/s^2. theta = (circuit weights
+    [n_layers, 3, 3] rad, s, b): 20 values for 2 layers.
+
+    `init="linear"` starts at a circuit whose response is linear in (phi_z, phi_vr) for small
+    angles and blind to phi_ve: with angles R_x(pi/2) on q0 and R_y(pi/2) on q1 in layer 1,
+    R_x(pi/2), R_y(-pi/4) on q1 and R_y(-pi/2) on q2 in layer 2 (all others 0),
+    d<Z>/dphi = (1/sqrt 2, 1/sqrt 2, 0) at phi_z = phi_vr = 0 for every phi_ve and <Z> = 0 there,
+    so u is a saturated proportional law in (z, v_r) -- the LQR's form -- and training
+    only tunes gains. Seeded noise of `init_spread` rad on every angle breaks the symmetry.
+    `init="random"` is the engine's uniform [-pi, pi) draw. s starts at `s0`, b at `b0`.
+    """
+
+    def __init__(
+        self,
+        u_min: float,
+        u_max: float,
+        input_scale: Sequence[float] = (1.0, 1.0, 1.0),
+        *,
+        n_layers: int = 2,
+        entangler: str = "ring",
+        encoding_scale: float = math.pi,
+        init: str = "linear",
+        init_spread: float = 0.0,
+        s0: float = 1.0,
+        b0: float = 0.0,
+        diff_method: str = DiffMethod.AUTOGRAD,
+        dtype: torch.dtype = torch.float32,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__(u_min, u_max)
+        self.vqc = VQC(
+            n_qubits=3,
+            n_layers=n_layers,
+            entangler=entangler,
+            input_scale=list(input_scale),
+            encoding_scale=encoding_scale,
+            diff_method=diff_method,
+            dtype=complex_dtype(dtype),
+            generator=generator,
+        )
+        real = self.vqc.weights.dtype
+        if init == "linear":
+            if n_layers < 2:
+                raise InputError("policy.init=linear needs n_layers >= 2")
+            weights = torch.zeros(self.vqc.spec.weight_shape, dtype=real)
+            half, quarter = math.pi / 2, math.pi / 4
+            weights[0, 0, 0], weights[0, 1, 1] = half, half
+            weights[1, 1, 0], weights[1, 1, 1], weights[1, 2, 1] = half, -quarter, -half
+            noise = torch.randn(weights.shape, generator=generator, dtype=torch.float64)
+            with torch.no_grad():
+                self.vqc.weights.copy_(weights + init_spread * noise.to(real))
+        elif init != "random":
+            raise InputError(f"policy.init must be 'linear' or 'random', got {init!r}")
+        self.s = nn.Parameter(torch.tensor(float(s0), dtype=real))
+        self.b = nn.Parameter(torch.tensor(float(b0), dtype=real))
+
+    def theta_parameters(self) -> list[tuple[str, nn.Parameter]]:
+        """theta = (circuit weights, s, b), the paper's order (appendix A)."""
+        return [("vqc.weights", self.vqc.weights), ("s", self.s), ("b", self.b)]
+
+    def forward(self, x: Tensor) -> Tensor:
+        """u [*B] (m/s^2) for states x [*B, 3], the circuit differentiated by its diff_method."""
+        return self.squash(self.s * self.vqc(x) + self.b)

@@ -1,0 +1,32 @@
+"""Results: every metric from a trajectory (`metrics`, one registry), the one table formatter
+(`tables`) and the figures (`plots`)."""
+
+from lqrl.results.metrics import (
+    ANALYZE,
+    CONTROLLER_TABLE,
+    METRICS,
+    Metric,
+    check_candidate,
+    evaluate,
+    measure,
+)
+from lqrl.results.plots import plot_comparison, simulation_figure, write_plots
+from lqrl.results.tables import Column, column, frame, markdown, text_view
+
+__all__ = [
+    "ANALYZE",
+    "CONTROLLER_TABLE",
+    "METRICS",
+    "Column",
+    "Metric",
+    "check_candidate",
+    "column",
+    "evaluate",
+    "frame",
+    "markdown",
+    "measure",
+    "plot_comparison",
+    "simulation_figure",
+    "text_view",
+    "write_plots",
+]

@@ -1,0 +1,130 @@
+"""The safety shield: a closed-form filter between the controller and the plant.
+
+With one input every constraint on u is an interval, so projecting u onto their intersection is
+a few clamps, not a QP (DESIGN: the shield is a closed-form clamp).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import cast
+
+import torch
+from torch import Tensor
+
+from lqrl.envs import Plant
+from lqrl.lyapunov import Candidate
+
+__all__ = ["Shield", "ShieldResult"]
+
+
+@dataclass(frozen=True)
+class ShieldResult:
+    """The shielded control and, per episode, whether all constraints were feasible and
+    whether the shield changed the (limit-clipped) control."""
+
+    u: Tensor
+    feasible: Tensor
+    active: Tensor
+
+
+@dataclass(frozen=True)
+class Shield:
+    """Projects u onto {Lyapunov decrease} ∩ {collision barrier} ∩ [u_min, u_max], in closed form.
+
+    - Lyapunov: V_dot = a + b u (eq. 6, or the certified form), so V_dot + c V <= budget(a_l) is
+      b u <= budget - c V - a: a half-line when b != 0; when b = 0 it holds for every u or for
+      none (then no u can help: it is dropped and reported infeasible).
+    - Collision barrier on H(x) = d - d_min - g_e(v_e) + g_l(v_l), g(v) = v^2/(2 b) + v dt / 2,
+      b_e = -u_min the ego's braking, b_l = `lead_decel` [m/s^2] the hardest lead braking
+      assumed. g is the stopping distance of the Euler plant, so with u = u_min and the lead
+      braking at b_l, H is exactly invariant from step to step (up to a one-off dt^2 b_e / 8 when
+      the ego comes to rest); H >= 0 with b_l >= b_e implies d >= d_min [m] whenever v_e >= v_l,
+      and the gap grows otherwise. Requiring H >= 0 at the next step against the worst-case lead
+      speed max(v_l - dt b_l, 0) is g_e(v_e + dt u) <= S, i.e. u <= (r(S) - v_e) / dt with r the
+      positive root; S < 0 makes it infeasible.
+
+    Priority when they conflict: limits, then barrier (safety), then Lyapunov decrease: u is first
+    clamped to the Lyapunov interval, then to [u_min, min(u_max, barrier bound)] -- the projection
+    onto the intersection when it is non-empty, otherwise the safe control nearest to decrease.
+    When even the barrier is infeasible the shield brakes at u_min. Differentiable almost
+    everywhere (clamps with state-dependent bounds).
+
+    The shield is built for `plant` (unshielded): its model, step, limits and candidate are the
+    plant's, so what it predicts is what the plant does.
+    """
+
+    plant: Plant
+    d_min: float
+    lead_decel: float
+
+    @property
+    def candidate(self) -> Candidate:
+        """The plant's candidate, whose decrease the shield enforces (the plant only books V
+        and V_dot; the shield needs the candidate's affine form in u)."""
+        return cast(Candidate, self.plant.candidate)
+
+    @property
+    def dt(self) -> float:
+        return self.plant.dt
+
+    @property
+    def u_min(self) -> float:
+        return self.plant.u_min
+
+    @property
+    def u_max(self) -> float:
+        return self.plant.u_max
+
+    def barrier(self, x: Tensor) -> Tensor:
+        """H(x) [m]: the gap left above d_min if both cars braked to a stop from now."""
+        model = self.plant.dynamics
+        v_e = x[..., 2]
+        return (
+            model.gap(x) - self.d_min - self._stop_ego(v_e) + self._stop_lead(model.lead_speed(x))
+        )
+
+    def _stop_ego(self, v: Tensor) -> Tensor:
+        return v**2 / (-2.0 * self.u_min) + 0.5 * self.dt * v
+
+    def _stop_lead(self, v: Tensor) -> Tensor:
+        return v**2 / (2.0 * self.lead_decel) + 0.5 * self.dt * v
+
+    def barrier_bound(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(upper bound on u, feasible within the braking limit) of the barrier at the next step."""
+        model, dt, b_e = self.plant.dynamics, self.dt, -self.u_min
+        v_e, v_l = x[..., 2], model.lead_speed(x)
+        d_next = model.next_gap(model.gap(x), x[..., 1], dt)
+        v_l_next = model.next_speed(v_l, torch.full_like(v_l, -self.lead_decel), dt)
+        s = d_next - self.d_min + self._stop_lead(v_l_next)
+        feasible = s >= 0
+        # g_e(v) = s  <=>  v = b_e (-dt/2 + sqrt(dt^2/4 + 2 s / b_e)); the floor keeps the
+        # gradient finite where s < 0 (that branch is replaced below).
+        root = b_e * (torch.sqrt(torch.clamp(dt**2 / 4 + 2.0 * s / b_e, min=1e-12)) - dt / 2)
+        bound = torch.where(feasible, (root - v_e) / dt, torch.full_like(s, -math.inf))
+        return bound, bound >= self.u_min
+
+    def lyapunov_bounds(self, x: Tensor, a_l: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(lower, upper, feasible) of the interval where the decrease condition holds."""
+        cand = self.candidate
+        offset, slope = cand.affine_derivative(x, a_l)
+        rhs = cand.budget(a_l) - cand.c * cand.value(x) - offset
+        positive, negative = slope > 0, slope < 0
+        safe_slope = torch.where(positive | negative, slope, torch.ones_like(slope))
+        edge = rhs / safe_slope
+        inf = torch.full_like(edge, math.inf)
+        lower = torch.where(negative, edge, -inf)
+        upper = torch.where(positive, edge, inf)
+        feasible = positive | negative | (rhs >= 0)
+        return lower, upper, feasible
+
+    def project(self, x: Tensor, u: Tensor, a_l: Tensor) -> ShieldResult:
+        """Shield the control u (already clipped to [u_min, u_max]) at state x, lead accel a_l."""
+        lower, upper, lyap_ok = self.lyapunov_bounds(x, a_l)
+        ceiling, barrier_ok = self.barrier_bound(x)
+        ceiling = torch.clamp(ceiling, min=self.u_min, max=self.u_max)
+        lyap_ok = lyap_ok & (lower <= ceiling) & (upper >= self.u_min)
+        decreasing = torch.minimum(torch.maximum(u, lower), upper)
+        safe = torch.minimum(torch.clamp(decreasing, min=self.u_min), ceiling)
+        return ShieldResult(u=safe, feasible=lyap_ok & barrier_ok, active=safe != u)

@@ -1,0 +1,41 @@
+"""Small shortcuts the tests share: episodes and rollouts of a config."""
+
+from __future__ import annotations
+
+import torch
+
+from lqrl.config import Config
+from lqrl.envs import Controller, LeadProfile, Trajectory, rollout
+from lqrl.experiment import Experiment
+from lqrl.results import measure
+
+F64 = torch.float64
+
+
+def episodes(
+    cfg: Config, batch: int | None = None, dtype: torch.dtype = F64
+) -> tuple[Experiment, torch.Tensor, LeadProfile]:
+    """The experiment of `cfg` and its seeded evaluation episodes."""
+    experiment = Experiment(cfg)
+    x0, lead = experiment.evaluation.draw(batch, dtype=dtype)
+    return experiment, x0, lead
+
+
+def run(
+    controller: Controller,
+    cfg: Config,
+    batch: int | None = None,
+    *,
+    shield: bool | None = None,
+    dtype: torch.dtype = F64,
+) -> Trajectory:
+    """`controller` on the evaluation episodes of `cfg` (shielded as configured, or `shield`)."""
+    experiment, x0, lead = episodes(cfg, batch, dtype)
+    plant = experiment.plant if shield is None else experiment.plant_with(shield)
+    return rollout(controller, plant, x0, lead)
+
+
+def metric(traj: Trajectory, key: str, experiment: Experiment | None = None) -> float:
+    """One metric of a trajectory (pooled over its episodes)."""
+    judges = None if experiment is None else experiment.judges
+    return measure(traj, [key], judges)[key]
