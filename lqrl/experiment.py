@@ -65,7 +65,7 @@ class Experiment:
             self.dynamics, self.config.plant.dt, self.config.reward.w_z, self.config.reward.w_a
         )
 
-    def make_candidate(self, section: LyapunovConfig, kind: str | None = None) -> Candidate:
+    def _candidate(self, section: LyapunovConfig, kind: str | None = None) -> Candidate:
         """The candidate of a Lyapunov section on this plant: the kind it names, or `kind`
         ("paper" or "certified") with its constants."""
         if (kind or section.candidate) == "certified":
@@ -75,12 +75,12 @@ class Experiment:
     @cached_property
     def candidate(self) -> Candidate:
         """The configured Lyapunov candidate (`lyapunov.candidate`)."""
-        return self.make_candidate(self.config.lyapunov)
+        return self._candidate(self.config.lyapunov)
 
     @cached_property
     def judges(self) -> Judges:
         """The configured candidate beside both kinds with the configured constants."""
-        return Judges(self.candidate, lambda kind: self.make_candidate(self.config.lyapunov, kind))
+        return Judges(self.candidate, lambda kind: self._candidate(self.config.lyapunov, kind))
 
     @cached_property
     def _unshielded(self) -> Plant:

@@ -302,12 +302,11 @@ class Scenario:
         """Whether the lead profile is drawn at random per episode."""
         return self.name in ("hard-brake", "random")
 
-    def lead(
-        self, v_l0: Tensor, duration: float, dt: float, gen: torch.Generator
-    ) -> tuple[Tensor, Tensor]:
-        """Synthetic scenarios: (t [T], a_l [T, B]) in float64 for leads starting at v_l0 [B]."""
+    def lead(self, v_l0: Tensor, duration: float, dt: float, gen: torch.Generator) -> Tensor:
+        """Synthetic scenarios: a_l [T, B] in float64 on the step grid of `time_grid` for leads
+        starting at v_l0 [B]."""
         t = time_grid(duration, dt, torch.float64, torch.device("cpu"))
-        return t, SCENARIOS[self.name](t, v_l0, self.config, gen)
+        return SCENARIOS[self.name](t, v_l0, self.config, gen)
 
 
 def _recordings(cfg: ScenarioConfig) -> tuple[Recording, ...] | None:
@@ -396,7 +395,7 @@ class Episodes:
             return x0, lead
         n = 1 if batch is None else batch
         x0 = self.init.draw(n, gen)
-        _, a_l = self.scenario.lead(ErrorDynamics.lead_speed(x0), self.duration, self.dt, gen)
+        a_l = self.scenario.lead(ErrorDynamics.lead_speed(x0), self.duration, self.dt, gen)
         lead = LeadProfile(
             dt=self.dt,
             a_l=a_l.to(dtype=dtype, device=device),
