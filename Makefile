@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml constraints.txt
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/lqrl demo
+	$(BIN)/lqrl demo --overwrite
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

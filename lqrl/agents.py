@@ -3,11 +3,12 @@
 - agent.npy: theta as a float64 vector (the paper's agent.npy), in the policy's theta order
   (`LearnedPolicy.theta_parameters`); read with allow_pickle=False, checked for shape and
   finiteness.
-- agent.pt: a dict written by the trainer, format tag `CHECKPOINT_FORMAT`: the resolved config,
-  theta, the optimiser and generator states, the episode reached, the log so far, wall time,
-  circuit evaluations, seed, gradient method, package version and git commit. Read with
-  weights_only=True, so a pickle can never execute; the policy is rebuilt from the config and
-  theta, so it does not depend on the module's attribute names.
+- agent.pt: a dict written by the trainer, format tag `CHECKPOINT_FORMAT`, with the fields of
+  `Checkpoint`: the resolved config, theta, the optimiser and generator states, the episode
+  reached, the log so far, wall time, circuit evaluations, seed, gradient method, package version
+  and git commit. Read with weights_only=True, so a pickle can never execute, and checked against
+  that one schema, so a damaged field is a one-line refusal naming it; the policy is rebuilt
+  from the config and theta, so it does not depend on the module's attribute names.
 
 Every file is written whole or not at all (temporary name, then rename), and every damaged or
 foreign file is an `InputError` naming it.
@@ -16,14 +17,27 @@ foreign file is an `InputError` naming it.
 from __future__ import annotations
 
 import pickle
+import warnings
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictFloat,
+    StrictInt,
+    StrictStr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
-from lqrl.config import Config, config_from_dict
+from lqrl.config import Config, config_from_dict, format_validation_error
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.files import atomic_path
@@ -32,12 +46,14 @@ from lqrl.policies import LearnedPolicy
 __all__ = [
     "CHECKPOINT_FORMAT",
     "DTYPES",
+    "LOG_COLUMNS",
+    "Checkpoint",
+    "checkpoint_files",
     "load_agent",
     "load_checkpoint",
     "load_theta",
     "policy_from_checkpoint",
     "read_theta",
-    "save_checkpoint",
     "save_theta",
 ]
 
@@ -54,15 +70,19 @@ def _write(path: Path, write: Any) -> None:
         raise InputError(f"{path}: cannot write ({err.strerror or err})") from None
 
 
+def _npy_writer(theta: torch.Tensor) -> Callable[[Path], None]:
+    array = theta.detach().to(torch.float64).cpu().numpy()
+
+    def write(path: Path) -> None:
+        with open(path, "wb") as f:
+            np.save(f, array, allow_pickle=False)
+
+    return write
+
+
 def save_theta(policy: LearnedPolicy, path: str | Path) -> None:
     """Write the policy's theta (float64) to an .npy file, atomically."""
-    theta = policy.theta().to(torch.float64).cpu().numpy()
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as f:
-            np.save(f, theta, allow_pickle=False)
-
-    _write(Path(path), write)
+    _write(Path(path), _npy_writer(policy.theta()))
 
 
 def read_theta(path: str | Path, n_params: int, described: str) -> torch.Tensor:
@@ -102,16 +122,99 @@ def load_theta(policy: LearnedPolicy, path: str | Path) -> None:
     policy.set_theta(read_theta(path, policy.n_params, policy.describe_theta()))
 
 
-def save_checkpoint(checkpoint: dict[str, Any], path: str | Path) -> None:
-    """Write a checkpoint dict (the trainer's) to agent.pt, atomically."""
-    _write(Path(path), lambda tmp: torch.save(checkpoint, tmp))
+LOG_COLUMNS = (
+    "episode",
+    "J",
+    "return",
+    "L_stab",
+    "violation_share",
+    "rmse_z",
+    "grad_norm",
+    "wall_s",
+    "circuit_evals",
+)
+"""training_log.csv: per episode, at theta before its update, over the episode's batch: J (eq. 10)
+and the metrics `return`, `L_stab`, `violation_share` and `rmse_z` (`lqrl.results.METRICS`), the
+gradient's norm before clipping; wall_s [s] and circuit_evals run totals."""
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """An agent.pt written by the trainer (weights_only=True); anything else is an `InputError`."""
+class Checkpoint(BaseModel):
+    """agent.pt: everything a run needs to be loaded, compared or resumed, checked on load.
+
+    `theta` is the policy's parameter vector in its dtype; `optimizer` the optimiser's state dict
+    and `generator` the run's torch.Generator state after `episode` episodes; `log` one row
+    (`LOG_COLUMNS`) per episode; `wall_s` [s] and `circuit_evals` run totals. Fields of older
+    checkpoints this schema does not name are ignored.
+    """
+
+    model_config = ConfigDict(extra="ignore", frozen=True, arbitrary_types_allowed=True)
+
+    format: Literal["lqrl-agent/1"]
+    version: StrictStr
+    git_commit: StrictStr | None
+    method: StrictStr
+    seed: StrictInt
+    config: dict[str, Any]
+    episode: Annotated[StrictInt, Field(ge=0)]
+    theta: torch.Tensor
+    optimizer: dict[str, Any]
+    generator: torch.Tensor
+    log: list[dict[str, Any]]
+    wall_s: Annotated[StrictFloat, Field(ge=0, allow_inf_nan=False)]
+    circuit_evals: Annotated[StrictInt, Field(ge=0)]
+
+    @field_validator("theta")
+    @classmethod
+    def _theta(cls, theta: torch.Tensor) -> torch.Tensor:
+        if theta.dim() != 1 or not theta.is_floating_point():
+            raise ValueError(f"a float vector expected, got {theta.dtype} of {list(theta.shape)}")
+        if not bool(torch.isfinite(theta).all()):
+            raise ValueError("holds NaN or Inf parameters")
+        return theta
+
+    @field_validator("generator")
+    @classmethod
+    def _generator(cls, state: torch.Tensor) -> torch.Tensor:
+        if state.dtype != torch.uint8 or state.dim() != 1:
+            raise ValueError("not a torch.Generator state (a uint8 vector)")
+        return state
+
+    @field_validator("optimizer")
+    @classmethod
+    def _optimizer(cls, state: dict[str, Any]) -> dict[str, Any]:
+        groups = state.get("param_groups")
+        if not isinstance(state.get("state"), dict) or not isinstance(groups, list) or not groups:
+            raise ValueError("not an optimiser state dict (state, param_groups)")
+        return state
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Checkpoint:
+        if len(self.log) != self.episode:
+            raise ValueError(f"log: {len(self.log)} row(s) for episode {self.episode}")
+        for i, row in enumerate(self.log):
+            if not isinstance(row, dict) or set(row) != set(LOG_COLUMNS):
+                raise ValueError(f"log: row {i + 1} is not a row of {', '.join(LOG_COLUMNS)}")
+        return self
+
+
+def checkpoint_files(checkpoint: Checkpoint) -> dict[str, Callable[[Path], None]]:
+    """agent.pt and agent.npy of a checkpoint, as writers of a given path (for
+    `lqrl.files.write_together`, which writes a run's files as one set)."""
+    return {
+        "agent.pt": lambda path: torch.save(checkpoint.model_dump(), path),
+        "agent.npy": _npy_writer(checkpoint.theta),
+    }
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    """The checkpoint in an agent.pt written by the trainer, read with weights_only=True and
+    checked against `Checkpoint`; anything else is an `InputError` naming the file and field."""
     path = Path(path)
     try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():
+            # torch warns before refusing a file that is not a zip archive; the refusal is ours.
+            warnings.simplefilter("ignore")
+            raw = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise InputError(f"{path}: no such checkpoint") from None
     except (
@@ -128,23 +231,38 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         zipfile.BadZipFile,
     ):
         raise InputError(f"{path}: not a readable lqrl checkpoint (truncated or foreign)") from None
-    if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
+    if not isinstance(raw, dict) or raw.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"{path}: not an lqrl agent checkpoint (expected {CHECKPOINT_FORMAT})")
-    return checkpoint
+    try:
+        return Checkpoint.model_validate(raw)
+    except ValidationError as err:
+        raise InputError(f"{path}: damaged checkpoint: {format_validation_error(err)}") from None
 
 
 def policy_from_checkpoint(
-    checkpoint: dict[str, Any], path: str | Path, device: str = "cpu"
+    checkpoint: Checkpoint, path: str | Path, device: str = "cpu"
 ) -> tuple[LearnedPolicy, Config]:
-    """The checkpoint's policy (rebuilt from its config, theta set) and its config."""
-    cfg = config_from_dict(checkpoint["config"])
-    policy = Experiment(cfg).policy(dtype=DTYPES[cfg.train.dtype])
-    theta = checkpoint.get("theta")
-    if not isinstance(theta, torch.Tensor) or tuple(theta.shape) != (policy.n_params,):
-        shape = tuple(theta.shape) if isinstance(theta, torch.Tensor) else type(theta).__name__
+    """The checkpoint's policy (rebuilt from its config, theta set) and its config; a config or
+    theta that does not make a policy is an `InputError` naming the file."""
+    try:
+        cfg = config_from_dict(checkpoint.config)
+        if checkpoint.method != cfg.train.grad or checkpoint.seed != cfg.train.seed:
+            raise InputError(
+                f"method {checkpoint.method!r} and seed {checkpoint.seed} are not the config's "
+                f"({cfg.train.grad}, {cfg.train.seed})"
+            )
+        if checkpoint.episode > cfg.train.episodes:
+            raise InputError(
+                f"episode {checkpoint.episode} is past the config's {cfg.train.episodes}"
+            )
+        policy = Experiment(cfg).policy(dtype=DTYPES[cfg.train.dtype])
+    except InputError as err:
+        raise InputError(f"{path}: {err}") from None
+    theta = checkpoint.theta
+    if tuple(theta.shape) != (policy.n_params,):
         raise InputError(
             f"{path}: theta does not match its config (expected {policy.n_params} values: "
-            f"{policy.describe_theta()}; got {shape})"
+            f"{policy.describe_theta()}; got {tuple(theta.shape)})"
         )
     policy.set_theta(theta)
     return policy.to(device), cfg

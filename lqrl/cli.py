@@ -1,30 +1,44 @@
 """The `lqrl` command line: one subcommand per job, each a thin layer over the Python API.
 
-Bad input anywhere (arguments, config, CSV, checkpoints) ends in one line on stderr and exit
-code 2, with nothing half-written.
+`main` is the one error boundary: bad input anywhere (arguments, config, CSV, checkpoints, a
+path that cannot be read or written) ends in one line of at most `MAX_MESSAGE` characters on
+stderr and exit code 2, with nothing half-written; Ctrl-C stops the whole command with exit code
+130, leaving the previous complete result in place; anything else is a bug and keeps its
+traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from lqrl import __version__
-from lqrl.errors import InputError
+from lqrl.errors import InputError, shorten
+from lqrl.files import check_outside
 
 if TYPE_CHECKING:
     from lqrl.config import Config
 
+MAX_MESSAGE = 300
+"""The longest error line the command prints (a longer one is cut in the middle)."""
+
 
 class _Parser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line (not usage text plus a line), exit code 2."""
+    """argparse, but a usage error is one line (not usage text plus a line), exit code 2, and
+    a negative number in scientific notation (`--x -1e3 0 0`) is a value, not an option."""
+
+    def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(*args, **kwargs)
+        # argparse's own pattern (before Python 3.13) misses exponents.
+        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(2, f"{self.prog}: error: {shorten(message, MAX_MESSAGE)}\n")
 
 
 def _bounded(
@@ -52,8 +66,13 @@ def _bounded(
 
 
 _positive_int = _bounded(int, 1)
-_nonnegative_int = _bounded(int, 0)
 _positive_float = _bounded(float, 0, strict=True)
+_seed = _bounded(int, 0, 2**63 - 1)
+
+# What `lqrl qasm` writes grows as qubits x layers; these keep it to a few thousand lines.
+MAX_QUBITS, MAX_LAYERS = 64, 1024
+
+_OVERWRITE = "replace the run --out holds, once the new one is complete"
 
 
 # Frames past the plant's 20 steps per second only interpolate the log; this bounds their cost.
@@ -70,6 +89,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         duration=args.duration,
         video=not args.no_video,
+        overwrite=args.overwrite,
     )
     return 0
 
@@ -103,6 +123,11 @@ def _scenario_overrides(args: argparse.Namespace) -> list[str]:
     return overrides
 
 
+def _csv(scenario: str | None) -> str | None:
+    """The CSV file a --scenario names, if it names one."""
+    return scenario if scenario is not None and Path(scenario).is_file() else None
+
+
 def _cmd_controllers(args: argparse.Namespace) -> int:
     import json
 
@@ -133,6 +158,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         overrides.append(f"plant.duration={args.duration!r}")
     if args.seed is not None:
         overrides.append(f"scenario.seed={args.seed}")
+    check_outside(args.out, [args.config, args.agent, _csv(args.scenario)])
     if args.agent is not None:
         from lqrl.agents import load_agent
 
@@ -142,6 +168,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             cfg = apply_overrides(trained, overrides)
         else:
             cfg = load_config(args.config, overrides)
+        if cfg.policy != trained.policy:
+            raise InputError(
+                f"--agent {args.agent}: its policy is fixed by its checkpoint; the config asks "
+                "for another (leave the policy section as the agent's)"
+            )
         experiment = Experiment(cfg)
         dtype = controller.dtype
     else:
@@ -149,7 +180,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         controller = experiment.controller(args.controller)
         dtype = torch.float64
     result = simulate(
-        controller, experiment, args.out, video=not args.no_video, fps=args.fps, dtype=dtype
+        controller,
+        experiment,
+        args.out,
+        overwrite=args.overwrite,
+        video=not args.no_video,
+        fps=args.fps,
+        dtype=dtype,
     )
     print(text_view(result.metrics, ANALYZE))
     print("wrote " + ", ".join(str(path) for path in result.paths.values()))
@@ -198,26 +235,32 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         compare,
         load_contenders,
         parse_scenarios,
-        write_outputs,
+        write_comparison,
     )
     from lqrl.config import load_config
     from lqrl.experiment import Experiment
+    from lqrl.files import open_run
     from lqrl.results import markdown
 
-    # Everything that can be refused (config, agents, scenarios) is checked before a rollout.
+    # Everything that can be refused (config, agents, scenarios, the folder) is checked before
+    # a rollout.
+    scenarios = parse_scenarios(args.scenarios)
+    check_outside(args.out, [args.config, *args.agents, *map(_csv, scenarios)])
     cfg = load_config(args.config, args.set)
     contenders = [*classical_contenders(Experiment(cfg)), *load_contenders(args.agents)]
-    rows = compare(
-        contenders,
-        parse_scenarios(args.scenarios),
-        cfg,
-        shield=args.shield,
-        episodes=args.episodes,
-        duration=args.duration,
-    )
-    paths = write_outputs(rows, args.out)
+    with open_run(args.out, "compare", overwrite=args.overwrite) as run:
+        rows = compare(
+            contenders,
+            scenarios,
+            cfg,
+            shield=args.shield,
+            episodes=args.episodes,
+            duration=args.duration,
+        )
+        with run.staged() as stage:
+            names = [path.name for path in write_comparison(rows, stage.path).values()]
     print(markdown(rows, COLUMNS))
-    print("wrote " + ", ".join(str(path) for path in paths.values()), file=sys.stderr)
+    print("wrote " + ", ".join(str(Path(args.out) / name) for name in names), file=sys.stderr)
     return 0
 
 
@@ -236,7 +279,7 @@ def _training_setup(args: argparse.Namespace, extra: list[str]) -> Config:
         return load_config(args.config, overrides)
     if getattr(args, "resume", False):
         saved = load_checkpoint(Path(args.out) / "agent.pt")
-        return apply_overrides(config_from_dict(saved["config"]), overrides)
+        return apply_overrides(config_from_dict(saved.config), overrides)
     return apply_overrides(Config(), overrides)
 
 
@@ -254,18 +297,22 @@ def _cmd_train(args: argparse.Namespace) -> int:
             extra.append(f"train.{key}={value}")
     if args.fd_mode is not None:
         extra.append(f"train.fd_mode={args.fd_mode}")
+    check_outside(args.out, [args.config])
+    if args.resume and args.overwrite:
+        raise InputError("--resume continues the run in --out, --overwrite replaces it: not both")
     cfg = _training_setup(args, extra)
     if args.device == "cuda" and not torch.cuda.is_available():
         raise InputError("--device cuda: no CUDA device is available")
-    result = train(cfg, args.out, resume=args.resume, device=args.device)
+    result = train(cfg, args.out, resume=args.resume, overwrite=args.overwrite, device=args.device)
     if result.note is not None:
         print(f"lqrl train: {result.note}", file=sys.stderr)
     rows = evaluate_policy(result.policy, Experiment(cfg), args.device)
     print(markdown(rows, ("controller", *CONTROLLER_TABLE)))
-    names = ("agent.npy", "agent.pt", "training_log.csv", "config.json")
-    print("wrote " + ", ".join(str(Path(args.out) / name) for name in names))
-    exits = {StopReason.COMPLETED: 0, StopReason.INTERRUPTED: 130, StopReason.NOT_FINITE: 1}
-    return exits[result.stop]
+    if result.stop is not StopReason.ALREADY_DONE:
+        names = ("agent.npy", "agent.pt", "training_log.csv", "config.json")
+        print("wrote " + ", ".join(str(Path(args.out) / name) for name in names))
+    exits = {StopReason.INTERRUPTED: 130, StopReason.NOT_FINITE: 1}
+    return exits.get(result.stop, 0)
 
 
 def _cmd_gradcheck(args: argparse.Namespace) -> int:
@@ -312,7 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser(
         "demo", help="the README's main job: train, simulate and compare, into runs/demo"
     )
-    demo.add_argument("--seed", type=_nonnegative_int, default=0, help="seed of every run")
+    demo.add_argument("--seed", type=_seed, default=0, help="seed of every run")
     demo.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
     demo.add_argument(
         "--episodes", type=_positive_int, help="training episodes of every run (default: each's)"
@@ -321,13 +368,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration", type=_positive_float, help="seconds of every episode (default: each's)"
     )
     demo.add_argument("--no-video", action="store_true", help="skip the simulation videos")
+    demo.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
     demo.set_defaults(func=_cmd_demo)
 
     qasm = sub.add_parser("qasm", help="OpenQASM 2.0 of the policy circuit bound to one input")
     qasm.add_argument("--x", type=float, nargs="+", required=True, help="inputs, one per qubit")
-    qasm.add_argument("--qubits", type=_positive_int, default=3)
-    qasm.add_argument("--layers", type=_positive_int, default=2)
-    qasm.add_argument("--seed", type=int, default=0, help="seed of the random weights")
+    qasm.add_argument("--qubits", type=_bounded(int, 1, MAX_QUBITS), default=3)
+    qasm.add_argument("--layers", type=_bounded(int, 1, MAX_LAYERS), default=2)
+    qasm.add_argument("--seed", type=_seed, default=0, help="seed of the random weights")
     qasm.add_argument("--measure", action="store_true", help="append a readout measurement")
     qasm.set_defaults(func=_cmd_qasm)
 
@@ -348,9 +396,10 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--profile", help="profile_id to pick from a CSV or ngsim")
     sim.add_argument("--duration", type=_positive_float, help="seconds (synthetic scenarios)")
     sim.add_argument("--shield", action="store_true", help="switch the Lyapunov shield on")
-    sim.add_argument("--seed", type=int, help="scenario seed (random scenarios and init)")
+    sim.add_argument("--seed", type=_seed, help="scenario seed (random scenarios and init)")
     sim.add_argument("--out", default="runs/sim", help="output folder (default: runs/sim)")
     sim.add_argument("--no-video", action="store_true", help="skip simulation_run.mp4")
+    sim.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
     sim.add_argument(
         "--fps", type=_fps, default=20, help=f"video frame rate, 1..{MAX_FPS} (default 20)"
     )
@@ -381,6 +430,7 @@ def build_parser() -> argparse.ArgumentParser:
         "paper,hard-brake,ngsim)",
     )
     cmp.add_argument("--out", default="runs/compare", help="output folder (default: runs/compare)")
+    cmp.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
     cmp.add_argument(
         "--shield",
         choices=("both", "off", "on"),
@@ -403,10 +453,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--grad", choices=("fd", "param-shift", "autograd"), help="gradient method")
     tr.add_argument("--fd-mode", choices=("central", "spsa"), help="fd: all coordinates or SPSA")
     tr.add_argument("--episodes", type=_positive_int, help="training episodes (updates)")
-    tr.add_argument("--seed", type=_nonnegative_int, help="seed of the run")
+    tr.add_argument("--seed", type=_seed, help="seed of the run")
     tr.add_argument("--out", default="runs/train", help="run directory (default: runs/train)")
     tr.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out")
+    tr.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     tr.set_defaults(func=_cmd_train)
 
@@ -415,18 +466,33 @@ def build_parser() -> argparse.ArgumentParser:
     gc.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     gc.add_argument("--steps", type=_positive_int, default=40, help="horizon in steps")
     gc.add_argument("--batch", type=_positive_int, default=4, help="episodes")
-    gc.add_argument("--seed", type=_nonnegative_int, help="seed of theta and the episodes")
+    gc.add_argument("--seed", type=_seed, help="seed of theta and the episodes")
     gc.add_argument("--json", action="store_true", help="print the rows as JSON")
     gc.set_defaults(func=_cmd_gradcheck)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the `lqrl` command; returns the process exit code."""
+    """Run the `lqrl` command; returns the process exit code (see the module docstring)."""
     args = build_parser().parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
+    prefix = f"lqrl {args.command}"
     try:
         return func(args)
     except InputError as err:
-        print(f"lqrl {args.command}: error: {err}", file=sys.stderr)
-        return 2
+        return _refuse(prefix, str(err))
+    except OSError as err:
+        # A path the user gave that the system will not read or write (too long, no
+        # permission, a full disk): input, not a bug.
+        where = f"{err.filename}: " if err.filename else ""
+        return _refuse(prefix, f"{where}{err.strerror or err}")
+    except MemoryError:
+        return _refuse(prefix, "out of memory; use fewer episodes or steps")
+    except KeyboardInterrupt:
+        print(f"{prefix}: interrupted; earlier results are as they were", file=sys.stderr)
+        return 130
+
+
+def _refuse(prefix: str, message: str) -> int:
+    print(f"{prefix}: error: {shorten(message, MAX_MESSAGE)}", file=sys.stderr)
+    return 2

@@ -16,13 +16,14 @@ from lqrl.config import Config, LyapunovConfig, update_config
 from lqrl.envs import Controller, rollout
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
-from lqrl.files import atomic_path, staged_folder
+from lqrl.files import atomic_path, open_run
 from lqrl.policies import MLPPolicy
 from lqrl.results import frame, markdown, measure, plot_comparison
 
 __all__ = [
     "COLUMNS",
     "HUMAN",
+    "OUTPUTS",
     "PLOT_KEYS",
     "Contender",
     "classical_contenders",
@@ -31,6 +32,7 @@ __all__ = [
     "load_contenders",
     "parse_scenarios",
     "scenario_config",
+    "write_comparison",
     "write_outputs",
 ]
 
@@ -269,16 +271,28 @@ def compare(
     return rows
 
 
-def write_outputs(rows: Sequence[Mapping[str, Any]], out: str | Path) -> dict[str, Path]:
-    """comparison.md, comparison.csv and comparison.png into the folder `out`, all or none:
-    written into a staging folder beside it, then each renamed into place. Returns the paths
-    by kind; a folder that cannot be written is an `InputError`."""
-    out = Path(out)
-    names = {kind: f"comparison.{kind}" for kind in ("md", "csv", "png")}
-    with staged_folder(out) as stage:
-        with atomic_path(stage / names["md"]) as tmp:
-            tmp.write_text(markdown(rows, COLUMNS) + "\n", encoding="utf-8")
-        with atomic_path(stage / names["csv"]) as tmp:
-            frame(rows, COLUMNS).to_csv(tmp, index=False)
-        plot_comparison(rows, stage / names["png"], PLOT_KEYS)
-    return {kind: out / name for kind, name in names.items()}
+OUTPUTS = {kind: f"comparison.{kind}" for kind in ("md", "csv", "png")}
+"""The files of a comparison, by kind."""
+
+
+def write_comparison(rows: Sequence[Mapping[str, Any]], folder: str | Path) -> dict[str, Path]:
+    """Write `OUTPUTS` (the Markdown table, the CSV and the bar plot) into `folder`, each
+    atomically; returns their paths by kind."""
+    folder = Path(folder)
+    paths = {kind: folder / name for kind, name in OUTPUTS.items()}
+    with atomic_path(paths["md"]) as tmp:
+        tmp.write_text(markdown(rows, COLUMNS) + "\n", encoding="utf-8")
+    with atomic_path(paths["csv"]) as tmp:
+        frame(rows, COLUMNS).to_csv(tmp, index=False)
+    plot_comparison(rows, paths["png"], PLOT_KEYS)
+    return paths
+
+
+def write_outputs(
+    rows: Sequence[Mapping[str, Any]], out: str | Path, *, overwrite: bool = False
+) -> dict[str, Path]:
+    """The comparison as a run folder `out` (`lqrl.files.open_run`): all files or none, an
+    earlier comparison replaced only with `overwrite`. Returns the paths by kind."""
+    with open_run(out, "compare", overwrite=overwrite) as run, run.staged() as stage:
+        write_comparison(rows, stage.path)
+    return {kind: Path(out) / name for kind, name in OUTPUTS.items()}

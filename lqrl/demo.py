@@ -9,17 +9,15 @@
    and with the shield, printed and written as comparison.md/.csv/.png.
 
 Outputs: `<out>/{paper,default,mlp}/` (agent.pt, agent.npy, training_log.csv, config.json),
-`<out>/sim-{paper,default}/` (`lqrl.sim.run.FILES`) and `<out>/comparison.*`. The folder is the
-demo's own: a rerun replaces the runs it holds.
+`<out>/sim-{paper,default}/` (`lqrl.sim.run.FILES`) and `<out>/comparison.*`. The folder is a
+run folder of kind demo (`lqrl.files.open_run`): a rerun replaces it only with `--overwrite`, and
+only once the new demo is complete.
 """
 
 from __future__ import annotations
 
-import os
-import shutil
 import sys
 import time
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +25,7 @@ import torch
 
 from lqrl.config import Config, load_config, update_config
 from lqrl.errors import InputError
+from lqrl.files import open_run
 from lqrl.quantum import DIFF_METHODS, VQC
 
 __all__ = ["PAPER_CONFIG", "circuit_report", "demo_configs", "run_demo"]
@@ -99,26 +98,6 @@ def demo_configs(
     return resolved
 
 
-def _train_run(cfg: Config, target: Path) -> str:
-    """Train into a staging folder, then put it at `target` (replacing an earlier demo run);
-    returns a one-line summary."""
-    from lqrl.train.trainer import train
-
-    if target.exists() and not (target / "agent.pt").is_file():
-        raise InputError(f"{target}: exists and is not a training run; choose another --out")
-    stage = target.with_name(f".{target.name}.{uuid.uuid4().hex[:12]}.tmp")
-    try:
-        result = train(cfg, stage)
-        if target.exists():
-            shutil.rmtree(target)
-        os.replace(stage, target)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
-    last = result.log.iloc[-1]
-    summary = f"final J {last['J']:.6g}, {last['wall_s']:.1f} s"
-    return summary + (f" ({result.note})" if result.note else "")
-
-
 def run_demo(
     seed: int = 0,
     out: str | Path = "runs/demo",
@@ -126,52 +105,67 @@ def run_demo(
     episodes: int | None = None,
     duration: float | None = None,
     video: bool = True,
+    overwrite: bool = False,
 ) -> None:
-    """Run the demo (module docstring) into `out`, printing each stage and the final table."""
+    """Run the demo (module docstring) into the run folder `out`, printing each stage and the
+    final table. Everything is made in a staging folder inside `out` and replaces an earlier
+    demo there (`overwrite`) only once all of it is complete: Ctrl-C (or a failure) at any stage
+    stops the whole demo and leaves `out` as it was."""
     from lqrl.agents import load_agent
-    from lqrl.compare import COLUMNS, classical_contenders, compare, load_contenders, write_outputs
+    from lqrl.compare import (
+        COLUMNS,
+        classical_contenders,
+        compare,
+        load_contenders,
+        write_comparison,
+    )
     from lqrl.experiment import Experiment
     from lqrl.results import markdown
     from lqrl.sim.run import simulate
+    from lqrl.train import StopReason, train
 
     began = time.perf_counter()
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: exists and is not a folder")
     runs = demo_configs(seed, episodes, duration)
-    print(circuit_report(seed))
     threads = torch.get_num_threads()
     # Tiny tensors: intra-op threads only add contention on a 2-core machine.
     torch.set_num_threads(1)
     try:
-        for i, (name, (text, cfg)) in enumerate(runs.items(), 1):
-            print(f"\n[{i}/5] training {text} -> {out / name}", flush=True)
-            print(f"  {_train_run(cfg, out / name)}", flush=True)
-        for name in ("paper", "default"):
-            print(f"\n[4/5] simulating the {name} agent on the paper scenario", flush=True)
-            policy, cfg = load_agent(out / name)
-            sim_cfg = update_config(cfg, {"scenario": {"name": "paper"}})
-            result = simulate(
-                policy,
-                Experiment(sim_cfg),
-                out / f"sim-{name}",
-                video=video,
-                progress=sys.stderr.isatty(),
-                dtype=policy.dtype,
-            )
-            shown = ", ".join(path.name for path in result.paths.values())
-            rmse = result.metrics["rmse_z"]
-            print(f"  RMSE_z {rmse:.4g} m; wrote {out / f'sim-{name}'}: {shown}")
-        print("\n[5/5] comparing on the paper scenario (Table II)", flush=True)
-        base = Config()  # the plant, reward and the classical rows' (certified) candidate
-        contenders = [
-            *classical_contenders(Experiment(base)),
-            *load_contenders(out / n for n in runs),
-        ]
-        rows = compare(contenders, ["paper"], base, duration=duration)
-        paths = write_outputs(rows, out)
+        with open_run(out, "demo", overwrite=overwrite) as run, run.staged() as stage:
+            print(circuit_report(seed))
+            for i, (name, (text, cfg)) in enumerate(runs.items(), 1):
+                print(f"\n[{i}/5] training {text} -> {out / name}", flush=True)
+                result = train(cfg, stage.path / name)
+                if result.stop is StopReason.INTERRUPTED:
+                    raise KeyboardInterrupt
+                last = result.log.iloc[-1]
+                summary = f"final J {last['J']:.6g}, {last['wall_s']:.1f} s"
+                print(f"  {summary}" + (f" ({result.note})" if result.note else ""), flush=True)
+            for name in ("paper", "default"):
+                print(f"\n[4/5] simulating the {name} agent on the paper scenario", flush=True)
+                policy, cfg = load_agent(stage.path / name)
+                sim_cfg = update_config(cfg, {"scenario": {"name": "paper"}})
+                sim = simulate(
+                    policy,
+                    Experiment(sim_cfg),
+                    stage.path / f"sim-{name}",
+                    video=video,
+                    progress=sys.stderr.isatty(),
+                    dtype=policy.dtype,
+                )
+                shown = ", ".join(path.name for path in sim.paths.values())
+                rmse = sim.metrics["rmse_z"]
+                print(f"  RMSE_z {rmse:.4g} m; wrote {out / f'sim-{name}'}: {shown}")
+            print("\n[5/5] comparing on the paper scenario (Table II)", flush=True)
+            base = Config()  # the plant, reward and the classical rows' (certified) candidate
+            contenders = [
+                *classical_contenders(Experiment(base)),
+                *load_contenders(stage.path / n for n in runs),
+            ]
+            rows = compare(contenders, ["paper"], base, duration=duration)
+            names = [p.name for p in write_comparison(rows, stage.path).values()]
     finally:
         torch.set_num_threads(threads)
     print(markdown(rows, COLUMNS))
-    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    print(f"wrote {', '.join(str(out / name) for name in names)}")
     print(f"demo took {time.perf_counter() - began:.0f} s")

@@ -51,6 +51,7 @@ def test_compare_on_a_tiny_setting_lqr_beats_zero(agents, tmp_path, capsys):
         "comparison.csv",
         "comparison.md",
         "comparison.png",
+        "lqrl-run.json",
     ]
     frame = pd.read_csv(out / "comparison.csv").set_index("controller")
     assert list(frame.index[:2]) == ["zero", "zero + shield (certified V)"]

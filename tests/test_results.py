@@ -177,6 +177,7 @@ def test_comparison_markdown_csv_and_bar_plot(tmp_path):
         "comparison.csv",
         "comparison.md",
         "comparison.png",
+        "lqrl-run.json",
     ]
     frame = pd.read_csv(paths["csv"])
     assert frame["controller"].tolist() == ["zero", "lqr", "human"]

@@ -72,7 +72,7 @@ def test_interrupt_then_resume_equals_an_uninterrupted_run(method, tmp_path) -> 
     cut = train(cfg, tmp_path / "cut", progress=False, on_episode=interrupt)
     assert cut.stop is StopReason.INTERRUPTED
     assert cut.note.startswith("interrupted after episode 2")
-    assert load_checkpoint(tmp_path / "cut/agent.pt")["episode"] == 2
+    assert load_checkpoint(tmp_path / "cut/agent.pt").episode == 2
     resumed = train(cfg, tmp_path / "cut", resume=True, progress=False)
     assert resumed.stop is StopReason.COMPLETED
     whole, cut = tmp_path / "whole", tmp_path / "cut"
@@ -86,7 +86,7 @@ def test_resume_refuses_a_different_config(tmp_path) -> None:
     train(_cfg("train.episodes=1"), tmp_path, progress=False)
     with pytest.raises(InputError, match=r"differs in train\.lr"):
         train(_cfg("train.episodes=2", "train.lr=0.5"), tmp_path, resume=True, progress=False)
-    with pytest.raises(InputError, match="already holds a run"):
+    with pytest.raises(InputError, match="already holds a train run; pass --resume"):
         train(_cfg("train.episodes=1"), tmp_path, progress=False)
 
 
@@ -102,8 +102,8 @@ def test_files_round_trip(tmp_path) -> None:
     load_theta(fresh, tmp_path / "agent.npy")
     assert torch.equal(fresh.theta(), result.policy.theta())
     checkpoint = load_checkpoint(tmp_path / "agent.pt")
-    assert checkpoint["method"] == "param-shift" and checkpoint["seed"] == 0
-    assert checkpoint["version"] and "git_commit" in checkpoint
+    assert checkpoint.method == "param-shift" and checkpoint.seed == 0
+    assert checkpoint.version and checkpoint.git_commit != ""
     assert json.loads((tmp_path / "config.json").read_text()) == cfg.model_dump(mode="json")
     log = pd.read_csv(tmp_path / "training_log.csv")
     assert tuple(log.columns) == LOG_COLUMNS and log["episode"].tolist() == [1, 2]
@@ -127,7 +127,7 @@ def test_non_finite_gradient_stops_and_keeps_the_last_good_checkpoint(tmp_path, 
     assert result.stop is StopReason.NOT_FINITE
     assert "episode 3" in result.note and "not finite" in result.note
     assert len(result.log) == 2
-    assert load_checkpoint(tmp_path / "agent.pt")["episode"] == 2
+    assert load_checkpoint(tmp_path / "agent.pt").episode == 2
     assert torch.equal(load_agent(tmp_path)[0].theta(), result.policy.theta())
 
 
@@ -161,7 +161,7 @@ def test_config_errors_exit_2_with_one_line(args, field, tmp_path, capsys) -> No
 def test_config_file_errors_exit_2(tmp_path, capsys) -> None:
     path = tmp_path / "cfg.json"
     path.write_text(json.dumps({"train": {"episodes": 5, "learning_rate": 0.1}}))
-    err = _one_line_exit_2(["train", "--config", str(path), "--out", str(tmp_path)], capsys)
+    err = _one_line_exit_2(["train", "--config", str(path), "--out", str(tmp_path / "run")], capsys)
     assert "train.learning_rate: unknown field" in err
 
 
@@ -198,7 +198,7 @@ def test_train_and_gradcheck_commands(tmp_path, capsys) -> None:
     assert main([*argv, "--set", "train.duration=1.0", "--set", "train.batch=2"]) == 0
     text = capsys.readouterr().out
     assert "| lqrl |" in text and "| lqr |" in text
-    assert load_checkpoint(out / "agent.pt")["method"] == "fd"
+    assert load_checkpoint(out / "agent.pt").method == "fd"
     assert main(["gradcheck", "--steps", "20", "--batch", "2", "--json"]) == 0
     rows = {r["method"]: r for r in json.loads(capsys.readouterr().out)["rows"]}
     assert rows["param-shift"]["max_rel_diff"] < 1e-8 and rows["fd"]["max_rel_diff"] < 1e-4
@@ -247,7 +247,7 @@ def test_an_interrupt_inside_a_gradient_resumes_to_the_uninterrupted_run(
     monkeypatch.setattr(trainer_module, "gradient", real)
     assert cut.stop is StopReason.INTERRUPTED
     assert cut.note.startswith("interrupted after episode 2")
-    assert load_checkpoint(tmp_path / "cut/agent.pt")["episode"] == 2
+    assert load_checkpoint(tmp_path / "cut/agent.pt").episode == 2
     resumed = train(cfg, tmp_path / "cut", resume=True, progress=False)
     assert resumed.stop is StopReason.COMPLETED
     whole, cut_dir = tmp_path / "whole", tmp_path / "cut"

@@ -15,9 +15,12 @@ from typing import Any
 from lqrl.config.overrides import apply_overrides
 from lqrl.config.schema import Config
 from lqrl.config.validation import validated
-from lqrl.errors import InputError
+from lqrl.errors import InputError, shorten
 
-__all__ = ["config_from_dict", "load_config", "update_config"]
+__all__ = ["MAX_CONFIG_BYTES", "config_from_dict", "load_config", "update_config"]
+
+MAX_CONFIG_BYTES = 1_000_000
+"""The largest config file read [bytes]; the embedded default is under 2 kB of JSON."""
 
 
 def config_from_dict(data: Mapping[str, Any]) -> Config:
@@ -46,15 +49,22 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
     data: dict[str, Any] = {}
     if path is not None:
         path = Path(path)
+        name = shorten(str(path))
         try:
-            text = path.read_text(encoding="utf-8")
+            if path.stat().st_size > MAX_CONFIG_BYTES:
+                raise InputError(f"{name}: a config is at most {MAX_CONFIG_BYTES:,} bytes of JSON")
+            text = path.read_bytes().decode("utf-8")
         except OSError as err:
-            raise InputError(f"{path}: cannot read config ({err.strerror})") from None
+            raise InputError(f"{name}: cannot read config ({err.strerror})") from None
+        except UnicodeDecodeError:
+            raise InputError(f"{name}: not a config (not UTF-8 text; a config is JSON)") from None
         try:
             data = json.loads(text)
         except json.JSONDecodeError as err:
-            raise InputError(f"{path}: invalid JSON at line {err.lineno}: {err.msg}") from None
+            raise InputError(f"{name}: invalid JSON at line {err.lineno}: {err.msg}") from None
+        except RecursionError:
+            raise InputError(f"{name}: JSON nested too deeply for a config") from None
         if not isinstance(data, dict):
-            raise InputError(f"{path}: a config is a JSON object, got {type(data).__name__}")
-        validated(data, str(path))
+            raise InputError(f"{name}: a config is a JSON object, got {type(data).__name__}")
+        validated(data, name)
     return apply_overrides(config_from_dict(data), overrides)

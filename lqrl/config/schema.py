@@ -19,7 +19,17 @@ import math
 from enum import StrEnum
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    StrictFloat,
+    StrictInt,
+    model_validator,
+)
+
+from lqrl.limits import check_steps
 
 __all__ = [
     "CTHGains",
@@ -56,12 +66,14 @@ class GradMethod(StrEnum):
 
 
 class _Section(BaseModel):
+    # Numbers and flags are strict (StrictFloat, StrictInt, StrictBool): "1", "0.1" or true
+    # where a number belongs are refused rather than coerced.
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 def _bounded(low: float, high: float) -> Any:
     """A [low, high] pair type whose two ends each lie in [low, high]."""
-    end = Annotated[float, Field(ge=low, le=high)]
+    end = Annotated[StrictFloat, Field(ge=low, le=high)]
     return tuple[end, end]
 
 
@@ -89,9 +101,9 @@ class InitRanges(_Section):
 class InitialCondition(_Section):
     """The initial state x0 = (z0, v_r0, v_e0) (eq. 1); `ranges` samples it per episode."""
 
-    z0: float = Field(0.0, ge=-1000.0, le=1000.0, description="spacing error [m]")
-    v_r0: float = Field(0.0, ge=-100.0, le=100.0, description="relative speed [m/s]")
-    v_e0: float = Field(20.0, ge=0.0, le=100.0, description="ego speed [m/s]")
+    z0: StrictFloat = Field(0.0, ge=-1000.0, le=1000.0, description="spacing error [m]")
+    v_r0: StrictFloat = Field(0.0, ge=-100.0, le=100.0, description="relative speed [m/s]")
+    v_e0: StrictFloat = Field(20.0, ge=0.0, le=100.0, description="ego speed [m/s]")
     ranges: InitRanges | None = None
 
     @model_validator(mode="after")
@@ -104,12 +116,12 @@ class InitialCondition(_Section):
 class PlantConfig(_Section):
     """The ACC plant (eq. 1-4), Euler-integrated at dt."""
 
-    dt: float = Field(0.05, gt=0.0, le=1.0, description="time step [s]")
-    h: float = Field(1.2, ge=0.0, le=10.0, description="time headway [s]")
-    d0: float = Field(5.0, ge=0.0, le=100.0, description="standstill distance [m]")
-    u_min: float = Field(-3.0, ge=-20.0, lt=0.0, description="braking limit [m/s^2]")
-    u_max: float = Field(3.0, gt=0.0, le=20.0, description="acceleration limit [m/s^2]")
-    duration: float = Field(30.0, gt=0.0, le=3600.0, description="episode length [s]")
+    dt: StrictFloat = Field(0.05, gt=0.0, le=1.0, description="time step [s]")
+    h: StrictFloat = Field(1.2, ge=0.0, le=10.0, description="time headway [s]")
+    d0: StrictFloat = Field(5.0, ge=0.0, le=100.0, description="standstill distance [m]")
+    u_min: StrictFloat = Field(-3.0, ge=-20.0, lt=0.0, description="braking limit [m/s^2]")
+    u_max: StrictFloat = Field(3.0, gt=0.0, le=20.0, description="acceleration limit [m/s^2]")
+    duration: StrictFloat = Field(30.0, gt=0.0, le=3600.0, description="episode length [s]")
     init: InitialCondition = InitialCondition()
 
     @model_validator(mode="after")
@@ -125,6 +137,7 @@ class PlantConfig(_Section):
 def _check_duration(name: str, duration: float, dt: float) -> None:
     if duration < dt:
         raise ValueError(f"{name} {duration} s is shorter than one step dt {dt} s")
+    check_steps(duration / dt, f"{name} {duration:g} s at plant.dt {dt:g} s")
 
 
 def _check_initial_gap(name: str, z0: float, v_e0: float, plant: PlantConfig) -> None:
@@ -153,14 +166,14 @@ class HardBrakeConfig(_Section):
 class StopAndGoConfig(_Section):
     """`stop-and-go`: a smooth wave from the initial speed down to a stop and back."""
 
-    accel: float = Field(2.0, gt=0.0, le=5.0, description="peak |a_l| [m/s^2]")
+    accel: StrictFloat = Field(2.0, gt=0.0, le=5.0, description="peak |a_l| [m/s^2]")
 
 
 class RandomLeadConfig(_Section):
     """`random`: a seeded sum of sinusoids, |a_l| <= a_max by construction."""
 
-    a_max: float = Field(1.5, gt=0.0, le=5.0, description="bound on |a_l| [m/s^2]")
-    n_modes: int = Field(4, ge=1, le=32, description="number of sinusoids")
+    a_max: StrictFloat = Field(1.5, gt=0.0, le=5.0, description="bound on |a_l| [m/s^2]")
+    n_modes: StrictInt = Field(4, ge=1, le=32, description="number of sinusoids")
     omega: _bounded(0.001, 10.0) = Field((0.05, 0.6), description="angular frequencies [rad/s]")
 
     @model_validator(mode="after")
@@ -178,7 +191,7 @@ class ScenarioConfig(_Section):
         description="registry name, 'ngsim', 'ngsim:<profile_id>' or a CSV path",
     )
     profile: str | None = Field(None, description="profile_id to pick from a CSV")
-    seed: int = Field(0, ge=0, le=2**63 - 1, description="seed of random scenarios and init")
+    seed: StrictInt = Field(0, ge=0, le=2**63 - 1, description="seed of random scenarios and init")
     hard_brake: HardBrakeConfig = HardBrakeConfig()
     stop_and_go: StopAndGoConfig = StopAndGoConfig()
     random: RandomLeadConfig = RandomLeadConfig()
@@ -187,9 +200,9 @@ class ScenarioConfig(_Section):
 class ShieldConfig(_Section):
     """The Lyapunov and collision-barrier shield (`lqrl.lyapunov.Shield`); off by default."""
 
-    enabled: bool = False
-    d_min: float = Field(2.0, gt=0.0, le=100.0, description="gap the barrier keeps [m]")
-    lead_decel: float = Field(
+    enabled: StrictBool = False
+    d_min: StrictFloat = Field(2.0, gt=0.0, le=100.0, description="gap the barrier keeps [m]")
+    lead_decel: StrictFloat = Field(
         5.0, gt=0.0, le=15.0, description="hardest lead braking the barrier assumes [m/s^2]"
     )
 
@@ -205,20 +218,20 @@ class LyapunovConfig(_Section):
     """
 
     candidate: Literal["paper", "certified"] = "certified"
-    beta: float = Field(0.6, gt=0.0, le=100.0, description="weight of v_r^2 in V (eq. 5)")
-    gamma: float = Field(0.05, gt=0.0, le=100.0, description="weight of v_e^2 in V (eq. 5)")
-    lam: float = Field(2.0, ge=0.0, le=1e6, description="penalty strength lambda (eq. 8)")
-    c: float = Field(0.05, gt=0.0, le=100.0, description="decay rate c (eq. 7) [1/s]")
+    beta: StrictFloat = Field(0.6, gt=0.0, le=100.0, description="weight of v_r^2 in V (eq. 5)")
+    gamma: StrictFloat = Field(0.05, gt=0.0, le=100.0, description="weight of v_e^2 in V (eq. 5)")
+    lam: StrictFloat = Field(2.0, ge=0.0, le=1e6, description="penalty strength lambda (eq. 8)")
+    c: StrictFloat = Field(0.05, gt=0.0, le=100.0, description="decay rate c (eq. 7) [1/s]")
     shield: ShieldConfig = ShieldConfig()
 
 
 class RewardConfig(_Section):
     """The per-step reward (eq. 9); a return is the plain sum of r_t over steps (no dt)."""
 
-    w_z: float = Field(1.0, ge=0.0, le=1e6, description="weight of z^2 [1/m^2]")
-    w_a: float = Field(0.1, ge=0.0, le=1e6, description="weight of u^2 [s^4/m^2]")
-    w_j: float = Field(0.0, ge=0.0, le=1e6, description="weight of (u - u_prev)^2 [s^4/m^2]")
-    collision_penalty: float = Field(
+    w_z: StrictFloat = Field(1.0, ge=0.0, le=1e6, description="weight of z^2 [1/m^2]")
+    w_a: StrictFloat = Field(0.1, ge=0.0, le=1e6, description="weight of u^2 [s^4/m^2]")
+    w_j: StrictFloat = Field(0.0, ge=0.0, le=1e6, description="weight of (u - u_prev)^2 [s^4/m^2]")
+    collision_penalty: StrictFloat = Field(
         1.0e4,
         ge=0.0,
         le=1e9,
@@ -233,9 +246,9 @@ class PIDGains(_Section):
     difference of z contains -h u_prev, eq. 2, a loop of gain kd h).
     """
 
-    kp: float = Field(3.0, ge=0.0, le=100.0, description="[1/s^2]")
-    ki: float = Field(0.2, ge=0.0, le=100.0, description="[1/s^3]")
-    kd: float = Field(0.5, ge=0.0, le=100.0, description="[1/s]")
+    kp: StrictFloat = Field(3.0, ge=0.0, le=100.0, description="[1/s^2]")
+    ki: StrictFloat = Field(0.2, ge=0.0, le=100.0, description="[1/s^3]")
+    kd: StrictFloat = Field(0.5, ge=0.0, le=100.0, description="[1/s]")
 
 
 class CTHGains(_Section):
@@ -245,8 +258,8 @@ class CTHGains(_Section):
     Control, ch. 6) with lambda_c = 0.5 1/s at h = 1.2 s: then z_dot = -lambda_c z exactly.
     """
 
-    k1: float = Field(0.4167, ge=0.0, le=100.0, description="[1/s^2]")
-    k2: float = Field(0.8333, ge=0.0, le=100.0, description="[1/s]")
+    k1: StrictFloat = Field(0.4167, ge=0.0, le=100.0, description="[1/s^2]")
+    k2: StrictFloat = Field(0.8333, ge=0.0, le=100.0, description="[1/s]")
 
 
 class ControllersConfig(_Section):
@@ -267,25 +280,27 @@ class PolicyConfig(_Section):
 
     kind: Literal["quantum", "mlp"] = "quantum"
     input_scale: tuple[
-        Annotated[float, Field(gt=0.0, le=1e4)],
-        Annotated[float, Field(gt=0.0, le=1e4)],
-        Annotated[float, Field(gt=0.0, le=1e4)],
+        Annotated[StrictFloat, Field(gt=0.0, le=1e4)],
+        Annotated[StrictFloat, Field(gt=0.0, le=1e4)],
+        Annotated[StrictFloat, Field(gt=0.0, le=1e4)],
     ] = Field((4.0, 4.0, 100.0), description="scales of (z, v_r, v_e) [m, m/s, m/s]")
-    n_layers: int = Field(2, ge=1, le=16, description="variational layers")
+    n_layers: StrictInt = Field(2, ge=1, le=16, description="variational layers")
     entangler: Literal["ring", "linear", "none"] = "ring"
-    encoding_scale: float = Field(
+    encoding_scale: StrictFloat = Field(
         math.pi, gt=0.0, le=2.0 * math.pi, description="tanh amplitude of the angles [rad]"
     )
     init: Literal["linear", "random"] = Field(
         "linear", description="circuit start: linear response in (z, v_r), or uniform angles"
     )
-    init_spread: float = Field(0.05, ge=0.0, le=math.pi, description="noise on the start [rad]")
-    s0: float = Field(1.0, ge=-100.0, le=100.0, description="initial output scale s (eq. 15)")
-    b0: float = Field(0.0, ge=-100.0, le=100.0, description="initial output bias b (eq. 15)")
-    hidden: tuple[Annotated[int, Field(ge=1, le=1024)], ...] = Field(
+    init_spread: StrictFloat = Field(
+        0.05, ge=0.0, le=math.pi, description="noise on the start [rad]"
+    )
+    s0: StrictFloat = Field(1.0, ge=-100.0, le=100.0, description="initial output scale s (eq. 15)")
+    b0: StrictFloat = Field(0.0, ge=-100.0, le=100.0, description="initial output bias b (eq. 15)")
+    hidden: tuple[Annotated[StrictInt, Field(ge=1, le=1024)], ...] = Field(
         (16,), max_length=8, description="mlp: hidden widths"
     )
-    mlp_init_gain: float = Field(
+    mlp_init_gain: StrictFloat = Field(
         1.0, gt=0.0, le=100.0, description="mlp: scale of the output layer's initial weights"
     )
 
@@ -301,27 +316,29 @@ class TrainConfig(_Section):
     """
 
     grad: GradMethod = Field(GradMethod.AUTOGRAD, description="gradient estimator of dJ/dtheta")
-    episodes: int = Field(30, ge=1, le=1_000_000, description="training episodes (updates)")
-    batch: int = Field(32, ge=1, le=65_536, description="rollouts per update")
+    episodes: StrictInt = Field(30, ge=1, le=1_000_000, description="training episodes (updates)")
+    batch: StrictInt = Field(32, ge=1, le=65_536, description="rollouts per update")
     optimizer: Literal["adam", "sgd"] = "adam"
-    lr: float = Field(0.1, gt=0.0, le=100.0, description="learning rate alpha (eq. 16)")
-    clip: float | None = Field(
+    lr: StrictFloat = Field(0.1, gt=0.0, le=100.0, description="learning rate alpha (eq. 16)")
+    clip: StrictFloat | None = Field(
         100.0, gt=0.0, le=1e12, description="largest gradient norm (None: no clipping)"
     )
     fd_mode: Literal["central", "spsa"] = Field(
         "central", description="fd: every coordinate, or random simultaneous perturbations"
     )
-    fd_step: float = Field(1e-4, gt=0.0, le=1.0, description="fd: perturbation of theta")
-    spsa_samples: int = Field(8, ge=1, le=4096, description="fd spsa: directions per update")
+    fd_step: StrictFloat = Field(1e-4, gt=0.0, le=1.0, description="fd: perturbation of theta")
+    spsa_samples: StrictInt = Field(8, ge=1, le=4096, description="fd spsa: directions per update")
     init: InitRanges | None = Field(
         InitRanges(z0=(-2.0, 2.0), v_r0=(-1.0, 1.0), v_e0=(15.0, 25.0)),
         description="initial states of training episodes (None: plant.init)",
     )
-    duration: float | None = Field(
+    duration: StrictFloat | None = Field(
         10.0, gt=0.0, le=3600.0, description="training episode length [s] (None: plant's)"
     )
     dtype: Literal["float32", "float64"] = "float64"
-    seed: int = Field(0, ge=0, le=2**63 - 1, description="seed of initial weights and episodes")
+    seed: StrictInt = Field(
+        0, ge=0, le=2**63 - 1, description="seed of initial weights and episodes"
+    )
 
 
 class Config(_Section):

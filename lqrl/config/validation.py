@@ -9,7 +9,7 @@ from typing import Any
 from pydantic import BaseModel, ValidationError
 
 from lqrl.config.schema import Config
-from lqrl.errors import InputError
+from lqrl.errors import InputError, shorten
 
 __all__ = ["format_validation_error", "validated"]
 
@@ -38,7 +38,9 @@ def format_validation_error(err: ValidationError) -> str:
             continue
         message = item["msg"].removeprefix("Value error, ")
         given = item.get("input")
-        shown = "" if isinstance(given, dict) else f" (got {json.dumps(given, default=str)})"
+        shown = (
+            "" if isinstance(given, dict) else f" (got {shorten(json.dumps(given, default=str))})"
+        )
         parts.append(f"{path}: {message}{shown}" if path else f"{message}")
     return "; ".join(parts)
 

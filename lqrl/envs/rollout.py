@@ -16,6 +16,7 @@ from torch import Tensor
 
 from lqrl.envs.plant import Plant, StepLog
 from lqrl.envs.scenarios import LeadProfile
+from lqrl.limits import check_rollout
 
 __all__ = ["Controller", "Trajectory", "rollout"]
 
@@ -94,8 +95,10 @@ def rollout(controller: Controller, plant: Plant, x0: Tensor, lead: LeadProfile)
     """Run the controller on the plant for every step of `lead`, batched over x0 [B, 3].
 
     Dtype and device follow x0; the plant's shield, if any, filters every control. For a
-    replayed lead, x0's lead speed v_r0 + v_e0 must equal the recording's first speed.
+    replayed lead, x0's lead speed v_r0 + v_e0 must equal the recording's first speed. A rollout
+    too large for this machine's memory is refused before it starts (`lqrl.limits`).
     """
+    check_rollout(x0.shape[0], lead.steps, torch.is_grad_enabled())
     a_l = lead.a_l.to(x0)
     valid = lead.valid.to(x0.device)
     replay = None if lead.v_l is None else lead.v_l.to(x0)

@@ -48,7 +48,8 @@ from torch import Tensor
 
 from lqrl.config import ScenarioConfig
 from lqrl.envs.dynamics import ErrorDynamics
-from lqrl.errors import InputError
+from lqrl.errors import InputError, shorten
+from lqrl.limits import check_steps
 
 __all__ = [
     "SCENARIOS",
@@ -61,6 +62,7 @@ __all__ = [
     "ngsim_recordings",
     "paper_lead",
     "recorded_lead",
+    "step_count",
     "time_grid",
 ]
 
@@ -102,9 +104,15 @@ class LeadProfile:
         )
 
 
+def step_count(duration: float, dt: float) -> int:
+    """T = floor(duration / dt), the steps of an episode of `duration` [s] at step dt [s]
+    (a whole number of steps survives the division's round-off)."""
+    return math.floor(duration / dt + 1e-9)
+
+
 def time_grid(duration: float, dt: float, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """t_k = k dt for the T = floor(duration / dt) steps of an episode [s]."""
-    steps = math.floor(duration / dt + 1e-9)
+    """t_k = k dt for the T = `step_count(duration, dt)` steps of an episode [s]."""
+    steps = step_count(duration, dt)
     return torch.arange(steps, dtype=torch.float64).mul(dt).to(dtype=dtype, device=device)
 
 
@@ -187,11 +195,11 @@ def load_recordings(path: str | Path, profile: str | None = None) -> list[Record
     except FileNotFoundError:
         raise InputError(f"{path}: no such lead-profile CSV") from None
     except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
-        raise InputError(f"{path}: cannot read as CSV ({str(err).splitlines()[0]})") from None
+        raise InputError(f"{path}: cannot read as CSV ({shorten(str(err))})") from None
     frame.columns = [str(c).strip() for c in frame.columns]
     for column in ("t", "v_l"):
         if column not in frame.columns:
-            found = ", ".join(frame.columns) or "none"
+            found = shorten(", ".join(frame.columns)) or "none"
             raise InputError(f"{path}: missing column '{column}' (columns found: {found})")
     numeric = {}
     for column in ("t", "v_l", "a_l"):
@@ -200,8 +208,8 @@ def load_recordings(path: str | Path, profile: str | None = None) -> list[Record
         values = pd.to_numeric(frame[column].str.strip(), errors="coerce").to_numpy(np.float64)
         bad = np.flatnonzero(~np.isfinite(values))
         if bad.size:
-            given = frame[column].iloc[bad[0]]
-            raise _refuse(path, int(bad[0]), column, f"not a finite number ({given!r})")
+            given = shorten(repr(frame[column].iloc[bad[0]]))
+            raise _refuse(path, int(bad[0]), column, f"not a finite number ({given})")
         numeric[column] = values
     negative = np.flatnonzero(numeric["v_l"] < 0)
     if negative.size:
@@ -251,7 +259,7 @@ def recorded_lead(
     """Interpolate recordings onto the step grid; pad shorter ones past their end (invalid)."""
     grids = []
     for rec in recordings:
-        n = math.floor(float(rec.t[-1]) / dt + 1e-9)
+        n = step_count(float(rec.t[-1]), dt)
         if n < 1:
             raise InputError(f"profile {rec.profile_id!r} is shorter than one step dt = {dt} s")
         tk = np.arange(n + 1) * dt
@@ -362,6 +370,21 @@ class Episodes:
     init: InitialStates
     duration: float
     dt: float
+
+    def __post_init__(self) -> None:
+        for rec in self.scenario.recordings or ():
+            length = float(rec.t[-1])
+            check_steps(
+                length / self.dt, f"profile {rec.profile_id!r} ({length:g} s at dt {self.dt} s)"
+            )
+
+    @property
+    def steps(self) -> int:
+        """T, the steps of the longest episode."""
+        recordings = self.scenario.recordings
+        if recordings is None:
+            return step_count(self.duration, self.dt)
+        return max(step_count(float(rec.t[-1]), self.dt) for rec in recordings)
 
     def draw(
         self,

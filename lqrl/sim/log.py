@@ -28,7 +28,7 @@ import pandas as pd
 import torch
 
 from lqrl.envs import ErrorDynamics, Trajectory
-from lqrl.errors import InputError
+from lqrl.errors import InputError, shorten
 from lqrl.files import atomic_path
 
 __all__ = [
@@ -110,7 +110,7 @@ def _column(raw: pd.Series, name: str, source: str) -> np.ndarray:
         bad = np.flatnonzero(~text.isin(["0", "1"]).to_numpy())
         if bad.size:
             i = int(bad[0])
-            raise _refuse(source, i, name, f"expected 0 or 1, got {raw.iloc[i]!r}")
+            raise _refuse(source, i, name, f"expected 0 or 1, got {shorten(repr(raw.iloc[i]))}")
         return (text == "1").to_numpy()
     if pd.api.types.is_numeric_dtype(raw):
         values = raw.to_numpy(np.float64)
@@ -119,7 +119,7 @@ def _column(raw: pd.Series, name: str, source: str) -> np.ndarray:
     bad = np.flatnonzero(~np.isfinite(values))
     if bad.size:
         i = int(bad[0])
-        raise _refuse(source, i, name, f"not a finite number ({raw.iloc[i]!r})")
+        raise _refuse(source, i, name, f"not a finite number ({shorten(repr(raw.iloc[i]))})")
     return values
 
 
@@ -132,7 +132,7 @@ def check_log(frame: pd.DataFrame, source: str = "log") -> pd.DataFrame:
     """
     missing = [c for c in LOG_COLUMNS if c not in frame.columns]
     if missing:
-        found = ", ".join(map(str, frame.columns)) or "none"
+        found = shorten(", ".join(map(str, frame.columns))) or "none"
         raise InputError(f"{source}: missing column(s) {', '.join(missing)} (found: {found})")
     if len(frame) < 2:
         raise InputError(f"{source}: a log needs at least 2 rows (one per step), got {len(frame)}")
@@ -170,7 +170,7 @@ def read_log(path: str | Path) -> pd.DataFrame:
     except IsADirectoryError:
         raise InputError(f"{path}: is a folder, expected a log CSV") from None
     except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
-        raise InputError(f"{path}: cannot read as CSV ({str(err).splitlines()[0]})") from None
+        raise InputError(f"{path}: cannot read as CSV ({shorten(str(err))})") from None
     frame.columns = [str(c).strip() for c in frame.columns]
     return check_log(frame, str(path))
 

@@ -36,36 +36,23 @@ from lqrl import __version__
 from lqrl.agents import (
     CHECKPOINT_FORMAT,
     DTYPES,
+    LOG_COLUMNS,
+    Checkpoint,
+    checkpoint_files,
     load_checkpoint,
     policy_from_checkpoint,
-    save_checkpoint,
-    save_theta,
 )
 from lqrl.config import Config, GradMethod
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
-from lqrl.files import atomic_path
+from lqrl.files import KNOWN_FILES, RunFolder, open_run, write_together
+from lqrl.limits import check_rollout
 from lqrl.policies import LearnedPolicy
 from lqrl.quantum import DiffMethod
 from lqrl.results import evaluate, measure
 from lqrl.train.gradients import gradient
 
 __all__ = ["LOG_COLUMNS", "StopReason", "TrainResult", "evaluate_policy", "train"]
-
-LOG_COLUMNS = (
-    "episode",
-    "J",
-    "return",
-    "L_stab",
-    "violation_share",
-    "rmse_z",
-    "grad_norm",
-    "wall_s",
-    "circuit_evals",
-)
-"""training_log.csv: per episode, at theta before its update, over the episode's batch: J (eq. 10)
-and the metrics `return`, `L_stab`, `violation_share` and `rmse_z` (`lqrl.results.METRICS`), the
-gradient's norm before clipping; wall_s [s] and circuit_evals run totals."""
 
 _MEASURED = ("return", "L_stab", "violation_share", "rmse_z")
 
@@ -79,6 +66,8 @@ class StopReason(Enum):
     """Ctrl-C: the files hold the last complete episode; `--resume` continues."""
     NOT_FINITE = "not finite"
     """J or its gradient was NaN or Inf: the files hold the last good episode."""
+    ALREADY_DONE = "already done"
+    """`resume` found the run complete: nothing was trained or written."""
 
 
 @dataclass(frozen=True)
@@ -119,22 +108,6 @@ def _git_commit() -> str | None:
     return done.stdout.strip() or None
 
 
-def _write_text(path: Path, text: str) -> None:
-    try:
-        with atomic_path(path) as tmp:
-            tmp.write_text(text, encoding="utf-8")
-    except OSError as err:
-        raise InputError(f"{path}: cannot write ({err.strerror or err})") from None
-
-
-def _write_run(out: Path, checkpoint: dict[str, Any], policy: LearnedPolicy) -> None:
-    """agent.pt, agent.npy and training_log.csv of one checkpoint (the policy holds its theta)."""
-    save_checkpoint(checkpoint, out / "agent.pt")
-    save_theta(policy, out / "agent.npy")
-    log = pd.DataFrame(checkpoint["log"], columns=list(LOG_COLUMNS))
-    _write_text(out / "training_log.csv", log.to_csv(index=False))
-
-
 def _check_resumable(cfg: Config, saved: Config, path: Path) -> None:
     mine = cfg.model_dump(mode="json")
     theirs = saved.model_dump(mode="json")
@@ -152,11 +125,190 @@ def _check_resumable(cfg: Config, saved: Config, path: Path) -> None:
         )
 
 
+class _Training:
+    """One run's state: the policy, optimiser and generator, the log so far and the totals."""
+
+    def __init__(self, cfg: Config, device: str) -> None:
+        tc = cfg.train
+        if tc.grad == GradMethod.PARAM_SHIFT and cfg.policy.kind != "quantum":
+            raise InputError(
+                "train.grad=param-shift differentiates a circuit; policy.kind=mlp has none"
+            )
+        self.cfg, self.device, self.dtype = cfg, device, DTYPES[tc.dtype]
+        self.experiment = Experiment(cfg)
+        self.plant, self.episodes = (
+            self.experiment.plant_with(shield=False),
+            self.experiment.training,
+        )
+        # A batch that does not tile the recordings surfaces here, before anything is written;
+        # a throwaway generator keeps the run's draws.
+        try:
+            self.episodes.draw(tc.batch, torch.Generator().manual_seed(0), self.dtype)
+        except InputError as err:
+            raise InputError(f"train.batch / scenario: {err}") from None
+        self.generator = torch.Generator().manual_seed(tc.seed)
+        circuit = DiffMethod(tc.grad.value) if tc.grad != GradMethod.FD else DiffMethod.AUTOGRAD
+        self.policy = self.experiment.policy(circuit, self.dtype, self.generator).to(device)
+        rows = 1
+        if tc.grad == GradMethod.FD:
+            rows += 2 * (self.policy.n_params if tc.fd_mode == "central" else tc.spsa_samples)
+        check_rollout(tc.batch * rows, self.episodes.steps, grad=tc.grad != GradMethod.FD)
+        self.params = [p for _, p in self.policy.theta_parameters()]
+        if tc.optimizer == "adam":
+            self.optimizer: torch.optim.Optimizer = torch.optim.Adam(self.params, lr=tc.lr)
+        else:
+            self.optimizer = torch.optim.SGD(self.params, lr=tc.lr)
+        self.rows: list[dict[str, Any]] = []
+        self.start, self.wall_before, self.evals = 0, 0.0, 0
+        self.git_commit = _git_commit()
+
+    def resume(self, path: Path) -> None:
+        """Continue from the checkpoint at `path`: the same config (train.episodes may grow)."""
+        saved = load_checkpoint(path)
+        saved_policy, saved_cfg = policy_from_checkpoint(saved, path)
+        _check_resumable(self.cfg, saved_cfg, path)
+        if saved.episode > self.cfg.train.episodes:
+            raise InputError(
+                f"{path}: --resume: the run has done {saved.episode} episodes; "
+                f"train.episodes {self.cfg.train.episodes} would train none (ask for more)"
+            )
+        try:
+            self.optimizer.load_state_dict(saved.optimizer)
+            self.generator.set_state(saved.generator)
+        except (ValueError, KeyError, TypeError, RuntimeError, IndexError) as err:
+            raise InputError(
+                f"{path}: damaged checkpoint: optimizer or generator ({err})"
+            ) from None
+        self.policy.set_theta(saved_policy.theta())
+        self.rows = copy.deepcopy(saved.log)
+        self.start, self.wall_before, self.evals = saved.episode, saved.wall_s, saved.circuit_evals
+
+    def snapshot(self, episode: int, wall: float) -> Checkpoint:
+        return Checkpoint(
+            format=CHECKPOINT_FORMAT,
+            version=__version__,
+            git_commit=self.git_commit,
+            method=str(self.cfg.train.grad),
+            seed=self.cfg.train.seed,
+            config=self.cfg.model_dump(mode="json"),
+            episode=episode,
+            theta=self.policy.theta().cpu(),
+            optimizer=copy.deepcopy(self.optimizer.state_dict()),
+            generator=self.generator.get_state(),
+            log=copy.deepcopy(self.rows),
+            wall_s=float(wall),
+            circuit_evals=self.evals,
+        )
+
+    def write(self, folder: Path, checkpoint: Checkpoint, run: RunFolder | None) -> None:
+        """config.json, agent.pt, agent.npy and training_log.csv of one checkpoint, together;
+        the first complete set commits the run folder (`run`, when writing into it directly)."""
+        log = pd.DataFrame(checkpoint.log, columns=list(LOG_COLUMNS)).to_csv(index=False)
+        config = self.cfg.model_dump_json(indent=2) + "\n"
+        write_together(
+            folder,
+            {
+                "config.json": lambda path: path.write_text(config, encoding="utf-8"),
+                **checkpoint_files(checkpoint),
+                "training_log.csv": lambda path: path.write_text(log, encoding="utf-8"),
+            },
+        )
+        if run is not None and not run.committed:
+            run.commit(KNOWN_FILES["train"])
+
+    def run(
+        self,
+        folder: Path | None,
+        run: RunFolder | None,
+        progress: bool | None,
+        on_episode: Callable[[int, dict[str, Any]], None] | None,
+    ) -> TrainResult:
+        """Train from `start` to train.episodes, writing each checkpoint into `folder`."""
+        tc, policy = self.cfg.train, self.policy
+        good = self.snapshot(self.start, self.wall_before)
+        if folder is not None and (run is None or not run.committed):
+            self.write(folder, good, run)
+        stop, note = StopReason.COMPLETED, None
+        began = time.perf_counter()
+        bar = tqdm(
+            total=tc.episodes,
+            initial=self.start,
+            desc=f"train {tc.grad}",
+            unit="ep",
+            disable=None if progress is None else not progress,
+        )
+        try:
+            for episode in range(self.start, tc.episodes):
+                x0, lead = self.episodes.draw(tc.batch, self.generator, self.dtype, self.device)
+                est = gradient(
+                    tc.grad,
+                    policy,
+                    self.plant,
+                    x0,
+                    lead,
+                    fd_mode=tc.fd_mode,
+                    fd_step=tc.fd_step,
+                    spsa_samples=tc.spsa_samples,
+                    generator=self.generator,
+                )
+                # The optimisers minimise: descend -J.
+                for p, g in zip(self.params, policy.unflatten(est.grad), strict=True):
+                    p.grad = -g
+                norm = float(torch.nn.utils.clip_grad_norm_(self.params, tc.clip or math.inf))
+                if not (math.isfinite(est.J) and math.isfinite(norm)):
+                    stop = StopReason.NOT_FINITE
+                    note = (
+                        f"episode {episode + 1}: J = {est.J} or its gradient (norm {norm}) is "
+                        f"not finite; stopped, keeping the checkpoint of episode {episode}"
+                    )
+                    break
+                self.optimizer.step()
+                self.evals += est.circuit_evals
+                measured = measure(est.traj, _MEASURED, self.experiment.judges)
+                row = {
+                    "episode": episode + 1,
+                    "J": est.J,
+                    **measured,
+                    "grad_norm": norm,
+                    "wall_s": self.wall_before + time.perf_counter() - began,
+                    "circuit_evals": self.evals,
+                }
+                self.rows.append(row)
+                latest = self.snapshot(episode + 1, row["wall_s"])
+                if folder is not None:
+                    try:
+                        self.write(folder, latest, run)
+                    except InputError as err:
+                        raise InputError(
+                            f"{err}; stopped, {folder} keeps the checkpoint of episode "
+                            f"{good.episode}"
+                        ) from None
+                good = latest
+                bar.update()
+                bar.set_postfix(J=f"{est.J:.4g}", rmse_z=f"{measured['rmse_z']:.3g}")
+                if on_episode is not None:
+                    on_episode(episode + 1, row)
+        except KeyboardInterrupt:
+            stop = StopReason.INTERRUPTED
+            note = f"interrupted after episode {good.episode}; continue with --resume"
+            # An interrupt inside an update may leave theta half-stepped: back to the last good
+            # one, and write the files again as one set (the interrupt may have come during a
+            # write, which then left the earlier set in place).
+            policy.set_theta(good.theta)
+            if folder is not None:
+                self.write(folder, good, run)
+        finally:
+            bar.close()
+        log = pd.DataFrame(good.log, columns=list(LOG_COLUMNS))
+        return TrainResult(policy=policy, log=log, config=self.cfg, stop=stop, note=note)
+
+
 def train(
     cfg: Config,
     out: str | Path | None = None,
     *,
     resume: bool = False,
+    overwrite: bool = False,
     device: str = "cpu",
     progress: bool | None = None,
     on_episode: Callable[[int, dict[str, Any]], None] | None = None,
@@ -165,151 +317,34 @@ def train(
 
     Args:
         cfg: the resolved config (its `train` and `policy` sections drive training).
-        out: run directory for the outputs (created); None writes nothing.
-        resume: continue the checkpoint in `out` (same config; train.episodes may grow).
+        out: the run folder for the outputs (`lqrl.files.open_run`, locked while training);
+            None writes nothing.
+        resume: continue the run in `out` (same config; train.episodes may grow). A run that
+            has already done train.episodes returns at once, writing nothing.
+        overwrite: replace the training run `out` holds, once this one completes; stopped by
+            Ctrl-C, it leaves the earlier run in place.
         device: "cpu" or "cuda"; episodes are drawn on the CPU either way.
         progress: show the tqdm bar (None: when stderr is a terminal).
         on_episode: called after each episode's checkpoint with (episode, log row).
     """
-    tc = cfg.train
-    method = tc.grad
-    if method == GradMethod.PARAM_SHIFT and cfg.policy.kind != "quantum":
-        raise InputError(
-            "train.grad=param-shift differentiates a circuit; policy.kind=mlp has none"
-        )
-    dtype = DTYPES[tc.dtype]
-    experiment = Experiment(cfg)
-    plant, episodes = experiment.plant_with(shield=False), experiment.training
-    # A batch that does not tile the recordings surfaces here, before anything is written; a
-    # throwaway generator keeps the run's draws.
-    try:
-        episodes.draw(tc.batch, torch.Generator().manual_seed(0), dtype)
-    except InputError as err:
-        raise InputError(f"train.batch / scenario: {err}") from None
-    out_dir = Path(out) if out is not None else None
-    if out_dir is not None and any(
-        p.exists() and not p.is_dir() for p in (out_dir, *out_dir.parents)
-    ):
-        raise InputError(f"--out {out_dir}: a file stands where the run's folder would be")
-    if out_dir is not None and not resume and (out_dir / "agent.pt").exists():
-        raise InputError(f"{out_dir}: already holds a run; pass --resume or choose another --out")
-
-    generator = torch.Generator().manual_seed(tc.seed)
-    circuit = DiffMethod.PARAM_SHIFT if method == GradMethod.PARAM_SHIFT else DiffMethod.AUTOGRAD
-    policy = experiment.policy(diff_method=circuit, dtype=dtype, generator=generator).to(device)
-    params = [p for _, p in policy.theta_parameters()]
-    if tc.optimizer == "adam":
-        optimizer: torch.optim.Optimizer = torch.optim.Adam(params, lr=tc.lr)
-    else:
-        optimizer = torch.optim.SGD(params, lr=tc.lr)
-
-    checkpoint: dict[str, Any] = {
-        "format": CHECKPOINT_FORMAT,
-        "version": __version__,
-        "git_commit": _git_commit(),
-        "method": str(method),
-        "seed": tc.seed,
-        "config": cfg.model_dump(mode="json"),
-    }
-    rows: list[dict[str, Any]] = []
-    start, wall_before, evals = 0, 0.0, 0
-    if resume:
-        if out_dir is None:
+    session = _Training(cfg, device)
+    if out is None:
+        if resume:
             raise InputError("--resume needs --out, the run directory to continue")
-        saved = load_checkpoint(out_dir / "agent.pt")
-        saved_policy, saved_cfg = policy_from_checkpoint(saved, out_dir / "agent.pt")
-        _check_resumable(cfg, saved_cfg, out_dir / "agent.pt")
-        policy.set_theta(saved_policy.theta())
-        optimizer.load_state_dict(saved["optimizer"])
-        generator.set_state(saved["generator"])
-        rows = list(saved["log"])
-        start = int(saved["episode"])
-        wall_before, evals = float(saved["wall_s"]), int(saved["circuit_evals"])
-
-    def snapshot(episode: int, wall: float) -> dict[str, Any]:
-        return {
-            **checkpoint,
-            "episode": episode,
-            "theta": policy.theta().cpu(),
-            "optimizer": copy.deepcopy(optimizer.state_dict()),
-            "generator": generator.get_state(),
-            "log": copy.deepcopy(rows),
-            "wall_s": wall,
-            "circuit_evals": evals,
-        }
-
-    if out_dir is not None:
-        try:
-            out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise InputError(f"--out {out_dir}: cannot create ({err.strerror or err})") from None
-        _write_text(out_dir / "config.json", cfg.model_dump_json(indent=2) + "\n")
-    good = snapshot(start, wall_before)
-    if out_dir is not None and not resume:
-        _write_run(out_dir, good, policy)
-
-    stop, note = StopReason.COMPLETED, None
-    began = time.perf_counter()
-    bar = tqdm(
-        total=tc.episodes,
-        initial=start,
-        desc=f"train {method}",
-        unit="ep",
-        disable=None if progress is None else not progress,
-    )
-    try:
-        for episode in range(start, tc.episodes):
-            x0, lead = episodes.draw(tc.batch, generator, dtype, device)
-            est = gradient(
-                method,
-                policy,
-                plant,
-                x0,
-                lead,
-                fd_mode=tc.fd_mode,
-                fd_step=tc.fd_step,
-                spsa_samples=tc.spsa_samples,
-                generator=generator,
-            )
-            # The optimisers minimise: descend -J.
-            for p, g in zip(params, policy.unflatten(est.grad), strict=True):
-                p.grad = -g
-            norm = float(torch.nn.utils.clip_grad_norm_(params, tc.clip or math.inf))
-            if not (math.isfinite(est.J) and math.isfinite(norm)):
-                stop = StopReason.NOT_FINITE
-                note = (
-                    f"episode {episode + 1}: J = {est.J} or its gradient (norm {norm}) is not "
-                    f"finite; stopped, keeping the checkpoint of episode {episode}"
-                )
-                break
-            optimizer.step()
-            evals += est.circuit_evals
-            measured = measure(est.traj, _MEASURED, experiment.judges)
-            row = {
-                "episode": episode + 1,
-                "J": est.J,
-                **measured,
-                "grad_norm": norm,
-                "wall_s": wall_before + time.perf_counter() - began,
-                "circuit_evals": evals,
-            }
-            rows.append(row)
-            good = snapshot(episode + 1, row["wall_s"])
-            if out_dir is not None:
-                _write_run(out_dir, good, policy)
-            bar.update()
-            bar.set_postfix(J=f"{est.J:.4g}", rmse_z=f"{measured['rmse_z']:.3g}")
-            if on_episode is not None:
-                on_episode(episode + 1, row)
-    except KeyboardInterrupt:
-        stop = StopReason.INTERRUPTED
-        note = f"interrupted after episode {good['episode']}; continue with --resume"
-        # An interrupt inside an update may leave theta half-stepped: back to the last good one,
-        # and rewrite the files as one set (the interrupt may have come between two of them).
-        policy.set_theta(good["theta"])
-        if out_dir is not None:
-            _write_run(out_dir, good, policy)
-    finally:
-        bar.close()
-    log = pd.DataFrame(good["log"], columns=list(LOG_COLUMNS))
-    return TrainResult(policy=policy, log=log, config=cfg, stop=stop, note=note)
+        return session.run(None, None, progress, on_episode)
+    with open_run(out, "train", overwrite=overwrite, resume=resume) as run:
+        if resume:
+            session.resume(run.path / "agent.pt")
+            if session.start == cfg.train.episodes:
+                log = pd.DataFrame(session.rows, columns=list(LOG_COLUMNS))
+                note = f"the run is complete ({session.start} episodes); nothing to resume"
+                return TrainResult(session.policy, log, cfg, StopReason.ALREADY_DONE, note)
+        elif run.found == "train":
+            with run.staged() as stage:
+                result = session.run(stage.path, None, progress, on_episode)
+                if result.stop is StopReason.INTERRUPTED:
+                    stage.discard()
+                    note = f"interrupted; {out} still holds the run it held before"
+                    return TrainResult(result.policy, result.log, cfg, result.stop, note)
+            return result
+        return session.run(run.path, run, progress, on_episode)

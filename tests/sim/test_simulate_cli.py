@@ -23,6 +23,7 @@ def test_simulate_writes_the_log_plots_metrics_and_video(tmp_path, capsys):
     assert main([*argv, "--set", "lyapunov.candidate=certified"]) == 0
     assert sorted(p.name for p in out.iterdir()) == [
         "config.json",
+        "lqrl-run.json",
         "metrics.json",
         "simulation_log.csv",
         "simulation_plots.png",
@@ -53,12 +54,16 @@ def test_simulate_writes_the_log_plots_metrics_and_video(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out) == metrics
 
 
-def test_shielded_crash_run_without_video_replaces_an_earlier_run(tmp_path):
+def test_shielded_crash_run_without_video_replaces_an_earlier_run(tmp_path, capsys):
     out = tmp_path / "sim"
     assert main(["simulate", "--controller", "lqr", "--duration", "1", "--out", str(out)]) == 0
+    before = (out / "simulation_log.csv").read_bytes()
     overrides = [a for item in CRASH for a in ("--set", item)]
     argv = ["simulate", "--controller", "zero", "--shield", "--no-video", "--out", str(out)]
-    assert main([*argv, *overrides]) == 0
+    assert main([*argv, *overrides]) == 2  # an earlier run is replaced only when asked
+    assert "already holds a simulate run; pass --overwrite" in capsys.readouterr().err
+    assert (out / "simulation_log.csv").read_bytes() == before
+    assert main([*argv, *overrides, "--overwrite"]) == 0
     assert not (out / "simulation_run.mp4").exists()  # the first run's video is not kept
     log = pd.read_csv(out / "simulation_log.csv")
     assert tuple(log.columns) == (*LOG_COLUMNS, "shield_active")
@@ -134,6 +139,7 @@ def test_simulate_refuses_to_write_into_a_training_run(tmp_path, capsys):
     (run / "config.json").write_text("{}\n")
     assert main(["simulate", "--controller", "lqr", "--out", str(run), "--no-video"]) == 2
     err = capsys.readouterr().err
-    assert "holds a training run (agent.pt)" in err and err.count("\n") == 1
+    assert "holds a train run; a simulate run goes in its own folder" in err
+    assert err.count("\n") == 1
     assert (run / "config.json").read_text() == "{}\n"
     assert sorted(p.name for p in run.iterdir()) == ["agent.pt", "config.json"]

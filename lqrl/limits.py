@@ -1,0 +1,56 @@
+"""Resource limits, checked before anything is allocated, so an input that cannot run is refused
+with the limit it exceeds instead of exhausting memory or running for hours.
+
+- Steps per episode: at most `MAX_STEPS` (an episode's duration over dt, or a recording's length
+  on the step grid). A step of the batched rollout costs about 0.2-0.4 ms on one core, so this
+  bounds one rollout to well under a minute; 3600 s at the paper's dt = 0.05 s is 72,000 steps.
+- Memory of one rollout: episodes x steps x the bytes an episode-step keeps (`BYTES_PER_STEP`,
+  measured in float64: about 1.2 kB when autograd records the rollout, 0.3 kB without), at most
+  `MEMORY_SHARE` of this machine's physical memory.
+"""
+
+from __future__ import annotations
+
+import os
+
+from lqrl.errors import InputError
+
+__all__ = ["BYTES_PER_STEP", "MAX_STEPS", "MEMORY_SHARE", "check_rollout", "check_steps", "memory"]
+
+MAX_STEPS = 100_000
+"""The most steps one episode may have."""
+
+BYTES_PER_STEP = {True: 2048, False: 512}
+"""Bytes an episode-step may take, with and without autograd recording it (twice what was
+measured for the embedded default in float64, for headroom)."""
+
+MEMORY_SHARE = 0.5
+"""The share of physical memory one rollout may plan to use."""
+
+
+def memory() -> int:
+    """This machine's physical memory [bytes]."""
+    return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+def check_steps(steps: float, what: str) -> None:
+    """Refuse an episode of more than `MAX_STEPS` steps; `what` says where they come from."""
+    if not steps <= MAX_STEPS:
+        raise InputError(
+            f"{what}: {steps:.4g} steps, more than the {MAX_STEPS:,} an episode may have"
+        )
+
+
+def check_rollout(episodes: int, steps: int, grad: bool) -> None:
+    """Refuse a rollout of `episodes` x `steps` that would need more than `MEMORY_SHARE` of the
+    machine's memory (`grad`: autograd records it)."""
+    need = episodes * steps * BYTES_PER_STEP[grad]
+    allowed = MEMORY_SHARE * memory()
+    if need > allowed:
+        gib = 2**30
+        raise InputError(
+            f"a rollout of {episodes:,} episodes x {steps:,} steps needs about {need / gib:.1f} GiB"
+            f"{' with autograd' if grad else ''}, more than {MEMORY_SHARE:.0%} of this machine's "
+            f"{memory() / gib:.1f} GiB: use fewer episodes (train.batch, --episodes) or fewer "
+            "steps (a shorter duration, a larger plant.dt)"
+        )
