@@ -278,8 +278,13 @@ def _training_setup(args: argparse.Namespace, extra: list[str]) -> Config:
     if args.config is not None:
         return load_config(args.config, overrides)
     if getattr(args, "resume", False):
-        saved = load_checkpoint(Path(args.out) / "agent.pt")
-        return apply_overrides(config_from_dict(saved.config), overrides)
+        path = Path(args.out) / "agent.pt"
+        saved = load_checkpoint(path)
+        try:
+            stored = config_from_dict(saved.config)
+        except InputError as err:
+            raise InputError(f"{path}: {err}") from None
+        return apply_overrides(stored, overrides)
     return apply_overrides(Config(), overrides)
 
 

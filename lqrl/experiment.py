@@ -20,6 +20,7 @@ from lqrl.config import Config, InitialCondition, InitRanges, LyapunovConfig
 from lqrl.control import LQR, LinearController, LQRController, PIDController, ZeroController
 from lqrl.envs import Controller, Episodes, ErrorDynamics, InitialStates, Plant, Reward, Scenario
 from lqrl.envs.gym_env import ACCEnv
+from lqrl.errors import InputError
 from lqrl.lyapunov import Candidate, CertifiedCandidate, Judges, PaperCandidate
 from lqrl.policies import LearnedPolicy, MLPPolicy, QuantumPolicy
 from lqrl.quantum import DiffMethod
@@ -41,22 +42,29 @@ class Experiment:
 
     def __init__(self, config: Config) -> None:
         self.config = config
-        plant, train = config.plant, config.train
+        plant = config.plant
         self.dynamics = ErrorDynamics(h=plant.h, d0=plant.d0)
         self.reward = Reward(**config.reward.model_dump())
-        scenario = Scenario.from_config(config.scenario)
+        self.scenario = Scenario.from_config(config.scenario)
         self.evaluation = Episodes(
-            scenario, _initial_states(plant.init, plant.init.ranges), plant.duration, plant.dt
+            self.scenario, _initial_states(plant.init, plant.init.ranges), plant.duration, plant.dt
         )
         """The evaluation episodes: `plant.init` (sampled where it has ranges), `plant.duration`."""
-        self.training = Episodes(
-            scenario,
-            _initial_states(plant.init, train.init or plant.init.ranges),
-            train.duration or plant.duration,
-            plant.dt,
-        )
+
+    @cached_property
+    def training(self) -> Episodes:
         """The training episodes: `train.init` and `train.duration` where given, else the
-        plant's."""
+        plant's (checked when first asked for, so a command that does not train never is)."""
+        plant, train = self.config.plant, self.config.train
+        try:
+            return Episodes(
+                self.scenario,
+                _initial_states(plant.init, train.init or plant.init.ranges),
+                train.duration or plant.duration,
+                plant.dt,
+            )
+        except InputError as err:
+            raise InputError(f"training episodes (train.duration, plant.dt): {err}") from None
 
     @cached_property
     def lqr(self) -> LQR:

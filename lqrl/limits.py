@@ -36,9 +36,8 @@ def memory() -> int:
 def check_steps(steps: float, what: str) -> None:
     """Refuse an episode of more than `MAX_STEPS` steps; `what` says where they come from."""
     if not steps <= MAX_STEPS:
-        raise InputError(
-            f"{what}: {steps:.4g} steps, more than the {MAX_STEPS:,} an episode may have"
-        )
+        count = f"{steps:,.0f}" if steps < 1e12 else f"{steps:.3g}"
+        raise InputError(f"{what}: {count} steps, more than the {MAX_STEPS:,} an episode may have")
 
 
 def check_rollout(episodes: int, steps: int, grad: bool) -> None:

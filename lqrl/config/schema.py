@@ -363,8 +363,10 @@ class Config(_Section):
         train = self.train
         if train.init is not None:
             _check_initial_gap("train.init", train.init.z0[0], train.init.v_e0[0], self.plant)
-        if train.duration is not None:
-            _check_duration("train.duration", train.duration, self.plant.dt)
+        if train.duration is not None and train.duration < self.plant.dt:
+            raise ValueError(
+                f"train.duration {train.duration} s is shorter than one step dt {self.plant.dt} s"
+            )
         shield = self.lyapunov.shield
         if shield.lead_decel < -self.plant.u_min:
             raise ValueError(

@@ -49,7 +49,7 @@ from torch import Tensor
 from lqrl.config import ScenarioConfig
 from lqrl.envs.dynamics import ErrorDynamics
 from lqrl.errors import InputError, shorten
-from lqrl.limits import check_steps
+from lqrl.limits import check_rollout, check_steps
 
 __all__ = [
     "SCENARIOS",
@@ -197,6 +197,8 @@ def load_recordings(path: str | Path, profile: str | None = None) -> list[Record
     except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
         raise InputError(f"{path}: cannot read as CSV ({shorten(str(err))})") from None
     frame.columns = [str(c).strip() for c in frame.columns]
+    if frame.empty:
+        raise InputError(f"{path}: holds no rows (a profile needs at least 2)")
     for column in ("t", "v_l"):
         if column not in frame.columns:
             found = shorten(", ".join(frame.columns)) or "none"
@@ -398,12 +400,14 @@ class Episodes:
         Synthetic scenarios: B = `batch` (default 1) episodes, x0 from `init`. Recorded
         scenarios: one episode per profile, tiled when `batch` is a multiple of their number,
         x0 = (0, 0, v_l(0)). `generator` (default: seeded with the scenario's seed) draws the
-        initial states first, then the scenario.
+        initial states first, then the scenario. A batch too large for memory to roll out is
+        refused before anything is drawn (`lqrl.limits`).
         """
+        recordings = self.scenario.recordings
+        check_rollout(batch or (1 if recordings is None else len(recordings)), self.steps, False)
         device = torch.device(device)
         seed = self.scenario.config.seed
         gen = generator if generator is not None else torch.Generator().manual_seed(seed)
-        recordings = self.scenario.recordings
         if recordings is not None:
             lead = recorded_lead(list(recordings), self.dt, dtype, device)
             if batch is not None and batch != lead.batch:

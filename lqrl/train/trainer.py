@@ -140,12 +140,6 @@ class _Training:
             self.experiment.plant_with(shield=False),
             self.experiment.training,
         )
-        # A batch that does not tile the recordings surfaces here, before anything is written;
-        # a throwaway generator keeps the run's draws.
-        try:
-            self.episodes.draw(tc.batch, torch.Generator().manual_seed(0), self.dtype)
-        except InputError as err:
-            raise InputError(f"train.batch / scenario: {err}") from None
         self.generator = torch.Generator().manual_seed(tc.seed)
         circuit = DiffMethod(tc.grad.value) if tc.grad != GradMethod.FD else DiffMethod.AUTOGRAD
         self.policy = self.experiment.policy(circuit, self.dtype, self.generator).to(device)
@@ -153,6 +147,12 @@ class _Training:
         if tc.grad == GradMethod.FD:
             rows += 2 * (self.policy.n_params if tc.fd_mode == "central" else tc.spsa_samples)
         check_rollout(tc.batch * rows, self.episodes.steps, grad=tc.grad != GradMethod.FD)
+        # A batch that does not tile the recordings surfaces here, before anything is written;
+        # a throwaway generator keeps the run's draws.
+        try:
+            self.episodes.draw(tc.batch, torch.Generator().manual_seed(0), self.dtype)
+        except InputError as err:
+            raise InputError(f"train.batch / scenario: {err}") from None
         self.params = [p for _, p in self.policy.theta_parameters()]
         if tc.optimizer == "adam":
             self.optimizer: torch.optim.Optimizer = torch.optim.Adam(self.params, lr=tc.lr)
