@@ -445,8 +445,8 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument(
         "--episodes",
         type=_positive_int,
-        default=8,
-        help="seeded episodes per synthetic scenario that draws any (default 8)",
+        help="seeded episodes per synthetic scenario that draws any (default: each scenario's "
+        "`episodes`: 8 for hard-brake and random, 16 for emergency and cut-in)",
     )
     cmp.add_argument("--duration", type=_positive_float, help="seconds (synthetic scenarios)")
     cmp.add_argument("--config", help="JSON config file (default: the embedded default)")

@@ -46,6 +46,9 @@ METRICS = (
     "decrease_paper",
     "decrease_certified",
     "jerk_rms",
+    "shield_share",
+    "emergency_share",
+    "shield_peak_decel",
 )
 """The metrics of each row (`lqrl.results.METRICS`): episodes and, pooled over them, the rest."""
 
@@ -198,14 +201,16 @@ def human_follower_row(scenario: str) -> dict[str, Any] | None:
     }
 
 
-def _batch(experiment: Experiment, episodes: int) -> int | None:
+def _batch(experiment: Experiment, episodes: int | None) -> int | None:
     """Episodes to run: a recording runs each profile once (None); a synthetic scenario that
-    draws nothing per episode (paper, stop-and-go) from a fixed initial state runs once."""
+    draws nothing per episode (paper, stop-and-go) from a fixed initial state runs once; one
+    that draws runs `episodes`, by default its section's number."""
     evaluation = experiment.evaluation
     if evaluation.scenario.recorded:
         return None
-    drawn = evaluation.scenario.draws or evaluation.init.ranges is not None
-    return episodes if drawn else 1
+    if not (evaluation.scenario.draws or evaluation.init.ranges is not None):
+        return 1
+    return episodes or evaluation.scenario.episodes or 8
 
 
 def compare(
@@ -214,7 +219,7 @@ def compare(
     cfg: Config,
     *,
     shield: str = "both",
-    episodes: int = 1,
+    episodes: int | None = None,
     duration: float | None = None,
     progress: bool | None = None,
 ) -> list[dict[str, Any]]:
@@ -223,7 +228,8 @@ def compare(
 
     `cfg` gives the plant, reward and scenario settings (its classical rows' Lyapunov section);
     `shield` is "off", "on" or "both" (unshielded, then shielded); `episodes` seeded episodes
-    per synthetic scenario that draws any (`_batch`; recorded ones run each profile once);
+    per synthetic scenario that draws any (`_batch`; default: the scenario section's `episodes`;
+    recorded ones run each profile once);
     `duration` [s] replaces the synthetic scenarios' length. Every scenario is checked before
     any rollout runs.
     `progress` shows a tqdm bar on stderr (None: when stderr is a terminal).

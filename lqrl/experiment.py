@@ -106,7 +106,13 @@ class Experiment:
     def shield(self) -> Shield:
         """The shield for the plant, on its candidate (whether it is on is `plant`'s business)."""
         section = self.config.lyapunov.shield
-        return Shield(self._unshielded, d_min=section.d_min, lead_decel=section.lead_decel)
+        return Shield(
+            self._unshielded,
+            d_min=section.d_min,
+            lead_decel=section.lead_decel,
+            ego_decel=section.ego_decel,
+            decrease=section.decrease,
+        )
 
     def plant_with(self, shield: bool) -> Plant:
         """The plant, behind the shield or not (training differentiates the unshielded one)."""

@@ -1,7 +1,10 @@
 """The safety shield: a closed-form filter between the controller and the plant.
 
 With one input every constraint on u is an interval, so projecting u onto their intersection is
-a few clamps, not a QP (DESIGN: the shield is a closed-form clamp).
+a few clamps, not a QP (DESIGN: the shield is a closed-form clamp). Safety is layered as in
+production cars (`lqrl.config.ShieldConfig`): the controller keeps to the comfort range, and the
+shield brakes beyond it, down to the ego's emergency braking, only when the comfort range cannot
+keep the gap.
 """
 
 from __future__ import annotations
@@ -21,35 +24,43 @@ __all__ = ["Shield", "ShieldResult"]
 
 @dataclass(frozen=True)
 class ShieldResult:
-    """The shielded control and, per episode, whether all constraints were feasible and
-    whether the shield changed the (limit-clipped) control."""
+    """The shielded control and, per episode, whether all constraints were feasible, whether
+    the shield changed the (limit-clipped) control, and whether it braked beyond u_min."""
 
     u: Tensor
     feasible: Tensor
     active: Tensor
+    emergency: Tensor
 
 
 @dataclass(frozen=True)
 class Shield:
-    """Projects u onto {Lyapunov decrease} ∩ {collision barrier} ∩ [u_min, u_max], in closed form.
+    """Projects u onto {collision barrier} ∩ [-ego_decel, u_max] (and, with `decrease`, the
+    Lyapunov decrease within [u_min, u_max]), in closed form.
 
-    - Lyapunov: V_dot = a + b u (eq. 6, or the certified form), so V_dot + c V <= budget(a_l) is
-      b u <= budget - c V - a: a half-line when b != 0; when b = 0 it holds for every u or for
-      none (then no u can help: it is dropped and reported infeasible).
     - Collision barrier on H(x) = d - d_min - g_e(v_e) + g_l(v_l), g(v) = v^2/(2 b) + v dt / 2,
-      b_e = -u_min the ego's braking, b_l = `lead_decel` [m/s^2] the hardest lead braking
-      assumed. g is the stopping distance of the Euler plant, so with u = u_min and the lead
-      braking at b_l, H is exactly invariant from step to step (up to a one-off dt^2 b_e / 8 when
-      the ego comes to rest); H >= 0 with b_l >= b_e implies d >= d_min [m] whenever v_e >= v_l,
-      and the gap grows otherwise. Requiring H >= 0 at the next step against the worst-case lead
-      speed max(v_l - dt b_l, 0) is g_e(v_e + dt u) <= S, i.e. u <= (r(S) - v_e) / dt with r the
-      positive root; S < 0 makes it infeasible.
+      b_e = `ego_decel` the ego's emergency braking, b_l = `lead_decel` the hardest lead braking
+      assumed [m/s^2]: the RSS safe distance with a response time of one step. g is the stopping
+      distance of the Euler plant, so with u = -b_e and the lead braking at b_l, H is exactly
+      invariant from step to step (up to a one-off dt^2 b_e / 8 when the ego comes to rest);
+      H >= 0 with b_l >= b_e implies d >= d_min [m] whenever v_e >= v_l, and the gap grows
+      otherwise. Requiring H >= 0 at the next step against the worst-case lead speed
+      max(v_l - dt b_l, 0) is g_e(v_e + dt u) <= S, i.e. u <= (r(S) - v_e) / dt with r the
+      positive root; S < 0 makes it infeasible. While following at the headway gap the bound is
+      far above u_max, so the barrier does not act; it lowers u only when a lead's hard braking
+      (or a vehicle cutting in) leaves less than the emergency stopping distance, and goes below
+      u_min only when the comfort range can no longer keep H >= 0.
+    - Lyapunov (with `decrease`): V_dot = a + b u (eq. 6, or the certified form), so
+      V_dot + c V <= budget(a_l) is b u <= budget - c V - a: a half-line when b != 0; when b = 0
+      it holds for every u or for none (then no u can help: it is dropped and reported
+      infeasible). It moves u within the comfort range [u_min, u_max] only.
 
     Priority when they conflict: limits, then barrier (safety), then Lyapunov decrease: u is first
-    clamped to the Lyapunov interval, then to [u_min, min(u_max, barrier bound)] -- the projection
-    onto the intersection when it is non-empty, otherwise the safe control nearest to decrease.
-    When even the barrier is infeasible the shield brakes at u_min. Differentiable almost
-    everywhere (clamps with state-dependent bounds).
+    clamped to the Lyapunov interval and [u_min, u_max], then to the barrier bound, itself kept
+    in [-ego_decel, u_max] -- the projection onto the intersection when it is non-empty,
+    otherwise the safe control nearest to decrease. When even the barrier is infeasible the
+    shield brakes at -ego_decel. Differentiable almost everywhere (clamps with state-dependent
+    bounds).
 
     The shield is built for `plant` (unshielded): its model, step, limits and candidate are the
     plant's, so what it predicts is what the plant does.
@@ -58,6 +69,8 @@ class Shield:
     plant: Plant
     d_min: float
     lead_decel: float
+    ego_decel: float
+    decrease: bool = False
 
     @property
     def candidate(self) -> Candidate:
@@ -86,14 +99,15 @@ class Shield:
         )
 
     def _stop_ego(self, v: Tensor) -> Tensor:
-        return v**2 / (-2.0 * self.u_min) + 0.5 * self.dt * v
+        return v**2 / (2.0 * self.ego_decel) + 0.5 * self.dt * v
 
     def _stop_lead(self, v: Tensor) -> Tensor:
         return v**2 / (2.0 * self.lead_decel) + 0.5 * self.dt * v
 
     def barrier_bound(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """(upper bound on u, feasible within the braking limit) of the barrier at the next step."""
-        model, dt, b_e = self.plant.dynamics, self.dt, -self.u_min
+        """(upper bound on u, feasible within the emergency braking) of the barrier at the next
+        step."""
+        model, dt, b_e = self.plant.dynamics, self.dt, self.ego_decel
         v_e, v_l = x[..., 2], model.lead_speed(x)
         d_next = model.next_gap(model.gap(x), x[..., 1], dt)
         v_l_next = model.next_speed(v_l, torch.full_like(v_l, -self.lead_decel), dt)
@@ -103,7 +117,7 @@ class Shield:
         # gradient finite where s < 0 (that branch is replaced below).
         root = b_e * (torch.sqrt(torch.clamp(dt**2 / 4 + 2.0 * s / b_e, min=1e-12)) - dt / 2)
         bound = torch.where(feasible, (root - v_e) / dt, torch.full_like(s, -math.inf))
-        return bound, bound >= self.u_min
+        return bound, bound >= -b_e
 
     def lyapunov_bounds(self, x: Tensor, a_l: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """(lower, upper, feasible) of the interval where the decrease condition holds."""
@@ -121,10 +135,15 @@ class Shield:
 
     def project(self, x: Tensor, u: Tensor, a_l: Tensor) -> ShieldResult:
         """Shield the control u (already clipped to [u_min, u_max]) at state x, lead accel a_l."""
-        lower, upper, lyap_ok = self.lyapunov_bounds(x, a_l)
-        ceiling, barrier_ok = self.barrier_bound(x)
-        ceiling = torch.clamp(ceiling, min=self.u_min, max=self.u_max)
-        lyap_ok = lyap_ok & (lower <= ceiling) & (upper >= self.u_min)
-        decreasing = torch.minimum(torch.maximum(u, lower), upper)
-        safe = torch.minimum(torch.clamp(decreasing, min=self.u_min), ceiling)
-        return ShieldResult(u=safe, feasible=lyap_ok & barrier_ok, active=safe != u)
+        ceiling, feasible = self.barrier_bound(x)
+        ceiling = torch.clamp(ceiling, min=-self.ego_decel, max=self.u_max)
+        if self.decrease:
+            lower, upper, lyap_ok = self.lyapunov_bounds(x, a_l)
+            feasible = feasible & lyap_ok & (lower <= ceiling) & (upper >= self.u_min)
+            u_in = torch.clamp(torch.minimum(torch.maximum(u, lower), upper), min=self.u_min)
+        else:
+            u_in = u
+        safe = torch.minimum(u_in, ceiling)
+        return ShieldResult(
+            u=safe, feasible=feasible, active=safe != u, emergency=safe < self.u_min
+        )

@@ -1,5 +1,7 @@
 """Lyapunov candidates (eq. 5-8), the certified ISS bound, the LQR reference and the shield."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -159,7 +161,15 @@ def _shield(cfg: Config) -> Shield:
     return Experiment(cfg).shield
 
 
-@settings(max_examples=200, deadline=None)
+FIRST_SHIELD = [
+    "lyapunov.shield.ego_decel=3",
+    "lyapunov.shield.lead_decel=5",
+    "lyapunov.shield.decrease=true",
+]
+"""The first shield's behaviour: no braking beyond u_min, a softer lead, the decrease clamp."""
+
+
+@settings(max_examples=300, deadline=None)
 @given(
     z=st.floats(-30, 30),
     v_r=st.floats(-10, 10),
@@ -167,43 +177,50 @@ def _shield(cfg: Config) -> Shield:
     u=st.floats(-3, 3),
     a_l=st.floats(-5, 3),
     certified=st.booleans(),
+    first=st.booleans(),
 )
-def test_shield_projects_onto_the_feasible_interval(z, v_r, v_e, u, a_l, certified) -> None:
-    cfg = CERTIFIED if certified else PAPER
+def test_shield_projects_onto_the_feasible_interval(z, v_r, v_e, u, a_l, certified, first) -> None:
+    cfg = apply_overrides(CERTIFIED if certified else PAPER, FIRST_SHIELD if first else [])
     shield = _shield(cfg)
+    floor = -shield.ego_decel
     x = torch.tensor([[z, v_r, v_e]], dtype=F64)
     u_t, a_t = torch.tensor([u], dtype=F64), torch.tensor([a_l], dtype=F64)
     out = shield.project(x, u_t, a_t)
     safe = out.u.item()
-    assert -3.0 <= safe <= 3.0
-    lower, upper, _ = shield.lyapunov_bounds(x, a_t)
+    assert floor <= safe <= 3.0
+    assert bool(out.emergency) == (safe < -3.0)
     ceiling, _ = shield.barrier_bound(x)
+    lo, hi = -math.inf, min(ceiling.item(), 3.0)
     if bool(out.feasible):
-        tol = 1e-9 * (1 + abs(z) + v_e) ** 2
-        cand = shield.candidate
-        out_t = out.u
-        assert (
-            cand.derivative(x, out_t, a_t) + cand.c * cand.value(x) - cand.budget(a_t)
-        ).item() <= tol
         assert safe <= ceiling.item() + 1e-9
+        if shield.decrease:
+            tol = 1e-9 * (1 + abs(z) + v_e) ** 2
+            cand = shield.candidate
+            slack = cand.derivative(x, out.u, a_t) + cand.c * cand.value(x) - cand.budget(a_t)
+            assert slack.item() <= tol
+            lower, upper, _ = shield.lyapunov_bounds(x, a_t)
+            lo, hi = max(lower.item(), -3.0), min(upper.item(), hi)
         # The projection: nearest point of the feasible interval, and a control already inside
         # it passes untouched.
-        lo, hi = max(lower.item(), -3.0), min(upper.item(), ceiling.item(), 3.0)
         assert safe == pytest.approx(min(max(u, lo), hi), abs=1e-9)
         margin = 1e-9 * (1 + abs(u))
         if lo + margin < u < hi - margin:
             assert safe == u and not bool(out.active)
         elif u < lo - margin or u > hi + margin:
             assert bool(out.active) and safe != u
+    elif not shield.decrease:
+        assert safe == floor  # the barrier cannot be met: brake as hard as the ego can
 
 
-def test_shield_is_differentiable() -> None:
-    shield = _shield(CERTIFIED)
+@pytest.mark.parametrize("first", [False, True], ids=["aeb", "first-shield"])
+def test_shield_is_differentiable(first: bool) -> None:
+    shield = _shield(apply_overrides(CERTIFIED, FIRST_SHIELD if first else []))
     gen = torch.Generator().manual_seed(3)
-    x = (
-        torch.randn(256, 3, generator=gen, dtype=F64) * torch.tensor([5.0, 2.0, 3.0])
-        + torch.tensor([0.0, 0.0, 20.0], dtype=F64)
-    ).requires_grad_()
+    # Gaps from 1 to 40 m: many states near the barrier, some far from it.
+    x = torch.randn(256, 3, generator=gen, dtype=F64) * torch.tensor([5.0, 2.0, 3.0])
+    x[:, 2] += 20.0
+    x[:, 0] = 1 + 39 * torch.rand(256, generator=gen, dtype=F64) - 5.0 - 1.2 * x[:, 2]
+    x.requires_grad_()
     u = (torch.rand(256, generator=gen, dtype=F64) * 6 - 3).requires_grad_()
     out = shield.project(x, u, torch.randn(256, generator=gen, dtype=F64))
     gx, gu = torch.autograd.grad(out.u.sum(), (x, u))
@@ -223,25 +240,37 @@ class _RandomPolicy(MemorylessController):
         return (torch.rand(x.shape[0], generator=self.gen, dtype=x.dtype) * 6.0 - 3.0).to(x)
 
 
+@pytest.mark.parametrize("first", [False, True], ids=["aeb", "first-shield"])
 @pytest.mark.parametrize("candidate", ["paper", "certified"])
-def test_shield_keeps_a_random_policy_collision_free_under_hard_braking(candidate: str) -> None:
-    cfg = apply_overrides(PAPER, ["scenario.name=hard-brake", f"lyapunov.candidate={candidate}"])
+def test_shield_keeps_a_random_policy_collision_free_under_hard_braking(candidate, first) -> None:
+    overrides = ["scenario.name=hard-brake", f"lyapunov.candidate={candidate}"]
+    cfg = apply_overrides(PAPER, [*overrides, *(FIRST_SHIELD if first else [])])
     experiment, x0, lead = episodes(cfg, 1000)
     assert -lead.a_l.min().item() > 4.9  # the draws reach the hardest braking configured
     unshielded = rollout(_RandomPolicy(0), experiment.plant_with(False), x0, lead)
     assert unshielded.collided[-1].sum().item() > 100  # the test is not vacuous
     traj = rollout(_RandomPolicy(0), experiment.plant_with(True), x0, lead)
     assert traj.collided[-1].sum().item() == 0
-    d_min, b_e, dt = 2.0, 3.0, 0.05
+    d_min, b_e, dt = 2.0, experiment.shield.ego_decel, 0.05
     assert metric(traj, "min_gap") >= d_min - dt**2 * b_e / 8
     assert bool(traj.shield_active.any())
+    assert traj.u.min().item() >= -b_e - 1e-12
 
 
-def test_barrier_is_invariant_under_full_braking() -> None:
-    """From any state, braking at u_min while the lead brakes at lead_decel never lowers H by
-    more than the one-off dt^2 b_e / 8 of the ego coming to rest (the Shield docstring's claim);
-    from H >= 0 no episode collides."""
-    cfg = PAPER
+@pytest.mark.parametrize(("ego", "lead"), [(8.0, 9.0), (3.0, 5.0), (8.0, 8.0)])
+def test_barrier_is_invariant_under_full_braking(ego: float, lead: float) -> None:
+    """From any state, braking at the ego's emergency limit while the lead brakes at lead_decel
+    never lowers H by more than the one-off dt^2 b_e / 8 of the ego coming to rest (the Shield
+    docstring's claim); from H >= 0 no episode collides. The plant's comfort limit is set to the
+    emergency one here, so it lets the full braking through unshielded."""
+    cfg = apply_overrides(
+        PAPER,
+        [
+            f"plant.u_min={-ego}",
+            f"lyapunov.shield.ego_decel={ego}",
+            f"lyapunov.shield.lead_decel={lead}",
+        ],
+    )
     shield = _shield(cfg)
     plant = Experiment(cfg).plant
     gen = torch.Generator().manual_seed(5)
@@ -255,32 +284,30 @@ def test_barrier_is_invariant_under_full_braking() -> None:
     )
     h_start = shield.barrier(plant.observe(state))
     lowest = h_start
-    brake, lead = torch.full((n,), -3.0, dtype=F64), torch.full((n,), -5.0, dtype=F64)
+    brake, braking = torch.full((n,), -ego, dtype=F64), torch.full((n,), -lead, dtype=F64)
     for _ in range(300):
-        _, state = plant.step(state, brake, lead)
+        _, state = plant.step(state, brake, braking)
         lowest = torch.minimum(lowest, shield.barrier(plant.observe(state)))
     safe = h_start >= 0
     assert 1000 < safe.sum().item() < n  # both kinds of start are represented
-    assert (lowest - h_start).min().item() >= -(0.05**2) * 3.0 / 8 - 1e-9
+    assert (lowest - h_start).min().item() >= -(0.05**2) * ego / 8 - 1e-9
     assert not state.collided[safe].any()
     assert state.collided[~safe].any()
 
 
-def test_a_barrier_no_harsher_than_the_ego_leaves_the_lqr_alone_near_equilibrium() -> None:
-    """With the lead assumed to brake no harder than the ego can (lead_decel = -u_min), the
-    headway equilibrium lies inside the safe set: the shield must not touch the LQR tracking
-    the paper's lead. (The default lead_decel = 5 m/s^2 trades this for hard-brake safety.)"""
-    cfg = apply_overrides(
-        Config(), ["lyapunov.shield.enabled=true", "lyapunov.shield.lead_decel=3.0"]
-    )
+def test_the_emergency_barrier_leaves_the_lqr_alone_and_the_first_shield_does_not() -> None:
+    """With emergency braking (8 m/s^2, lead assumed at 9) the headway equilibrium lies deep
+    inside the safe set: the shield must not touch the LQR tracking the paper's lead. The first
+    shield (the ego no harder than u_min, a lead at 5 m/s^2) acted on most steps."""
+    cfg = apply_overrides(Config(), ["lyapunov.shield.enabled=true"])
     experiment, x0, lead = episodes(cfg)
     lqr = LQRController(experiment.lqr)
     shielded = rollout(lqr, experiment.plant, x0, lead)
     plain = rollout(lqr, experiment.plant_with(False), x0, lead)
-    assert not shielded.shield_active.any()
+    assert not shielded.shield_active.any() and not shielded.shield_emergency.any()
     torch.testing.assert_close(shielded.u, plain.u, rtol=0, atol=0)
-    default = apply_overrides(Config(), ["lyapunov.shield.enabled=true"])
-    assert run(lqr, default).shield_active.float().mean() > 0.5
+    first = apply_overrides(cfg, FIRST_SHIELD)
+    assert run(lqr, first).shield_active.float().mean() > 0.5
 
 
 def test_certified_candidate_needs_a_control_cost() -> None:

@@ -29,6 +29,8 @@ __all__ = [
     "CTHGains",
     "Config",
     "ControllersConfig",
+    "CutInConfig",
+    "EmergencyConfig",
     "GradMethod",
     "HardBrakeConfig",
     "InitRanges",

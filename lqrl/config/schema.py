@@ -35,6 +35,8 @@ __all__ = [
     "CTHGains",
     "Config",
     "ControllersConfig",
+    "CutInConfig",
+    "EmergencyConfig",
     "GradMethod",
     "HardBrakeConfig",
     "InitRanges",
@@ -150,16 +152,58 @@ def _check_initial_gap(name: str, z0: float, v_e0: float, plant: PlantConfig) ->
         )
 
 
+def _episodes(default: int) -> Any:
+    return Field(default, ge=1, le=4096, description="seeded episodes a comparison draws")
+
+
 class HardBrakeConfig(_Section):
     """`hard-brake`: cruise, then brake to a stop at a constant, seeded deceleration."""
 
     decel: _bounded(0.1, 10.0) = Field((3.0, 5.0), description="deceleration range [m/s^2]")
     t_brake: _bounded(0.0, 3600.0) = Field((2.0, 10.0), description="braking onset range [s]")
+    episodes: StrictInt = _episodes(8)
 
     @model_validator(mode="after")
     def _valid(self) -> HardBrakeConfig:
         _check_range("decel", self.decel)
         _check_range("t_brake", self.t_brake)
+        return self
+
+
+class EmergencyConfig(_Section):
+    """`emergency`: both cars at a seeded `speed`, then the lead stops as hard as a car can.
+
+    6-9 m/s^2 spans a car's full braking on dry asphalt (tyre grip 0.6-0.9 g); the lead's
+    speed 10-35 m/s spans urban roads to motorways.
+    """
+
+    speed: _bounded(0.5, 60.0) = Field((10.0, 35.0), description="initial speed range [m/s]")
+    decel: _bounded(0.1, 15.0) = Field((6.0, 9.0), description="deceleration range [m/s^2]")
+    t_brake: _bounded(0.0, 3600.0) = Field((2.0, 10.0), description="braking onset range [s]")
+    episodes: StrictInt = _episodes(16)
+
+    @model_validator(mode="after")
+    def _valid(self) -> EmergencyConfig:
+        for name in ("speed", "decel", "t_brake"):
+            _check_range(name, getattr(self, name))
+        return self
+
+
+class CutInConfig(_Section):
+    """`cut-in`: both cars at a seeded `speed`, the lead on the `random` family's profile; at a
+    seeded time in `t_cut` a vehicle enters the gap, which drops by a seeded share in `drop`,
+    driving `dv` [m/s] faster than the lead it cut in front of (a seeded value in the range)."""
+
+    speed: _bounded(0.5, 60.0) = Field((10.0, 35.0), description="initial speed range [m/s]")
+    drop: _bounded(0.0, 0.95) = Field((0.3, 0.6), description="share of the gap lost")
+    dv: _bounded(-10.0, 10.0) = Field((-2.0, 2.0), description="new lead's speed change [m/s]")
+    t_cut: _bounded(0.0, 3600.0) = Field((2.0, 20.0), description="cut-in time range [s]")
+    episodes: StrictInt = _episodes(16)
+
+    @model_validator(mode="after")
+    def _valid(self) -> CutInConfig:
+        for name in ("speed", "drop", "dv", "t_cut"):
+            _check_range(name, getattr(self, name))
         return self
 
 
@@ -173,6 +217,7 @@ class RandomLeadConfig(_Section):
     """`random`: a seeded sum of sinusoids, |a_l| <= a_max by construction."""
 
     a_max: StrictFloat = Field(1.5, gt=0.0, le=5.0, description="bound on |a_l| [m/s^2]")
+    episodes: StrictInt = _episodes(8)
     n_modes: StrictInt = Field(4, ge=1, le=32, description="number of sinusoids")
     omega: _bounded(0.001, 10.0) = Field((0.05, 0.6), description="angular frequencies [rad/s]")
 
@@ -195,16 +240,35 @@ class ScenarioConfig(_Section):
     hard_brake: HardBrakeConfig = HardBrakeConfig()
     stop_and_go: StopAndGoConfig = StopAndGoConfig()
     random: RandomLeadConfig = RandomLeadConfig()
+    emergency: EmergencyConfig = EmergencyConfig()
+    cut_in: CutInConfig = CutInConfig()
 
 
 class ShieldConfig(_Section):
-    """The Lyapunov and collision-barrier shield (`lqrl.lyapunov.Shield`); off by default."""
+    """The safety shield (`lqrl.shield.Shield`); off by default.
+
+    Layered as production cars are: the controller keeps to the ACC's comfort range
+    [plant.u_min, plant.u_max] (ISO 15622 caps automatic ACC braking at a few m/s^2), and the
+    shield's collision barrier, an RSS-style safe distance (Shalev-Shwartz et al. 2017), may brake
+    harder, down to `ego_decel`, only when the comfort range cannot keep the gap: automatic
+    emergency braking (UN R152). `ego_decel` = 8 m/s^2 is what a car's brakes reach on dry
+    asphalt (tyre grip about 0.8-0.9 g) with a margin; `lead_decel` = 9 m/s^2 is the hardest
+    a lead can brake there, the worst case the barrier assumes. The barrier is invariant only
+    when the lead is assumed to brake at least as hard as the ego can (`lead_decel` >=
+    `ego_decel`). `decrease` adds the Lyapunov decrease condition as a third constraint (it
+    overrides any controller that does not meet it, safe or not). The first shield's behaviour
+    is `ego_decel` = -plant.u_min, `lead_decel` = 5, `decrease` = true.
+    """
 
     enabled: StrictBool = False
     d_min: StrictFloat = Field(2.0, gt=0.0, le=100.0, description="gap the barrier keeps [m]")
     lead_decel: StrictFloat = Field(
-        5.0, gt=0.0, le=15.0, description="hardest lead braking the barrier assumes [m/s^2]"
+        9.0, gt=0.0, le=15.0, description="hardest lead braking the barrier assumes [m/s^2]"
     )
+    ego_decel: StrictFloat = Field(
+        8.0, gt=0.0, le=15.0, description="the ego's emergency braking [m/s^2]"
+    )
+    decrease: StrictBool = False
 
 
 class LyapunovConfig(_Section):
@@ -368,10 +432,15 @@ class Config(_Section):
                 f"train.duration {train.duration} s is shorter than one step dt {self.plant.dt} s"
             )
         shield = self.lyapunov.shield
-        if shield.lead_decel < -self.plant.u_min:
+        if shield.ego_decel < -self.plant.u_min:
             raise ValueError(
-                f"lyapunov.shield.lead_decel {shield.lead_decel} must be >= -plant.u_min "
-                f"{-self.plant.u_min} (the barrier is only invariant when the lead is assumed "
-                "to brake at least as hard as the ego can)"
+                f"lyapunov.shield.ego_decel {shield.ego_decel} must be >= -plant.u_min "
+                f"{-self.plant.u_min} (emergency braking is at least the comfort range's)"
+            )
+        if shield.lead_decel < shield.ego_decel:
+            raise ValueError(
+                f"lyapunov.shield.lead_decel {shield.lead_decel} must be >= "
+                f"lyapunov.shield.ego_decel {shield.ego_decel} (the barrier is only invariant "
+                "when the lead is assumed to brake at least as hard as the ego can)"
             )
         return self

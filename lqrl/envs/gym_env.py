@@ -6,7 +6,8 @@ an `Episodes` set; `gymnasium.make("lqrl/ACC-v0", config=cfg)` builds both from 
 to u in [u_min, u_max] m/s^2. Observation: x = (z, v_r, v_e) [m, m/s, m/s] as float32, clipped to
 finite bounds. Reward: eq. 9 per step. An episode terminates on collision and is truncated at the
 end of the scenario. `info` carries V, V_dot, collided, the gap d, lead speed v_l, time t, applied
-u, a_l and the shield's flags. `render()` draws the scene with `lqrl.envs.render.Renderer`.
+u, a_l and the shield's flags (acted, feasible, braked beyond u_min). `render()` draws the scene
+with `lqrl.envs.render.Renderer`.
 
 `reset(seed=..., options=...)` is deterministic in the seed; options may give `x0` (a length-3
 sequence, synthetic scenarios only) and, for a multi-profile recorded scenario, `episode` (the
@@ -77,7 +78,13 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
         self._lead, self._k = lead, 0
         self._state = self.plant.initial(x0)
         self._renderer = None
-        self._scene = {"x_e": 0.0, "u": 0.0, "V_dot": 0.0, "shield_active": False}
+        self._scene = {
+            "x_e": 0.0,
+            "u": 0.0,
+            "V_dot": 0.0,
+            "shield_active": False,
+            "shield_emergency": False,
+        }
         return self._observation(), self._info_state()
 
     def _info_state(self) -> dict[str, Any]:
@@ -112,12 +119,14 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
             "V_dot": float(log.V_dot[0]),
             "shield_active": bool(log.shield_active[0]),
             "shield_feasible": bool(log.shield_feasible[0]),
+            "shield_emergency": bool(log.shield_emergency[0]),
         }
         self._scene = {
             "x_e": float(self._scene["x_e"]) + v_e * self.plant.dt,
             "u": info["u"],
             "V_dot": info["V_dot"],
             "shield_active": info["shield_active"],
+            "shield_emergency": info["shield_emergency"],
         }
         terminated = info["collided"]
         truncated = self._k >= lead.steps or not bool(lead.valid[self._k, 0])

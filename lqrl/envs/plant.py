@@ -36,12 +36,14 @@ class LyapunovFunction(Protocol):
 
 
 class Filtered(Protocol):
-    """A safety filter's answer: the control it lets through, whether it changed it (`active`)
-    and whether every constraint it enforces could be met (`feasible`), tensors [B]."""
+    """A safety filter's answer: the control it lets through, whether it changed it (`active`),
+    whether every constraint it enforces could be met (`feasible`) and whether it braked beyond
+    the comfort limit u_min (`emergency`), tensors [B]."""
 
     u: Tensor
     active: Tensor
     feasible: Tensor
+    emergency: Tensor
 
 
 class SafetyFilter(Protocol):
@@ -67,7 +69,8 @@ class StepLog:
     """What one step logs, tensors [B] (SI units): the state the control was applied in, the
     applied control, the effective lead acceleration, V and V_dot of the plant's candidate,
     the penalty (eq. 8), the reward (eq. 9), whether the step counted (`alive`), the collision flag
-    after the step and the shield's flags (False when there is no shield)."""
+    after the step and the shield's flags (False when there is no shield): it changed u, all its
+    constraints could be met, it braked beyond u_min."""
 
     z: Tensor
     v_r: Tensor
@@ -84,12 +87,14 @@ class StepLog:
     collided: Tensor
     shield_active: Tensor
     shield_feasible: Tensor
+    shield_emergency: Tensor
 
 
 @dataclass(frozen=True)
 class Plant:
-    """The plant of eq. 1-4 at time step dt [s] with the control limits u_min, u_max [m/s^2],
-    the reward (eq. 9), the Lyapunov candidate it books and an optional safety filter.
+    """The plant of eq. 1-4 at time step dt [s] with the comfort limits u_min, u_max [m/s^2]
+    every controller's u is clipped to, the reward (eq. 9), the Lyapunov candidate it books and an
+    optional safety filter, whose u the plant applies as it is (it may brake beyond u_min).
 
     A step past the end of a recorded profile gives reward 0 and counts for nothing.
     """
@@ -124,11 +129,15 @@ class Plant:
         a_l: Tensor,
         v_l_next: Tensor | None = None,
         valid: Tensor | None = None,
+        cut: Tensor | None = None,
+        jump: Tensor | None = None,
     ) -> tuple[StepLog, PlantState]:
         """Apply the control u_raw [m/s^2] (clipped to [u_min, u_max], then shielded) for dt.
 
         `a_l` is the lead's acceleration over the step; a replayed lead gives its next speed
         `v_l_next` instead of integrating a_l. `valid` marks episodes still inside their profile.
+        A vehicle cutting in during the step leaves the share `cut` of the gap and changes the
+        lead's speed by `jump` [m/s] (`lqrl.envs.scenarios.Drawn`).
         """
         dt, model = self.dt, self.dynamics
         x = self.observe(s)
@@ -137,13 +146,18 @@ class Plant:
         if v_l_next is None:
             a_l, v_l_next = model.next_lead(s.v_l, a_l, dt)
         no = torch.zeros_like(alive)
-        active, feasible = no, no
+        active, feasible, emergency = no, no, no
         if self.shield is not None:
             shielded = self.shield.project(x, u, a_l)
-            u, active, feasible = shielded.u, shielded.active & alive, shielded.feasible
+            u, feasible = shielded.u, shielded.feasible
+            active, emergency = shielded.active & alive, shielded.emergency & alive
         u = torch.where(alive, u, torch.zeros_like(u))
         d_next = model.next_gap(s.d, s.v_l - s.v_e, dt)
         v_e_next = model.next_speed(s.v_e, u, dt)
+        if cut is not None:
+            d_next = d_next * cut
+        if jump is not None:
+            v_l_next = torch.clamp(v_l_next + jump, min=0.0)
 
         z = x[..., 0]
         r = self.reward(z, u, s.u_prev)
@@ -178,5 +192,6 @@ class Plant:
             collided=collided,
             shield_active=active,
             shield_feasible=feasible,
+            shield_emergency=emergency,
         )
         return log, nxt

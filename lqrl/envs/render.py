@@ -105,7 +105,9 @@ class Renderer:
             2,
         )
         x = self._text(f"u {row.u:+5.2f} m/s^2   V_dot {row.V_dot:+.3g}", pad, 2 + self.line_height)
-        if row.shield_active:
+        if row.shield_emergency:
+            x = self._text("   emergency braking", x, 2 + self.line_height, ALERT)
+        elif row.shield_active:
             x = self._text("   shield", x, 2 + self.line_height, ALERT)
         if row.collided:
             self._text("   COLLISION", x, 2 + self.line_height, ALERT)

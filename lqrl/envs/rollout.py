@@ -40,7 +40,8 @@ class Trajectory(StepLog):
 
     t [s]; z, d [m]; v_r, v_e, v_l [m/s]; u, a_l [m/s^2]; V, V_dot of the plant's candidate;
     penalty (eq. 8); reward (eq. 9); alive (the step counted: no collision before it and inside
-    the profile); collided (collision at or before this step); shield_active, shield_feasible.
+    the profile); collided (collision at or before this step); shield_active, shield_feasible,
+    shield_emergency (braking beyond u_min).
     `x_final` [B, 3] and `d_final` [B] are the state after the last step, `dt` [s] the step and
     `names` label the episodes. A trajectory read back from a log (`lqrl.sim.log`) holds only
     the counted steps and has no reward or penalty (NaN): a log does not record them.
@@ -104,13 +105,21 @@ def rollout(controller: Controller, plant: Plant, x0: Tensor, lead: LeadProfile)
     replay = None if lead.v_l is None else lead.v_l.to(x0)
     if replay is not None and not torch.allclose(plant.dynamics.lead_speed(x0), replay[0]):
         raise ValueError("x0's lead speed v_r0 + v_e0 differs from the replayed v_l(0)")
+    cut = None if lead.cut is None else lead.cut.to(x0)
+    jump = None if lead.jump is None else lead.jump.to(x0)
     state = plant.initial(x0)
     memory = controller.initial_memory(x0)
     logs: list[StepLog] = []
     for k in range(lead.steps):
         u, memory = controller.step(plant.observe(state), memory)
         log, state = plant.step(
-            state, u, a_l[k], None if replay is None else replay[k + 1], valid[k]
+            state,
+            u,
+            a_l[k],
+            None if replay is None else replay[k + 1],
+            valid[k],
+            None if cut is None else cut[k],
+            None if jump is None else jump[k],
         )
         logs.append(log)
     stacked = {f.name: torch.stack([getattr(g, f.name) for g in logs]) for f in fields(StepLog)}

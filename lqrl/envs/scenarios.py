@@ -21,6 +21,13 @@ Names (`ScenarioConfig.name`):
   from v_l0 to a stop at P / 2 and back (|a_l| <= A); a lead that starts stopped stays stopped.
 - `random`: per episode a seeded sum of sinusoids, weights summing to `a_max`, so
   |a_l| <= a_max; frequencies in `omega`, random phases.
+- `emergency`: both cars at a seeded speed in `speed` (the ego at its headway gap), then from a
+  seeded onset the lead stops as hard as a car can (6-9 m/s^2 by default): what automatic
+  emergency braking is for. Beyond the ACC's comfort braking no controller keeps the gap alone.
+- `cut-in`: both cars at a seeded speed, the lead driving the `random` family's gentle profile;
+  at a seeded time a vehicle cuts in: the gap drops by a seeded 30-60% in one step and the new
+  lead drives within 2 m/s of the old one's speed (the most common reason a real ACC must brake
+  hard).
 - `ngsim:<profile_id>` one recorded NGSIM I-80 profile, `ngsim` all eleven (see
   lqrl/data/ngsim_i80/README.md for the data and its attribution).
 - any other name is a CSV path with columns `t` [s] and `v_l` [m/s], optionally `a_l`
@@ -53,6 +60,7 @@ from lqrl.limits import check_rollout, check_steps
 
 __all__ = [
     "SCENARIOS",
+    "Drawn",
     "Episodes",
     "InitialStates",
     "LeadProfile",
@@ -66,8 +74,22 @@ __all__ = [
     "time_grid",
 ]
 
-Synthetic = Callable[[Tensor, Tensor, ScenarioConfig, torch.Generator], Tensor]
-"""(t [T], v_l0 [B], scenario config, generator) -> a_l [T, B]."""
+
+@dataclass(frozen=True)
+class Drawn:
+    """What a synthetic scenario draws for B episodes: their initial states x0 [B, 3] (the
+    episode set's, or with the scenario's own speeds), the lead's acceleration a_l [T, B]
+    [m/s^2] and, for vehicles cutting in, the events `cut` (the share of the gap left after step
+    k, 1 elsewhere) and `jump` (the change of the lead's speed at step k [m/s]), [T, B]."""
+
+    x0: Tensor
+    a_l: Tensor
+    cut: Tensor | None = None
+    jump: Tensor | None = None
+
+
+Synthetic = Callable[[Tensor, Tensor, ScenarioConfig, torch.Generator], Drawn]
+"""(t [T], x0 [B, 3], scenario config, generator) -> what the episodes are."""
 
 
 @dataclass(frozen=True)
@@ -75,7 +97,8 @@ class LeadProfile:
     """A lead-vehicle profile on the step grid for a batch of B episodes.
 
     a_l [T, B] m/s^2; v_l [T + 1, B] m/s to replay (None: integrate a_l from the initial state);
-    valid [T, B] marks steps inside each episode's profile; names [B] label the episodes.
+    valid [T, B] marks steps inside each episode's profile; names [B] label the episodes;
+    `cut` and `jump` [T, B] are the cut-in events of `Drawn` (None: no vehicle cuts in).
     """
 
     dt: float
@@ -83,6 +106,8 @@ class LeadProfile:
     v_l: Tensor | None
     valid: Tensor
     names: tuple[str, ...]
+    cut: Tensor | None = None
+    jump: Tensor | None = None
 
     @property
     def steps(self) -> int:
@@ -101,6 +126,8 @@ class LeadProfile:
             v_l=None if self.v_l is None else self.v_l[:, keep],
             valid=self.valid[:, keep],
             names=tuple(self.names[i] for i in keep.tolist()),
+            cut=None if self.cut is None else self.cut[:, keep],
+            jump=None if self.jump is None else self.jump[:, keep],
         )
 
 
@@ -127,29 +154,59 @@ def _uniform(bounds: tuple[float, float], n: int, gen: torch.Generator) -> Tenso
     return low + (high - low) * torch.rand(n, generator=gen, dtype=torch.float64)
 
 
-def _paper(t: Tensor, v_l0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) -> Tensor:
-    return paper_lead(t)[:, None].expand(-1, v_l0.shape[0])
+def _lead_speed(x0: Tensor) -> Tensor:
+    return ErrorDynamics.lead_speed(x0)
 
 
-def _hard_brake(t: Tensor, v_l0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) -> Tensor:
+def _paper(t: Tensor, x0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) -> Drawn:
+    return Drawn(x0, paper_lead(t)[:, None].expand(-1, x0.shape[0]))
+
+
+def _stops(
+    t: Tensor,
+    v_l0: Tensor,
+    decel: tuple[float, float],
+    onset: tuple[float, float],
+    gen: torch.Generator,
+) -> Tensor:
+    """a_l [T, B] of leads at v_l0 that brake, from a seeded onset, at a seeded constant
+    deceleration until stopped."""
     n = v_l0.shape[0]
-    decel = _uniform(cfg.hard_brake.decel, n, gen).to(t)
-    onset = _uniform(cfg.hard_brake.t_brake, n, gen).to(t)
+    braking_at = _uniform(decel, n, gen).to(t)
+    start = _uniform(onset, n, gen).to(t)
     # One step past v_l0 / decel so the Euler speed reaches 0, where the plant stops the lead.
-    braking = (t[:, None] >= onset) & (t[:, None] < onset + v_l0 / decel + t[1])
-    return torch.where(braking, -decel, torch.zeros_like(decel))
+    braking = (t[:, None] >= start) & (t[:, None] < start + v_l0 / braking_at + t[1])
+    return torch.where(braking, -braking_at, torch.zeros_like(braking_at))
 
 
-def _stop_and_go(t: Tensor, v_l0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) -> Tensor:
+def _hard_brake(t: Tensor, x0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) -> Drawn:
+    section = cfg.hard_brake
+    return Drawn(x0, _stops(t, _lead_speed(x0), section.decel, section.t_brake, gen))
+
+
+def _at_speed(x0: Tensor, speed: tuple[float, float], gen: torch.Generator) -> Tensor:
+    """x0 with the ego at a seeded speed (z0 and v_r0 as drawn)."""
+    return torch.cat((x0[:, :2], _uniform(speed, x0.shape[0], gen)[:, None]), dim=-1)
+
+
+def _emergency(t: Tensor, x0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) -> Drawn:
+    section = cfg.emergency
+    x0 = _at_speed(x0, section.speed, gen)
+    return Drawn(x0, _stops(t, _lead_speed(x0), section.decel, section.t_brake, gen))
+
+
+def _stop_and_go(t: Tensor, x0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) -> Drawn:
+    v_l0 = _lead_speed(x0)
     peak = cfg.stop_and_go.accel
     moving = v_l0 > 0
     period = math.pi * torch.where(moving, v_l0, torch.ones_like(v_l0)) / peak
     wave = -peak * torch.sin(2.0 * math.pi * t[:, None] / period)
-    return torch.where(moving, wave, torch.zeros_like(wave))
+    return Drawn(x0, torch.where(moving, wave, torch.zeros_like(wave)))
 
 
-def _random(t: Tensor, v_l0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) -> Tensor:
-    n, k = v_l0.shape[0], cfg.random.n_modes
+def _sinusoids(t: Tensor, n: int, cfg: ScenarioConfig, gen: torch.Generator) -> Tensor:
+    """a_l [T, n]: per episode a seeded sum of sinusoids bounded by the `random` section."""
+    k = cfg.random.n_modes
     weights = torch.rand(n, k, generator=gen, dtype=torch.float64) + 1e-3
     weights = cfg.random.a_max * weights / weights.sum(-1, keepdim=True)
     omega = _uniform(cfg.random.omega, n * k, gen).reshape(n, k)
@@ -159,11 +216,31 @@ def _random(t: Tensor, v_l0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) 
     return a_l.to(t)
 
 
+def _random(t: Tensor, x0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) -> Drawn:
+    return Drawn(x0, _sinusoids(t, x0.shape[0], cfg, gen))
+
+
+def _cut_in(t: Tensor, x0: Tensor, cfg: ScenarioConfig, gen: torch.Generator) -> Drawn:
+    section = cfg.cut_in
+    n = x0.shape[0]
+    x0 = _at_speed(x0, section.speed, gen)
+    a_l = _sinusoids(t, n, cfg, gen)
+    step = (_uniform(section.t_cut, n, gen) / (t[1] - t[0])).long().clamp(max=t.shape[0] - 1)
+    episodes = torch.arange(n)
+    cut = torch.ones_like(a_l)
+    cut[step, episodes] = (1.0 - _uniform(section.drop, n, gen)).to(t)
+    jump = torch.zeros_like(a_l)
+    jump[step, episodes] = _uniform(section.dv, n, gen).to(t)
+    return Drawn(x0, a_l, cut, jump)
+
+
 SCENARIOS: dict[str, Synthetic] = {
     "paper": _paper,
     "hard-brake": _hard_brake,
     "stop-and-go": _stop_and_go,
     "random": _random,
+    "emergency": _emergency,
+    "cut-in": _cut_in,
 }
 """Synthetic scenarios by name; recorded ones are `ngsim`, `ngsim:<id>` and CSV paths."""
 
@@ -309,14 +386,29 @@ class Scenario:
 
     @property
     def draws(self) -> bool:
-        """Whether the lead profile is drawn at random per episode."""
-        return self.name in ("hard-brake", "random")
+        """Whether the episodes are drawn at random (each one differs)."""
+        return self.name in _DRAWN
 
-    def lead(self, v_l0: Tensor, duration: float, dt: float, gen: torch.Generator) -> Tensor:
-        """Synthetic scenarios: a_l [T, B] in float64 on the step grid of `time_grid` for leads
-        starting at v_l0 [B]."""
+    @property
+    def episodes(self) -> int | None:
+        """How many seeded episodes a comparison draws by default (None: one, or the profiles)."""
+        section = _DRAWN.get(self.name)
+        return None if section is None else getattr(self.config, section).episodes
+
+    def draw_synthetic(self, x0: Tensor, duration: float, dt: float, gen: torch.Generator) -> Drawn:
+        """Synthetic scenarios: what B episodes from x0 [B, 3] are, in float64 on the step grid
+        of `time_grid`."""
         t = time_grid(duration, dt, torch.float64, torch.device("cpu"))
-        return SCENARIOS[self.name](t, v_l0, self.config, gen)
+        return SCENARIOS[self.name](t, x0, self.config, gen)
+
+
+_DRAWN = {
+    "hard-brake": "hard_brake",
+    "random": "random",
+    "emergency": "emergency",
+    "cut-in": "cut_in",
+}
+"""The scenarios that draw each episode, by the config section holding their parameters."""
 
 
 def _recordings(cfg: ScenarioConfig) -> tuple[Recording, ...] | None:
@@ -421,16 +513,21 @@ class Episodes:
             x0 = torch.stack((torch.zeros_like(v0), torch.zeros_like(v0), v0), dim=-1)
             return x0, lead
         n = 1 if batch is None else batch
-        x0 = self.init.draw(n, gen)
-        a_l = self.scenario.lead(ErrorDynamics.lead_speed(x0), self.duration, self.dt, gen)
+        drawn = self.scenario.draw_synthetic(self.init.draw(n, gen), self.duration, self.dt, gen)
+
+        def put(values: Tensor | None) -> Tensor | None:
+            return None if values is None else values.to(dtype=dtype, device=device)
+
         lead = LeadProfile(
             dt=self.dt,
-            a_l=a_l.to(dtype=dtype, device=device),
+            a_l=drawn.a_l.to(dtype=dtype, device=device),
             v_l=None,
-            valid=torch.ones(a_l.shape, dtype=torch.bool, device=device),
+            valid=torch.ones(drawn.a_l.shape, dtype=torch.bool, device=device),
             names=(self.name,) * n,
+            cut=put(drawn.cut),
+            jump=put(drawn.jump),
         )
-        return x0.to(dtype=dtype, device=device), lead
+        return drawn.x0.to(dtype=dtype, device=device), lead
 
     @property
     def name(self) -> str:

@@ -77,6 +77,19 @@ def _jerk(traj: Trajectory) -> float:
     return _pooled(traj, ((traj.u[1:] - traj.u[:-1]) / traj.dt) ** 2, pairs) ** 0.5
 
 
+def _shield_peak_decel(traj: Trajectory) -> float:
+    acted = traj.alive & traj.shield_active
+    return float(torch.where(acted, -traj.u, 0.0).clamp(min=0.0).max()) if acted.any() else 0.0
+
+
+def _shield_jerk(traj: Trajectory) -> float:
+    acted = traj.alive & traj.shield_active
+    pairs = traj.alive[1:] & traj.alive[:-1] & (acted[1:] | acted[:-1])
+    if not pairs.any():
+        return 0.0
+    return float((((traj.u[1:] - traj.u[:-1]) / traj.dt).abs() * pairs).max())
+
+
 def _own_decrease(traj: Trajectory, judges: Judges | None) -> float:
     ok = _judge(judges, "own").meets(traj.V, traj.V_dot, traj.a_l)
     return _pooled(traj, ok)
@@ -156,6 +169,27 @@ _ALL: tuple[Metric, ...] = (
         "jerk_rms", "jerk RMS [m/s^3]", "jerk RMS", "m/s^3", "{:.3f}", "{:.4g}",
         lambda traj, _: _jerk(traj),
         "sqrt(mean ((u_k - u_{k-1}) / dt)^2) over consecutive counted steps",
+    ),
+    Metric(
+        "shield_share", "shield acts", "shield acts", "", "{:.1%}", "{:.1%}",
+        lambda traj, _: _pooled(traj, traj.shield_active),
+        "the share of counted steps on which the shield changed the control",
+    ),
+    Metric(
+        "emergency_share", "AEB", "emergency braking", "", "{:.1%}", "{:.1%}",
+        lambda traj, _: _pooled(traj, traj.shield_emergency),
+        "the share of counted steps on which the shield braked beyond u_min",
+    ),
+    Metric(
+        "shield_peak_decel", "shield peak decel [m/s^2]", "shield peak decel", "m/s^2", "{:.2f}",
+        "{:.3g}",
+        lambda traj, _: _shield_peak_decel(traj),
+        "the hardest braking the shield commanded (0 if it never acted)",
+    ),
+    Metric(
+        "shield_jerk", "shield jerk max [m/s^3]", "shield jerk max", "m/s^3", "{:.1f}", "{:.4g}",
+        lambda traj, _: _shield_jerk(traj),
+        "the largest |u_k - u_{k-1}| / dt across a step where the shield acted (0 if never)",
     ),
     Metric(
         "lyapunov_decrease_share", "V decrease share", "V decrease share", "", "{:.1%}",

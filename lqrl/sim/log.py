@@ -10,7 +10,8 @@ Columns (SI units), as the paper's appendix C lists them plus the gap, lead spee
   per s; for the paper's V, m^2 and m^2/s);
 - `d` [m]: the gap, lead's rear to ego's front; `v_l` [m/s]: the lead's speed;
 - `collided`: 1 when the step ended in a collision (d <= 0 after it), else 0;
-- `shield_active` (only when the shield is on): 1 when the shield changed the control.
+- `shield_active`, `shield_emergency` (only when the shield is on): 1 when the shield changed
+  the control, and when it braked beyond the comfort limit u_min (emergency braking).
 
 The log holds the steps that counted: a collision ends it (its last row has collided = 1) and a
 recorded profile's padding past its end is dropped. On disk it is a CSV with these headers,
@@ -35,6 +36,7 @@ __all__ = [
     "FLAG_COLUMNS",
     "LOG_COLUMNS",
     "LOG_UNITS",
+    "SHIELD_COLUMNS",
     "check_log",
     "log_trajectory",
     "read_log",
@@ -44,9 +46,12 @@ __all__ = [
 ]
 
 LOG_COLUMNS = ("t", "z", "v_r", "v_e", "u", "a_l", "V", "V_dot", "d", "v_l", "collided")
-"""The columns every log has, in order; `shield_active` follows when the shield is on."""
+"""The columns every log has, in order; `SHIELD_COLUMNS` follow when the shield is on."""
 
-FLAG_COLUMNS = ("collided", "shield_active")
+SHIELD_COLUMNS = ("shield_active", "shield_emergency")
+"""The shield's columns."""
+
+FLAG_COLUMNS = ("collided", *SHIELD_COLUMNS)
 """Boolean columns (0/1 on disk)."""
 
 LOG_UNITS = {
@@ -62,6 +67,7 @@ LOG_UNITS = {
     "v_l": "m/s",
     "collided": "0/1",
     "shield_active": "0/1",
+    "shield_emergency": "0/1",
 }
 """Unit of each column."""
 
@@ -69,12 +75,12 @@ LOG_UNITS = {
 def trajectory_log(traj: Trajectory, episode: int = 0, *, shield: bool = False) -> pd.DataFrame:
     """The log of one episode of `traj` (float64 columns, bool flags), counted steps only.
 
-    `shield` adds the `shield_active` column; pass whether the rollout ran with the shield.
+    `shield` adds the `SHIELD_COLUMNS`; pass whether the rollout ran with the shield.
     """
     if not 0 <= episode < traj.z.shape[1]:
         raise IndexError(f"episode {episode} out of range for a batch of {traj.z.shape[1]}")
     keep = traj.alive[:, episode].cpu().numpy()
-    columns = (*LOG_COLUMNS, "shield_active") if shield else LOG_COLUMNS
+    columns = (*LOG_COLUMNS, *SHIELD_COLUMNS) if shield else LOG_COLUMNS
     data = {}
     for name in columns:
         values = getattr(traj, name)[:, episode].detach().cpu().numpy()[keep]
@@ -137,7 +143,7 @@ def check_log(frame: pd.DataFrame, source: str = "log") -> pd.DataFrame:
     if len(frame) < 2:
         raise InputError(f"{source}: a log needs at least 2 rows (one per step), got {len(frame)}")
     out = frame.copy()
-    for name in (*LOG_COLUMNS, "shield_active"):
+    for name in (*LOG_COLUMNS, *SHIELD_COLUMNS):
         if name in frame.columns:
             out[name] = _column(frame[name], name, source)
     steps = np.diff(out["t"].to_numpy())
@@ -204,6 +210,7 @@ def log_trajectory(log: pd.DataFrame) -> Trajectory:
         collided=flag("collided").cumsum(0) > 0,
         shield_active=flag("shield_active"),
         shield_feasible=torch.zeros_like(values["z"], dtype=torch.bool),
+        shield_emergency=flag("shield_emergency"),
         x_final=torch.full((1, 3), float("nan"), dtype=torch.float64),
         d_final=ErrorDynamics.next_gap(values["d"][-1], values["v_l"][-1] - values["v_e"][-1], dt),
         dt=dt,

@@ -50,10 +50,9 @@ def resample(log: pd.DataFrame, fps: int) -> pd.DataFrame:
         out[name] = np.interp(times, t, log[name].to_numpy(np.float64))
     out["u"] = log["u"].to_numpy(np.float64)[step]
     out["collided"] = log["collided"].to_numpy(bool)[step]
-    shield = log["shield_active"] if "shield_active" in log.columns else None
-    out["shield_active"] = (
-        np.zeros(len(times), bool) if shield is None else shield.to_numpy(bool)[step]
-    )
+    for name in ("shield_active", "shield_emergency"):
+        flags = log[name].to_numpy(bool) if name in log.columns else np.zeros(len(log), bool)
+        out[name] = flags[step]
     return pd.DataFrame(out)
 
 

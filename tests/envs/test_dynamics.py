@@ -109,7 +109,9 @@ def test_the_shield_barrier_predicts_the_plant_gap() -> None:
     lead brakes at lead_decel leaves the barrier H at exactly 0 after the plant's step."""
     experiment = Experiment(Config())
     shield, plant = experiment.shield, experiment.plant
-    x, _, _ = _states(5000, 4)
+    x, _, _ = _states(20_000, 4)
+    gap = 0.5 + 40 * torch.rand(20_000, generator=torch.Generator().manual_seed(5), dtype=F64)
+    x[:, 0] = gap - plant.dynamics.gap(x * torch.tensor([0.0, 1.0, 1.0], dtype=F64))
     bound, _ = shield.barrier_bound(x)
     ok = torch.isfinite(bound) & (bound > -50) & (bound < 50)
     assert ok.sum() > 1000

@@ -48,13 +48,14 @@ def test_paper_lead_is_eq_17() -> None:
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_synthetic_scenarios_are_plausible_and_seeded(name: str) -> None:
-    cfg, _, lead = _episodes(name)
+    cfg, x0, lead = _episodes(name)
     assert lead.a_l.shape == (600, 16) and lead.v_l is None and bool(lead.valid.all())
-    assert lead.a_l.abs().max().item() <= 5.0  # within what a car can do
-    again = _draw(cfg, 16)[1]
+    assert lead.a_l.abs().max().item() <= 9.0  # within what a car can do
+    again_x0, again = _draw(cfg, 16)
     torch.testing.assert_close(again.a_l, lead.a_l)
+    torch.testing.assert_close(again_x0, x0)
     other = _draw(apply_overrides(cfg, ["scenario.seed=1"]), 16)[1]
-    if name in ("hard-brake", "random"):
+    if name in ("hard-brake", "random", "emergency", "cut-in"):
         assert not torch.equal(other.a_l, lead.a_l)
         assert not torch.equal(lead.a_l[:, 0], lead.a_l[:, 1])  # episodes differ
 

@@ -7,7 +7,14 @@ import pytest
 
 from lqrl.errors import InputError
 from lqrl.results import ANALYZE, measure
-from lqrl.sim import LOG_COLUMNS, log_trajectory, read_log, trajectory_log, write_log
+from lqrl.sim import (
+    LOG_COLUMNS,
+    SHIELD_COLUMNS,
+    log_trajectory,
+    read_log,
+    trajectory_log,
+    write_log,
+)
 from tests.helpers import metric
 from tests.sim.conftest import run
 
@@ -25,10 +32,10 @@ def test_log_holds_the_trajectory_step_by_step():
 def test_csv_round_trip_is_exact(tmp_path):
     _, traj = run("lqr", ["plant.duration=2", "lyapunov.shield.enabled=true"])
     log = trajectory_log(traj, shield=True)
-    assert tuple(log.columns) == (*LOG_COLUMNS, "shield_active")
+    assert tuple(log.columns) == (*LOG_COLUMNS, *SHIELD_COLUMNS)
     path = write_log(log, tmp_path / "simulation_log.csv")
     header = path.read_text().splitlines()[0]
-    assert header == ",".join((*LOG_COLUMNS, "shield_active"))
+    assert header == ",".join((*LOG_COLUMNS, "shield_active", "shield_emergency"))
     pd.testing.assert_frame_equal(read_log(path), log)
     assert [p.name for p in tmp_path.iterdir()] == ["simulation_log.csv"]  # no temporary left
 

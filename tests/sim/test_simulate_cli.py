@@ -66,7 +66,7 @@ def test_shielded_crash_run_without_video_replaces_an_earlier_run(tmp_path, caps
     assert main([*argv, *overrides, "--overwrite"]) == 0
     assert not (out / "simulation_run.mp4").exists()  # the first run's video is not kept
     log = pd.read_csv(out / "simulation_log.csv")
-    assert tuple(log.columns) == (*LOG_COLUMNS, "shield_active")
+    assert tuple(log.columns) == (*LOG_COLUMNS, "shield_active", "shield_emergency")
     assert log["shield_active"].any() and not log["collided"].any()
     assert json.loads((out / "metrics.json").read_text())["duration"] == pytest.approx(5.0)
 
