@@ -127,15 +127,17 @@ LOG_COLUMNS = (
     "J",
     "return",
     "L_stab",
+    "L_barrier",
     "violation_share",
     "rmse_z",
     "grad_norm",
     "wall_s",
     "circuit_evals",
 )
-"""training_log.csv: per episode, at theta before its update, over the episode's batch: J (eq. 10)
-and the metrics `return`, `L_stab`, `violation_share` and `rmse_z` (`lqrl.results.METRICS`), the
-gradient's norm before clipping; wall_s [s] and circuit_evals run totals."""
+"""training_log.csv: per episode, at theta before its update, over the episode's batch: J (eq. 10,
+with the barrier term), the metrics `return`, `L_stab`, `violation_share` and `rmse_z`
+(`lqrl.results.METRICS`), the barrier term `L_barrier` (`lqrl.train.Objective`), the gradient's
+norm before clipping; wall_s [s] and circuit_evals run totals."""
 
 
 class Checkpoint(BaseModel):
@@ -233,6 +235,11 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         raise InputError(f"{path}: not a readable lqrl checkpoint (truncated or foreign)") from None
     if not isinstance(raw, dict) or raw.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"{path}: not an lqrl agent checkpoint (expected {CHECKPOINT_FORMAT})")
+    if str(raw.get("version", "")).startswith("0.1.") and isinstance(raw.get("log"), list):
+        # 0.1 trained without a barrier term: its log rows have none to show.
+        raw["log"] = [
+            {**row, "L_barrier": 0.0} if isinstance(row, dict) else row for row in raw["log"]
+        ]
     try:
         return Checkpoint.model_validate(raw)
     except ValidationError as err:

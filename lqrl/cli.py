@@ -327,7 +327,7 @@ def _cmd_gradcheck(args: argparse.Namespace) -> int:
 
     from lqrl.config import update_config
     from lqrl.experiment import Experiment
-    from lqrl.train import compare_methods
+    from lqrl.train import Objective, compare_methods
 
     cfg = _training_setup(args, [f"train.seed={args.seed}"] if args.seed is not None else [])
     # The training episodes, cut to --steps.
@@ -338,8 +338,10 @@ def _cmd_gradcheck(args: argparse.Namespace) -> int:
     generator = torch.Generator().manual_seed(cfg.train.seed)
     policy = experiment.policy(dtype=torch.float64, generator=generator)
     x0, lead = experiment.training.draw(args.batch, generator, torch.float64)
-    plant = experiment.plant_with(shield=False)
-    rows = compare_methods(policy, plant, x0, lead, fd_step=cfg.train.fd_step)
+    objective = Objective(
+        experiment.plant_with(shield=False), experiment.training_barrier, cfg.train.barrier
+    )
+    rows = compare_methods(policy, objective, x0, lead, fd_step=cfg.train.fd_step)
     if args.json:
         print(json.dumps({"steps": lead.steps, "batch": args.batch, "rows": rows}, indent=2))
         return 0

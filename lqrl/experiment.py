@@ -16,15 +16,24 @@ from functools import cached_property
 
 import torch
 
-from lqrl.config import Config, InitialCondition, InitRanges, LyapunovConfig
+from lqrl.config import Config, InitialCondition, InitRanges, LyapunovConfig, update_config
 from lqrl.control import LQR, LinearController, LQRController, PIDController, ZeroController
-from lqrl.envs import Controller, Episodes, ErrorDynamics, InitialStates, Plant, Reward, Scenario
+from lqrl.envs import (
+    Controller,
+    Episodes,
+    ErrorDynamics,
+    InitialStates,
+    Mixture,
+    Plant,
+    Reward,
+    Scenario,
+)
 from lqrl.envs.gym_env import ACCEnv
 from lqrl.errors import InputError
 from lqrl.lyapunov import Candidate, CertifiedCandidate, Judges, PaperCandidate
 from lqrl.policies import LearnedPolicy, MLPPolicy, QuantumPolicy
 from lqrl.quantum import DiffMethod
-from lqrl.shield import Shield
+from lqrl.shield import Barrier, Shield
 
 __all__ = ["CLASSICAL", "Experiment", "make_env"]
 
@@ -52,19 +61,26 @@ class Experiment:
         """The evaluation episodes: `plant.init` (sampled where it has ranges), `plant.duration`."""
 
     @cached_property
-    def training(self) -> Episodes:
+    def training(self) -> Episodes | Mixture:
         """The training episodes: `train.init` and `train.duration` where given, else the
-        plant's (checked when first asked for, so a command that does not train never is)."""
+        plant's; with `train.mixture`, a mixture of its scenarios, recorded ones cut into
+        windows (checked when first asked for, so a command that does not train never is)."""
         plant, train = self.config.plant, self.config.train
+        init = _initial_states(plant.init, train.init or plant.init.ranges)
+        duration = train.duration or plant.duration
         try:
-            return Episodes(
-                self.scenario,
-                _initial_states(plant.init, train.init or plant.init.ranges),
-                train.duration or plant.duration,
-                plant.dt,
-            )
+            if train.mixture is None:
+                return Episodes(self.scenario, init, duration, plant.dt)
+            parts = []
+            for name in train.mixture:
+                changes = {"scenario": {"name": name, "profile": None}}
+                section = update_config(self.config, changes, "train.mixture").scenario
+                parts.append(
+                    Episodes(Scenario.from_config(section), init, duration, plant.dt, True)
+                )
+            return Mixture(tuple(parts), tuple(train.mixture.values()))
         except InputError as err:
-            raise InputError(f"training episodes (train.duration, plant.dt): {err}") from None
+            raise InputError(f"training episodes (train.mixture, train.duration): {err}") from None
 
     @cached_property
     def lqr(self) -> LQR:
@@ -106,13 +122,21 @@ class Experiment:
     def shield(self) -> Shield:
         """The shield for the plant, on its candidate (whether it is on is `plant`'s business)."""
         section = self.config.lyapunov.shield
-        return Shield(
+        return Shield.build(
             self._unshielded,
             d_min=section.d_min,
             lead_decel=section.lead_decel,
             ego_decel=section.ego_decel,
             decrease=section.decrease,
         )
+
+    @cached_property
+    def training_barrier(self) -> Barrier:
+        """The barrier of training's collision-barrier term (`train.barrier`): both cars at the
+        comfort braking -plant.u_min, so it falls below 0 once the ego could no longer stop
+        behind a lead braking as hard as the ego comfortably can."""
+        plant, comfort = self.config.plant, -self.config.plant.u_min
+        return Barrier(self.dynamics, plant.dt, self.config.lyapunov.shield.d_min, comfort, comfort)
 
     def plant_with(self, shield: bool) -> Plant:
         """The plant, behind the shield or not (training differentiates the unshielded one)."""

@@ -16,10 +16,10 @@ from typing import cast
 import torch
 from torch import Tensor
 
-from lqrl.envs import Plant
+from lqrl.envs import ErrorDynamics, Plant
 from lqrl.lyapunov import Candidate
 
-__all__ = ["Shield", "ShieldResult"]
+__all__ = ["Barrier", "Shield", "ShieldResult"]
 
 
 @dataclass(frozen=True)
@@ -34,19 +34,59 @@ class ShieldResult:
 
 
 @dataclass(frozen=True)
+class Barrier:
+    """The collision barrier H(x) = d - d_min - g_e(v_e) + g_l(v_l) [m], g(v) = v^2/(2 b) + v dt/2
+    the stopping distance of the Euler plant at braking b [m/s^2]: the RSS safe distance with a
+    response time of one step, b_e = `ego_decel` the ego's braking, b_l = `lead_decel` the
+    hardest lead braking assumed. H >= 0 says the ego, braking at b_e from now, stays d_min [m]
+    behind a lead that brakes at up to b_l (see `Shield` for the invariance)."""
+
+    dynamics: ErrorDynamics
+    dt: float
+    d_min: float
+    ego_decel: float
+    lead_decel: float
+
+    def __call__(self, x: Tensor) -> Tensor:
+        """H(x) [m]: the gap left above d_min if both cars braked to a stop from now."""
+        v_e = x[..., 2]
+        return (
+            self.dynamics.gap(x)
+            - self.d_min
+            - self._stop(v_e, self.ego_decel)
+            + self._stop(self.dynamics.lead_speed(x), self.lead_decel)
+        )
+
+    def _stop(self, v: Tensor, decel: float) -> Tensor:
+        return v**2 / (2.0 * decel) + 0.5 * self.dt * v
+
+    def bound(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(upper bound on u that keeps H >= 0 at the next step, feasible within the ego's
+        braking): g_e(v_e + dt u) <= S against the worst-case lead speed max(v_l - dt b_l, 0),
+        i.e. u <= (r(S) - v_e) / dt with r the positive root; S < 0 is infeasible (-inf)."""
+        model, dt, b_e = self.dynamics, self.dt, self.ego_decel
+        v_e, v_l = x[..., 2], model.lead_speed(x)
+        d_next = model.next_gap(model.gap(x), x[..., 1], dt)
+        v_l_next = model.next_speed(v_l, torch.full_like(v_l, -self.lead_decel), dt)
+        s = d_next - self.d_min + self._stop(v_l_next, self.lead_decel)
+        feasible = s >= 0
+        # g_e(v) = s  <=>  v = b_e (-dt/2 + sqrt(dt^2/4 + 2 s / b_e)); the floor keeps the
+        # gradient finite where s < 0 (that branch is replaced below).
+        root = b_e * (torch.sqrt(torch.clamp(dt**2 / 4 + 2.0 * s / b_e, min=1e-12)) - dt / 2)
+        bound = torch.where(feasible, (root - v_e) / dt, torch.full_like(s, -math.inf))
+        return bound, bound >= -b_e
+
+
+@dataclass(frozen=True)
 class Shield:
     """Projects u onto {collision barrier} ∩ [-ego_decel, u_max] (and, with `decrease`, the
     Lyapunov decrease within [u_min, u_max]), in closed form.
 
-    - Collision barrier on H(x) = d - d_min - g_e(v_e) + g_l(v_l), g(v) = v^2/(2 b) + v dt / 2,
-      b_e = `ego_decel` the ego's emergency braking, b_l = `lead_decel` the hardest lead braking
-      assumed [m/s^2]: the RSS safe distance with a response time of one step. g is the stopping
-      distance of the Euler plant, so with u = -b_e and the lead braking at b_l, H is exactly
-      invariant from step to step (up to a one-off dt^2 b_e / 8 when the ego comes to rest);
-      H >= 0 with b_l >= b_e implies d >= d_min [m] whenever v_e >= v_l, and the gap grows
-      otherwise. Requiring H >= 0 at the next step against the worst-case lead speed
-      max(v_l - dt b_l, 0) is g_e(v_e + dt u) <= S, i.e. u <= (r(S) - v_e) / dt with r the
-      positive root; S < 0 makes it infeasible. While following at the headway gap the bound is
+    - Collision barrier (`Barrier`, with b_e = `ego_decel` the ego's emergency braking): with
+      u = -b_e and the lead braking at b_l, H is exactly invariant from step to step (up to a
+      one-off dt^2 b_e / 8 when the ego comes to rest); H >= 0 with b_l >= b_e implies
+      d >= d_min [m] whenever v_e >= v_l, and the gap grows otherwise. The shield requires
+      H >= 0 at the next step (`Barrier.bound`). While following at the headway gap the bound is
       far above u_max, so the barrier does not act; it lowers u only when a lead's hard braking
       (or a vehicle cutting in) leaves less than the emergency stopping distance, and goes below
       u_min only when the comfort range can no longer keep H >= 0.
@@ -67,10 +107,21 @@ class Shield:
     """
 
     plant: Plant
-    d_min: float
-    lead_decel: float
-    ego_decel: float
+    barrier: Barrier
     decrease: bool = False
+
+    @classmethod
+    def build(
+        cls,
+        plant: Plant,
+        d_min: float,
+        lead_decel: float,
+        ego_decel: float,
+        decrease: bool = False,
+    ) -> Shield:
+        """The shield for `plant` with a barrier of its model and step."""
+        barrier = Barrier(plant.dynamics, plant.dt, d_min, ego_decel, lead_decel)
+        return cls(plant, barrier, decrease)
 
     @property
     def candidate(self) -> Candidate:
@@ -79,8 +130,9 @@ class Shield:
         return cast(Candidate, self.plant.candidate)
 
     @property
-    def dt(self) -> float:
-        return self.plant.dt
+    def ego_decel(self) -> float:
+        """The ego's emergency braking [m/s^2]."""
+        return self.barrier.ego_decel
 
     @property
     def u_min(self) -> float:
@@ -89,35 +141,6 @@ class Shield:
     @property
     def u_max(self) -> float:
         return self.plant.u_max
-
-    def barrier(self, x: Tensor) -> Tensor:
-        """H(x) [m]: the gap left above d_min if both cars braked to a stop from now."""
-        model = self.plant.dynamics
-        v_e = x[..., 2]
-        return (
-            model.gap(x) - self.d_min - self._stop_ego(v_e) + self._stop_lead(model.lead_speed(x))
-        )
-
-    def _stop_ego(self, v: Tensor) -> Tensor:
-        return v**2 / (2.0 * self.ego_decel) + 0.5 * self.dt * v
-
-    def _stop_lead(self, v: Tensor) -> Tensor:
-        return v**2 / (2.0 * self.lead_decel) + 0.5 * self.dt * v
-
-    def barrier_bound(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """(upper bound on u, feasible within the emergency braking) of the barrier at the next
-        step."""
-        model, dt, b_e = self.plant.dynamics, self.dt, self.ego_decel
-        v_e, v_l = x[..., 2], model.lead_speed(x)
-        d_next = model.next_gap(model.gap(x), x[..., 1], dt)
-        v_l_next = model.next_speed(v_l, torch.full_like(v_l, -self.lead_decel), dt)
-        s = d_next - self.d_min + self._stop_lead(v_l_next)
-        feasible = s >= 0
-        # g_e(v) = s  <=>  v = b_e (-dt/2 + sqrt(dt^2/4 + 2 s / b_e)); the floor keeps the
-        # gradient finite where s < 0 (that branch is replaced below).
-        root = b_e * (torch.sqrt(torch.clamp(dt**2 / 4 + 2.0 * s / b_e, min=1e-12)) - dt / 2)
-        bound = torch.where(feasible, (root - v_e) / dt, torch.full_like(s, -math.inf))
-        return bound, bound >= -b_e
 
     def lyapunov_bounds(self, x: Tensor, a_l: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """(lower, upper, feasible) of the interval where the decrease condition holds."""
@@ -135,7 +158,7 @@ class Shield:
 
     def project(self, x: Tensor, u: Tensor, a_l: Tensor) -> ShieldResult:
         """Shield the control u (already clipped to [u_min, u_max]) at state x, lead accel a_l."""
-        ceiling, feasible = self.barrier_bound(x)
+        ceiling, feasible = self.barrier.bound(x)
         ceiling = torch.clamp(ceiling, min=-self.ego_decel, max=self.u_max)
         if self.decrease:
             lower, upper, lyap_ok = self.lyapunov_bounds(x, a_l)

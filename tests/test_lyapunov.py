@@ -189,7 +189,7 @@ def test_shield_projects_onto_the_feasible_interval(z, v_r, v_e, u, a_l, certifi
     safe = out.u.item()
     assert floor <= safe <= 3.0
     assert bool(out.emergency) == (safe < -3.0)
-    ceiling, _ = shield.barrier_bound(x)
+    ceiling, _ = shield.barrier.bound(x)
     lo, hi = -math.inf, min(ceiling.item(), 3.0)
     if bool(out.feasible):
         assert safe <= ceiling.item() + 1e-9

@@ -1,26 +1,29 @@
 """dJ/dtheta three ways (eq. 10): autograd, parameter-shift and batched finite differences."""
 
+import dataclasses
+
 import pytest
 import torch
 
 from lqrl.config import Config, apply_overrides
 from lqrl.experiment import Experiment
 from lqrl.quantum import DiffMethod, circuit
-from lqrl.train import gradient, objective
-from lqrl.train import gradients as gradients_module
+from lqrl.train import Objective, gradient
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def _setup(kind: str = "quantum", steps: int = 40, batch: int = 4):
+def _setup(kind: str = "quantum", steps: int = 40, batch: int = 4, barrier: float = 0.0):
+    # With the barrier term, starts closing in fast on the lead, where the barrier is crossed.
+    z0, v_r0 = ("[-15, -8]", "[-8, -4]") if barrier else ("[-2, 2]", "[-1, 1]")
     cfg = apply_overrides(
         Config(),
         [
             f"policy.kind={kind}",
             f"plant.duration={steps * 0.05}",
             "lyapunov.candidate=certified",
-            "plant.init.ranges.z0=[-2, 2]",
-            "plant.init.ranges.v_r0=[-1, 1]",
+            f"plant.init.ranges.z0={z0}",
+            f"plant.init.ranges.v_r0={v_r0}",
             "policy.init_spread=0.3",
         ],
     )
@@ -28,17 +31,19 @@ def _setup(kind: str = "quantum", steps: int = 40, batch: int = 4):
     experiment = Experiment(cfg)
     policy = experiment.policy(dtype=torch.float64, generator=gen)
     x0, lead = experiment.evaluation.draw(batch, gen, torch.float64)
-    return experiment.plant, policy, x0, lead
+    objective = Objective(experiment.plant, experiment.training_barrier, barrier)
+    return objective, policy, x0, lead
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).abs().max() / b.abs().max())
 
 
-def test_three_methods_agree_on_a_short_horizon() -> None:
-    plant, policy, x0, lead = _setup()
+@pytest.mark.parametrize("barrier", [0.0, 5.0], ids=["J", "J-with-barrier"])
+def test_three_methods_agree_on_a_short_horizon(barrier: float) -> None:
+    objective, policy, x0, lead = _setup(barrier=barrier)
     grads = {
-        m: gradient(m, policy, plant, x0, lead, fd_step=1e-5)
+        m: gradient(m, policy, objective, x0, lead, fd_step=1e-5)
         for m in ("autograd", "param-shift", "fd")
     }
     ref = grads["autograd"]
@@ -46,37 +51,50 @@ def test_three_methods_agree_on_a_short_horizon() -> None:
     assert _rel(grads["param-shift"].grad, ref.grad) < 1e-8
     assert _rel(grads["fd"].grad, ref.grad) < 1e-4
     with torch.no_grad():
-        J, _ = objective(policy, plant, x0, lead)
+        J, traj = objective(policy, x0, lead)
+    if barrier:
+        assert float(objective.barrier_term(traj).sum()) > 0  # the term is exercised
     for g in grads.values():
         assert g.J == pytest.approx(float(J), rel=1e-12)
     # The policy's own circuit method is left as it was.
     assert policy.vqc.diff_method == DiffMethod.AUTOGRAD
 
 
+def test_the_barrier_term_is_its_formula() -> None:
+    objective, policy, x0, lead = _setup(barrier=2.0)
+    with torch.no_grad():
+        J, traj = objective(policy, x0, lead)
+    h = objective.barrier(traj.state())
+    expected = 2.0 * (torch.relu(-h) ** 2 * traj.alive).sum(0)
+    torch.testing.assert_close(objective.barrier_term(traj), expected)
+    plain = dataclasses.replace(objective, barrier_weight=0.0)
+    torch.testing.assert_close(J, (plain.per_episode(traj) - expected).mean())
+
+
 def test_mlp_gradients_agree() -> None:
-    plant, policy, x0, lead = _setup("mlp", steps=20)
-    ref = gradient("autograd", policy, plant, x0, lead)
-    fd = gradient("fd", policy, plant, x0, lead, fd_step=1e-5)
+    objective, policy, x0, lead = _setup("mlp", steps=20)
+    ref = gradient("autograd", policy, objective, x0, lead)
+    fd = gradient("fd", policy, objective, x0, lead, fd_step=1e-5)
     assert _rel(fd.grad, ref.grad) < 1e-4
 
 
-def test_fd_is_one_batched_rollout_and_spsa_points_uphill(monkeypatch) -> None:
-    plant, policy, x0, lead = _setup(steps=20)
-    calls = []
-    real = gradients_module.objective
+class _Counting(Objective):
+    def __call__(self, controller, x0, lead):
+        self.calls.append(x0.shape[0])
+        return super().__call__(controller, x0, lead)
 
-    def counting(controller, plant_, x, lead_):
-        calls.append(x.shape[0])
-        return real(controller, plant_, x, lead_)
 
-    monkeypatch.setattr(gradients_module, "objective", counting)
-    gradient("fd", policy, plant, x0, lead)
-    assert calls == [(2 * policy.n_params + 1) * x0.shape[0]]
-    ref = gradient("autograd", policy, plant, x0, lead).grad
+def test_fd_is_one_batched_rollout_and_spsa_points_uphill() -> None:
+    objective, policy, x0, lead = _setup(steps=20)
+    counting = _Counting(objective.plant)
+    object.__setattr__(counting, "calls", [])
+    gradient("fd", policy, counting, x0, lead)
+    assert counting.calls == [(2 * policy.n_params + 1) * x0.shape[0]]
+    ref = gradient("autograd", policy, objective, x0, lead).grad
     spsa = gradient(
         "fd",
         policy,
-        plant,
+        objective,
         x0,
         lead,
         fd_mode="spsa",
@@ -88,7 +106,7 @@ def test_fd_is_one_batched_rollout_and_spsa_points_uphill(monkeypatch) -> None:
 
 @pytest.mark.parametrize("method", ["autograd", "param-shift", "fd"])
 def test_circuit_evaluations_are_counted(method, monkeypatch) -> None:
-    plant, policy, x0, lead = _setup(steps=10, batch=3)
+    objective, policy, x0, lead = _setup(steps=10, batch=3)
     rows = []
     for name in ("expval_fused", "expval_gates"):
         real = getattr(circuit, name)
@@ -99,5 +117,5 @@ def test_circuit_evaluations_are_counted(method, monkeypatch) -> None:
             return out
 
         monkeypatch.setattr(circuit, name, counting)
-    result = gradient(method, policy, plant, x0, lead)
+    result = gradient(method, policy, objective, x0, lead)
     assert result.circuit_evals == sum(rows)

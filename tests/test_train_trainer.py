@@ -13,7 +13,7 @@ from lqrl.cli import main
 from lqrl.config import Config, apply_overrides, load_config
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
-from lqrl.train import LOG_COLUMNS, StopReason, objective, train
+from lqrl.train import LOG_COLUMNS, Objective, StopReason, train
 from lqrl.train import trainer as trainer_module
 
 SHORT = ["train.duration=2.0", "train.batch=4", "train.episodes=5"]
@@ -31,7 +31,8 @@ def _fixed_J(policy, cfg) -> float:
     experiment = Experiment(cfg)
     x0, lead = experiment.training.draw(16, torch.Generator().manual_seed(123), policy.dtype)
     with torch.no_grad():
-        return float(objective(policy, experiment.plant_with(False), x0, lead)[0])
+        objective = Objective(experiment.plant_with(False))
+        return float(objective(policy, x0, lead)[0])
 
 
 @pytest.mark.parametrize(

@@ -8,6 +8,8 @@ from lqrl.config.schema import (
     Config,
     ControllersConfig,
     CTHGains,
+    CutInConfig,
+    EmergencyConfig,
     GradMethod,
     HardBrakeConfig,
     InitialCondition,

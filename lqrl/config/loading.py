@@ -17,18 +17,41 @@ from lqrl.config.schema import Config
 from lqrl.config.validation import validated
 from lqrl.errors import InputError, shorten
 
-__all__ = ["MAX_CONFIG_BYTES", "config_from_dict", "load_config", "update_config"]
+__all__ = ["MAX_CONFIG_BYTES", "config_from_dict", "load_config", "update_config", "upgrade"]
 
 MAX_CONFIG_BYTES = 1_000_000
 """The largest config file read [bytes]; the embedded default is under 2 kB of JSON."""
 
 
 def config_from_dict(data: Mapping[str, Any]) -> Config:
-    """Validate a plain dict into a `Config`; bad input raises `InputError` with one line."""
-    return validated(data, "config")
+    """Validate a plain dict into a `Config` (a whole config written by lqrl 0.1 as it meant
+    then, `upgrade`); bad input raises `InputError` with one line."""
+    return validated(upgrade(data), "config")
 
 
-def _merged(base: dict[str, Any], changes: Mapping[str, Any]) -> dict[str, Any]:
+def upgrade(data: Mapping[str, Any]) -> Mapping[str, Any]:
+    """A whole config written by lqrl 0.1 (every section present, a shield section without
+    `ego_decel`) with the fields added since set to what 0.1 did: the shield braked no harder
+    than plant.u_min and enforced the Lyapunov decrease, training had no scenario mixture and
+    no barrier term. Anything else is returned as it is."""
+    shield = (
+        data.get("lyapunov", {}).get("shield") if isinstance(data.get("lyapunov"), dict) else None
+    )
+    whole = set(data) == set(Config.model_fields)
+    if not whole or not isinstance(shield, dict) or "ego_decel" in shield:
+        return data
+    plant, train = data.get("plant"), data.get("train")
+    if not isinstance(plant, dict) or not isinstance(train, dict):
+        return data
+    u_min = plant.get("u_min", Config().plant.u_min)
+    first = {"ego_decel": -u_min if isinstance(u_min, int | float) else u_min, "decrease": True}
+    return _merged(
+        dict(data),
+        {"lyapunov": {"shield": first}, "train": {"mixture": None, "barrier": 0.0}},
+    )
+
+
+def _merged(base: Mapping[str, Any], changes: Mapping[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for key, value in changes.items():
         if isinstance(value, Mapping) and isinstance(out.get(key), dict | None):
@@ -66,5 +89,6 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
             raise InputError(f"{name}: JSON nested too deeply for a config") from None
         if not isinstance(data, dict):
             raise InputError(f"{name}: a config is a JSON object, got {type(data).__name__}")
+        data = dict(upgrade(data))
         validated(data, name)
     return apply_overrides(config_from_dict(data), overrides)

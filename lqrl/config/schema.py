@@ -374,9 +374,12 @@ class TrainConfig(_Section):
     L_stab,t (eq. 9-10), its gradient by `grad`, and an optimiser step per episode.
 
     One training episode is one update from a batch of `batch` rollouts simulated together,
-    their initial states drawn from `init` (the evaluation keeps `plant.init`). Table III's
-    values (lr 0.02, 60 episodes, finite differences, plain gradient steps, eq. 16) are in
-    configs/paper.json; these defaults are what reaching the LQR's return needs.
+    their initial states drawn from `init` (the evaluation keeps `plant.init`). With `mixture`
+    the batch mixes scenarios, each its share of `batch` (recorded ones cut into windows of
+    `duration`); without, every episode is the `scenario`'s. `barrier` weighs a collision-barrier
+    term in J (`lqrl.train.objective`). Table III's values (lr 0.02, 60 episodes, finite
+    differences, plain gradient steps, eq. 16) are in configs/paper.json; these defaults are what
+    reaching the LQR's return, and braking when the gap demands it, needs.
     """
 
     grad: GradMethod = Field(GradMethod.AUTOGRAD, description="gradient estimator of dJ/dtheta")
@@ -398,6 +401,15 @@ class TrainConfig(_Section):
     )
     duration: StrictFloat | None = Field(
         10.0, gt=0.0, le=3600.0, description="training episode length [s] (None: plant's)"
+    )
+    mixture: dict[str, Annotated[StrictFloat, Field(gt=0.0, le=1e6)]] | None = Field(
+        None,
+        min_length=1,
+        max_length=32,
+        description="scenarios of the training episodes and their shares (None: scenario)",
+    )
+    barrier: StrictFloat = Field(
+        0.0, ge=0.0, le=1e9, description="weight of the collision-barrier term in J [1/m^2]"
     )
     dtype: Literal["float32", "float64"] = "float64"
     seed: StrictInt = Field(

@@ -64,6 +64,7 @@ __all__ = [
     "Episodes",
     "InitialStates",
     "LeadProfile",
+    "Mixture",
     "Recording",
     "Scenario",
     "load_recordings",
@@ -116,6 +117,35 @@ class LeadProfile:
     @property
     def batch(self) -> int:
         return self.a_l.shape[1]
+
+    @classmethod
+    def concat(cls, profiles: list[LeadProfile]) -> LeadProfile:
+        """The episodes of several profiles of one length side by side; every one integrates
+        its a_l (none replays), and cut-in events are kept where any has them."""
+        if any(p.v_l is not None for p in profiles):
+            raise ValueError("only profiles that integrate a_l (no replay) concatenate")
+
+        def events(name: str, neutral: float) -> Tensor | None:
+            if all(getattr(p, name) is None for p in profiles):
+                return None
+            parts = [getattr(p, name) for p in profiles]
+            return torch.cat(
+                [
+                    torch.full_like(p.a_l, neutral) if e is None else e
+                    for p, e in zip(profiles, parts, strict=True)
+                ],
+                dim=1,
+            )
+
+        return cls(
+            dt=profiles[0].dt,
+            a_l=torch.cat([p.a_l for p in profiles], dim=1),
+            v_l=None,
+            valid=torch.cat([p.valid for p in profiles], dim=1),
+            names=tuple(name for p in profiles for name in p.names),
+            cut=events("cut", 1.0),
+            jump=events("jump", 0.0),
+        )
 
     def select(self, index: int | slice | Tensor) -> LeadProfile:
         """The profile of a subset of the episodes."""
@@ -457,26 +487,35 @@ class InitialStates:
 
 @dataclass(frozen=True)
 class Episodes:
-    """One set of episodes: a scenario, their initial states, their length [s] (synthetic
-    scenarios; recordings run their full length) and the plant's step dt [s]."""
+    """One set of episodes: a scenario, their initial states, their length [s] and the plant's
+    step dt [s]. Synthetic scenarios last `duration`; recordings run their full length, or with
+    `window` are cut into windows of `duration` from seeded starts (how training mixes them in).
+    """
 
     scenario: Scenario
     init: InitialStates
     duration: float
     dt: float
+    window: bool = False
 
     def __post_init__(self) -> None:
-        for rec in self.scenario.recordings or ():
+        recordings = self.scenario.recordings
+        if recordings is None or self.window:
+            check_steps(self.duration / self.dt, f"{self.duration:g} s at dt {self.dt:g} s")
+        for rec in recordings or ():
             length = float(rec.t[-1])
-            check_steps(
-                length / self.dt, f"profile {rec.profile_id!r} ({length:g} s at dt {self.dt} s)"
-            )
+            where = f"profile {rec.profile_id!r} ({length:g} s at dt {self.dt:g} s)"
+            check_steps(length / self.dt, where)
+            if self.window and length < self.duration:
+                raise InputError(
+                    f"{where}: shorter than the {self.duration:g} s windows cut from it"
+                )
 
     @property
     def steps(self) -> int:
         """T, the steps of the longest episode."""
         recordings = self.scenario.recordings
-        if recordings is None:
+        if recordings is None or self.window:
             return step_count(self.duration, self.dt)
         return max(step_count(float(rec.t[-1]), self.dt) for rec in recordings)
 
@@ -500,6 +539,8 @@ class Episodes:
         device = torch.device(device)
         seed = self.scenario.config.seed
         gen = generator if generator is not None else torch.Generator().manual_seed(seed)
+        if recordings is not None and self.window:
+            return self._windows(batch or 1, gen, dtype, device)
         if recordings is not None:
             lead = recorded_lead(list(recordings), self.dt, dtype, device)
             if batch is not None and batch != lead.batch:
@@ -529,6 +570,90 @@ class Episodes:
         )
         return drawn.x0.to(dtype=dtype, device=device), lead
 
+    def _windows(
+        self, n: int, gen: torch.Generator, dtype: torch.dtype, device: torch.device
+    ) -> tuple[Tensor, LeadProfile]:
+        """n windows of `duration` from the recordings (episode i from profile i mod R), each
+        from a seeded start; the ego starts with `init`'s z0 and v_r0 behind the lead's speed
+        there, but no slower than `init`'s lowest v_e0 (so the gap is as positive as the config
+        checked), and the lead's a_l is the window's forward difference, so the plant's Euler
+        step replays its speeds."""
+        recordings = self.scenario.recordings
+        assert recordings is not None
+        x0 = self.init.draw(n, gen)
+        full = recorded_lead(list(recordings), self.dt, torch.float64, torch.device("cpu"))
+        assert full.v_l is not None
+        steps = self.steps
+        which = torch.arange(n) % full.batch
+        room = (full.valid.sum(0)[which] - steps + 1).to(torch.float64)
+        start = (torch.rand(n, generator=gen, dtype=torch.float64) * room).long()
+        rows = start[None, :] + torch.arange(steps + 1)[:, None]
+        v_l = full.v_l[rows, which[None, :]]
+        slowest = self.init.fixed[2] if self.init.ranges is None else self.init.ranges[2][0]
+        v_e0 = torch.clamp(v_l[0] - x0[:, 1], min=slowest)
+        x0 = torch.stack((x0[:, 0], v_l[0] - v_e0, v_e0), dim=-1)
+        lead = LeadProfile(
+            dt=self.dt,
+            a_l=((v_l[1:] - v_l[:-1]) / self.dt).to(dtype=dtype, device=device),
+            v_l=None,
+            valid=torch.ones((steps, n), dtype=torch.bool, device=device),
+            names=tuple(full.names[i] for i in which.tolist()),
+        )
+        return x0.to(dtype=dtype, device=device), lead
+
     @property
     def name(self) -> str:
         return self.scenario.name
+
+
+def _largest_remainder(batch: int, weights: list[float]) -> list[int]:
+    """Split `batch` in proportion to `weights`, the leftover going to the largest remainders."""
+    total = sum(weights)
+    exact = [batch * w / total for w in weights]
+    counts = [math.floor(e) for e in exact]
+    order = sorted(range(len(exact)), key=lambda i: counts[i] - exact[i])
+    for i in order[: batch - sum(counts)]:
+        counts[i] += 1
+    return counts
+
+
+@dataclass(frozen=True)
+class Mixture:
+    """Episodes of several sets drawn together: each set its share (`weights`) of a batch, all
+    of one length, concatenated in the order given (training on a mixture of scenarios)."""
+
+    parts: tuple[Episodes, ...]
+    weights: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        lengths = {part.steps for part in self.parts}
+        if len(lengths) != 1:
+            raise InputError(f"a mixture's episodes must all have one length, got {lengths} steps")
+
+    @property
+    def steps(self) -> int:
+        return self.parts[0].steps
+
+    def counts(self, batch: int) -> list[int]:
+        """Episodes of each part in a batch."""
+        return _largest_remainder(batch, list(self.weights))
+
+    def draw(
+        self,
+        batch: int | None = None,
+        generator: torch.Generator | None = None,
+        dtype: torch.dtype = torch.float32,
+        device: torch.device | str = "cpu",
+    ) -> tuple[Tensor, LeadProfile]:
+        """x0 [B, 3] and the lead profile of B episodes, each part's drawn in turn with
+        `generator` (default: seeded with the first part's scenario seed)."""
+        batch = batch or len(self.parts)
+        check_rollout(batch, self.steps, False)
+        seed = self.parts[0].scenario.config.seed
+        gen = generator if generator is not None else torch.Generator().manual_seed(seed)
+        drawn = [
+            part.draw(count, gen, dtype, device)
+            for part, count in zip(self.parts, self.counts(batch), strict=True)
+            if count
+        ]
+        return torch.cat([x0 for x0, _ in drawn]), LeadProfile.concat([lead for _, lead in drawn])

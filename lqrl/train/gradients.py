@@ -27,11 +27,11 @@ import torch
 from torch import Tensor
 
 from lqrl.config import GradMethod
-from lqrl.envs import LeadProfile, Plant, Trajectory
+from lqrl.envs import LeadProfile, Trajectory
 from lqrl.errors import InputError
 from lqrl.policies import LearnedPolicy, QuantumPolicy, RowBatched
 from lqrl.quantum import DiffMethod
-from lqrl.train.objective import episode_objective, objective
+from lqrl.train.objective import Objective
 
 __all__ = ["METHODS", "Gradient", "compare_methods", "gradient"]
 
@@ -51,7 +51,7 @@ class Gradient:
 def gradient(
     method: str,
     policy: LearnedPolicy,
-    plant: Plant,
+    objective: Objective,
     x0: Tensor,
     lead: LeadProfile,
     *,
@@ -62,28 +62,28 @@ def gradient(
 ) -> Gradient:
     """dJ/dtheta at the policy's current theta by `method` (see the module docstring).
 
-    x0 [B, 3] and `lead` are the batch of episodes on `plant`; `generator` draws SPSA's
-    directions.
+    x0 [B, 3] and `lead` are the batch of episodes `objective` is taken over; `generator` draws
+    SPSA's directions.
     """
     if method not in METHODS:
         raise InputError(f"gradient method must be one of {', '.join(METHODS)}, got {method!r}")
     method = GradMethod(method)
     if method == GradMethod.FD:
         return _finite_differences(
-            policy, plant, x0, lead, fd_mode, fd_step, spsa_samples, generator
+            policy, objective, x0, lead, fd_mode, fd_step, spsa_samples, generator
         )
-    return _backprop(method, policy, plant, x0, lead)
+    return _backprop(method, policy, objective, x0, lead)
 
 
 def _backprop(
-    method: GradMethod, policy: LearnedPolicy, plant: Plant, x0: Tensor, lead: LeadProfile
+    method: GradMethod, policy: LearnedPolicy, objective: Objective, x0: Tensor, lead: LeadProfile
 ) -> Gradient:
     steps, batch = lead.steps, x0.shape[0]
     if isinstance(policy, QuantumPolicy):
         previous = policy.vqc.diff_method
         policy.vqc.diff_method = DiffMethod(method.value)
         try:
-            J, traj = objective(policy, plant, x0, lead)
+            J, traj = objective(policy, x0, lead)
             grads = torch.autograd.grad(J, [p for _, p in policy.theta_parameters()])
         finally:
             policy.vqc.diff_method = previous
@@ -97,7 +97,7 @@ def _backprop(
     elif method == GradMethod.PARAM_SHIFT:
         raise InputError("--grad param-shift differentiates a circuit; the mlp policy has none")
     else:
-        J, traj = objective(policy, plant, x0, lead)
+        J, traj = objective(policy, x0, lead)
         grads = torch.autograd.grad(J, [p for _, p in policy.theta_parameters()])
         evals = 0
     flat = torch.cat([g.reshape(-1) for g in grads])
@@ -106,7 +106,7 @@ def _backprop(
 
 def _finite_differences(
     policy: LearnedPolicy,
-    plant: Plant,
+    objective: Objective,
     x0: Tensor,
     lead: LeadProfile,
     mode: str,
@@ -129,11 +129,10 @@ def _finite_differences(
     with torch.no_grad():
         _, traj = objective(
             RowBatched(policy, rows),
-            plant,
             x0.repeat(k, 1),
             lead.select(torch.arange(k * batch) % batch),
         )
-        per_row = episode_objective(traj).reshape(k, batch).mean(1)
+        per_row = objective.per_episode(traj).reshape(k, batch).mean(1)
     m = directions.shape[0]
     slopes = (per_row[1 : 1 + m] - per_row[1 + m :]) / (2.0 * step)
     # Central: slopes are the partial derivatives; SPSA: average of slope_s * Delta_s
@@ -145,7 +144,7 @@ def _finite_differences(
 
 def compare_methods(
     policy: LearnedPolicy,
-    plant: Plant,
+    objective: Objective,
     x0: Tensor,
     lead: LeadProfile,
     *,
@@ -162,11 +161,11 @@ def compare_methods(
     ]
     # One untimed pass first, so no method's wall time carries the first call's set-up cost.
     for method in methods:
-        gradient(method, policy, plant, x0, lead, fd_step=fd_step)
+        gradient(method, policy, objective, x0, lead, fd_step=fd_step)
     rows, reference = [], None
     for method in methods:
         start = time.perf_counter()
-        result = gradient(method, policy, plant, x0, lead, fd_step=fd_step)
+        result = gradient(method, policy, objective, x0, lead, fd_step=fd_step)
         wall = time.perf_counter() - start
         reference = result.grad if reference is None else reference
         scale = float(reference.abs().max())

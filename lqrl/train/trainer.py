@@ -51,6 +51,7 @@ from lqrl.policies import LearnedPolicy
 from lqrl.quantum import DiffMethod
 from lqrl.results import evaluate, measure
 from lqrl.train.gradients import gradient
+from lqrl.train.objective import Objective
 
 __all__ = ["LOG_COLUMNS", "StopReason", "TrainResult", "evaluate_policy", "train"]
 
@@ -136,10 +137,12 @@ class _Training:
             )
         self.cfg, self.device, self.dtype = cfg, device, DTYPES[tc.dtype]
         self.experiment = Experiment(cfg)
-        self.plant, self.episodes = (
+        self.objective = Objective(
             self.experiment.plant_with(shield=False),
-            self.experiment.training,
+            self.experiment.training_barrier,
+            tc.barrier,
         )
+        self.episodes = self.experiment.training
         self.generator = torch.Generator().manual_seed(tc.seed)
         circuit = DiffMethod(tc.grad.value) if tc.grad != GradMethod.FD else DiffMethod.AUTOGRAD
         self.policy = self.experiment.policy(circuit, self.dtype, self.generator).to(device)
@@ -243,7 +246,7 @@ class _Training:
                 est = gradient(
                     tc.grad,
                     policy,
-                    self.plant,
+                    self.objective,
                     x0,
                     lead,
                     fd_mode=tc.fd_mode,
@@ -265,10 +268,12 @@ class _Training:
                 self.optimizer.step()
                 self.evals += est.circuit_evals
                 measured = measure(est.traj, _MEASURED, self.experiment.judges)
+                barrier = float(self.objective.barrier_term(est.traj).mean())
                 row = {
                     "episode": episode + 1,
                     "J": est.J,
                     **measured,
+                    "L_barrier": barrier,
                     "grad_norm": norm,
                     "wall_s": self.wall_before + time.perf_counter() - began,
                     "circuit_evals": self.evals,

@@ -112,17 +112,17 @@ def test_the_shield_barrier_predicts_the_plant_gap() -> None:
     x, _, _ = _states(20_000, 4)
     gap = 0.5 + 40 * torch.rand(20_000, generator=torch.Generator().manual_seed(5), dtype=F64)
     x[:, 0] = gap - plant.dynamics.gap(x * torch.tensor([0.0, 1.0, 1.0], dtype=F64))
-    bound, _ = shield.barrier_bound(x)
+    bound, _ = shield.barrier.bound(x)
     ok = torch.isfinite(bound) & (bound > -50) & (bound < 50)
     assert ok.sum() > 1000
     x, bound = x[ok], bound[ok]
     assert plant.shield is None
-    lead = torch.full_like(bound, -shield.lead_decel)
+    lead = torch.full_like(bound, -shield.barrier.lead_decel)
     _, nxt = plant.step(plant.initial(x), bound, lead)
     # Where neither car stops within the step and the plant does not clip the bound to
     # [u_min, u_max], H lands on 0.
     v_l, v_e = plant.dynamics.lead_speed(x), x[:, 2]
-    moving = (v_e + plant.dt * bound > 0) & (v_l - plant.dt * shield.lead_decel > 0)
+    moving = (v_e + plant.dt * bound > 0) & (v_l - plant.dt * shield.barrier.lead_decel > 0)
     inside = moving & (bound >= plant.u_min) & (bound <= plant.u_max)
     assert inside.sum() > 100
     after = shield.barrier(plant.observe(nxt))[inside]
