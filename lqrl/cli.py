@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 
 from lqrl import __version__
 from lqrl.errors import InputError, shorten
-from lqrl.files import check_outside
+from lqrl.files import atomic_path, check_outside
 
 if TYPE_CHECKING:
     from lqrl.config import Config
@@ -264,6 +264,84 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _range(text: str) -> tuple[float, float]:
+    """'LO:HI' -> (LO, HI), LO < HI, both finite."""
+    low, sep, high = text.partition(":")
+    try:
+        bounds = (float(low), float(high))
+    except ValueError:
+        bounds = (math.nan, math.nan)
+    if not sep or not all(math.isfinite(b) for b in bounds) or bounds[0] >= bounds[1]:
+        raise argparse.ArgumentTypeError(f"expected LO:HI with LO < HI, got {text!r}")
+    return bounds
+
+
+def _speeds(text: str) -> list[float]:
+    """'10,20,30' -> [10.0, 20.0, 30.0], each in [0, 100] m/s, at most 6."""
+    try:
+        speeds = [float(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        speeds = []
+    if not 1 <= len(speeds) <= 6 or not all(0 <= v <= 100 for v in speeds):
+        raise argparse.ArgumentTypeError(
+            f"expected 1 to 6 comma-separated speeds in [0, 100] m/s, got {text!r}"
+        )
+    return speeds
+
+
+def _cmd_policy_map(args: argparse.Namespace) -> int:
+    import torch
+
+    from lqrl.config import apply_overrides, load_config
+    from lqrl.experiment import Experiment
+    from lqrl.files import open_run, write_json
+    from lqrl.results import map_grid, plot_policy_map, policy_map
+
+    check_outside(args.out, [args.config, args.agent])
+    if args.agent is not None:
+        from lqrl.agents import load_agent
+
+        controller, trained = load_agent(args.agent)
+        cfg = (
+            apply_overrides(trained, args.set)
+            if args.config is None
+            else load_config(args.config, args.set)
+        )
+        label, dtype = f"agent {Path(args.agent).name}", controller.dtype
+    else:
+        cfg = load_config(args.config, args.set)
+        controller, label, dtype = None, args.controller, torch.float64
+    experiment = Experiment(cfg)
+    if controller is None:
+        controller = experiment.controller(args.controller)
+    plant = experiment.plant
+    frame = policy_map(
+        controller,
+        experiment.controller("lqr"),
+        experiment.judges.certified,
+        (plant.u_min, plant.u_max),
+        args.v_e,
+        map_grid(args.z, args.v_r),
+        dtype,
+    )
+    with open_run(args.out, "policy-map", overwrite=args.overwrite) as run, run.staged() as stage:
+        plot_policy_map(frame, stage.path / "policy_map.png", (label, "LQR"))
+        with atomic_path(stage.path / "policy_map.csv") as tmp:
+            frame.to_csv(tmp, index=False)
+        write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
+    for speed in args.v_e:
+        part = frame[frame["v_e"] == speed]
+        close = part[(part["z"] <= -10) & (part["v_r"] <= 0)]
+        ours, lqr = part["decreasing"].mean(), part["decreasing_reference"].mean()
+        print(
+            f"v_e {speed:g} m/s: mean u where z <= -10 m, v_r <= 0: {close['u'].mean():+.2f} "
+            f"m/s^2 (LQR {close['u_reference'].mean():+.2f}); certified decrease on "
+            f"{ours:.0%} of the map (LQR {lqr:.0%})"
+        )
+    print(f"wrote {Path(args.out) / 'policy_map.png'}, {Path(args.out) / 'policy_map.csv'}")
+    return 0
+
+
 def _training_setup(args: argparse.Namespace, extra: list[str]) -> Config:
     """The resolved config of `train`/`gradcheck`: the file, else the run being resumed, else
     the embedded default; then --set and the command's own flags."""
@@ -454,6 +532,21 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument("--config", help="JSON config file (default: the embedded default)")
     cmp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     cmp.set_defaults(func=_cmd_compare)
+
+    pm = sub.add_parser("policy-map", help="u over (z, v_r) at slices of v_e, beside the LQR's")
+    who = pm.add_mutually_exclusive_group(required=True)
+    who.add_argument("--agent", help="a trained agent: DIR/agent.pt (or DIR)")
+    who.add_argument(
+        "--controller", choices=("zero", "cth", "lqr"), help="a memoryless classical controller"
+    )
+    pm.add_argument("--v-e", type=_speeds, default=[10.0, 20.0, 30.0], help="speeds [m/s]")
+    pm.add_argument("--z", type=_range, default=(-30.0, 30.0), help="z range LO:HI [m]")
+    pm.add_argument("--v-r", type=_range, default=(-10.0, 10.0), help="v_r range LO:HI [m/s]")
+    pm.add_argument("--out", default="runs/policy-map", help="output folder")
+    pm.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
+    pm.add_argument("--config", help="JSON config file (default: the agent's own, else embedded)")
+    pm.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    pm.set_defaults(func=_cmd_policy_map)
 
     tr = sub.add_parser("train", help="train the policy: agent.npy, agent.pt, training_log.csv")
     tr.add_argument("--config", help="JSON config file (default: the embedded default)")

@@ -17,6 +17,7 @@ from functools import cached_property
 import torch
 
 from lqrl.config import Config, InitialCondition, InitRanges, LyapunovConfig, update_config
+from lqrl.config.schema import check_initial_gap
 from lqrl.control import LQR, LinearController, LQRController, PIDController, ZeroController
 from lqrl.envs import (
     Controller,
@@ -68,6 +69,11 @@ class Experiment:
         plant, train = self.config.plant, self.config.train
         init = _initial_states(plant.init, train.init or plant.init.ranges)
         duration = train.duration or plant.duration
+        try:
+            if train.init is not None:
+                check_initial_gap("train.init", train.init.z0[0], train.init.v_e0[0], plant)
+        except ValueError as err:
+            raise InputError(str(err)) from None
         try:
             if train.mixture is None:
                 return Episodes(self.scenario, init, duration, plant.dt)

@@ -6,7 +6,7 @@ Files: every output is written under a temporary name beside its target and rena
 process are recognisable and removed by the next command that opens it.
 
 Run folders (`open_run`): the folder `--out` names holds one run of one kind (train, simulate,
-compare, demo), recorded in its manifest `lqrl-run.json`. A command
+compare, policy-map, demo), recorded in its manifest `lqrl-run.json`. A command
 
 - refuses a folder that holds another kind of run, or files lqrl did not write;
 - refuses a folder that already holds a run of its kind unless asked to replace it
@@ -61,6 +61,7 @@ KNOWN_FILES = {
         "config.json",
     ),
     "compare": ("comparison.md", "comparison.csv", "comparison.png"),
+    "policy-map": ("policy_map.png", "policy_map.csv", "config.json"),
     "demo": (
         "paper",
         "default",

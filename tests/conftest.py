@@ -12,3 +12,23 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def default_agents(tmp_path_factory) -> dict:
+    """The embedded default's quantum agent and its MLP counterpart, trained once per session
+    exactly as `lqrl train` trains them (seed 0): {"quantum": (policy, config), "mlp": ...}."""
+    from lqrl.config import Config, update_config
+    from lqrl.train import train
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        agents = {}
+        for kind in ("quantum", "mlp"):
+            cfg = update_config(Config(), {"policy": {"kind": kind}})
+            result = train(cfg, progress=False)
+            agents[kind] = (result.policy, cfg)
+        return agents
+    finally:
+        torch.set_num_threads(threads)

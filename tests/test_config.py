@@ -7,6 +7,7 @@ import pytest
 from lqrl.cli import main
 from lqrl.config import Config, apply_overrides, config_from_dict, load_config, update_config
 from lqrl.errors import InputError
+from lqrl.experiment import Experiment
 
 
 def test_default_keeps_table_iii_for_plant_and_lyapunov_constants() -> None:
@@ -94,8 +95,10 @@ def test_update_config_validates_the_result() -> None:
 
 
 def test_training_episodes_are_checked_like_the_plant_s() -> None:
+    """When training asks for them: a config that only simulates is not refused for them."""
+    cfg = apply_overrides(Config(), ["train.init.z0=[-40, 2]"])
     with pytest.raises(InputError, match=r"train\.init: the initial gap .* = -17 m must be > 0"):
-        apply_overrides(Config(), ["train.init.z0=[-40, 2]"])
+        _ = Experiment(cfg).training
     with pytest.raises(InputError, match=r"train\.duration 0\.01 s is shorter than one step"):
         apply_overrides(Config(), ["train.duration=0.01"])
 

@@ -150,7 +150,12 @@ def _one_line_exit_2(argv, capsys) -> str:
         (["--set", "plant.u_min=3.5"], "plant.u_min"),
         (["--set", "train.episodes=0"], "train.episodes"),
         (["--episodes", "0"], "--episodes"),
-        (["--set", "scenario.name=ngsim"], "multiple of the 11 recorded profile(s)"),
+        (
+            ["--set", "train.mixture=null", "--set", "scenario.name=ngsim"],
+            "multiple of the 11 recorded profile(s)",
+        ),
+        (["--set", "train.init.z0=[-40, 2]"], "train.init: the initial gap"),
+        (["--set", 'train.mixture={"nowhere": 1}'], "unknown scenario 'nowhere'"),
     ],
 )
 def test_config_errors_exit_2_with_one_line(args, field, tmp_path, capsys) -> None:

@@ -132,7 +132,7 @@ class PlantConfig(_Section):
         lows = self.init.ranges
         z0 = lows.z0[0] if lows else self.init.z0
         v_e0 = lows.v_e0[0] if lows else self.init.v_e0
-        _check_initial_gap("init", z0, v_e0, self)
+        check_initial_gap("init", z0, v_e0, self)
         return self
 
 
@@ -142,7 +142,7 @@ def _check_duration(name: str, duration: float, dt: float) -> None:
     check_steps(duration / dt, f"{name} {duration:g} s at plant.dt {dt:g} s")
 
 
-def _check_initial_gap(name: str, z0: float, v_e0: float, plant: PlantConfig) -> None:
+def check_initial_gap(name: str, z0: float, v_e0: float, plant: PlantConfig) -> None:
     """The lowest initial gap d = z0 + d0 + h v_e0 (eq. 1) must be positive."""
     gap = z0 + plant.d0 + plant.h * v_e0
     if gap <= 0:
@@ -337,9 +337,14 @@ class PolicyConfig(_Section):
     """The learned policy (section III-E): `quantum` (the VQC, eq. 14-15) or `mlp` (classical).
 
     Not in Table III; these defaults are what training needs (README, "Training"). The inputs
-    x = (z, v_r, v_e) are divided by `input_scale` before the tanh encoding: z and v_r on the
-    scale of the errors that occur keep the encoding near-linear there, and a large v_e scale
-    keeps the ego speed (20 m/s, not an error) from dominating the angles.
+    x = (z, v_r, v_e) are divided by `input_scale` before the tanh encoding phi = a tanh(x /
+    scale): z and v_r on the scale of the errors that occur keep the encoding near-linear there,
+    and a large v_e scale keeps the ego speed (20 m/s, not an error) from dominating the angles.
+    The amplitude a = `encoding_scale` is pi/2 so the encoding cannot wrap: R_y(phi)|0> keeps
+    phi/2 within (-pi/4, pi/4), where far too close and far too far are different states (at
+    a = pi both ends reach R_y(+-pi), the same state, and a policy cannot brake at one and not
+    the other). Large z and v_r scales (8 m, 8 m/s) with a large initial output scale s0 let the
+    tanh of eq. 15 saturate sharply, nearer the LQR's clipped braking.
     """
 
     kind: Literal["quantum", "mlp"] = "quantum"
@@ -347,11 +352,11 @@ class PolicyConfig(_Section):
         Annotated[StrictFloat, Field(gt=0.0, le=1e4)],
         Annotated[StrictFloat, Field(gt=0.0, le=1e4)],
         Annotated[StrictFloat, Field(gt=0.0, le=1e4)],
-    ] = Field((4.0, 4.0, 100.0), description="scales of (z, v_r, v_e) [m, m/s, m/s]")
+    ] = Field((8.0, 8.0, 100.0), description="scales of (z, v_r, v_e) [m, m/s, m/s]")
     n_layers: StrictInt = Field(2, ge=1, le=16, description="variational layers")
     entangler: Literal["ring", "linear", "none"] = "ring"
     encoding_scale: StrictFloat = Field(
-        math.pi, gt=0.0, le=2.0 * math.pi, description="tanh amplitude of the angles [rad]"
+        math.pi / 2, gt=0.0, le=2.0 * math.pi, description="tanh amplitude of the angles [rad]"
     )
     init: Literal["linear", "random"] = Field(
         "linear", description="circuit start: linear response in (z, v_r), or uniform angles"
@@ -359,7 +364,7 @@ class PolicyConfig(_Section):
     init_spread: StrictFloat = Field(
         0.05, ge=0.0, le=math.pi, description="noise on the start [rad]"
     )
-    s0: StrictFloat = Field(1.0, ge=-100.0, le=100.0, description="initial output scale s (eq. 15)")
+    s0: StrictFloat = Field(5.0, ge=-100.0, le=100.0, description="initial output scale s (eq. 15)")
     b0: StrictFloat = Field(0.0, ge=-100.0, le=100.0, description="initial output bias b (eq. 15)")
     hidden: tuple[Annotated[StrictInt, Field(ge=1, le=1024)], ...] = Field(
         (16,), max_length=8, description="mlp: hidden widths"
@@ -383,7 +388,7 @@ class TrainConfig(_Section):
     """
 
     grad: GradMethod = Field(GradMethod.AUTOGRAD, description="gradient estimator of dJ/dtheta")
-    episodes: StrictInt = Field(30, ge=1, le=1_000_000, description="training episodes (updates)")
+    episodes: StrictInt = Field(60, ge=1, le=1_000_000, description="training episodes (updates)")
     batch: StrictInt = Field(32, ge=1, le=65_536, description="rollouts per update")
     optimizer: Literal["adam", "sgd"] = "adam"
     lr: StrictFloat = Field(0.1, gt=0.0, le=100.0, description="learning rate alpha (eq. 16)")
@@ -396,14 +401,14 @@ class TrainConfig(_Section):
     fd_step: StrictFloat = Field(1e-4, gt=0.0, le=1.0, description="fd: perturbation of theta")
     spsa_samples: StrictInt = Field(8, ge=1, le=4096, description="fd spsa: directions per update")
     init: InitRanges | None = Field(
-        InitRanges(z0=(-2.0, 2.0), v_r0=(-1.0, 1.0), v_e0=(15.0, 25.0)),
+        InitRanges(z0=(-6.0, 6.0), v_r0=(-5.0, 3.0), v_e0=(15.0, 25.0)),
         description="initial states of training episodes (None: plant.init)",
     )
     duration: StrictFloat | None = Field(
         10.0, gt=0.0, le=3600.0, description="training episode length [s] (None: plant's)"
     )
     mixture: dict[str, Annotated[StrictFloat, Field(gt=0.0, le=1e6)]] | None = Field(
-        None,
+        {"paper": 3.0, "random": 1.0},
         min_length=1,
         max_length=32,
         description="scenarios of the training episodes and their shares (None: scenario)",
@@ -437,8 +442,6 @@ class Config(_Section):
                 "derivative of z feeds back -h kd u_prev, which oscillates at gain >= 1)"
             )
         train = self.train
-        if train.init is not None:
-            _check_initial_gap("train.init", train.init.z0[0], train.init.v_e0[0], self.plant)
         if train.duration is not None and train.duration < self.plant.dt:
             raise ValueError(
                 f"train.duration {train.duration} s is shorter than one step dt {self.plant.dt} s"

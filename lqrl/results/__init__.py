@@ -11,6 +11,7 @@ from lqrl.results.metrics import (
     measure,
 )
 from lqrl.results.plots import plot_comparison, simulation_figure, write_plots
+from lqrl.results.policy_map import map_grid, plot_policy_map, policy_map
 from lqrl.results.tables import Column, column, frame, markdown, text_view
 
 __all__ = [
@@ -23,9 +24,12 @@ __all__ = [
     "column",
     "evaluate",
     "frame",
+    "map_grid",
     "markdown",
     "measure",
     "plot_comparison",
+    "plot_policy_map",
+    "policy_map",
     "simulation_figure",
     "text_view",
     "write_plots",
