@@ -235,10 +235,10 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         raise InputError(f"{path}: not a readable lqrl checkpoint (truncated or foreign)") from None
     if not isinstance(raw, dict) or raw.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"{path}: not an lqrl agent checkpoint (expected {CHECKPOINT_FORMAT})")
-    if str(raw.get("version", "")).startswith("0.1.") and isinstance(raw.get("log"), list):
-        # 0.1 trained without a barrier term: its log rows have none to show.
+    if isinstance(raw.get("log"), list):
+        # lqrl 0.1 trained without a barrier term: its log rows have none to show.
         raw["log"] = [
-            {**row, "L_barrier": 0.0} if isinstance(row, dict) else row for row in raw["log"]
+            {"L_barrier": 0.0, **row} if isinstance(row, dict) else row for row in raw["log"]
         ]
     try:
         return Checkpoint.model_validate(raw)

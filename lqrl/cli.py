@@ -160,9 +160,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         overrides.append(f"scenario.seed={args.seed}")
     check_outside(args.out, [args.config, args.agent, _csv(args.scenario)])
     if args.agent is not None:
-        from lqrl.agents import load_agent
+        from lqrl.compare import load_contenders
 
-        controller, trained = load_agent(args.agent)
+        (agent,) = load_contenders([args.agent])
+        controller, trained = agent.controller, agent.trained
         # The agent's own config (plant, policy, candidate) unless a config file replaces it.
         if args.config is None:
             cfg = apply_overrides(trained, overrides)
@@ -299,15 +300,16 @@ def _cmd_policy_map(args: argparse.Namespace) -> int:
 
     check_outside(args.out, [args.config, args.agent])
     if args.agent is not None:
-        from lqrl.agents import load_agent
+        from lqrl.compare import load_contenders
 
-        controller, trained = load_agent(args.agent)
+        (agent,) = load_contenders([args.agent])
+        controller, trained = agent.controller, agent.trained
         cfg = (
             apply_overrides(trained, args.set)
             if args.config is None
             else load_config(args.config, args.set)
         )
-        label, dtype = f"agent {Path(args.agent).name}", controller.dtype
+        label, dtype = agent.label, controller.dtype
     else:
         cfg = load_config(args.config, args.set)
         controller, label, dtype = None, args.controller, torch.float64
@@ -539,10 +541,18 @@ def build_parser() -> argparse.ArgumentParser:
     who.add_argument(
         "--controller", choices=("zero", "cth", "lqr"), help="a memoryless classical controller"
     )
-    pm.add_argument("--v-e", type=_speeds, default=[10.0, 20.0, 30.0], help="speeds [m/s]")
-    pm.add_argument("--z", type=_range, default=(-30.0, 30.0), help="z range LO:HI [m]")
-    pm.add_argument("--v-r", type=_range, default=(-10.0, 10.0), help="v_r range LO:HI [m/s]")
-    pm.add_argument("--out", default="runs/policy-map", help="output folder")
+    pm.add_argument(
+        "--v-e", type=_speeds, default=[10.0, 20.0, 30.0], help="speeds [m/s] (default: 10,20,30)"
+    )
+    pm.add_argument(
+        "--z", type=_range, default=(-30.0, 30.0), help="z range LO:HI [m] (default: -30:30)"
+    )
+    pm.add_argument(
+        "--v-r", type=_range, default=(-10.0, 10.0), help="v_r range LO:HI [m/s] (default: -10:10)"
+    )
+    pm.add_argument(
+        "--out", default="runs/policy-map", help="output folder (default: runs/policy-map)"
+    )
     pm.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
     pm.add_argument("--config", help="JSON config file (default: the agent's own, else embedded)")
     pm.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")

@@ -49,6 +49,7 @@ METRICS = (
     "shield_share",
     "emergency_share",
     "shield_peak_decel",
+    "shield_jerk",
 )
 """The metrics of each row (`lqrl.results.METRICS`): episodes and, pooled over them, the rest."""
 

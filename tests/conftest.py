@@ -17,17 +17,19 @@ def one_thread():
 @pytest.fixture(scope="session")
 def default_agents(tmp_path_factory) -> dict:
     """The embedded default's quantum agent and its MLP counterpart, trained once per session
-    exactly as `lqrl train` trains them (seed 0): {"quantum": (policy, config), "mlp": ...}."""
+    exactly as `lqrl train` trains them (seed 0): {"quantum": (policy, config), "mlp": ...};
+    their run folders lie under `default_agents["runs"]`."""
     from lqrl.config import Config, update_config
     from lqrl.train import train
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        agents = {}
+        runs = tmp_path_factory.mktemp("default-agents")
+        agents = {"runs": runs}
         for kind in ("quantum", "mlp"):
             cfg = update_config(Config(), {"policy": {"kind": kind}})
-            result = train(cfg, progress=False)
+            result = train(cfg, runs / kind, progress=False)
             agents[kind] = (result.policy, cfg)
         return agents
     finally:

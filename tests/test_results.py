@@ -90,6 +90,21 @@ def test_metrics_of_a_hand_made_log():
     }
 
 
+def test_the_shield_metrics_of_a_hand_made_log():
+    """How often the shield acted and braked beyond u_min, its peak deceleration and jerk."""
+    log = hand_made_log()
+    log["u"] = [0.0, -2.0, -8.0, 0.5]
+    log["shield_active"] = [False, True, True, False]
+    log["shield_emergency"] = [False, False, True, False]
+    keys = ["shield_share", "emergency_share", "shield_peak_decel", "shield_jerk"]
+    assert measure(log_trajectory(log), keys) == pytest.approx(
+        # du / dt = -20, -60, 85 m/s^3, every step touching a shielded one
+        {"shield_share": 0.5, "emergency_share": 0.25, "shield_peak_decel": 8.0, "shield_jerk": 85}
+    )
+    quiet = measure(log_trajectory(hand_made_log()), keys)
+    assert quiet == {k: 0.0 for k in keys}
+
+
 def test_the_registry_pools_a_batch_of_episodes():
     """Means over all counted steps of all episodes, extremes and counts over episodes, against
     the same figures worked out from the trajectory's tensors."""

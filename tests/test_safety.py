@@ -3,6 +3,7 @@ emergency, the scenario families that test it, and a default agent that brakes w
 
 import math
 
+import pandas as pd
 import pytest
 import torch
 
@@ -209,7 +210,20 @@ def test_bad_scenario_parameters_are_one_line(override, expected, capsys) -> Non
     assert err.count("\n") == 1 and expected in err
 
 
-def test_policy_map_command(default_agents, tmp_path, capsys) -> None:
+def test_policy_map_of_the_default_agent(default_agents, tmp_path, capsys) -> None:
+    """The map the README shows: the agent brakes like the LQR where it is far too close."""
+    out = tmp_path / "map"
+    agent = default_agents["runs"] / "quantum" / "agent.pt"
+    assert main(["policy-map", "--agent", str(agent), "--v-e", "20", "--out", str(out)]) == 0
+    line = capsys.readouterr().out.splitlines()[0]
+    mean_u = float(line.split("v_r <= 0: ")[1].split(" m/s^2")[0])
+    assert mean_u <= -2.5 and "(LQR -3.00)" in line
+    frame = pd.read_csv(out / "policy_map.csv")
+    close = frame[(frame["z"] <= -10) & (frame["v_r"] <= 0)]
+    assert close["u"].max() <= -2.5 and len(close) > 100
+
+
+def test_policy_map_command(tmp_path, capsys) -> None:
     out = tmp_path / "map"
     argv = ["policy-map", "--controller", "lqr", "--v-e", "10,30", "--out", str(out)]
     assert main([*argv, "--z=-20:20"]) == 0
@@ -221,8 +235,6 @@ def test_policy_map_command(default_agents, tmp_path, capsys) -> None:
         "policy_map.csv",
         "policy_map.png",
     ]
-    import pandas as pd
-
     frame = pd.read_csv(out / "policy_map.csv")
     assert sorted(frame["v_e"].unique()) == [10.0, 30.0] and frame["z"].min() == -20.0
     assert (frame["u"] == frame["u_reference"]).all()

@@ -117,11 +117,16 @@ def plot_policy_map(
             ax.axhline(0.0, color="0.4", lw=0.5)
             ax.axvline(0.0, color="0.4", lw=0.5)
             share = ok.mean()
-            ax.set_title(f"{label}, v_e = {speed:g} m/s (decrease on {share:.0%})", fontsize=9)
+            ax.set_title(
+                f"{label}\nv_e = {speed:g} m/s, certified decrease on {share:.0%}", fontsize=9
+            )
         row[0].set_ylabel("v_r [m/s]")
     for ax in axes[-1]:
         ax.set_xlabel("z [m]")
     assert mesh is not None
+    fig.suptitle(
+        "hatched: the certified decrease fails there (V_dot + c V > 0 at a_l = 0)", fontsize=9
+    )
     fig.colorbar(mesh, ax=axes, label="u [m/s$^2$] (red: braking)", shrink=0.8)
     path = Path(path)
     with atomic_path(path) as tmp:
