@@ -47,7 +47,9 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "DTYPES",
     "LOG_COLUMNS",
+    "PLANT_FIELDS",
     "Checkpoint",
+    "check_same_plant",
     "checkpoint_files",
     "load_agent",
     "load_checkpoint",
@@ -273,6 +275,22 @@ def policy_from_checkpoint(
         )
     policy.set_theta(theta)
     return policy.to(device), cfg
+
+
+PLANT_FIELDS = ("dt", "h", "d0", "u_min", "u_max")
+"""The plant fields an agent's policy depends on (its output limits, its sense of time and
+spacing); init and duration are per run and may differ."""
+
+
+def check_same_plant(label: str, trained: Config, cfg: Config, command: str) -> None:
+    """Refuse (`InputError`) to `command` an agent trained on another plant than `cfg`'s."""
+    for name in PLANT_FIELDS:
+        mine, base = getattr(trained.plant, name), getattr(cfg.plant, name)
+        if mine != base:
+            raise InputError(
+                f"{label}: trained with plant.{name} = {mine}, this {command} runs {base}; "
+                f"{command} agents on the plant they were trained on (--config)"
+            )
 
 
 def load_agent(path: str | Path, device: str = "cpu") -> tuple[LearnedPolicy, Config]:

@@ -23,6 +23,7 @@ from lqrl.files import atomic_path, check_outside
 
 if TYPE_CHECKING:
     from lqrl.config import Config
+    from lqrl.verify import Box
 
 MAX_MESSAGE = 300
 """The longest error line the command prints (a longer one is cut in the middle)."""
@@ -344,6 +345,99 @@ def _cmd_policy_map(args: argparse.Namespace) -> int:
     return 0
 
 
+def _box(text: str) -> Box:
+    """--box: 'z=LO:HI,v_r=LO:HI,v_e=LO:HI' (`lqrl.verify.Box.parse`)."""
+    from lqrl.verify import Box
+
+    try:
+        return Box.parse(text)
+    except InputError as err:
+        raise argparse.ArgumentTypeError(str(err).removeprefix("--box ")) from None
+
+
+def _cmd_verify(args: argparse.Namespace) -> int:
+    import json
+
+    import numpy as np
+
+    from lqrl.agents import check_same_plant
+    from lqrl.config import apply_overrides, load_config
+    from lqrl.experiment import Experiment
+    from lqrl.files import open_run, write_json
+    from lqrl.results import Verified, certificate_table, condition_map, plot_certificates
+    from lqrl.verify import DEFAULT_BOX
+    from lqrl.verify.region import DEFAULT_DEPTH
+
+    box = DEFAULT_BOX if args.box is None else args.box
+    depth = DEFAULT_DEPTH if args.depth is None else args.depth
+    out = args.out if args.out is not None else ("runs/verify" if args.plot else None)
+    if out is not None:
+        check_outside(out, [args.config, args.agent])
+    if args.agent is not None:
+        from lqrl.compare import load_contenders
+
+        (agent,) = load_contenders([args.agent])
+        assert agent.trained is not None
+        cfg = (
+            apply_overrides(agent.trained, args.set)
+            if args.config is None
+            else load_config(args.config, args.set)
+        )
+        check_same_plant(f"--agent {args.agent}", agent.trained, cfg, "verify")
+        contenders = [(agent.label, agent.controller)]
+    else:
+        cfg = load_config(args.config, args.set)
+        contenders = []
+    experiment = Experiment(cfg)
+    if args.agent is None:
+        contenders.append((args.controller, experiment.controller(args.controller)))
+    if args.controller != "lqr":
+        contenders.append(("LQR", experiment.controller("lqr")))
+    settings = dict(shield=args.shield, a_max=args.a_l_max, box=box, core=args.core, depth=depth)
+    rows = [
+        Verified(label, experiment.certify(controller, **settings))
+        for label, controller in contenders
+    ]
+    report = {
+        "box": box.text(),
+        "shield": args.shield,
+        "rows": [
+            {"controller": row.label, **{k: c.as_dict() for k, c in row.certificates.items()}}
+            for row in rows
+        ],
+    }
+    sys.stdout.write(json.dumps(report, indent=2) + "\n" if args.json else certificate_table(rows))
+    if out is None:
+        return 0
+    with open_run(out, "verify", overwrite=args.overwrite) as run, run.staged() as stage:
+        write_json(report, stage.path / "certificate.json")
+        write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
+        if args.plot:
+            # A window around the largest set drawn, so an ellipse a few metres wide is not a
+            # sliver of a 60 m box.
+            reach = max(
+                max(c.extent_z, c.extent_v_r / 2) for r in rows for c in r.certificates.values()
+            )
+            z = np.linspace(max(box.z[0], -3 * reach), min(box.z[1], 3 * reach), 241)
+            v_r = np.linspace(max(box.v_r[0], -6 * reach), min(box.v_r[1], 6 * reach), 161)
+            speeds = np.linspace(*box.v_e, 3).tolist()
+            condition = experiment.condition(args.a_l_max, "continuous")
+            panels = [
+                (
+                    row.label,
+                    condition_map(
+                        experiment.closed_loop(controller, args.shield), condition, speeds, z, v_r
+                    ),
+                    row.certificates["continuous"],
+                )
+                for row, (_, controller) in zip(rows, contenders, strict=True)
+            ]
+            plot_certificates(panels, stage.path / "certificate.png")
+    names = ["certificate.json", "config.json"] + (["certificate.png"] if args.plot else [])
+    print("wrote " + ", ".join(str(Path(out) / name) for name in names), file=sys.stderr)
+    return 0
+
+
 def _training_setup(args: argparse.Namespace, extra: list[str]) -> Config:
     """The resolved config of `train`/`gradcheck`: the file, else the run being resumed, else
     the embedded default; then --set and the command's own flags."""
@@ -557,6 +651,50 @@ def build_parser() -> argparse.ArgumentParser:
     pm.add_argument("--config", help="JSON config file (default: the agent's own, else embedded)")
     pm.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     pm.set_defaults(func=_cmd_policy_map)
+
+    ver = sub.add_parser(
+        "verify", help="a sound certificate: the largest sublevel set where V's decrease holds"
+    )
+    who = ver.add_mutually_exclusive_group(required=True)
+    who.add_argument("--agent", help="a trained agent: DIR/agent.pt (or DIR)")
+    who.add_argument(
+        "--controller", choices=("zero", "cth", "lqr"), help="a memoryless classical controller"
+    )
+    ver.add_argument(
+        "--a-l-max",
+        type=_bounded(float, 0),
+        default=0.0,
+        metavar="A",
+        help="the lead's acceleration bound |a_l| <= A [m/s^2] (default 0)",
+    )
+    ver.add_argument(
+        "--box",
+        type=_box,
+        help="the states: z=LO:HI,v_r=LO:HI,v_e=LO:HI [m, m/s, m/s] (default: "
+        "z=-30:30,v_r=-10:10,v_e=5:35)",
+    )
+    ver.add_argument(
+        "--core",
+        type=_positive_float,
+        help="the level V < CORE around the equilibrium left out (default: "
+        "lqrl.verify.Condition.default_core)",
+    )
+    ver.add_argument(
+        "--depth",
+        type=_bounded(int, 1, 80),
+        help="splits of a cell before it counts as unresolved (default: "
+        "lqrl.verify.region.DEFAULT_DEPTH, 36)",
+    )
+    ver.add_argument("--shield", action="store_true", help="verify behind the barrier shield")
+    ver.add_argument("--json", action="store_true", help="print the certificates as JSON")
+    ver.add_argument(
+        "--plot", action="store_true", help="draw certificate.png (into --out, default runs/verify)"
+    )
+    ver.add_argument("--out", help="write certificate.json, config.json (and the plot) here")
+    ver.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
+    ver.add_argument("--config", help="JSON config file (default: the agent's own, else embedded)")
+    ver.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    ver.set_defaults(func=_cmd_verify)
 
     tr = sub.add_parser("train", help="train the policy: agent.npy, agent.pt, training_log.csv")
     tr.add_argument("--config", help="JSON config file (default: the embedded default)")

@@ -11,7 +11,7 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from lqrl.agents import load_agent
+from lqrl.agents import check_same_plant, load_agent
 from lqrl.config import Config, LyapunovConfig, update_config
 from lqrl.envs import Controller, rollout
 from lqrl.errors import InputError
@@ -76,22 +76,11 @@ class Contender:
     trained: Config | None = None
 
 
-# The plant fields an agent's policy depends on (its output limits, its sense of time and
-# spacing); init and duration are per run and may differ.
-_PLANT_FIELDS = ("dt", "h", "d0", "u_min", "u_max")
-
-
 def _check_same_plant(contender: Contender, cfg: Config) -> None:
     trained = contender.trained
     if trained is None:
         return
-    for name in _PLANT_FIELDS:
-        mine, base = getattr(trained.plant, name), getattr(cfg.plant, name)
-        if mine != base:
-            raise InputError(
-                f"{contender.label}: trained with plant.{name} = {mine}, the comparison runs "
-                f"{base}; compare agents on the plant they were trained on (--config)"
-            )
+    check_same_plant(contender.label, trained, cfg, "compare")
     if trained.reward != cfg.reward:
         raise InputError(
             f"{contender.label}: trained with another reward ({trained.reward}); compare "

@@ -13,12 +13,14 @@ from __future__ import annotations
 
 from dataclasses import replace
 from functools import cached_property
+from typing import Literal
 
 import torch
 
 from lqrl.config import Config, InitialCondition, InitRanges, LyapunovConfig, update_config
 from lqrl.config.schema import check_initial_gap
 from lqrl.control import LQR, LinearController, LQRController, PIDController, ZeroController
+from lqrl.control.base import MemorylessController
 from lqrl.envs import (
     Controller,
     Episodes,
@@ -35,6 +37,8 @@ from lqrl.lyapunov import Candidate, CertifiedCandidate, Judges, PaperCandidate
 from lqrl.policies import LearnedPolicy, MLPPolicy, QuantumPolicy
 from lqrl.quantum import DiffMethod
 from lqrl.shield import Barrier, Shield
+from lqrl.verify import CONDITIONS, DEFAULT_BOX, Box, Certificate, ClosedLoop, Condition, certify
+from lqrl.verify.region import DEFAULT_DEPTH, MAX_CELLS
 
 __all__ = ["CLASSICAL", "Experiment", "make_env"]
 
@@ -204,6 +208,51 @@ class Experiment:
             dtype=dtype,
             generator=generator,
         )
+
+    def closed_loop(self, controller: Controller, shield: bool = False) -> ClosedLoop:
+        """`controller` as the plant applies it, exactly and over boxes (`lqrl.verify`): u
+        clipped to [u_min, u_max] and, with `shield`, behind the barrier shield. A controller
+        with memory is an `InputError`."""
+        if not isinstance(controller, MemorylessController):
+            raise InputError(
+                f"verify: {type(controller).__name__} has memory; the certificate is for a "
+                "memoryless closed loop u = pi(x)"
+            )
+        plant = self.config.plant
+        return ClosedLoop.build(
+            controller, plant.u_min, plant.u_max, self.shield if shield else None
+        )
+
+    def condition(
+        self, a_max: float = 0.0, kind: Literal["continuous", "discrete"] = "continuous"
+    ) -> Condition:
+        """The certified candidate's decrease condition for |a_l| <= a_max [m/s^2]:
+        "continuous" (the penalty's) or "discrete" (the Euler plant's one-step decrease)."""
+        candidate = self.judges.certified
+        assert isinstance(candidate, CertifiedCandidate)
+        return Condition.of(candidate, a_max, kind, self.config.plant.dt)
+
+    def certify(
+        self,
+        controller: Controller,
+        *,
+        shield: bool = False,
+        a_max: float = 0.0,
+        box: Box = DEFAULT_BOX,
+        core: float | None = None,
+        depth: int = DEFAULT_DEPTH,
+        max_cells: int = MAX_CELLS,
+    ) -> dict[str, Certificate]:
+        """The largest verified sublevel sets of the certified candidate (with this config's
+        constants) under `controller`'s closed loop (`closed_loop`), for |a_l| <= a_max
+        [m/s^2] and every v_e in `box`: one for the continuous-time condition the penalty
+        uses ("continuous"), one for the Euler plant's one-step decrease ("discrete").
+        `lqrl.verify` for the method."""
+        loop = self.closed_loop(controller, shield)
+        return {
+            kind: certify(loop, self.condition(a_max, kind), box, core, depth, max_cells)
+            for kind in CONDITIONS
+        }
 
     def env(self, render_mode: str | None = None) -> ACCEnv:
         """`lqrl/ACC-v0` on the configured plant and evaluation episodes."""

@@ -62,6 +62,7 @@ KNOWN_FILES = {
     ),
     "compare": ("comparison.md", "comparison.csv", "comparison.png"),
     "policy-map": ("policy_map.png", "policy_map.csv", "config.json"),
+    "verify": ("certificate.json", "certificate.png", "config.json"),
     "demo": (
         "paper",
         "default",

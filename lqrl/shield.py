@@ -76,6 +76,38 @@ class Barrier:
         bound = torch.where(feasible, (root - v_e) / dt, torch.full_like(s, -math.inf))
         return bound, bound >= -b_e
 
+    def _shortfall(self, x: Tensor, u: Tensor) -> Tensor:
+        """S(x) - g_e(v_e + dt u) [m]: >= 0 iff `bound`(x) >= u (for v_e + dt u >= 0)."""
+        model, dt = self.dynamics, self.dt
+        d_next = model.next_gap(model.gap(x), x[..., 1], dt)
+        v_l = model.lead_speed(x)
+        v_l_next = model.next_speed(v_l, torch.full_like(v_l, -self.lead_decel), dt)
+        s = d_next - self.d_min + self._stop(v_l_next, self.lead_decel)
+        return s - self._stop(torch.clamp(x[..., 2] + dt * u, min=0.0), self.ego_decel)
+
+    def ceiling_at_least(self, lo: Tensor, hi: Tensor, u: Tensor) -> Tensor:
+        """Whether `bound`(x) >= u [N] for every state x of each box lo, hi [N, 3] (`lqrl.verify`),
+        exactly: the shortfall S(x) - g_e(v_e + dt u) grows with z and v_r, so its least value
+        lies at z_lo, v_r_lo; along v_e it is concave on either side of the lead's stopping
+        kink (v_l - dt b_l = 0), since the lead's stopping distance curves by 1 / b_l and the
+        ego's by 1 / b_e >= 1 / b_l, so the least value is at an end or at the kink. Boxes
+        reaching below v_e = dt b_e, where the ego's distance is clamped too, are refused
+        (False)."""
+        v_lo, v_hi = lo[..., 2], hi[..., 2]
+        kink = torch.clamp(self.dt * self.lead_decel - lo[..., 1], v_lo, v_hi)
+        least = (
+            torch.stack(
+                [
+                    self._shortfall(torch.stack((lo[..., 0], lo[..., 1], v), -1), u)
+                    for v in (v_lo, v_hi, kink)
+                ]
+            )
+            .min(0)
+            .values
+        )
+        concave = (self.lead_decel >= self.ego_decel) & (v_lo >= self.dt * self.ego_decel)
+        return concave & (least >= 1e-12 * (1.0 + hi[..., 0].abs() + hi[..., 2] ** 2))
+
 
 @dataclass(frozen=True)
 class Shield:

@@ -16,6 +16,7 @@ LAYERS = (
     ("lqrl.lyapunov",),
     ("lqrl.shield",),
     ("lqrl.policies",),
+    ("lqrl.verify",),
     ("lqrl.results",),
     ("lqrl.experiment",),
     ("lqrl.agents",),

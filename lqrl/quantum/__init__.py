@@ -5,7 +5,14 @@ pure functions of its angles; `statevector` the matrix-free gate operations; `ga
 matrices; `gradients` the parameter-shift and finite-difference autograd Functions.
 """
 
-from lqrl.quantum.circuit import CircuitSpec, expval_fused, expval_gates, run_gates
+from lqrl.quantum.circuit import (
+    FOURIER_BASIS,
+    CircuitSpec,
+    expval_fused,
+    expval_gates,
+    fourier_coefficients,
+    run_gates,
+)
 from lqrl.quantum.gates import cnot, cz, hadamard, pauli_z, rx, ry, rz
 from lqrl.quantum.gradients import finite_diff, parameter_shift
 from lqrl.quantum.qasm import to_qasm
@@ -13,6 +20,7 @@ from lqrl.quantum.vqc import DIFF_METHODS, VQC, DiffMethod
 
 __all__ = [
     "DIFF_METHODS",
+    "FOURIER_BASIS",
     "VQC",
     "CircuitSpec",
     "DiffMethod",
@@ -21,6 +29,7 @@ __all__ = [
     "expval_fused",
     "expval_gates",
     "finite_diff",
+    "fourier_coefficients",
     "hadamard",
     "parameter_shift",
     "pauli_z",

@@ -229,3 +229,39 @@ def expval_fused(spec: CircuitSpec, phi: Tensor, weights: Tensor) -> Tensor:
         return (psi.conj() * m_psi).real.sum(-1) if psi.is_complex() else (psi * m_psi).sum(-1)
     # Row-batched observables (shifted circuits): einsum contracts without expanding psi.
     return torch.einsum("...i,...ij,...j->...", psi.conj(), observable, psi).real
+
+
+FOURIER_BASIS = ("1", "cos", "sin")
+"""The per-qubit functions of `fourier_coefficients`, in index order."""
+
+
+def fourier_coefficients(spec: CircuitSpec, weights: Tensor) -> Tensor:
+    """The circuit's closed form in its encoding angles: real T [3, ..., 3] (one axis per qubit)
+    with <Z>(phi) = sum_k T[k] prod_i f_{k_i}(phi_i), f = (1, cos, sin) (`FOURIER_BASIS`).
+
+    Valid for the R_y encoding without re-uploading: R_y(phi)|0> = (cos phi/2, sin phi/2) is
+    real, and its projector is (I + cos(phi) Z + sin(phi) X) / 2, so the product encoding
+    state's projector is the tensor product of these and <Z> = tr(M psi psi^T) with M = U^H Z U
+    (`fused_observable`) gives T[k] = tr(M sigma_k) / 2^n, sigma_k = sigma_{k_0} x ... with
+    sigma = (I, Z, X). A trigonometric polynomial of 3^n terms, first-order in each angle: what
+    a bound over a box of angles works on (`lqrl.verify`).
+    """
+    if spec.encoding != "ry" or spec.reupload:
+        raise ValueError(
+            "the Fourier closed form needs the R_y encoding without re-uploading, got "
+            f"encoding={spec.encoding!r}, reupload={spec.reupload}"
+        )
+    if weights.dim() != 3:
+        raise ValueError(
+            f"weights must have shape {list(spec.weight_shape)}, got {list(weights.shape)}"
+        )
+    observable = fused_observable(spec, weights).real
+    pauli = [[[1, 0], [0, 1]], [[1, 0], [0, -1]], [[0, 1], [1, 0]]]
+    basis = torch.tensor(pauli, dtype=observable.dtype, device=observable.device)
+    n = spec.n_qubits
+    # tr(M (s_0 x ... x s_{n-1})) with M's indices split per wire (wire 0 leading).
+    m = observable.reshape((2,) * (2 * n))
+    letters = "abcdefghijklmnopqrstuvwxyz"
+    rows, cols, ks = letters[:n], letters[n : 2 * n], "ABCDEFGHIJKL"[:n]
+    factors = ",".join(f"{ks[i]}{cols[i]}{rows[i]}" for i in range(n))
+    return torch.einsum(f"{rows}{cols},{factors}->{ks}", m, *([basis] * n)) / 2**n

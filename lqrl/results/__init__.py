@@ -1,6 +1,12 @@
 """Results: every metric from a trajectory (`metrics`, one registry), the one table formatter
 (`tables`) and the figures (`plots`)."""
 
+from lqrl.results.certificate import (
+    Verified,
+    certificate_table,
+    condition_map,
+    plot_certificates,
+)
 from lqrl.results.metrics import (
     ANALYZE,
     CONTROLLER_TABLE,
@@ -20,13 +26,17 @@ __all__ = [
     "METRICS",
     "Column",
     "Metric",
+    "Verified",
+    "certificate_table",
     "check_candidate",
     "column",
+    "condition_map",
     "evaluate",
     "frame",
     "map_grid",
     "markdown",
     "measure",
+    "plot_certificates",
     "plot_comparison",
     "plot_policy_map",
     "policy_map",

@@ -249,3 +249,29 @@ def test_cuda_matches_cpu():
     gpu = VQC(dtype=torch.complex128, generator=torch.Generator().manual_seed(0)).to("cuda")
     x = torch.randn(32, 3, dtype=F64)
     torch.testing.assert_close(gpu(x.cuda()).cpu(), cpu(x), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [CircuitSpec(), CircuitSpec(n_qubits=4, n_layers=3, readout=2), CircuitSpec(n_qubits=2)],
+    ids=["paper", "4q", "2q"],
+)
+def test_fourier_closed_form_is_the_circuit(spec):
+    """<Z>(phi) = sum_k T_k prod_i f_{k_i}(phi_i) at random angles and weights, against the
+    gate-by-gate engine and PennyLane."""
+    for phi, w in _draws(8, seed=11, n_qubits=spec.n_qubits, n_layers=spec.n_layers):
+        t = circuit.fourier_coefficients(spec, w)
+        assert t.shape == (3,) * spec.n_qubits
+        f = torch.stack((torch.ones_like(phi[0]), torch.cos(phi[0]), torch.sin(phi[0])), -1)
+        closed = t
+        for q in reversed(range(spec.n_qubits)):
+            closed = closed @ f[q]
+        assert abs(closed.item() - circuit.expval_gates(spec, phi, w).item()) < 1e-12
+        assert abs(closed.item() - _pennylane(spec, phi, w)[1]) < 1e-6
+
+
+def test_fourier_closed_form_refuses_what_it_cannot_write():
+    w = torch.zeros(2, 3, 3, dtype=F64)
+    for spec in (CircuitSpec(encoding="rx"), CircuitSpec(n_layers=2, reupload=True)):
+        with pytest.raises(ValueError, match="R_y encoding without re-uploading"):
+            circuit.fourier_coefficients(spec, w)

@@ -1,0 +1,344 @@
+"""`lqrl verify`: the condition's form against the candidate and the plant, the enclosures
+against dense sampling, the certificates against 10^6 sampled states, planted bad policies,
+and the command's input checks."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from lqrl.cli import main
+from lqrl.config import Config, update_config
+from lqrl.control import LinearController
+from lqrl.experiment import Experiment
+from lqrl.verify import DEFAULT_BOX, Box, ClosedLoop, Condition, certify
+from lqrl.verify.condition import ROUND_OFF
+
+F64 = torch.float64
+
+LQR_UNSATURATED = 0.237
+"""The largest level set on which the LQR stays inside [u_min, u_max] (|z| <= 1.04 m,
+|v_r| <= 2.50 m/s), where its decrease holds by construction."""
+
+
+@pytest.fixture(scope="module")
+def experiment():
+    return Experiment(Config())
+
+
+@pytest.fixture(scope="module")
+def lqr_certificates(experiment):
+    return experiment.certify(experiment.controller("lqr"))
+
+
+def _states(n, seed, box=DEFAULT_BOX):
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = box.bounds()
+    return lo + (hi - lo) * torch.rand(n, 3, generator=g, dtype=F64)
+
+
+def _inside(condition, cert, n, seed, box=DEFAULT_BOX):
+    """n states uniform over {core <= V < rho} x the box's v_e range: V = |L^T e|^2 with
+    P = L L^T, so e = L^-T (r cos t, r sin t) with r^2 uniform is uniform over the annulus."""
+    g = torch.Generator().manual_seed(seed)
+    chol = torch.linalg.cholesky(torch.as_tensor(condition.p, dtype=F64))
+    r2 = cert.core + (cert.rho - cert.core) * torch.rand(n, generator=g, dtype=F64)
+    angle = 2 * math.pi * torch.rand(n, generator=g, dtype=F64)
+    unit = torch.stack((torch.cos(angle), torch.sin(angle)), -1) * r2.sqrt()[:, None]
+    e = torch.linalg.solve_triangular(chol.T, unit.T, upper=True).T
+    v_e = box.v_e[0] + (box.v_e[1] - box.v_e[0]) * torch.rand(n, generator=g, dtype=F64)
+    return torch.cat((e, v_e[:, None]), -1)
+
+
+def _violations(loop, condition, x):
+    """States of x where F exceeds the round-off allowance the certificate is sound to."""
+    u = loop.point(x)
+    f = condition.value(x[:, :2], u)
+    return int((f > ROUND_OFF * condition.size(x[:, :2], u)).sum())
+
+
+# --- the condition is the candidate's decrease, and the plant's one-step decrease ---
+
+
+@pytest.mark.parametrize("a_max", [0.0, 0.5, 2.0])
+def test_continuous_condition_is_the_candidates_worst_case(experiment, a_max):
+    candidate = experiment.judges.certified
+    condition = experiment.condition(a_max, "continuous")
+    x = _states(4000, 1)
+    u = torch.rand(4000, generator=torch.Generator().manual_seed(2), dtype=F64) * 6 - 4
+    f = condition.value(x[:, :2], u)
+    grid = torch.linspace(-a_max, a_max, 801, dtype=F64)
+    worst = torch.full_like(f, -math.inf)
+    for a in grid:
+        a_l = torch.full_like(u, float(a))
+        lhs = candidate.derivative(x, u, a_l) + candidate.c * candidate.value(x)
+        worst = torch.maximum(worst, lhs - candidate.budget(a_l))
+    scale = 1.0 + f.abs()
+    # Never below a sampled a_l, and the grid's best is within its spacing of the maximum.
+    assert float(((worst - f) / scale).max()) < 1e-12
+    assert float(((f - worst) / scale).max()) < (1e-5 if a_max else 1e-12)
+
+
+@pytest.mark.parametrize("a_max", [0.0, 1.0])
+def test_discrete_condition_is_the_euler_plants_one_step_decrease(experiment, a_max):
+    candidate = experiment.judges.certified
+    condition = experiment.condition(a_max, "discrete")
+    dt = experiment.config.plant.dt
+    a, b, e = (torch.as_tensor(m, dtype=F64) for m in candidate.dynamics.error_matrices())
+    x = _states(4000, 3)
+    u = torch.rand(4000, generator=torch.Generator().manual_seed(4), dtype=F64) * 6 - 4
+    f = condition.value(x[:, :2], u)
+    worst = torch.full_like(f, -math.inf)
+    for a_l in torch.linspace(-a_max, a_max, 801, dtype=F64):
+        rate = x[:, :2] @ a.T + u[:, None] * b[:, 0] + float(a_l) * e[:, 0]
+        ahead = torch.cat((x[:, :2] + dt * rate, x[:, 2:]), -1)
+        v_now, v_next = candidate.value(x), candidate.value(ahead)
+        lhs = (v_next - v_now) / dt + candidate.c * v_now - candidate.sigma * float(a_l) ** 2
+        worst = torch.maximum(worst, lhs)
+    scale = 1.0 + f.abs()
+    assert float(((worst - f) / scale).max()) < 1e-11
+    assert float(((f - worst) / scale).max()) < (1e-5 if a_max else 1e-11)
+
+
+# --- every bound holds over its whole cell ---
+
+
+def _cells(n, seed, widths):
+    """n random cells of the default box, of the given widths [3]."""
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = DEFAULT_BOX.bounds()
+    w = torch.as_tensor(widths, dtype=F64)
+    start = lo + (hi - lo - w) * torch.rand(n, 3, generator=g, dtype=F64)
+    return start, start + w
+
+
+def _loops(experiment, default_agents):
+    lqr = experiment.controller("lqr")
+    quantum, _ = default_agents["quantum"]
+    mlp, _ = default_agents["mlp"]
+    plant = experiment.config.plant
+    fresh = experiment.policy(dtype=F64, generator=torch.Generator().manual_seed(5))
+    loops = {
+        "lqr": ClosedLoop.build(lqr, plant.u_min, plant.u_max),
+        "cth": ClosedLoop.build(experiment.controller("cth"), plant.u_min, plant.u_max),
+        "quantum": ClosedLoop.build(quantum, plant.u_min, plant.u_max),
+        "quantum-fresh": ClosedLoop.build(fresh, plant.u_min, plant.u_max),
+        "mlp": ClosedLoop.build(mlp, plant.u_min, plant.u_max),
+        "lqr+shield": ClosedLoop.build(lqr, plant.u_min, plant.u_max, experiment.shield),
+        "quantum+shield": ClosedLoop.build(quantum, plant.u_min, plant.u_max, experiment.shield),
+    }
+    return loops
+
+
+@pytest.mark.parametrize(
+    "widths", [(0.05, 0.02, 0.5), (1.0, 0.5, 5.0), (8.0, 3.0, 30.0)], ids=["fine", "mid", "wide"]
+)
+def test_enclosures_and_condition_bounds_hold_over_each_cell(experiment, default_agents, widths):
+    """For 40 cells of each size, 2000 states in each: every u inside [u_lo, u_hi], every F
+    at u in that range below the condition's bound; and the bounds are not vacuous."""
+    n, per = 40, 2000
+    lo, hi = _cells(n, 7, widths)
+    g = torch.Generator().manual_seed(8)
+    x = lo[:, None] + (hi - lo)[:, None] * torch.rand(n, per, 3, generator=g, dtype=F64)
+    condition = experiment.condition(1.0, "discrete")
+    for name, loop in _loops(experiment, default_agents).items():
+        u_lo, u_hi = loop(lo, hi)
+        u = loop.point(x.reshape(-1, 3)).reshape(n, per)
+        assert bool((u >= u_lo[:, None]).all() and (u <= u_hi[:, None]).all()), name
+        sampled = u.max(1).values - u.min(1).values
+        if widths[0] < 0.1 and "shield" not in name:
+            # Fine cells: the enclosure is tight, not merely sound (interval bound
+            # propagation through the MLP overestimates most, by under 10%).
+            assert bool((u_hi - u_lo <= 1.25 * sampled + 5e-3).all()), name
+        mix = torch.rand(n, per, generator=g, dtype=F64)
+        u_any = u_lo[:, None] + (u_hi - u_lo)[:, None] * mix
+        f = condition.value(x.reshape(-1, 2 + 1)[:, :2], u_any.reshape(-1)).reshape(n, per)
+        bound = condition.upper(lo[:, :2], hi[:, :2], u_lo, u_hi)
+        assert bool((f <= bound[:, None]).all()), name
+
+
+def test_levels_are_exact_over_cells(experiment):
+    condition = experiment.condition()
+    for widths in ((0.3, 0.2, 1.0), (20.0, 6.0, 1.0)):
+        lo, hi = _cells(200, 9, widths)
+        v_lo, v_hi = condition.level(lo[:, :2], hi[:, :2])
+        t = torch.linspace(0, 1, 201, dtype=F64)
+        zz, vv = torch.meshgrid(t, t, indexing="ij")
+        grid = torch.stack((zz.reshape(-1), vv.reshape(-1)), -1)
+        e = lo[:, None, :2] + (hi - lo)[:, None, :2] * grid
+        v = torch.einsum("nki,ij,nkj->nk", e, torch.as_tensor(condition.p, dtype=F64), e)
+        assert bool((v.min(1).values >= v_lo - 1e-12).all())
+        assert bool((v.max(1).values <= v_hi + 1e-12).all())
+        assert float((v.max(1).values - v_hi).abs().max()) < 1e-9
+        assert float((v.min(1).values - v_lo).abs().max()) < 1e-2 * float(v_hi.max())
+
+
+# --- certificates ---
+
+
+def test_lqr_is_verified_beyond_its_unsaturated_set(lqr_certificates):
+    for cert in lqr_certificates.values():
+        assert cert.rho >= LQR_UNSATURATED
+        # Saturation lets it go further: the verified set is limited where clipping starts
+        # to break the decrease, not by the unsaturated ellipse.
+        assert cert.rho > 5 * LQR_UNSATURATED
+        assert cert.limited_by in ("counterexample", "resolution")
+    # The one-step Euler decrease asks for more than the continuous one.
+    assert lqr_certificates["discrete"].rho <= lqr_certificates["continuous"].rho
+
+
+def test_counterexamples_fail_and_bound_rho(experiment, lqr_certificates):
+    loop = experiment.closed_loop(experiment.controller("lqr"))
+    for kind, cert in lqr_certificates.items():
+        condition = experiment.condition(0.0, kind)
+        assert cert.counterexamples
+        x = torch.tensor([[c.z, c.v_r, c.v_e] for c in cert.counterexamples], dtype=F64)
+        assert bool((condition.value(x[:, :2], loop.point(x)) > 0).all())
+        assert all(c.V >= cert.rho - 1e-12 for c in cert.counterexamples)
+
+
+@pytest.mark.parametrize("kind", ["continuous", "discrete"])
+def test_no_violation_among_a_million_states_of_the_lqrs_set(experiment, lqr_certificates, kind):
+    condition = experiment.condition(0.0, kind)
+    loop = experiment.closed_loop(experiment.controller("lqr"))
+    x = _inside(condition, lqr_certificates[kind], 1_000_000, 10)
+    assert _violations(loop, condition, x) == 0
+
+
+def test_quantum_agent_is_verified_nearly_as_far_as_the_lqr(
+    experiment, lqr_certificates, default_agents
+):
+    policy, _ = default_agents["quantum"]
+    certs = experiment.certify(policy)
+    loop = experiment.closed_loop(policy)
+    for kind, cert in certs.items():
+        assert cert.rho >= 0.8 * lqr_certificates[kind].rho
+        condition = experiment.condition(0.0, kind)
+        assert _violations(loop, condition, _inside(condition, cert, 1_000_000, 11)) == 0
+
+
+def test_mlp_agent_is_verified_outside_its_offset(experiment, default_agents):
+    """The MLP's u(0) is not 0, so its condition fails near the equilibrium: with the default
+    core there is no set; a core that covers its offset gives one, sound on 10^6 states."""
+    policy, _ = default_agents["mlp"]
+    loop = experiment.closed_loop(policy)
+    condition = experiment.condition()
+    wide = certify(loop, condition, core=0.05)
+    assert wide.rho > wide.core
+    assert _violations(loop, condition, _inside(condition, wide, 1_000_000, 12)) == 0
+    offset = float(loop.point(torch.tensor([[0.0, 0.0, 20.0]], dtype=F64))[0])
+    if abs(offset) > 1e-3:
+        tight = certify(loop, condition, core=1e-4)
+        assert tight.rho <= tight.core or tight.counterexamples
+
+
+def test_a_bounded_lead_acceleration_is_verified_on_a_smaller_set(experiment, lqr_certificates):
+    lqr = experiment.controller("lqr")
+    certs = experiment.certify(lqr, a_max=1.0)
+    loop = experiment.closed_loop(lqr)
+    for kind, cert in certs.items():
+        condition = experiment.condition(1.0, kind)
+        assert cert.core == condition.default_core > 0.01
+        assert cert.core < cert.rho < lqr_certificates[kind].rho
+        assert _violations(loop, condition, _inside(condition, cert, 200_000, 13)) == 0
+
+
+def test_the_barrier_shield_does_not_shrink_the_set(experiment, lqr_certificates, default_agents):
+    lqr = experiment.controller("lqr")
+    shielded = experiment.certify(lqr, shield=True)
+    for kind in shielded:
+        assert shielded[kind].rho == pytest.approx(lqr_certificates[kind].rho, rel=1e-9)
+    loop = experiment.closed_loop(lqr, shield=True)
+    condition = experiment.condition()
+    assert _violations(loop, condition, _inside(condition, shielded["continuous"], 10**5, 14)) == 0
+
+
+def test_planted_bad_policies_yield_counterexamples(experiment, lqr_certificates):
+    """The LQR with the sign of k_vr flipped (it chases a closing lead's speed away), and one
+    with k_z flipped (it accelerates when too close): counterexamples and a smaller rho."""
+    lqr = experiment.controller("lqr")
+    for bad in (LinearController(lqr.k_z, -lqr.k_vr), LinearController(-lqr.k_z, lqr.k_vr)):
+        cert = experiment.certify(bad)["continuous"]
+        assert cert.counterexamples
+        assert cert.rho < 0.5 * lqr_certificates["continuous"].rho
+
+
+def test_a_planted_bad_quantum_policy_yields_counterexamples(experiment, default_agents):
+    """The default agent with its readout's sign flipped (eq. 15: u = f(-s <Z> + b))."""
+    policy, _ = default_agents["quantum"]
+    good = experiment.certify(policy)["continuous"]
+    bad = experiment.policy(dtype=F64)
+    bad.load_state_dict(policy.state_dict())
+    with torch.no_grad():
+        bad.s.neg_()
+    cert = experiment.certify(bad)["continuous"]
+    assert cert.counterexamples
+    assert cert.rho < 0.5 * good.rho
+
+
+def test_a_shield_with_the_lyapunov_clamp_is_refused(experiment):
+    cfg = update_config(Config(), {"lyapunov": {"shield": {"decrease": True}}})
+    with pytest.raises(Exception, match="decrease=false"):
+        Experiment(cfg).certify(experiment.controller("lqr"), shield=True)
+
+
+# --- the command ---
+
+
+def test_verify_command_writes_the_certificate_and_plot(tmp_path, capsys, default_agents):
+    agent = default_agents["runs"] / "quantum"
+    out = tmp_path / "verify"
+    assert main(["verify", "--agent", str(agent), "--plot", "--out", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [row["controller"].split(",")[0] for row in report["rows"]] == ["LQRL quantum", "LQR"]
+    assert json.loads((out / "certificate.json").read_text()) == report
+    assert (out / "certificate.png").stat().st_size > 10_000
+    rho = report["rows"][0]["continuous"]["rho"]
+    assert rho >= 0.8 * report["rows"][1]["continuous"]["rho"]
+    assert main(["verify", "--controller", "lqr", "--box", "z=-5:5,v_r=-3:3,v_e=10:20"]) == 0
+    table = capsys.readouterr().out
+    assert table.count("| lqr |") == 2 and "n/a" in table
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--box", "z=5:1"], "z=5:1: expected finite LO < HI"),
+        (["--box", "z=1:5"], "must contain 0"),
+        (["--box", "speed=1:5"], "AXIS one of z, v_r, v_e"),
+        (["--a-l-max", "-1"], "expected a number >= 0"),
+        (["--core", "1e6"], "--core 1e+06: must lie in (0,"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, message):
+    out = tmp_path / "v"
+    try:
+        code = main(["verify", "--controller", "lqr", "--out", str(out), *args])
+    except SystemExit as stop:
+        code = stop.code
+    err = capsys.readouterr().err
+    assert code == 2
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_an_agent_of_another_plant_is_refused(tmp_path, capsys, default_agents):
+    agent = default_agents["runs"] / "quantum"
+    code = main(["verify", "--agent", str(agent), "--set", "plant.u_max=1.0"])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "trained with plant.u_max" in err
+
+
+def test_box_parse_keeps_unnamed_axes():
+    box = Box.parse("v_r=-4:4")
+    assert box.v_r == (-4.0, 4.0) and box.z == DEFAULT_BOX.z and box.v_e == DEFAULT_BOX.v_e
+    assert Box.parse(box.text()) == box
+
+
+def test_condition_needs_dt_for_the_discrete_kind(experiment):
+    with pytest.raises(ValueError, match="dt"):
+        Condition.of(experiment.judges.certified, 0.0, "discrete")
+    assert np.allclose(experiment.condition().p, experiment.condition(kind="discrete").p)
