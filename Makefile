@@ -25,6 +25,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_quantum.py
 	$(BIN)/python benchmarks/bench_train.py
 	$(BIN)/python benchmarks/ablate_safety.py
+	$(BIN)/python benchmarks/bench_verify.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

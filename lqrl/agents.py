@@ -130,6 +130,7 @@ LOG_COLUMNS = (
     "return",
     "L_stab",
     "L_barrier",
+    "L_region",
     "violation_share",
     "rmse_z",
     "grad_norm",
@@ -137,9 +138,10 @@ LOG_COLUMNS = (
     "circuit_evals",
 )
 """training_log.csv: per episode, at theta before its update, over the episode's batch: J (eq. 10,
-with the barrier term), the metrics `return`, `L_stab`, `violation_share` and `rmse_z`
-(`lqrl.results.METRICS`), the barrier term `L_barrier` (`lqrl.train.Objective`), the gradient's
-norm before clipping; wall_s [s] and circuit_evals run totals."""
+with the barrier and region terms), the metrics `return`, `L_stab`, `violation_share` and
+`rmse_z` (`lqrl.results.METRICS`), the barrier and region terms `L_barrier`, `L_region`
+(`lqrl.train.Objective`), the gradient's norm before clipping; wall_s [s] and circuit_evals run
+totals."""
 
 
 class Checkpoint(BaseModel):
@@ -238,9 +240,11 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     if not isinstance(raw, dict) or raw.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"{path}: not an lqrl agent checkpoint (expected {CHECKPOINT_FORMAT})")
     if isinstance(raw.get("log"), list):
-        # lqrl 0.1 trained without a barrier term: its log rows have none to show.
+        # lqrl 0.1 trained without a barrier term, 0.2 without a region term: their log rows
+        # have none to show.
         raw["log"] = [
-            {"L_barrier": 0.0, **row} if isinstance(row, dict) else row for row in raw["log"]
+            {"L_barrier": 0.0, "L_region": 0.0, **row} if isinstance(row, dict) else row
+            for row in raw["log"]
         ]
     try:
         return Checkpoint.model_validate(raw)

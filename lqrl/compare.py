@@ -13,6 +13,7 @@ from tqdm import tqdm
 
 from lqrl.agents import check_same_plant, load_agent
 from lqrl.config import Config, LyapunovConfig, update_config
+from lqrl.control.base import MemorylessController
 from lqrl.envs import Controller, rollout
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
@@ -53,7 +54,7 @@ METRICS = (
 )
 """The metrics of each row (`lqrl.results.METRICS`): episodes and, pooled over them, the rest."""
 
-COLUMNS = ("scenario", *METRICS[:1], "controller", *METRICS[1:])
+COLUMNS = ("scenario", *METRICS[:1], "controller", *METRICS[1:], "verified_rho")
 """The comparison's columns, in order (`lqrl.results.tables.column`)."""
 
 PLOT_KEYS = ("rmse_z", "mean_abs_u", "min_gap", "decrease_certified")
@@ -230,6 +231,7 @@ def compare(
     for contender in contenders:
         _check_same_plant(contender, cfg)
     configs = {name: scenario_config(cfg, name, duration) for name in scenarios}
+    verified = _verified(contenders, Experiment(cfg), settings)
     rows: list[dict[str, Any]] = []
     bar = tqdm(
         total=len(scenarios) * len(contenders) * len(settings),
@@ -259,12 +261,33 @@ def compare(
                         label += f" + shield ({own.config.lyapunov.candidate} V)"
                     # Judged under the scenario's own candidates, the same for every row.
                     measured = measure(traj, METRICS, base.judges)
-                    rows.append({"scenario": name, "controller": label, **measured})
+                    rho = verified[contender.label, on]
+                    rows.append(
+                        {"scenario": name, "controller": label, **measured, "verified_rho": rho}
+                    )
                     bar.update()
             human = human_follower_row(scenario_cfg.scenario.name)
             if human is not None:
                 rows.append({**human, "scenario": name})
     return rows
+
+
+def _verified(
+    contenders: Sequence[Contender], experiment: Experiment, settings: Sequence[bool]
+) -> dict[tuple[str, bool], float | None]:
+    """Each memoryless contender's verified rho (`Experiment.certify`: the continuous
+    condition at a_l = 0 on the default box, with the shield where the row has it), 0.0 where
+    nothing outside the core is verified; None for a controller with memory (PID)."""
+    out: dict[tuple[str, bool], float | None] = {}
+    for contender in contenders:
+        for on in settings:
+            if not isinstance(contender.controller, MemorylessController):
+                out[contender.label, on] = None
+                continue
+            cert = experiment.certify(contender.controller, shield=on, kinds=("continuous",))
+            rho = cert["continuous"]
+            out[contender.label, on] = rho.rho if rho.rho > rho.core else 0.0
+    return out
 
 
 OUTPUTS = {kind: f"comparison.{kind}" for kind in ("md", "csv", "png")}

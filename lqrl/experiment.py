@@ -11,6 +11,7 @@ profile is refused before anything runs.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
 from functools import cached_property
 from typing import Literal
@@ -242,16 +243,17 @@ class Experiment:
         core: float | None = None,
         depth: int = DEFAULT_DEPTH,
         max_cells: int = MAX_CELLS,
+        kinds: Sequence[Literal["continuous", "discrete"]] = CONDITIONS,
     ) -> dict[str, Certificate]:
         """The largest verified sublevel sets of the certified candidate (with this config's
         constants) under `controller`'s closed loop (`closed_loop`), for |a_l| <= a_max
         [m/s^2] and every v_e in `box`: one for the continuous-time condition the penalty
-        uses ("continuous"), one for the Euler plant's one-step decrease ("discrete").
-        `lqrl.verify` for the method."""
+        uses ("continuous"), one for the Euler plant's one-step decrease ("discrete"), or
+        those of `kinds`. `lqrl.verify` for the method."""
         loop = self.closed_loop(controller, shield)
         return {
             kind: certify(loop, self.condition(a_max, kind), box, core, depth, max_cells)
-            for kind in CONDITIONS
+            for kind in kinds
         }
 
     def env(self, render_mode: str | None = None) -> ACCEnv:

@@ -7,8 +7,10 @@ import torch
 
 from lqrl.config import Config, apply_overrides
 from lqrl.experiment import Experiment
+from lqrl.policies.base import RowBatched
 from lqrl.quantum import DiffMethod, circuit
 from lqrl.train import Objective, gradient
+from lqrl.train.objective import RegionPenalty
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -60,6 +62,53 @@ def test_three_methods_agree_on_a_short_horizon(barrier: float) -> None:
     assert policy.vqc.diff_method == DiffMethod.AUTOGRAD
 
 
+def _with_region(objective, policy, weight=3.0):
+    """The objective with a region term on 256 states of the shell 0.5 <= V <= 2.5, where the
+    initial policy fails the condition on some and meets it on others."""
+    experiment = Experiment(apply_overrides(Config(), ["lyapunov.candidate=certified"]))
+    condition = experiment.condition(0.5, "continuous")
+    states = condition.sample(0.5, 2.5, (5.0, 35.0), 256, torch.Generator().manual_seed(1))
+    plant = experiment.config.plant
+    region = RegionPenalty(condition, weight, states, plant.u_min, plant.u_max)
+    return dataclasses.replace(objective, region=region)
+
+
+@pytest.mark.parametrize("kind", ["quantum", "mlp"])
+def test_three_methods_agree_with_the_region_term(kind: str) -> None:
+    objective, policy, x0, lead = _setup(kind, steps=20)
+    objective = _with_region(objective, policy)
+    methods = ("autograd", "param-shift", "fd") if kind == "quantum" else ("autograd", "fd")
+    grads = {m: gradient(m, policy, objective, x0, lead, fd_step=1e-5) for m in methods}
+    ref = grads["autograd"]
+    with torch.no_grad():
+        term = objective.region_term(policy)
+        J, _ = objective(policy, x0, lead)
+    assert 0 < float(term[0]) and float(term[0]) < float(-J)  # exercised, not dominant
+    if kind == "quantum":
+        assert _rel(grads["param-shift"].grad, ref.grad) < 1e-8
+    assert _rel(grads["fd"].grad, ref.grad) < 1e-4
+    plain = dataclasses.replace(objective, region=None)
+    without = gradient("autograd", policy, plain, x0, lead)
+    # The term moves the gradient, and J is the rollout's J less the term.
+    assert _rel(ref.grad, without.grad) > 1e-3
+    assert ref.J == pytest.approx(without.J - float(term[0]), rel=1e-12)
+    for g in grads.values():
+        assert g.J == pytest.approx(float(J), rel=1e-12)
+
+
+def test_the_region_term_is_its_formula() -> None:
+    objective, policy, _, _ = _setup(steps=5)
+    objective = _with_region(objective, policy, weight=2.0)
+    region = objective.region
+    with torch.no_grad():
+        term = objective.region_term(policy)
+        u = torch.clamp(policy(region.states), region.u_min, region.u_max)
+        f = region.condition.value(region.states[:, :2], u)
+        rows = objective.region_term(RowBatched(policy, policy.theta().repeat(3, 1)), 3)
+    torch.testing.assert_close(term, 2.0 * torch.relu(f).mean()[None])
+    torch.testing.assert_close(rows, term.repeat(3))
+
+
 def test_the_barrier_term_is_its_formula() -> None:
     objective, policy, x0, lead = _setup(barrier=2.0)
     with torch.no_grad():
@@ -79,9 +128,9 @@ def test_mlp_gradients_agree() -> None:
 
 
 class _Counting(Objective):
-    def __call__(self, controller, x0, lead):
+    def rollout(self, controller, x0, lead):
         self.calls.append(x0.shape[0])
-        return super().__call__(controller, x0, lead)
+        return super().rollout(controller, x0, lead)
 
 
 def test_fd_is_one_batched_rollout_and_spsa_points_uphill() -> None:

@@ -61,9 +61,12 @@ def _without_wall(path) -> pd.DataFrame:
     return pd.read_csv(path).drop(columns=["wall_s"])
 
 
-@pytest.mark.parametrize("method", ["autograd", "fd"])
-def test_interrupt_then_resume_equals_an_uninterrupted_run(method, tmp_path) -> None:
-    cfg = _cfg(f"train.grad={method}", "train.episodes=4", "train.fd_mode=spsa")
+@pytest.mark.parametrize(
+    ("method", "region"), [("autograd", False), ("fd", False), ("autograd", True)]
+)
+def test_interrupt_then_resume_equals_an_uninterrupted_run(method, region, tmp_path) -> None:
+    extra = ['train.region={"samples": 64}'] if region else []
+    cfg = _cfg(f"train.grad={method}", "train.episodes=4", "train.fd_mode=spsa", *extra)
     train(cfg, tmp_path / "whole", progress=False)
 
     def interrupt(episode, row):

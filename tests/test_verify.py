@@ -40,16 +40,9 @@ def _states(n, seed, box=DEFAULT_BOX):
 
 
 def _inside(condition, cert, n, seed, box=DEFAULT_BOX):
-    """n states uniform over {core <= V < rho} x the box's v_e range: V = |L^T e|^2 with
-    P = L L^T, so e = L^-T (r cos t, r sin t) with r^2 uniform is uniform over the annulus."""
+    """n states uniform over the verified set {core <= V < rho} x the box's v_e range."""
     g = torch.Generator().manual_seed(seed)
-    chol = torch.linalg.cholesky(torch.as_tensor(condition.p, dtype=F64))
-    r2 = cert.core + (cert.rho - cert.core) * torch.rand(n, generator=g, dtype=F64)
-    angle = 2 * math.pi * torch.rand(n, generator=g, dtype=F64)
-    unit = torch.stack((torch.cos(angle), torch.sin(angle)), -1) * r2.sqrt()[:, None]
-    e = torch.linalg.solve_triangular(chol.T, unit.T, upper=True).T
-    v_e = box.v_e[0] + (box.v_e[1] - box.v_e[0]) * torch.rand(n, generator=g, dtype=F64)
-    return torch.cat((e, v_e[:, None]), -1)
+    return condition.sample(cert.core, cert.rho, box.v_e, n, g)
 
 
 def _violations(loop, condition, x):
@@ -157,6 +150,16 @@ def test_enclosures_and_condition_bounds_hold_over_each_cell(experiment, default
         f = condition.value(x.reshape(-1, 2 + 1)[:, :2], u_any.reshape(-1)).reshape(n, per)
         bound = condition.upper(lo[:, :2], hi[:, :2], u_lo, u_hi)
         assert bool((f <= bound[:, None]).all()), name
+
+
+def test_samples_are_uniform_over_the_level_set(experiment):
+    condition = experiment.condition()
+    x = condition.sample(0.5, 2.0, (10.0, 20.0), 200_000, torch.Generator().manual_seed(15))
+    v = condition.level(x[:, :2], x[:, :2])[0]
+    assert float(v.min()) >= 0.5 - 1e-12 and float(v.max()) < 2.0 + 1e-12
+    # Uniform in area: the area inside level t grows linearly in t.
+    assert float((v < 1.25).double().mean()) == pytest.approx(0.5, abs=0.005)
+    assert float(x[:, 2].min()) >= 10.0 and float(x[:, 2].max()) <= 20.0
 
 
 def test_levels_are_exact_over_cells(experiment):
@@ -342,3 +345,18 @@ def test_condition_needs_dt_for_the_discrete_kind(experiment):
     with pytest.raises(ValueError, match="dt"):
         Condition.of(experiment.judges.certified, 0.0, "discrete")
     assert np.allclose(experiment.condition().p, experiment.condition(kind="discrete").p)
+
+
+def test_compare_reports_each_rows_verified_rho(experiment, lqr_certificates, default_agents):
+    from lqrl.compare import classical_contenders, compare, load_contenders
+
+    contenders = [
+        *classical_contenders(experiment),
+        *load_contenders([default_agents["runs"] / "quantum"]),
+    ]
+    rows = compare(contenders, ["paper"], Config(), shield="both", progress=False)
+    rho = {row["controller"]: row["verified_rho"] for row in rows}
+    assert rho["LQR"] == rho["LQR + shield (certified V)"] == lqr_certificates["continuous"].rho
+    assert rho["PID"] is None and rho["zero"] == 0.0
+    quantum = experiment.certify(default_agents["quantum"][0])["continuous"].rho
+    assert [v for k, v in rho.items() if k.startswith("LQRL quantum")] == [quantum, quantum]

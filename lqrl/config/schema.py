@@ -46,6 +46,7 @@ __all__ = [
     "PlantConfig",
     "PolicyConfig",
     "RandomLeadConfig",
+    "RegionConfig",
     "RewardConfig",
     "ScenarioConfig",
     "ShieldConfig",
@@ -374,6 +375,34 @@ class PolicyConfig(_Section):
     )
 
 
+class RegionConfig(_Section):
+    """The Lyapunov condition on states sampled off the rollouts (`lqrl.train.objective`):
+    each update draws `samples` states uniform over the shell {LO <= V <= HI} (`levels`, V the
+    certified candidate) times the speeds `v_e` (`lqrl.verify.Condition.sample`) and subtracts
+    from J `weight` times the mean of max(0, F), F the worst case over |a_l| <= a_max of
+    V_dot + c V - sigma a_l^2 at the policy's clipped u (`lqrl.verify.Condition`, continuous).
+    What `lqrl verify` proves on a level set, this asks of it during training, in the manner of
+    the Lyapunov-risk losses of neural Lyapunov control."""
+
+    weight: StrictFloat = Field(1.0, gt=0.0, le=1e9, description="weight of the term in J")
+    samples: StrictInt = Field(1024, ge=1, le=65_536, description="states drawn per update")
+    levels: _bounded(0.0, 1e6) = Field(
+        (0.0, 2.0), description="the sampled shell {LO <= V <= HI} [V's units]"
+    )
+    v_e: _bounded(0.0, 100.0) = Field((5.0, 35.0), description="ego speeds sampled [m/s]")
+    a_max: StrictFloat = Field(
+        0.0, ge=0.0, le=20.0, description="lead acceleration bound |a_l| <= a_max [m/s^2]"
+    )
+
+    @model_validator(mode="after")
+    def _ordered(self) -> RegionConfig:
+        _check_range("v_e", self.v_e)
+        _check_range("levels", self.levels)
+        if self.levels[1] <= 0:
+            raise ValueError("levels: the shell must reach above V = 0 (HI > 0)")
+        return self
+
+
 class TrainConfig(_Section):
     """The training loop (section III-F): J(theta) = mean over episodes of sum_t r_t - sum_t
     L_stab,t (eq. 9-10), its gradient by `grad`, and an optimiser step per episode.
@@ -382,7 +411,8 @@ class TrainConfig(_Section):
     their initial states drawn from `init` (the evaluation keeps `plant.init`). With `mixture`
     the batch mixes scenarios, each its share of `batch` (recorded ones cut into windows of
     `duration`); without, every episode is the `scenario`'s. `barrier` weighs a collision-barrier
-    term in J (`lqrl.train.objective`). Table III's values (lr 0.02, 60 episodes, finite
+    term in J (`lqrl.train.objective`) and `region` asks the Lyapunov condition of states sampled
+    off the rollouts (`RegionConfig`). Table III's values (lr 0.02, 60 episodes, finite
     differences, plain gradient steps, eq. 16) are in configs/paper.json; these defaults are what
     reaching the LQR's return, and braking when the gap demands it, needs.
     """
@@ -415,6 +445,9 @@ class TrainConfig(_Section):
     )
     barrier: StrictFloat = Field(
         0.0, ge=0.0, le=1e9, description="weight of the collision-barrier term in J [1/m^2]"
+    )
+    region: RegionConfig | None = Field(
+        None, description="the Lyapunov condition on sampled states (None: along rollouts only)"
     )
     dtype: Literal["float32", "float64"] = "float64"
     seed: StrictInt = Field(

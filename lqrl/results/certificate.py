@@ -68,10 +68,14 @@ def certificate_table(rows: Sequence[Verified], reference: str = "LQR") -> str:
         for kind, cert in row.certificates.items():
             empty = cert.rho <= cert.core
             ratio = cert.rho / base[kind] if kind in base and not empty else None
+            extent = (
+                "| n/a | n/a | 0 "
+                if empty
+                else f"| {cert.extent_z:.2f} | {cert.extent_v_r:.2f} | {cert.share:.2%} "
+            )
             lines.append(
                 f"| {row.label} | {kind} | {'none' if empty else f'{cert.rho:.4f}'} "
-                f"| {'n/a' if ratio is None else f'{ratio:.1%}'} "
-                f"| {cert.extent_z:.2f} | {cert.extent_v_r:.2f} | {cert.share:.2%} "
+                f"| {'n/a' if ratio is None else f'{ratio:.1%}'} {extent}"
                 f"| {cert.limited_by} | {len(cert.counterexamples)} | {cert.cells:,} "
                 f"| {cert.wall_s:.1f} |"
             )

@@ -28,16 +28,19 @@ class Column:
         return self.fmt != "{}"
 
 
-_TEXT = {
+_OTHER = {
     "scenario": Column("scenario", "scenario", "{}"),
     "controller": Column("controller", "controller", "{}"),
+    # Of the controller, not of a trajectory: `lqrl.verify`'s rho (0: no verified set).
+    "verified_rho": Column("verified_rho", "verified rho", "{:.3f}"),
 }
 
 
 def column(key: str) -> Column:
-    """The column of a metric (`METRICS`) or of a label ("scenario", "controller")."""
-    if key in _TEXT:
-        return _TEXT[key]
+    """The column of a metric (`METRICS`), of a label ("scenario", "controller") or of the
+    controller's certificate ("verified_rho")."""
+    if key in _OTHER:
+        return _OTHER[key]
     metric = METRICS[key]
     return Column(key, metric.title, metric.fmt)
 

@@ -87,13 +87,14 @@ def _backprop(
             grads = torch.autograd.grad(J, [p for _, p in policy.theta_parameters()])
         finally:
             policy.vqc.diff_method = previous
-        evals = steps * batch
+        sampled = 0 if objective.region is None else objective.region.states.shape[0]
+        evals = steps * batch + sampled
         if method == GradMethod.PARAM_SHIFT:
             k_w, k_phi = policy.vqc.weights.numel(), policy.vqc.n_qubits
             # Every step shifts each weight twice per episode; from the second step on the
             # state depends on theta, so each encoding angle is shifted too (the first step's
-            # state x0 is a constant and needs no input gradient).
-            evals += batch * 2 * (k_w + (steps - 1) * (k_w + k_phi))
+            # state x0 is a constant and needs no input gradient, nor do sampled states).
+            evals += batch * 2 * (k_w + (steps - 1) * (k_w + k_phi)) + sampled * 2 * k_w
     elif method == GradMethod.PARAM_SHIFT:
         raise InputError("--grad param-shift differentiates a circuit; the mlp policy has none")
     else:
@@ -127,18 +128,20 @@ def _finite_differences(
     rows = torch.cat((theta[None], theta + step * directions, theta - step * directions))
     k, batch = rows.shape[0], x0.shape[0]
     with torch.no_grad():
-        _, traj = objective(
-            RowBatched(policy, rows),
-            x0.repeat(k, 1),
-            lead.select(torch.arange(k * batch) % batch),
+        batched = RowBatched(policy, rows)
+        traj = objective.rollout(
+            batched, x0.repeat(k, 1), lead.select(torch.arange(k * batch) % batch)
         )
         per_row = objective.per_episode(traj).reshape(k, batch).mean(1)
+        if objective.region is not None:
+            per_row = per_row - objective.region(batched, k).to(per_row.dtype)
     m = directions.shape[0]
     slopes = (per_row[1 : 1 + m] - per_row[1 + m :]) / (2.0 * step)
     # Central: slopes are the partial derivatives; SPSA: average of slope_s * Delta_s
     # (Delta_s has +-1 entries, so 1/Delta = Delta).
     grad = slopes if mode == "central" else (slopes[:, None] * directions).mean(0)
-    evals = k * batch * lead.steps if isinstance(policy, QuantumPolicy) else 0
+    sampled = 0 if objective.region is None else objective.region.states.shape[0]
+    evals = k * (batch * lead.steps + sampled) if isinstance(policy, QuantumPolicy) else 0
     return Gradient(grad, float(per_row[0]), traj.select(slice(0, batch)), evals)
 
 

@@ -1,13 +1,18 @@
 """The training objective J(theta) (eq. 9-10) over a batch of episodes simulated together.
 
-J(theta) = mean over episodes of [sum_t r_t - sum_t L_stab,t - mu sum_t max(0, -H(x_t))^2],
+J(theta) = mean over episodes of [sum_t r_t - sum_t L_stab,t - mu sum_t max(0, -H(x_t))^2]
+           - lambda mean over sampled states x of max(0, F(x, u(x))),
 with r_t the plant's reward (eq. 9, its collision penalty included), L_stab,t the penalty of
 eq. 8 of the plant's candidate and, when a `Barrier` is given, a collision-barrier term: H is
 the safe distance left [m] (`lqrl.shield.Barrier`), so the term grows smoothly as the gap falls
 below what braking can still save, and gives the gradient a signal before a collision, which
-alone freezes an episode and teaches nothing. mu = 0 is the paper's J. All terms come from one
-batched rollout (`lqrl.envs.rollout`), so J is differentiable in theta whenever the controller
-is. Training differentiates the unshielded plant.
+alone freezes an episode and teaches nothing. The last, the `RegionPenalty`, asks the Lyapunov
+condition of states off the rollouts: F is the certified candidate's decrease condition at its
+worst lead acceleration (`lqrl.verify.Condition`, > 0 where it fails), on states drawn from a
+level set of V, so that the set `lqrl verify` can prove grows. mu = lambda = 0 is the paper's
+J. The episode terms come from one batched rollout (`lqrl.envs.rollout`), the region term from
+one batched policy call, so J is differentiable in theta whenever the controller is. Training
+differentiates the unshielded plant.
 """
 
 from __future__ import annotations
@@ -19,8 +24,9 @@ from torch import Tensor
 
 from lqrl.envs import Controller, LeadProfile, Plant, Trajectory, rollout
 from lqrl.shield import Barrier
+from lqrl.verify import Condition
 
-__all__ = ["Objective", "episode_objective"]
+__all__ = ["Objective", "RegionPenalty", "episode_objective"]
 
 
 def episode_objective(traj: Trajectory) -> Tensor:
@@ -29,13 +35,39 @@ def episode_objective(traj: Trajectory) -> Tensor:
 
 
 @dataclass(frozen=True)
+class RegionPenalty:
+    """lambda mean_x max(0, F(x, clip(u(x)))) over `states` [M, 3] (module docstring)."""
+
+    condition: Condition
+    weight: float
+    states: Tensor
+    u_min: float
+    u_max: float
+
+    def __call__(self, controller: Controller, rows: int = 1) -> Tensor:
+        """The term [rows] for a controller of `rows` parameter rows (`RowBatched`: each row
+        sees every state)."""
+        x = self.states.repeat(rows, 1)
+        u = torch.clamp(controller(x), self.u_min, self.u_max)
+        f = self.condition.value(x[:, :2], u.to(x.dtype)).reshape(rows, -1)
+        return self.weight * torch.relu(f).mean(1)
+
+
+@dataclass(frozen=True)
 class Objective:
     """J (eq. 10) on `plant`, with the collision-barrier term of weight `barrier_weight`
-    [1/m^2] when `barrier` is given (see the module docstring)."""
+    [1/m^2] when `barrier` is given and the `region` term when given (module docstring)."""
 
     plant: Plant
     barrier: Barrier | None = None
     barrier_weight: float = 0.0
+    region: RegionPenalty | None = None
+
+    def region_term(self, controller: Controller, rows: int = 1) -> Tensor:
+        """The region term [rows] (zeros without one)."""
+        if self.region is None:
+            return torch.zeros(rows, dtype=torch.float64)
+        return self.region(controller, rows)
 
     def barrier_term(self, traj: Trajectory) -> Tensor:
         """mu sum_t max(0, -H(x_t))^2 over counted steps, per episode [B]."""
@@ -48,9 +80,17 @@ class Objective:
         """J's summand per episode [B]."""
         return episode_objective(traj) - self.barrier_term(traj)
 
+    def rollout(self, controller: Controller, x0: Tensor, lead: LeadProfile) -> Trajectory:
+        """The episodes x0 [B, 3] under `controller` on the objective's plant."""
+        return rollout(controller, self.plant, x0, lead)
+
     def __call__(
         self, controller: Controller, x0: Tensor, lead: LeadProfile
     ) -> tuple[Tensor, Trajectory]:
-        """(J, trajectory): J the mean of `per_episode` over the batch x0 [B, 3]."""
-        traj = rollout(controller, self.plant, x0, lead)
-        return self.per_episode(traj).mean(), traj
+        """(J, trajectory): J the mean of `per_episode` over the batch x0 [B, 3], less the
+        region term."""
+        traj = self.rollout(controller, x0, lead)
+        J = self.per_episode(traj).mean()
+        if self.region is not None:
+            J = J - self.region(controller)[0].to(J.dtype)
+        return J, traj

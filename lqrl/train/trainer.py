@@ -23,7 +23,7 @@ import math
 import subprocess
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 from pathlib import Path
 from typing import Any
@@ -51,7 +51,7 @@ from lqrl.policies import LearnedPolicy
 from lqrl.quantum import DiffMethod
 from lqrl.results import evaluate, measure
 from lqrl.train.gradients import gradient
-from lqrl.train.objective import Objective
+from lqrl.train.objective import Objective, RegionPenalty
 
 __all__ = ["LOG_COLUMNS", "StopReason", "TrainResult", "evaluate_policy", "train"]
 
@@ -126,6 +126,11 @@ def _check_resumable(cfg: Config, saved: Config, path: Path) -> None:
         )
 
 
+REGION_SEED_STRIDE = 1_000_003
+"""Seeds of the region term's draws: seed * stride + episode + 1
+(`_Training.objective_for_update`)."""
+
+
 class _Training:
     """One run's state: the policy, optimiser and generator, the log so far and the totals."""
 
@@ -186,6 +191,27 @@ class _Training:
         self.rows = copy.deepcopy(saved.log)
         self.start, self.wall_before, self.evals = saved.episode, saved.wall_s, saved.circuit_evals
 
+    def objective_for_update(self, episode: int) -> Objective:
+        """The objective of update `episode` (from 0): with `train.region`, its states drawn
+        from a generator of (seed, episode) alone, so that the term leaves the episodes'
+        draws as they were and a resumed run draws what an unbroken one would."""
+        region = self.cfg.train.region
+        if region is None:
+            return self.objective
+        condition = self.experiment.condition(region.a_max, "continuous")
+        mixed = (self.cfg.train.seed * REGION_SEED_STRIDE + episode + 1) % 2**63
+        generator = torch.Generator().manual_seed(mixed)
+        states = condition.sample(*region.levels, region.v_e, region.samples, generator)
+        plant = self.cfg.plant
+        penalty = RegionPenalty(
+            condition,
+            region.weight,
+            states.to(self.dtype).to(self.device),
+            plant.u_min,
+            plant.u_max,
+        )
+        return replace(self.objective, region=penalty)
+
     def snapshot(self, episode: int, wall: float) -> Checkpoint:
         return Checkpoint(
             format=CHECKPOINT_FORMAT,
@@ -243,10 +269,11 @@ class _Training:
         try:
             for episode in range(self.start, tc.episodes):
                 x0, lead = self.episodes.draw(tc.batch, self.generator, self.dtype, self.device)
+                objective = self.objective_for_update(episode)
                 est = gradient(
                     tc.grad,
                     policy,
-                    self.objective,
+                    objective,
                     x0,
                     lead,
                     fd_mode=tc.fd_mode,
@@ -254,6 +281,8 @@ class _Training:
                     spsa_samples=tc.spsa_samples,
                     generator=self.generator,
                 )
+                with torch.no_grad():
+                    region = float(objective.region_term(policy)[0])
                 # The optimisers minimise: descend -J.
                 for p, g in zip(self.params, policy.unflatten(est.grad), strict=True):
                     p.grad = -g
@@ -268,12 +297,13 @@ class _Training:
                 self.optimizer.step()
                 self.evals += est.circuit_evals
                 measured = measure(est.traj, _MEASURED, self.experiment.judges)
-                barrier = float(self.objective.barrier_term(est.traj).mean())
+                barrier = float(objective.barrier_term(est.traj).mean())
                 row = {
                     "episode": episode + 1,
                     "J": est.J,
                     **measured,
                     "L_barrier": barrier,
+                    "L_region": region,
                     "grad_norm": norm,
                     "wall_s": self.wall_before + time.perf_counter() - began,
                     "circuit_evals": self.evals,

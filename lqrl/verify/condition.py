@@ -120,8 +120,11 @@ class Condition:
         return cap * q.abs() - self.k * cap**2, cap * torch.sign(q)
 
     def value(self, e: Tensor, u: Tensor) -> Tensor:
-        """F(e, u) [N] at errors e [N, 2] and controls u [N] (<= 0: the condition holds)."""
-        s, b, r = (torch.as_tensor(m, dtype=F64) for m in (self.s, self.b, self.r))
+        """F(e, u) [N] at errors e [N, 2] and controls u [N] (<= 0: the condition holds), in
+        e's dtype and on its device; differentiable in both."""
+        s, b, r = (
+            torch.as_tensor(m, dtype=e.dtype, device=e.device) for m in (self.s, self.b, self.r)
+        )
         quad = torch.einsum("ni,ij,nj->n", e, s, e)
         w, _ = self._w(e @ r + self.s_u * u)
         return quad + u * (e @ b) + self.g * u**2 + w
@@ -157,6 +160,26 @@ class Condition:
             best = bound if best is None else torch.maximum(best, bound)
         assert best is not None
         return best
+
+    def sample(
+        self,
+        low: float,
+        high: float,
+        v_e: tuple[float, float],
+        n: int,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """n states [n, 3] uniform over {low <= V < high} x [v_e lo, v_e hi] [m/s]: with
+        P = L L^T, V = |L^T e|^2, so e = L^-T r (cos t, sin t) with r^2 uniform in [low, high]
+        and t uniform is uniform in area."""
+        draw = torch.rand(n, 3, generator=generator, dtype=F64)
+        chol = torch.linalg.cholesky(torch.as_tensor(self.p, dtype=F64))
+        radius = (low + (high - low) * draw[:, 0]).sqrt()
+        angle = 2.0 * torch.pi * draw[:, 1]
+        unit = torch.stack((torch.cos(angle), torch.sin(angle)), -1) * radius[:, None]
+        e = torch.linalg.solve_triangular(chol.T, unit.T, upper=True).T
+        speed = v_e[0] + (v_e[1] - v_e[0]) * draw[:, 2]
+        return torch.cat((e, speed[:, None]), -1)
 
     def level(self, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
         """(min, max) of V = e^T P e over boxes of errors lo, hi [N, 2], exactly: V is convex,
