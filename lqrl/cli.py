@@ -438,6 +438,33 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_baseline(args: argparse.Namespace) -> int:
+    from lqrl.baselines.train import train_baseline
+    from lqrl.config import load_config
+
+    check_outside(args.out, [args.config])
+    cfg = load_config(args.config, args.set)
+    result = train_baseline(
+        cfg,
+        args.algo,
+        args.steps,
+        args.out,
+        seed=args.seed,
+        n_envs=args.n_envs,
+        eval_every=args.eval_every,
+        overwrite=args.overwrite,
+    )
+    last = result.curve.iloc[-1]
+    print(
+        f"{args.algo.upper()} after {int(last['env_steps']):,} env steps "
+        f"({last['wall_s']:.0f} s): return {last['return']:.6g}, RMSE_z {last['rmse_z']:.4g} m, "
+        f"hard-brake collisions {int(last['collisions'])}"
+    )
+    names = ("model.zip", "obs_norm.json", "learning_curve.csv", "baseline.json", "config.json")
+    print("wrote " + ", ".join(str(Path(args.out) / name) for name in names))
+    return 0
+
+
 def _training_setup(args: argparse.Namespace, extra: list[str]) -> Config:
     """The resolved config of `train`/`gradcheck`: the file, else the run being resumed, else
     the embedded default; then --set and the command's own flags."""
@@ -695,6 +722,28 @@ def build_parser() -> argparse.ArgumentParser:
     ver.add_argument("--config", help="JSON config file (default: the agent's own, else embedded)")
     ver.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     ver.set_defaults(func=_cmd_verify)
+
+    bl = sub.add_parser(
+        "baseline", help="train a Stable-Baselines3 agent (SAC, TD3, PPO) on lqrl/ACC-v0"
+    )
+    bl.add_argument("--algo", choices=("sac", "td3", "ppo"), required=True)
+    bl.add_argument(
+        "--steps", type=_bounded(int, 1, 100_000_000), default=200_000, help="env steps"
+    )
+    bl.add_argument("--seed", type=_seed, default=0, help="seed of the agent and its episodes")
+    bl.add_argument(
+        "--n-envs",
+        type=_bounded(int, 1, 65_536),
+        help="episodes stepped together (default: the shipped settings')",
+    )
+    bl.add_argument(
+        "--eval-every", type=_positive_int, help="env steps between evaluations (default: 5%%)"
+    )
+    bl.add_argument("--out", default="runs/baseline", help="run folder (default: runs/baseline)")
+    bl.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
+    bl.add_argument("--config", help="JSON config file (default: the embedded default)")
+    bl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    bl.set_defaults(func=_cmd_baseline)
 
     tr = sub.add_parser("train", help="train the policy: agent.npy, agent.pt, training_log.csv")
     tr.add_argument("--config", help="JSON config file (default: the embedded default)")

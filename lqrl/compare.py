@@ -18,7 +18,7 @@ from lqrl.envs import Controller, rollout
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.files import atomic_path, open_run
-from lqrl.policies import MLPPolicy
+from lqrl.policies import LearnedPolicy, MLPPolicy
 from lqrl.results import frame, markdown, measure, plot_comparison
 
 __all__ = [
@@ -98,32 +98,44 @@ def classical_contenders(experiment: Experiment) -> list[Contender]:
 def load_contenders(paths: Iterable[str | Path]) -> list[Contender]:
     """The agents in run directories (or their agent.pt), labelled from their checkpoint:
     policy kind, Lyapunov candidate, gradient method and the run's directory name (its full
-    path where two names clash). Ordered MLP first, then quantum with the paper's V, then
-    quantum with the certified V; the order given within each. A missing or foreign
-    checkpoint is an `InputError`."""
-    loaded = []
+    path where two names clash); a `lqrl baseline` run as "SAC (SB3, no Lyapunov) (name)".
+    Ordered SB3 baselines first, then the MLP, quantum with the paper's V, quantum with the
+    certified V; the order given within each. A missing or foreign checkpoint is an
+    `InputError`."""
+    loaded: list[tuple[Path, Any, Config, str | None]] = []
     for given in paths:
         path = Path(given)
         if not path.exists():
             raise InputError(f"--agents {given}: no such run directory or agent.pt")
-        policy, cfg = load_agent(path)
         run = path if path.is_dir() else path.parent
-        loaded.append((run, policy, cfg))
-    names = [run.resolve().name or str(run) for run, _, _ in loaded]
+        if (run / "baseline.json").is_file() and path.suffix != ".pt":
+            from lqrl.baselines import load_baseline
+
+            baseline, meta, cfg = load_baseline(path)
+            loaded.append((run, baseline, cfg, str(meta["algo"])))
+        else:
+            policy, cfg = load_agent(path)
+            loaded.append((run, policy, cfg, None))
+    names = [run.resolve().name or str(run) for run, _, _, _ in loaded]
     contenders = []
-    for (run, policy, cfg), name in zip(loaded, names, strict=True):
+    for (run, policy, cfg, algo), name in zip(loaded, names, strict=True):
         source = str(run) if names.count(name) > 1 else name
-        kind = "classical MLP" if isinstance(policy, MLPPolicy) else "LQRL quantum"
-        label = f"{kind}, {cfg.lyapunov.candidate} V, {cfg.train.grad} ({source})"
+        if algo is not None:
+            label = f"{algo.upper()} (SB3, no Lyapunov) ({source})"
+        else:
+            kind = "classical MLP" if isinstance(policy, MLPPolicy) else "LQRL quantum"
+            label = f"{kind}, {cfg.lyapunov.candidate} V, {cfg.train.grad} ({source})"
         contenders.append(
             Contender(label, policy, lyapunov=cfg.lyapunov, dtype=policy.dtype, trained=cfg)
         )
 
     def rank(item: Contender) -> int:
         if isinstance(item.controller, MLPPolicy):
+            return 1
+        if not isinstance(item.controller, LearnedPolicy):
             return 0
         assert item.lyapunov is not None
-        return 1 if item.lyapunov.candidate == "paper" else 2
+        return 2 if item.lyapunov.candidate == "paper" else 3
 
     return sorted(contenders, key=rank)
 

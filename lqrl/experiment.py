@@ -33,6 +33,7 @@ from lqrl.envs import (
     Scenario,
 )
 from lqrl.envs.gym_env import ACCEnv
+from lqrl.envs.vector_env import ACCVectorEnv
 from lqrl.errors import InputError
 from lqrl.lyapunov import Candidate, CertifiedCandidate, Judges, PaperCandidate
 from lqrl.policies import LearnedPolicy, MLPPolicy, QuantumPolicy
@@ -41,7 +42,7 @@ from lqrl.shield import Barrier, Shield
 from lqrl.verify import CONDITIONS, DEFAULT_BOX, Box, Certificate, ClosedLoop, Condition, certify
 from lqrl.verify.region import DEFAULT_DEPTH, MAX_CELLS
 
-__all__ = ["CLASSICAL", "Experiment", "make_env"]
+__all__ = ["CLASSICAL", "Experiment", "make_env", "make_vector_env"]
 
 CLASSICAL = ("zero", "pid", "cth", "lqr")
 """The classical controllers by name, in table order."""
@@ -256,12 +257,23 @@ class Experiment:
             for kind in kinds
         }
 
-    def env(self, render_mode: str | None = None) -> ACCEnv:
-        """`lqrl/ACC-v0` on the configured plant and evaluation episodes."""
-        return ACCEnv(self.plant, self.evaluation, render_mode)
+    def env(self, render_mode: str | None = None, training: bool = False) -> ACCEnv:
+        """`lqrl/ACC-v0` on the configured plant and the evaluation episodes (with
+        `training`: the training episodes, `Experiment.training`)."""
+        return ACCEnv(self.plant, self.training if training else self.evaluation, render_mode)
+
+    def vector_env(self, num_envs: int, training: bool = False) -> ACCVectorEnv:
+        """`num_envs` episodes of `env` stepped as one batch (`lqrl.envs.ACCVectorEnv`)."""
+        return ACCVectorEnv(self.plant, self.training if training else self.evaluation, num_envs)
 
 
 def make_env(config: Config | None = None, render_mode: str | None = None) -> ACCEnv:
     """The entry point of `gymnasium.make("lqrl/ACC-v0", config=...)`: the env of `config`
     (default: the embedded default)."""
     return Experiment(config if config is not None else Config()).env(render_mode)
+
+
+def make_vector_env(num_envs: int = 1, config: Config | None = None) -> ACCVectorEnv:
+    """The entry point of `gymnasium.make_vec("lqrl/ACC-v0", num_envs=K,
+    vectorization_mode="vector_entry_point", config=...)`: the native vector env."""
+    return Experiment(config if config is not None else Config()).vector_env(num_envs)

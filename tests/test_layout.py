@@ -20,7 +20,7 @@ LAYERS = (
     ("lqrl.results",),
     ("lqrl.experiment",),
     ("lqrl.agents",),
-    ("lqrl.train",),
+    ("lqrl.train", "lqrl.baselines"),
     ("lqrl.sim",),
     ("lqrl.compare", "lqrl.demo"),
     ("lqrl.cli", "lqrl.__main__"),

@@ -1,5 +1,6 @@
 """The ACC task: the model of eq. 1-4 (`dynamics`), the reward (eq. 9), the plant, lead
-scenarios and recorded profiles, rollouts, the scene renderer and the Gymnasium env.
+scenarios and recorded profiles, rollouts, the scene renderer and the Gymnasium env, single
+and native vector.
 
 Importing this package registers the Gymnasium environment `lqrl/ACC-v0`.
 """
@@ -7,6 +8,7 @@ Importing this package registers the Gymnasium environment `lqrl/ACC-v0`.
 import gymnasium
 
 from lqrl.envs.dynamics import ErrorDynamics
+from lqrl.envs.gym_env import ACCEnv
 from lqrl.envs.plant import Plant, PlantState, StepLog
 from lqrl.envs.reward import Reward
 from lqrl.envs.rollout import Controller, Trajectory, rollout
@@ -24,15 +26,22 @@ from lqrl.envs.scenarios import (
     recorded_lead,
     time_grid,
 )
+from lqrl.envs.vector_env import ACCVectorEnv
 
 ENV_ID = "lqrl/ACC-v0"
 
 if ENV_ID not in gymnasium.registry:
-    gymnasium.register(id=ENV_ID, entry_point="lqrl.experiment:make_env")
+    gymnasium.register(
+        id=ENV_ID,
+        entry_point="lqrl.experiment:make_env",
+        vector_entry_point="lqrl.experiment:make_vector_env",
+    )
 
 __all__ = [
     "ENV_ID",
     "SCENARIOS",
+    "ACCEnv",
+    "ACCVectorEnv",
     "Controller",
     "Episodes",
     "ErrorDynamics",

@@ -26,12 +26,42 @@ import torch
 from lqrl.envs.plant import Plant, PlantState
 from lqrl.envs.scenarios import Episodes, LeadProfile
 
-__all__ = ["ACCEnv"]
+__all__ = ["OBS_HIGH", "OBS_LOW", "ACCEnv", "action_to_u", "draw_episode", "observation"]
 
-_OBS_HIGH = np.array([1.0e4, 200.0, 200.0], dtype=np.float32)
-_OBS_LOW = np.array([-1.0e4, -200.0, 0.0], dtype=np.float32)
+OBS_HIGH = np.array([1.0e4, 200.0, 200.0], dtype=np.float32)
+OBS_LOW = np.array([-1.0e4, -200.0, 0.0], dtype=np.float32)
 _FRAME = (480, 128)
 """render()'s (width, height) in px."""
+
+
+def draw_episode(
+    episodes: Episodes, rng: np.random.Generator, options: dict[str, Any] | None = None
+) -> tuple[torch.Tensor, LeadProfile]:
+    """One episode (x0 [1, 3], its lead profile of batch 1) as `ACCEnv.reset` draws it from
+    the env's generator `rng`; `options` as `reset`'s."""
+    options = options or {}
+    generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+    x0, lead = episodes.draw(generator=generator, dtype=torch.float64)
+    if lead.batch > 1:
+        episode = options.get("episode", int(rng.integers(lead.batch)))
+        lead, x0 = lead.select(episode), x0[[episode]]
+    if "x0" in options:
+        if lead.v_l is not None:
+            raise ValueError("options['x0'] is for synthetic scenarios (a recorded one sets x0)")
+        x0 = torch.as_tensor(options["x0"], dtype=torch.float64).reshape(1, 3)
+    return x0, lead
+
+
+def action_to_u(plant: Plant, action: np.ndarray) -> np.ndarray:
+    """Actions in [-1, 1] (clipped there) rescaled linearly to u in [u_min, u_max] [m/s^2]."""
+    a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+    return plant.u_min + 0.5 * (a + 1.0) * (plant.u_max - plant.u_min)
+
+
+def observation(plant: Plant, state: PlantState) -> np.ndarray:
+    """x = (z, v_r, v_e) [B, 3] as float32, clipped to the observation space."""
+    x = plant.observe(state).numpy().astype(np.float32)
+    return np.clip(x, OBS_LOW, OBS_HIGH)
 
 
 class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -47,7 +77,7 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": round(1.0 / plant.dt)}
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
-        self.observation_space = gym.spaces.Box(_OBS_LOW, _OBS_HIGH, dtype=np.float32)
+        self.observation_space = gym.spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
         self._lead: LeadProfile | None = None
         self._state: PlantState | None = None
         self._k = 0
@@ -56,25 +86,13 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _observation(self) -> np.ndarray:
         assert self._state is not None
-        x = self.plant.observe(self._state)[0].numpy().astype(np.float32)
-        return np.clip(x, _OBS_LOW, _OBS_HIGH)
+        return observation(self.plant, self._state)[0]
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        options = options or {}
-        generator = torch.Generator().manual_seed(int(self.np_random.integers(2**62)))
-        x0, lead = self.episodes.draw(generator=generator, dtype=torch.float64)
-        if lead.batch > 1:
-            episode = options.get("episode", int(self.np_random.integers(lead.batch)))
-            lead, x0 = lead.select(episode), x0[[episode]]
-        if "x0" in options:
-            if lead.v_l is not None:
-                raise ValueError(
-                    "options['x0'] is for synthetic scenarios (a recorded one sets x0)"
-                )
-            x0 = torch.as_tensor(options["x0"], dtype=torch.float64).reshape(1, 3)
+        x0, lead = draw_episode(self.episodes, self.np_random, options)
         self._lead, self._k = lead, 0
         self._state = self.plant.initial(x0)
         self._renderer = None
@@ -99,8 +117,7 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._state is None or self._lead is None:
             raise RuntimeError("call reset() before step()")
-        a = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
-        u = self.plant.u_min + 0.5 * (a + 1.0) * (self.plant.u_max - self.plant.u_min)
+        u = float(action_to_u(self.plant, np.asarray(action).reshape(-1)[:1])[0])
         lead, k = self._lead, self._k
         v_e = float(self._state.v_e[0])
         log, self._state = self.plant.step(
@@ -109,6 +126,8 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
             lead.a_l[k],
             None if lead.v_l is None else lead.v_l[k + 1],
             lead.valid[k],
+            None if lead.cut is None else lead.cut[k],
+            None if lead.jump is None else lead.jump[k],
         )
         self._k += 1
         info = {

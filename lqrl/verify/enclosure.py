@@ -13,7 +13,9 @@ the whole box. Each controller gets the tightest cheap bound its structure allow
   enclosures of the sum are intersected: the natural one (term by term) and the mean-value one,
   <Z>(phi_m) + sum_i [d<Z>/dphi_i](box) [phi_i - phi_m,i], whose overestimate shrinks with the
   square of the box's width. eq. 15's squashing is monotone;
-- the MLP: interval bound propagation, layer by layer (|W| times the radius; tanh is monotone).
+- the MLP: interval bound propagation, layer by layer (|W| times the radius; tanh is monotone);
+- a controller with its own `enclose` (`Enclosable`): that, e.g. an SB3 agent's actor by
+  interval bound propagation (`propagate`).
 
 The closed loop clips u to the plant's limits and, with the shield, takes the minimum with the
 barrier's ceiling: where `lqrl.shield.Barrier.ceiling_at_least` proves the ceiling above the
@@ -26,8 +28,9 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
@@ -39,7 +42,16 @@ from lqrl.policies import LearnedPolicy, MLPPolicy, QuantumPolicy
 from lqrl.quantum import fourier_coefficients
 from lqrl.shield import Shield
 
-__all__ = ["MARGIN", "ClosedLoop", "Enclosure", "enclosure", "interval_product"]
+__all__ = [
+    "MARGIN",
+    "MONOTONE",
+    "ClosedLoop",
+    "Enclosable",
+    "Enclosure",
+    "enclosure",
+    "interval_product",
+    "propagate",
+]
 
 F64 = torch.float64
 
@@ -223,8 +235,41 @@ class MLPEnclosure:
         return _widen(u_lo, u_hi, abs(self.u_max) + abs(self.u_min))
 
 
+@runtime_checkable
+class Enclosable(Protocol):
+    """A controller that bounds its own u over boxes: `enclose(lo, hi)` -> (u_lo, u_hi) [N]
+    for boxes lo, hi [N, 3], sound over each whole box (e.g. a trained SB3 agent,
+    `lqrl.baselines.BaselinePolicy`)."""
+
+    def enclose(self, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]: ...
+
+
+MONOTONE = (torch.nn.ReLU, torch.nn.Tanh, torch.nn.Identity, torch.nn.Flatten)
+"""Elementwise non-decreasing layers: a box's image is the box of its corners' images."""
+
+
+def propagate(layers: Sequence[torch.nn.Module], lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
+    """Interval bound propagation of boxes lo, hi [N, d] through Linear layers (|W| times the
+    radius, in float64) and elementwise non-decreasing ones (`MONOTONE`); any other layer is
+    an `InputError`."""
+    center, radius = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    for layer in layers:
+        if isinstance(layer, torch.nn.Linear):
+            weight = layer.weight.detach().to(F64)
+            bias = layer.bias.detach().to(F64) if layer.bias is not None else 0.0
+            center, radius = center @ weight.T + bias, radius @ weight.abs().T
+        elif isinstance(layer, MONOTONE):
+            low, high = layer(center - radius), layer(center + radius)
+            center, radius = 0.5 * (low + high), 0.5 * (high - low)
+        else:
+            raise InputError(f"verify: no interval rule for a {type(layer).__name__} layer")
+    return center - radius, center + radius
+
+
 def enclosure(controller: MemorylessController) -> Enclosure:
     """The enclosure of a memoryless controller's u; anything else is an `InputError`."""
+    if isinstance(controller, Enclosable):
+        return controller.enclose
     if isinstance(controller, QuantumPolicy):
         return QuantumEnclosure.of(controller)
     if isinstance(controller, MLPPolicy):
