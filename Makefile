@@ -27,6 +27,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/ablate_safety.py
 	$(BIN)/python benchmarks/bench_verify.py
 	$(BIN)/python benchmarks/bench_vector_env.py
+	$(BIN)/python benchmarks/bench_noise.py
 	$(BIN)/python benchmarks/learning_curves.py
 
 lint: $(STAMP)

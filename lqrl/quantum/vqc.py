@@ -11,6 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from lqrl.quantum import circuit, gradients, qasm
+from lqrl.quantum import noise as noisy
 from lqrl.quantum import statevector as sv
 from lqrl.quantum.gates import complex_dtype, real_dtype
 
@@ -60,6 +61,8 @@ class VQC(nn.Module):
             Inputs are cast to it; `.double()` on the module switches to complex128.
         device: where parameters live.
         generator: seeds the initial weights, uniform in [-pi, pi).
+        noise: a `lqrl.quantum.noise.NoiseModel`: forward evaluates the density matrix with its
+            channels after every gate (None, or all strengths 0: the exact statevector paths).
     """
 
     def __init__(
@@ -79,6 +82,7 @@ class VQC(nn.Module):
         dtype: torch.dtype = torch.complex64,
         device: torch.device | str | None = None,
         generator: torch.Generator | None = None,
+        noise: noisy.NoiseModel | None = None,
     ) -> None:
         super().__init__()
         self.spec = circuit.CircuitSpec(n_qubits, n_layers, entangler, readout, encoding, reupload)
@@ -99,6 +103,7 @@ class VQC(nn.Module):
                 f"input_scale must be > 0, one value or {n_qubits}, got {input_scale!r}"
             )
         self.diff_method = DiffMethod(diff_method)
+        self.noise = None if noise is None or noise.noiseless else noise
         self.fuse = fuse
         self.fd_step = fd_step
         self.encoding_scale = float(encoding_scale)
@@ -116,7 +121,9 @@ class VQC(nn.Module):
         """Whether forward evaluates with the fused observable."""
         if self.fuse is not None:
             return self.fuse
-        return not self.spec.reupload and self.spec.n_qubits <= FUSE_MAX_QUBITS
+        return (
+            self.noise is None and not self.spec.reupload and self.spec.n_qubits <= FUSE_MAX_QUBITS
+        )
 
     def encode(self, x: Tensor) -> Tensor:
         """Encoding angles [*b, R, n] (rad) of inputs x [*b, n]."""
@@ -131,9 +138,12 @@ class VQC(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         """<Z_readout> [*b] for inputs x [*b, n], differentiable by `diff_method`."""
         phi = self.encode(x)
-        evaluate = partial(
-            circuit.expval_fused if self.uses_fused else circuit.expval_gates, self.spec
-        )
+        if self.noise is not None:
+            evaluate = partial(noisy.expval_noisy, self.spec, noise=self.noise)
+        else:
+            evaluate = partial(
+                circuit.expval_fused if self.uses_fused else circuit.expval_gates, self.spec
+            )
         if self.diff_method == DiffMethod.AUTOGRAD:
             return evaluate(phi, self.weights)
         if self.diff_method == DiffMethod.PARAM_SHIFT:
@@ -173,4 +183,5 @@ class VQC(nn.Module):
             f"n_qubits={s.n_qubits}, n_layers={s.n_layers}, entangler={s.entangler!r}, "
             f"readout={s.readout}, encoding={s.encoding!r}, reupload={s.reupload}, "
             f"diff_method='{self.diff_method}', fused={self.uses_fused}"
+            + ("" if self.noise is None else f", noise={self.noise.text()!r}")
         )
