@@ -211,3 +211,47 @@ def test_bad_baseline_input_is_one_line(tmp_path, capsys, sac_run):
     code = main(["simulate", "--agent", str(broken), "--no-video", "--out", str(tmp_path / "s")])
     err = capsys.readouterr().err
     assert code == 2 and "not a readable SAC model" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize(("algo", "steps"), [("td3", 2400), ("ppo", 4096)])
+def test_td3_and_ppo_train_save_and_reload(algo, steps, tmp_path):
+    from lqrl.baselines import load_baseline
+    from lqrl.baselines.train import train_baseline
+
+    cfg = update_config(Config(), {"train": {"duration": 3.0}})
+    result = train_baseline(cfg, algo, steps, tmp_path / algo, seed=0, eval_every=steps)
+    policy, meta, _ = load_baseline(tmp_path / algo)
+    assert meta["algo"] == algo
+    x = torch.tensor([[-5.0, -2.0, 20.0], [0.0, 0.0, 20.0], [5.0, 2.0, 25.0]], dtype=F64)
+    with torch.no_grad():
+        torch.testing.assert_close(policy(x), result.policy(x), rtol=0, atol=0)
+        u_lo, u_hi = policy.enclose(x - 0.5, x + 0.5)
+        assert bool((u_lo <= policy(x)).all() and (policy(x) <= u_hi).all())
+
+
+def test_a_model_zip_with_an_unknown_pickle_is_refused_unopened(sac_run, tmp_path):
+    """Loading never unpickles what model.zip holds: an entry lqrl does not know is refused
+    before SB3 sees the file."""
+    import zipfile
+
+    from lqrl.baselines import load_baseline
+    from lqrl.errors import InputError
+
+    out, _, _ = sac_run
+    forged = tmp_path / "forged"
+    forged.mkdir()
+    for name in ("baseline.json", "config.json", "obs_norm.json"):
+        (forged / name).write_bytes((out / name).read_bytes())
+    with (
+        zipfile.ZipFile(out / "model.zip") as src,
+        zipfile.ZipFile(forged / "model.zip", "w") as dst,
+    ):
+        for item in src.infolist():
+            payload = src.read(item)
+            if item.filename == "data":
+                data = json.loads(payload)
+                data["payload"] = {":type:": "<class 'object'>", ":serialized:": "gAROLg=="}
+                payload = json.dumps(data).encode()
+            dst.writestr(item, payload)
+    with pytest.raises(InputError, match="holds pickled payload, which lqrl does not unpickle"):
+        load_baseline(forged)

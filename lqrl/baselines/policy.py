@@ -80,15 +80,65 @@ class ObsNorm:
         return torch.clamp(scaled, -self.clip_obs, self.clip_obs).to(torch.float32)
 
 
+def _safe_objects(algo: str, path: Path) -> dict[str, Any]:
+    """Replacements for every cloudpickled entry of model.zip's "data", so that loading runs
+    no pickle from the file (its weights SB3 reads with weights_only=True). An entry lqrl
+    does not know is an `InputError`."""
+    import zipfile
+
+    import gymnasium as gym
+    from stable_baselines3 import PPO, SAC, TD3
+    from stable_baselines3.common.buffers import ReplayBuffer, RolloutBuffer
+    from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as err:
+        raise InputError(f"{path}: not a readable {algo.upper()} model ({err})") from None
+    cls = {"sac": SAC, "td3": TD3, "ppo": PPO}[algo]
+
+    def constant(_: float) -> float:
+        return 0.0
+
+    known: dict[str, Any] = {
+        "policy_class": cls.policy_aliases["MlpPolicy"],
+        "observation_space": gym.spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32),
+        "action_space": gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32),
+        "replay_buffer_class": ReplayBuffer,
+        "rollout_buffer_class": RolloutBuffer,
+        "train_freq": TrainFreq(1, TrainFrequencyUnit.STEP),
+        "lr_schedule": constant,
+        "learning_rate": constant,
+        "clip_range": constant,
+        "clip_range_vf": None,
+        "action_noise": None,
+        "_last_obs": None,
+        "_last_episode_starts": None,
+        "_last_original_obs": None,
+        "ep_info_buffer": None,
+        "ep_success_buffer": None,
+    }
+    pickled = [k for k, v in data.items() if isinstance(v, dict) and ":serialized:" in v]
+    unknown = [k for k in pickled if k not in known]
+    if unknown:
+        raise InputError(
+            f"{path}: holds pickled {', '.join(unknown)}, which lqrl does not unpickle"
+        )
+    return {k: known[k] for k in pickled}
+
+
 def load_model(algo: str, path: Path) -> Any:
-    """SB3's model.zip of `algo`, on the CPU; a damaged or foreign file is an `InputError`."""
+    """SB3's model.zip of `algo`, on the CPU, for inference: every pickled entry is replaced
+    (`_safe_objects`); a damaged or foreign file is an `InputError`."""
     from stable_baselines3 import PPO, SAC, TD3
 
     classes = {"sac": SAC, "td3": TD3, "ppo": PPO}
     if algo not in classes:
         raise InputError(f"{path}: unknown algorithm {algo!r} (allowed: {', '.join(ALGOS)})")
+    custom = _safe_objects(algo, path)
     try:
-        return classes[algo].load(path, device="cpu")
+        return classes[algo].load(path, device="cpu", custom_objects=custom)
     except Exception as err:  # SB3 raises whatever its unzip and unpickle raise
         raise InputError(f"{path}: not a readable {algo.upper()} model ({err})") from None
 
