@@ -73,6 +73,11 @@ _seed = _bounded(int, 0, 2**63 - 1)
 # What `lqrl qasm` writes grows as qubits x layers; these keep it to a few thousand lines.
 MAX_QUBITS, MAX_LAYERS = 64, 1024
 
+NOISE_HELP = (
+    "noise of the policy circuit, e.g. depolarizing=0.01,readout=0.02 (channels: "
+    "depolarizing, amplitude_damping, phase_damping, readout), or exact"
+)
+
 _OVERWRITE = "replace the run --out holds, once the new one is complete"
 
 
@@ -121,7 +126,24 @@ def _scenario_overrides(args: argparse.Namespace) -> list[str]:
         overrides.append(f"scenario.profile={json.dumps(args.profile)}")
     if args.shield:
         overrides.append("lyapunov.shield.enabled=true")
+    if getattr(args, "noise", None) is not None:
+        overrides.append(args.noise)
     return overrides
+
+
+def _noise(text: str) -> str:
+    """--noise: 'depolarizing=0.01,readout=0.02' or 'exact', as the --set of execution.noise."""
+    import json
+
+    if text.strip() in ("exact", "none"):
+        return "execution.noise=null"
+    from lqrl.quantum.noise import CHANNELS, NoiseModel
+
+    try:
+        model = NoiseModel.parse(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return "execution.noise=" + json.dumps({c: getattr(model, c) for c in CHANNELS})
 
 
 def _csv(scenario: str | None) -> str | None:
@@ -176,6 +198,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                 "for another (leave the policy section as the agent's)"
             )
         experiment = Experiment(cfg)
+        controller = experiment.executed(controller)
         dtype = controller.dtype
     else:
         experiment = Experiment(load_config(args.config, overrides))
@@ -248,7 +271,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     # a rollout.
     scenarios = parse_scenarios(args.scenarios)
     check_outside(args.out, [args.config, *args.agents, *map(_csv, scenarios)])
-    cfg = load_config(args.config, args.set)
+    cfg = load_config(args.config, [*args.set, *([args.noise] if args.noise else [])])
     contenders = [*classical_contenders(Experiment(cfg)), *load_contenders(args.agents)]
     with open_run(args.out, "compare", overwrite=args.overwrite) as run:
         rows = compare(
@@ -384,7 +407,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
             else load_config(args.config, args.set)
         )
         check_same_plant(f"--agent {args.agent}", agent.trained, cfg, "verify")
-        contenders = [(agent.label, agent.controller)]
+        contenders = [(agent.label, Experiment(cfg).executed(agent.controller))]
     else:
         cfg = load_config(args.config, args.set)
         contenders = []
@@ -503,6 +526,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             extra.append(f"train.{key}={value}")
     if args.fd_mode is not None:
         extra.append(f"train.fd_mode={args.fd_mode}")
+    if args.noise is not None:
+        extra.append(args.noise)
     check_outside(args.out, [args.config])
     if args.resume and args.overwrite:
         raise InputError("--resume continues the run in --out, --overwrite replaces it: not both")
@@ -615,6 +640,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--config", help="JSON config file (default: the agent's own, else the embedded default)"
     )
     sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    sim.add_argument("--noise", type=_noise, metavar="SPEC", help=NOISE_HELP)
     sim.set_defaults(func=_cmd_simulate)
 
     ana = sub.add_parser("analyze", help="Table I metrics of a simulation_log.csv")
@@ -654,6 +680,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument("--duration", type=_positive_float, help="seconds (synthetic scenarios)")
     cmp.add_argument("--config", help="JSON config file (default: the embedded default)")
     cmp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    cmp.add_argument("--noise", type=_noise, metavar="SPEC", help=NOISE_HELP)
     cmp.set_defaults(func=_cmd_compare)
 
     pm = sub.add_parser("policy-map", help="u over (z, v_r) at slices of v_e, beside the LQR's")
@@ -756,6 +783,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--resume", action="store_true", help="continue the run in --out")
     tr.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    tr.add_argument("--noise", type=_noise, metavar="SPEC", help=NOISE_HELP)
     tr.set_defaults(func=_cmd_train)
 
     gc = sub.add_parser("gradcheck", help="dJ/dtheta by autograd, param-shift and fd side by side")

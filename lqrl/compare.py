@@ -260,15 +260,18 @@ def compare(
                 if contender.lyapunov is not None:
                     section = {"lyapunov": contender.lyapunov.model_dump()}
                     own = Experiment(update_config(scenario_cfg, section))
+                controller = base.executed(contender.controller)
                 for on in settings:
                     with torch.no_grad():
                         traj = rollout(
-                            contender.controller,
+                            controller,
                             own.plant_with(on),
                             x0.to(contender.dtype),
                             lead,
                         )
                     label = contender.label
+                    if controller is not contender.controller and base.noise is not None:
+                        label += f" [noise {base.noise.text()}]"
                     if on:
                         label += f" + shield ({own.config.lyapunov.candidate} V)"
                     # Judged under the scenario's own candidates, the same for every row.
@@ -289,14 +292,17 @@ def _verified(
 ) -> dict[tuple[str, bool], float | None]:
     """Each memoryless contender's verified rho (`Experiment.certify`: the continuous
     condition at a_l = 0 on the default box, with the shield where the row has it), 0.0 where
-    nothing outside the core is verified; None for a controller with memory (PID)."""
+    nothing outside the core is verified; None for a controller with memory (PID) and for a
+    circuit run under noise (the certificate is of the exact circuit)."""
     out: dict[tuple[str, bool], float | None] = {}
     for contender in contenders:
+        controller = experiment.executed(contender.controller)
+        noisy = getattr(getattr(controller, "vqc", None), "noise", None) is not None
         for on in settings:
-            if not isinstance(contender.controller, MemorylessController):
+            if noisy or not isinstance(controller, MemorylessController):
                 out[contender.label, on] = None
                 continue
-            cert = experiment.certify(contender.controller, shield=on, kinds=("continuous",))
+            cert = experiment.certify(controller, shield=on, kinds=("continuous",))
             rho = cert["continuous"]
             out[contender.label, on] = rho.rho if rho.rho > rho.core else 0.0
     return out

@@ -11,6 +11,7 @@ profile is refused before anything runs.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import replace
 from functools import cached_property
@@ -37,7 +38,7 @@ from lqrl.envs.vector_env import ACCVectorEnv
 from lqrl.errors import InputError
 from lqrl.lyapunov import Candidate, CertifiedCandidate, Judges, PaperCandidate
 from lqrl.policies import LearnedPolicy, MLPPolicy, QuantumPolicy
-from lqrl.quantum import DiffMethod
+from lqrl.quantum import DiffMethod, NoiseModel
 from lqrl.shield import Barrier, Shield
 from lqrl.verify import CONDITIONS, DEFAULT_BOX, Box, Certificate, ClosedLoop, Condition, certify
 from lqrl.verify.region import DEFAULT_DEPTH, MAX_CELLS
@@ -209,7 +210,26 @@ class Experiment:
             diff_method=diff_method,
             dtype=dtype,
             generator=generator,
+            noise=self.noise,
         )
+
+    @cached_property
+    def noise(self) -> NoiseModel | None:
+        """The noise the policy circuit runs under (`execution.noise`; None: exact)."""
+        section = self.config.execution.noise
+        if section is None:
+            return None
+        model = NoiseModel(**section.model_dump())
+        return None if model.noiseless else model
+
+    def executed(self, controller: Controller) -> Controller:
+        """`controller` as this config executes it: a quantum policy under `execution.noise`
+        (a copy; exact when there is none); any other controller as it is."""
+        if not isinstance(controller, QuantumPolicy):
+            return controller
+        own = copy.deepcopy(controller)
+        own.vqc.noise = self.noise
+        return own
 
     def closed_loop(self, controller: Controller, shield: bool = False) -> ClosedLoop:
         """`controller` as the plant applies it, exactly and over boxes (`lqrl.verify`): u

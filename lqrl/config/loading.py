@@ -29,6 +29,10 @@ def config_from_dict(data: Mapping[str, Any]) -> Config:
     return validated(upgrade(data), "config")
 
 
+SECTIONS_0_1 = ("plant", "scenario", "lyapunov", "reward", "controllers", "policy", "train")
+"""The sections of a whole config as lqrl 0.1 wrote it."""
+
+
 def upgrade(data: Mapping[str, Any]) -> Mapping[str, Any]:
     """A whole config written by lqrl 0.1 (every section present, a shield section without
     `ego_decel`) with the fields added since set to what 0.1 did: the shield braked no harder
@@ -37,7 +41,7 @@ def upgrade(data: Mapping[str, Any]) -> Mapping[str, Any]:
     shield = (
         data.get("lyapunov", {}).get("shield") if isinstance(data.get("lyapunov"), dict) else None
     )
-    whole = set(data) == set(Config.model_fields)
+    whole = set(data) == set(SECTIONS_0_1)
     if not whole or not isinstance(shield, dict) or "ego_decel" in shield:
         return data
     plant, train = data.get("plant"), data.get("train")

@@ -37,11 +37,13 @@ __all__ = [
     "ControllersConfig",
     "CutInConfig",
     "EmergencyConfig",
+    "ExecutionConfig",
     "GradMethod",
     "HardBrakeConfig",
     "InitRanges",
     "InitialCondition",
     "LyapunovConfig",
+    "NoiseConfig",
     "PIDGains",
     "PlantConfig",
     "PolicyConfig",
@@ -455,6 +457,25 @@ class TrainConfig(_Section):
     )
 
 
+class NoiseConfig(_Section):
+    """Noise channels of the policy circuit (`lqrl.quantum.noise.NoiseModel`): probabilities
+    after every gate (depolarizing, amplitude damping, phase damping) and of misreading the
+    measured wire."""
+
+    depolarizing: StrictFloat = Field(0.0, ge=0.0, le=1.0, description="depolarizing p")
+    amplitude_damping: StrictFloat = Field(0.0, ge=0.0, le=1.0, description="damping gamma")
+    phase_damping: StrictFloat = Field(0.0, ge=0.0, le=1.0, description="dephasing lambda")
+    readout: StrictFloat = Field(0.0, ge=0.0, le=1.0, description="readout flip probability")
+
+
+class ExecutionConfig(_Section):
+    """How the policy circuit is executed: exactly (the statevector) or, with `noise`, as a
+    noisy device would run it (the density matrix). It is not part of the policy: a trained
+    agent runs under any execution, and `lqrl train` trains under the configured one."""
+
+    noise: NoiseConfig | None = Field(None, description="noise channels (None: exact)")
+
+
 class Config(_Section):
     """The whole configuration; `Config()` is the embedded default (see the module docstring)."""
 
@@ -465,6 +486,7 @@ class Config(_Section):
     controllers: ControllersConfig = ControllersConfig()
     policy: PolicyConfig = PolicyConfig()
     train: TrainConfig = TrainConfig()
+    execution: ExecutionConfig = ExecutionConfig()
 
     @model_validator(mode="after")
     def _cross_section(self) -> Config:

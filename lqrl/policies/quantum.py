@@ -10,7 +10,7 @@ from torch import Tensor, nn
 
 from lqrl.errors import InputError
 from lqrl.policies.base import LearnedPolicy
-from lqrl.quantum import VQC, DiffMethod
+from lqrl.quantum import VQC, DiffMethod, NoiseModel
 from lqrl.quantum.gates import complex_dtype
 
 __all__ = ["QuantumPolicy"]
@@ -50,6 +50,7 @@ class QuantumPolicy(LearnedPolicy):
         diff_method: str = DiffMethod.AUTOGRAD,
         dtype: torch.dtype = torch.float32,
         generator: torch.Generator | None = None,
+        noise: NoiseModel | None = None,
     ) -> None:
         super().__init__(u_min, u_max)
         self.vqc = VQC(
@@ -61,6 +62,7 @@ class QuantumPolicy(LearnedPolicy):
             diff_method=diff_method,
             dtype=complex_dtype(dtype),
             generator=generator,
+            noise=noise,
         )
         real = self.vqc.weights.dtype
         if init == "linear":
@@ -70,9 +72,9 @@ class QuantumPolicy(LearnedPolicy):
             half, quarter = math.pi / 2, math.pi / 4
             weights[0, 0, 0], weights[0, 1, 1] = half, half
             weights[1, 1, 0], weights[1, 1, 1], weights[1, 2, 1] = half, -quarter, -half
-            noise = torch.randn(weights.shape, generator=generator, dtype=torch.float64)
+            jitter = torch.randn(weights.shape, generator=generator, dtype=torch.float64)
             with torch.no_grad():
-                self.vqc.weights.copy_(weights + init_spread * noise.to(real))
+                self.vqc.weights.copy_(weights + init_spread * jitter.to(real))
         elif init != "random":
             raise InputError(f"policy.init must be 'linear' or 'random', got {init!r}")
         self.s = nn.Parameter(torch.tensor(float(s0), dtype=real))

@@ -127,6 +127,11 @@ class QuantumEnclosure:
     @classmethod
     def of(cls, policy: QuantumPolicy) -> QuantumEnclosure:
         vqc = policy.vqc
+        if vqc.noise is not None:
+            raise InputError(
+                "verify: the circuit runs under noise (execution.noise); the certificate is "
+                "for the exact circuit (leave execution.noise unset)"
+            )
         try:
             coefficients = fourier_coefficients(vqc.spec, vqc.weights.detach().to(F64))
         except ValueError as err:

@@ -1,0 +1,84 @@
+"""The circuit under noise in the closed loop: `execution.noise` in the config and `--noise`
+on the command line reach training, simulation and comparison, and verify refuses them."""
+
+import json
+
+import pytest
+import torch
+
+from lqrl.agents import load_agent
+from lqrl.cli import main
+from lqrl.config import Config, apply_overrides, update_config
+from lqrl.errors import InputError
+from lqrl.experiment import Experiment
+from lqrl.quantum import NoiseModel
+from lqrl.train import train
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+NOISY = {"execution": {"noise": {"depolarizing": 0.05, "readout": 0.02}}}
+
+
+def test_noise_section_is_validated():
+    cfg = update_config(Config(), NOISY)
+    assert Experiment(cfg).noise == NoiseModel(depolarizing=0.05, readout=0.02)
+    assert Experiment(Config()).noise is None
+    exact = update_config(Config(), {"execution": {"noise": {"depolarizing": 0.0}}})
+    assert Experiment(exact).noise is None
+    with pytest.raises(InputError, match="depolarizing") as err:
+        update_config(Config(), {"execution": {"noise": {"depolarizing": 1.5}}})
+    assert "\n" not in str(err.value)
+    with pytest.raises(InputError, match="bitflip"):
+        apply_overrides(Config(), ['execution.noise={"bitflip": 0.1}'])
+
+
+def test_executed_runs_a_quantum_policy_under_noise_and_leaves_the_rest():
+    exact = Experiment(Config())
+    noisy = Experiment(update_config(Config(), NOISY))
+    policy = exact.policy(dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    run = noisy.executed(policy)
+    assert run is not policy and policy.vqc.noise is None and run.vqc.noise == noisy.noise
+    x = torch.tensor([[-4.0, -1.0, 20.0], [3.0, 2.0, 25.0]], dtype=torch.float64)
+    with torch.no_grad():
+        assert not torch.allclose(run(x), policy(x))
+        torch.testing.assert_close(exact.executed(run)(x), policy(x), rtol=0, atol=0)
+    lqr = noisy.controller("lqr")
+    assert noisy.executed(lqr) is lqr
+
+
+def test_training_under_noise(tmp_path):
+    short = ["train.episodes=2", "train.batch=4", "train.duration=1.0"]
+    cfg = apply_overrides(update_config(Config(), NOISY), short)
+    result = train(cfg, tmp_path / "noisy", progress=False)
+    assert result.policy.vqc.noise == NoiseModel(depolarizing=0.05, readout=0.02)
+    policy, saved = load_agent(tmp_path / "noisy")
+    assert saved.execution == cfg.execution and policy.vqc.noise == result.policy.vqc.noise
+    plain = train(apply_overrides(Config(), short), tmp_path / "exact", progress=False)
+    assert not torch.equal(plain.policy.theta(), result.policy.theta())
+
+
+def test_noise_on_the_command_line(default_agents, tmp_path, capsys):
+    agent = default_agents["runs"] / "quantum"
+    out = tmp_path / "sim"
+    args = ["simulate", "--agent", str(agent), "--no-video", "--duration", "5", "--out", str(out)]
+    assert main([*args, "--noise", "depolarizing=0.05,readout=0.02"]) == 0
+    recorded = json.loads((out / "config.json").read_text())["execution"]["noise"]
+    assert recorded["depolarizing"] == 0.05 and recorded["readout"] == 0.02
+    cmp = tmp_path / "cmp"
+    rows = ["--agents", str(agent), "--scenarios", "paper", "--shield", "off", "--duration", "5"]
+    code = main(["compare", *rows, "--noise", "depolarizing=0.05", "--out", str(cmp)])
+    assert code == 0
+    table = (cmp / "comparison.md").read_text()
+    row = next(line for line in table.splitlines() if "[noise depolarizing=0.05]" in line)
+    assert row.rstrip().endswith("| n/a |")  # no certificate for a noisy circuit
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        main([*args, "--noise", "depolarizing=2"])
+    assert stop.value.code == 2
+    assert "expected a probability in [0, 1]" in capsys.readouterr().err
+    code = main(["verify", "--agent", str(agent), "--set", NOISY_SET])
+    err = capsys.readouterr().err
+    assert code == 2 and "the certificate is for the exact circuit" in err
+
+
+NOISY_SET = 'execution.noise={"depolarizing": 0.05}'
