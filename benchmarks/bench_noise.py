@@ -37,15 +37,10 @@ def ours(spec: CircuitSpec, phi: torch.Tensor, w: torch.Tensor) -> float:
 def aer(spec: CircuitSpec, phi: torch.Tensor, w: torch.Tensor) -> float:
     import qiskit
     from qiskit_aer import AerSimulator
-    from qiskit_aer import noise as aer_noise
 
-    one = aer_noise.depolarizing_error(4 * NOISE.depolarizing / 3, 1)
-    one = one.compose(aer_noise.amplitude_damping_error(NOISE.amplitude_damping))
-    one = one.compose(aer_noise.phase_damping_error(NOISE.phase_damping))
-    model = aer_noise.NoiseModel(basis_gates=["rx", "ry", "rz", "cx"])
-    model.add_all_qubit_quantum_error(one, ["rx", "ry", "rz"])
-    model.add_all_qubit_quantum_error(one.tensor(one), ["cx"])
-    simulator = AerSimulator(method="density_matrix", noise_model=model, max_parallel_threads=1)
+    simulator = AerSimulator(
+        method="density_matrix", noise_model=NOISE.to_aer(), max_parallel_threads=1
+    )
     circuits = []
     for row in phi:
         qc = qiskit.qasm2.loads(to_qasm(spec, row, w))

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -84,6 +85,21 @@ class NoiseModel:
 
     def text(self) -> str:
         return ",".join(f"{c}={getattr(self, c):g}" for c in CHANNELS if getattr(self, c))
+
+    def to_aer(self) -> Any:
+        """The same noise as a Qiskit Aer `NoiseModel` over the exported circuit's gates (rx,
+        ry, rz, cx; `lqrl.quantum.to_qasm`): one composed one-qubit error after every rotation
+        and its tensor square after every CNOT. The readout error is left to the caller, as
+        the evaluators here scale <Z> by 1 - 2q. Needs qiskit-aer."""
+        from qiskit_aer import noise as aer
+
+        one = aer.depolarizing_error(4.0 * self.depolarizing / 3.0, 1)
+        one = one.compose(aer.amplitude_damping_error(self.amplitude_damping))
+        one = one.compose(aer.phase_damping_error(self.phase_damping))
+        model = aer.NoiseModel(basis_gates=["rx", "ry", "rz", "cx"])
+        model.add_all_qubit_quantum_error(one, ["rx", "ry", "rz"])
+        model.add_all_qubit_quantum_error(one.tensor(one), ["cx"])
+        return model
 
     def kraus(self, dtype: torch.dtype, device: torch.device | None = None) -> list[Tensor]:
         """The gate channels' Kraus sets, in order, each [K, 2, 2] of `dtype` (complex)."""

@@ -76,17 +76,6 @@ def test_agrees_with_pennylane_default_mixed(spec):
         assert abs(ours - _pennylane(spec, phi, w, noise)) < 1e-6
 
 
-def _aer_noise(noise):
-    aer_noise = pytest.importorskip("qiskit_aer.noise")
-    one = aer_noise.depolarizing_error(4 * noise.depolarizing / 3, 1)
-    one = one.compose(aer_noise.amplitude_damping_error(noise.amplitude_damping))
-    one = one.compose(aer_noise.phase_damping_error(noise.phase_damping))
-    model = aer_noise.NoiseModel(basis_gates=["rx", "ry", "rz", "cx"])
-    model.add_all_qubit_quantum_error(one, ["rx", "ry", "rz"])
-    model.add_all_qubit_quantum_error(one.tensor(one), ["cx"])
-    return model
-
-
 @pytest.mark.parametrize("spec", SPECS, ids=IDS)
 def test_agrees_with_qiskit_aer_density_matrix(spec):
     """The exported circuit on AerSimulator(method="density_matrix") with the same channels."""
@@ -100,7 +89,7 @@ def test_agrees_with_qiskit_aer_density_matrix(spec):
         qc = qiskit.qasm2.loads(to_qasm(spec, phi, w))
         qc.save_density_matrix()
         compiled = qiskit.transpile(qc, simulator, optimization_level=0)
-        simulator.set_options(noise_model=_aer_noise(noise))
+        simulator.set_options(noise_model=noise.to_aer())
         rho = simulator.run(compiled).result().data()["density_matrix"]
         z = DensityMatrix(rho).expectation_value(SparsePauliOp(label)).real
         ours = expval_noisy(spec, phi[None], w, noise).item()
