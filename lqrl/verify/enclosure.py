@@ -213,30 +213,24 @@ def _sum_of_products(t: Tensor, f_lo: Tensor, f_hi: Tensor) -> tuple[Tensor, Ten
 
 @dataclass(frozen=True)
 class MLPEnclosure:
-    """The MLP by interval bound propagation, then eq. 15's monotone squashing."""
+    """The MLP by interval bound propagation (`propagate`), then eq. 15's monotone squashing."""
 
-    layers: tuple[tuple[Tensor, Tensor], ...]
+    layers: tuple[torch.nn.Module, ...]
     scale: Tensor
     u_min: float
     u_max: float
 
     @classmethod
     def of(cls, policy: MLPPolicy) -> MLPEnclosure:
-        linear = [m for m in policy.net if isinstance(m, torch.nn.Linear)]
-        layers = tuple((m.weight.detach().to(F64), m.bias.detach().to(F64)) for m in linear)
-        return cls(layers, policy.input_scale.detach().to(F64), policy.u_min, policy.u_max)
+        scale = policy.input_scale.detach().to(F64)
+        return cls(tuple(policy.net), scale, policy.u_min, policy.u_max)
 
     def __call__(self, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
-        center, radius = 0.5 * (lo + hi) / self.scale, 0.5 * (hi - lo) / self.scale
-        for i, (weight, bias) in enumerate(self.layers):
-            center, radius = center @ weight.T + bias, radius @ weight.abs().T
-            if i < len(self.layers) - 1:
-                low, high = torch.tanh(center - radius), torch.tanh(center + radius)
-                center, radius = 0.5 * (low + high), 0.5 * (high - low)
-        a_lo, a_hi = (center - radius)[:, 0], (center + radius)[:, 0]
+        with torch.no_grad():
+            a_lo, a_hi = propagate(self.layers, lo / self.scale, hi / self.scale)
         half = 0.5 * (self.u_max - self.u_min)
-        u_lo = self.u_min + (torch.tanh(a_lo) + 1.0) * half
-        u_hi = self.u_min + (torch.tanh(a_hi) + 1.0) * half
+        u_lo = self.u_min + (torch.tanh(a_lo[:, 0]) + 1.0) * half
+        u_hi = self.u_min + (torch.tanh(a_hi[:, 0]) + 1.0) * half
         return _widen(u_lo, u_hi, abs(self.u_max) + abs(self.u_min))
 
 
