@@ -10,8 +10,9 @@ continuous-time condition and of the Euler plant's one-step decrease, the core l
 wall time of both certificates (the median of three) and its ratio to the LQR's in the same
 process. The MLP's u(0) is not 0, so it is certified with the default core and with one
 (0.05, or the default where that is larger) that covers its offset. The second table trains
-the quantum agent with the region term at several weights and shells and reports rho beside
-the tracking targets (RMSE_z on `paper`, the return's share above the LQR's). Prints Markdown.
+the quantum agent with one thing changed at a time from the embedded default (the region term,
+its weight and shell, the head's overshoot, the seed) and reports rho beside the tracking
+targets (RMSE_z on `paper`, the return's share above the LQR's). Prints Markdown.
 """
 
 from __future__ import annotations
@@ -33,12 +34,22 @@ from lqrl.verify import CONDITIONS, Certificate
 F64 = torch.float64
 
 REGION: dict[str, list[str]] = {
-    "off (embedded default)": [],
-    "weight 0.3, V <= 2": ['train.region={"weight": 0.3}'],
-    "weight 1, V <= 2": ['train.region={"weight": 1}'],
-    "weight 10, V <= 2": ['train.region={"weight": 10}'],
-    "weight 1, shell 1.4 <= V <= 1.8": ['train.region={"weight": 1, "levels": [1.4, 1.8]}'],
-    "weight 1, V <= 2, abs(a_l) <= 1": ['train.region={"weight": 1, "a_max": 1}'],
+    "embedded default (overshoot 0.1, region weight 3, V <= 1.8)": [],
+    "no region term": ["train.region=null"],
+    "eq. 15 as it stands (overshoot 0), no region term (lqrl 0.3)": [
+        "policy.overshoot=0",
+        "train.region=null",
+    ],
+    "eq. 15 as it stands, region weight 3": ["policy.overshoot=0"],
+    "region weight 1": ['train.region={"weight": 1}'],
+    "region weight 10": ['train.region={"weight": 10}'],
+    "region shell V <= 2": ['train.region={"levels": [0, 2]}'],
+    "overshoot 0.05": ["policy.overshoot=0.05"],
+    "overshoot 0.2": ["policy.overshoot=0.2"],
+    "seed 1": ["train.seed=1"],
+    "seed 2": ["train.seed=2"],
+    "seed 1, eq. 15, no region term": ["train.seed=1", "policy.overshoot=0", "train.region=null"],
+    "seed 2, eq. 15, no region term": ["train.seed=2", "policy.overshoot=0", "train.region=null"],
 }
 
 

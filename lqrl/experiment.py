@@ -195,6 +195,7 @@ class Experiment:
                 init_gain=pol.mlp_init_gain,
                 dtype=dtype,
                 generator=generator,
+                overshoot=pol.head_overshoot,
             )
         return QuantumPolicy(
             plant.u_min,
@@ -211,6 +212,7 @@ class Experiment:
             dtype=dtype,
             generator=generator,
             noise=self.noise,
+            overshoot=pol.head_overshoot,
         )
 
     @cached_property

@@ -1,6 +1,8 @@
-"""Files written by lqrl 0.1 load as they meant then: a whole config (tests/data/config-0.1.json,
+"""Files written by older lqrl load as they meant then: a whole config (tests/data/config-0.1.json,
 written by `lqrl train` of 0.1) keeps 0.1's shield and training, and a 0.1 checkpoint, whose
-log rows have no barrier term, loads, simulates and resumes."""
+log rows have no barrier term, loads, simulates and resumes; an agent of 0.3
+(tests/data/agent-0.3.pt, 3 episodes of 0.3's default) keeps eq. 15's plain squashing and its
+training without the region term."""
 
 import json
 from pathlib import Path
@@ -19,7 +21,8 @@ from lqrl.train import train
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
-OLD = Path(__file__).parent / "data" / "config-0.1.json"
+DATA = Path(__file__).parent / "data"
+OLD = DATA / "config-0.1.json"
 
 
 def test_a_whole_0_1_config_keeps_its_shield_and_training() -> None:
@@ -78,3 +81,21 @@ def test_a_0_1_checkpoint_loads_simulates_and_resumes(tmp_path, capsys) -> None:
     assert main(["train", "--resume", "--out", str(run), "--episodes", "3"]) == 0
     assert load_checkpoint(run / "agent.pt").episode == 3
     capsys.readouterr()
+
+
+def test_a_0_3_agent_keeps_its_squashing_and_training(tmp_path) -> None:
+    """0.3 wrote no `policy.overshoot`: its agents squash by eq. 15 as it stands and resume
+    without the region term. The controls are what 0.3 computed for this agent."""
+    checkpoint = load_checkpoint(DATA / "agent-0.3.pt")
+    assert "overshoot" not in checkpoint.config["policy"]
+    policy, cfg = load_agent(DATA / "agent-0.3.pt")
+    assert cfg.policy.head_overshoot == 0.0 and cfg.train.region is None
+    assert cfg == load_config(DATA / "config-0.3.json")
+    x = torch.tensor([[0.5, 2.0, 20.0], [-3.0, -4.0, 10.0], [10.0, 5.0, 30.0]])
+    with torch.no_grad():
+        u = policy(x.to(policy.dtype)).tolist()
+    assert u == pytest.approx([2.4151750663187324, -2.996922977470251, 2.999308726493764], 1e-12)
+    # A partial config of today, by contrast, gets today's head and region term.
+    today = config_from_dict({"policy": {"kind": "quantum"}})
+    assert today.policy.head_overshoot == 0.1 and today.train.region is not None
+    assert config_from_dict({"policy": {"kind": "mlp"}}).policy.head_overshoot == 0.0

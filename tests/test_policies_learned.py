@@ -13,6 +13,7 @@ from lqrl.envs import rollout
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.policies import MLPPolicy, QuantumPolicy, RowBatched
+from lqrl.policies.base import squash
 from lqrl.quantum import DiffMethod
 
 
@@ -56,6 +57,33 @@ def test_output_is_tanh_rescaled_to_the_limits() -> None:
     expval = policy.vqc(x)
     expected = -2.0 + 0.5 * (torch.tanh(policy.s * expval + policy.b) + 1.0) * 3.0
     torch.testing.assert_close(u, expected)
+
+
+@pytest.mark.parametrize("overshoot", [0.05, 0.1, 0.5])
+def test_overshoot_reaches_the_limits_and_is_eq_15_inside(overshoot: float) -> None:
+    """u = mid + (1 + o) half tanh(a), clipped: the limits are met exactly at
+    |a| = atanh(1 / (1 + o)), the response inside is the stretched tanh, and o = 0 is eq. 15."""
+    a = torch.linspace(-4.0, 4.0, 4001, dtype=torch.float64)
+    u = squash(a, -2.0, 1.0, overshoot)
+    knee = math.atanh(1.0 / (1.0 + overshoot))
+    assert bool((u[a >= knee + 1e-9] == 1.0).all()) and bool((u[a <= -knee - 1e-9] == -2.0).all())
+    inside = a.abs() < knee
+    stretched = -0.5 + 1.5 * (1.0 + overshoot) * torch.tanh(a[inside])
+    torch.testing.assert_close(u[inside], stretched, rtol=0, atol=1e-14)
+    assert bool((u.diff() >= 0).all())
+    plain = squash(a, -2.0, 1.0)
+    assert bool((plain > -2.0).all() & (plain < 1.0).all())  # eq. 15 never reaches them
+    assert torch.equal(plain, -2.0 + 0.5 * (torch.tanh(a) + 1.0) * 3.0)
+
+
+def test_policies_take_the_configs_overshoot() -> None:
+    quantum = Experiment(Config()).policy()
+    mlp = Experiment(apply_overrides(Config(), ["policy.kind=mlp"])).policy()
+    assert (quantum.overshoot, mlp.overshoot) == (0.1, 0.0)
+    set_mlp = apply_overrides(Config(), ["policy.kind=mlp", "policy.overshoot=0.2"])
+    assert Experiment(set_mlp).policy().overshoot == 0.2
+    with pytest.raises(InputError, match="overshoot"):
+        QuantumPolicy(-3.0, 3.0, overshoot=-0.1)
 
 
 def test_linear_init_is_a_proportional_law_in_z_and_vr_blind_to_ve() -> None:
@@ -205,6 +233,7 @@ def test_missing_agent_file_and_bad_theta_shape() -> None:
         ("policy.input_scale=[1, 0, 1]", "policy.input_scale.1"),
         ("policy.n_layers=1.5", "policy.n_layers"),
         ("train.optimiser=adam", "train.optimiser"),
+        ("policy.overshoot=1.5", "policy.overshoot"),
     ],
 )
 def test_policy_and_train_sections_refuse_bad_values(override, field) -> None:

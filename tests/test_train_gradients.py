@@ -16,8 +16,11 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _setup(kind: str = "quantum", steps: int = 40, batch: int = 4, barrier: float = 0.0):
-    # With the barrier term, starts closing in fast on the lead, where the barrier is crossed.
+    # With the barrier term, starts closing in fast on the lead, where the barrier is crossed
+    # and the policy brakes hard: eq. 15's plain tanh keeps u off the clip there, so every
+    # step still carries a gradient.
     z0, v_r0 = ("[-15, -8]", "[-8, -4]") if barrier else ("[-2, 2]", "[-1, 1]")
+    overshoot = 0.0 if barrier else 0.1
     cfg = apply_overrides(
         Config(),
         [
@@ -27,6 +30,7 @@ def _setup(kind: str = "quantum", steps: int = 40, batch: int = 4, barrier: floa
             f"plant.init.ranges.z0={z0}",
             f"plant.init.ranges.v_r0={v_r0}",
             "policy.init_spread=0.3",
+            f"policy.overshoot={overshoot}",
         ],
     )
     gen = torch.Generator().manual_seed(0)

@@ -220,6 +220,8 @@ def test_quantum_agent_is_verified_nearly_as_far_as_the_lqr(
         assert cert.rho >= 0.8 * lqr_certificates[kind].rho
         condition = experiment.condition(0.0, kind)
         assert _violations(loop, condition, _inside(condition, cert, 1_000_000, 11)) == 0
+    # The region term with the overshooting head takes it to the LQR's set (README).
+    assert certs["continuous"].rho >= 0.99 * lqr_certificates["continuous"].rho
 
 
 def test_mlp_agent_is_verified_outside_its_offset(experiment, default_agents):

@@ -34,10 +34,14 @@ SECTIONS_0_1 = ("plant", "scenario", "lyapunov", "reward", "controllers", "polic
 
 
 def upgrade(data: Mapping[str, Any]) -> Mapping[str, Any]:
-    """A whole config written by lqrl 0.1 (every section present, a shield section without
-    `ego_decel`) with the fields added since set to what 0.1 did: the shield braked no harder
-    than plant.u_min and enforced the Lyapunov decrease, training had no scenario mixture and
-    no barrier term. Anything else is returned as it is."""
+    """A whole config written by an older lqrl with the fields added since set to what it did.
+
+    Written by lqrl 0.1 (every section present, a shield section without `ego_decel`): the
+    shield braked no harder than plant.u_min and enforced the Lyapunov decrease, training had
+    no scenario mixture and no barrier term. Written before 0.4 (every 0.1 section present, a
+    policy section without `overshoot`): eq. 15's squashing as it stands, and no region term
+    unless the config names one. Anything else is returned as it is."""
+    data = _before_0_4(data)
     shield = (
         data.get("lyapunov", {}).get("shield") if isinstance(data.get("lyapunov"), dict) else None
     )
@@ -53,6 +57,17 @@ def upgrade(data: Mapping[str, Any]) -> Mapping[str, Any]:
         dict(data),
         {"lyapunov": {"shield": first}, "train": {"mixture": None, "barrier": 0.0}},
     )
+
+
+def _before_0_4(data: Mapping[str, Any]) -> Mapping[str, Any]:
+    policy, train = data.get("policy"), data.get("train")
+    whole = set(SECTIONS_0_1) <= set(data)
+    if not whole or not isinstance(policy, dict) or "overshoot" in policy:
+        return data
+    changes: dict[str, Any] = {"policy": {"overshoot": 0.0}}
+    if isinstance(train, dict) and "region" not in train:
+        changes["train"] = {"region": None}
+    return _merged(dict(data), changes)
 
 
 def _merged(base: Mapping[str, Any], changes: Mapping[str, Any]) -> dict[str, Any]:

@@ -347,7 +347,11 @@ class PolicyConfig(_Section):
     phi/2 within (-pi/4, pi/4), where far too close and far too far are different states (at
     a = pi both ends reach R_y(+-pi), the same state, and a policy cannot brake at one and not
     the other). Large z and v_r scales (8 m, 8 m/s) with a large initial output scale s0 let the
-    tanh of eq. 15 saturate sharply, nearer the LQR's clipped braking.
+    tanh of eq. 15 saturate sharply, nearer the LQR's clipped braking, and an `overshoot` of
+    0.1 lets the quantum policy reach the limits (`lqrl.policies.base.squash`): eq. 15's tanh
+    only tends to u_max, and where only u_max makes V fall, a policy short of it cannot be
+    certified. The MLP keeps eq. 15 as it stands (overshoot 0), with which it tracks better
+    and is certified (README, "Stability region"); `head_overshoot` resolves the default.
     """
 
     kind: Literal["quantum", "mlp"] = "quantum"
@@ -369,12 +373,26 @@ class PolicyConfig(_Section):
     )
     s0: StrictFloat = Field(5.0, ge=-100.0, le=100.0, description="initial output scale s (eq. 15)")
     b0: StrictFloat = Field(0.0, ge=-100.0, le=100.0, description="initial output bias b (eq. 15)")
+    overshoot: StrictFloat | None = Field(
+        None,
+        ge=0.0,
+        le=1.0,
+        description="reach of eq. 15's tanh beyond the limits, clipped back (0 = eq. 15; "
+        "None: 0.1 for quantum, 0 for mlp)",
+    )
     hidden: tuple[Annotated[StrictInt, Field(ge=1, le=1024)], ...] = Field(
         (16,), max_length=8, description="mlp: hidden widths"
     )
     mlp_init_gain: StrictFloat = Field(
         1.0, gt=0.0, le=100.0, description="mlp: scale of the output layer's initial weights"
     )
+
+    @property
+    def head_overshoot(self) -> float:
+        """`overshoot`, or where it is None the default for `kind`."""
+        if self.overshoot is not None:
+            return self.overshoot
+        return 0.1 if self.kind == "quantum" else 0.0
 
 
 class RegionConfig(_Section):
@@ -384,12 +402,15 @@ class RegionConfig(_Section):
     from J `weight` times the mean of max(0, F), F the worst case over |a_l| <= a_max of
     V_dot + c V - sigma a_l^2 at the policy's clipped u (`lqrl.verify.Condition`, continuous).
     What `lqrl verify` proves on a level set, this asks of it during training, in the manner of
-    the Lyapunov-risk losses of neural Lyapunov control."""
+    the Lyapunov-risk losses of neural Lyapunov control. The default shell V <= 1.8 reaches just
+    past the LQR's verified level on the default box (1.73): no controller within the plant's
+    limits is certified much further, so asking more only trades tracking. With `policy.overshoot`
+    it takes the default agent's set to the LQR's (README, "Stability region")."""
 
-    weight: StrictFloat = Field(1.0, gt=0.0, le=1e9, description="weight of the term in J")
+    weight: StrictFloat = Field(3.0, gt=0.0, le=1e9, description="weight of the term in J")
     samples: StrictInt = Field(1024, ge=1, le=65_536, description="states drawn per update")
     levels: _bounded(0.0, 1e6) = Field(
-        (0.0, 2.0), description="the sampled shell {LO <= V <= HI} [V's units]"
+        (0.0, 1.8), description="the sampled shell {LO <= V <= HI} [V's units]"
     )
     v_e: _bounded(0.0, 100.0) = Field((5.0, 35.0), description="ego speeds sampled [m/s]")
     a_max: StrictFloat = Field(
@@ -449,7 +470,8 @@ class TrainConfig(_Section):
         0.0, ge=0.0, le=1e9, description="weight of the collision-barrier term in J [1/m^2]"
     )
     region: RegionConfig | None = Field(
-        None, description="the Lyapunov condition on sampled states (None: along rollouts only)"
+        RegionConfig(),
+        description="the Lyapunov condition on sampled states (None: along rollouts only)",
     )
     dtype: Literal["float32", "float64"] = "float64"
     seed: StrictInt = Field(

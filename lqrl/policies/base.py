@@ -11,7 +11,19 @@ from torch.nn.utils import parameters_to_vector, vector_to_parameters
 from lqrl.control.base import MemorylessController
 from lqrl.errors import InputError
 
-__all__ = ["LearnedPolicy", "RowBatched"]
+__all__ = ["LearnedPolicy", "RowBatched", "squash"]
+
+
+def squash(a: Tensor, u_min: float, u_max: float, overshoot: float = 0.0) -> Tensor:
+    """u [m/s^2] = u_min + ((1 + overshoot) tanh(a) + 1) (u_max - u_min) / 2, clipped to
+    [u_min, u_max]: eq. 15's tanh rescaled linearly when `overshoot` = 0. tanh only tends to
+    the limits, so eq. 15 commands u_max only as a -> infinity; with overshoot > 0 the limits
+    are reached at |a| = atanh(1 / (1 + overshoot)) and held beyond, as the LQR is clipped.
+    Non-decreasing in a, so a bound on a bounds u."""
+    if overshoot == 0.0:
+        return u_min + 0.5 * (torch.tanh(a) + 1.0) * (u_max - u_min)
+    reach = 1.0 + overshoot
+    return (u_min + 0.5 * (reach * torch.tanh(a) + 1.0) * (u_max - u_min)).clamp(u_min, u_max)
 
 
 class LearnedPolicy(MemorylessController):
@@ -25,12 +37,16 @@ class LearnedPolicy(MemorylessController):
 
     u_min: float
     u_max: float
+    overshoot: float
 
-    def __init__(self, u_min: float, u_max: float) -> None:
+    def __init__(self, u_min: float, u_max: float, overshoot: float = 0.0) -> None:
         super().__init__()
         if not u_min < u_max:
             raise InputError(f"u_min {u_min} must be below u_max {u_max}")
+        if not 0.0 <= overshoot <= 1.0:
+            raise InputError(f"overshoot {overshoot} must lie in [0, 1]")
         self.u_min, self.u_max = float(u_min), float(u_max)
+        self.overshoot = float(overshoot)
 
     def theta_parameters(self) -> list[tuple[str, nn.Parameter]]:
         """(name, parameter) in theta's order; default: registration order."""
@@ -86,8 +102,8 @@ class LearnedPolicy(MemorylessController):
         ]
 
     def squash(self, a: Tensor) -> Tensor:
-        """u = u_min + (tanh(a) + 1) (u_max - u_min) / 2: tanh rescaled linearly (eq. 15)."""
-        return self.u_min + 0.5 * (torch.tanh(a) + 1.0) * (self.u_max - self.u_min)
+        """u [m/s^2] from the pre-activation a: eq. 15 with this policy's overshoot (`squash`)."""
+        return squash(a, self.u_min, self.u_max, self.overshoot)
 
     def rows(self, x: Tensor, theta: Tensor) -> Tensor:
         """u [K, B] for states x [K, B, 3] under parameter rows theta [K, P]."""

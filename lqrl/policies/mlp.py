@@ -28,7 +28,8 @@ class MLPPolicy(LearnedPolicy):
     Same interface, normalisation and output squashing as `QuantumPolicy`; `hidden` gives the
     hidden widths of `net`, an nn.Sequential of linear layers and tanh. Weights start uniform in
     +-1/sqrt(fan_in) (PyTorch's nn.Linear rule) from the given generator, the output layer scaled
-    by `init_gain`. theta holds every layer's weight, then every layer's bias.
+    by `init_gain`. theta holds every layer's weight, then every layer's bias. `overshoot` as
+    in `lqrl.policies.base.squash`.
     """
 
     def __init__(
@@ -41,8 +42,9 @@ class MLPPolicy(LearnedPolicy):
         init_gain: float = 1.0,
         dtype: torch.dtype = torch.float32,
         generator: torch.Generator | None = None,
+        overshoot: float = 0.0,
     ) -> None:
-        super().__init__(u_min, u_max)
+        super().__init__(u_min, u_max, overshoot)
         real = torch.float64 if dtype in (torch.float64, torch.complex128) else torch.float32
         self.register_buffer("input_scale", torch.tensor(list(input_scale), dtype=real))
         widths = [3, *hidden, 1]

@@ -32,6 +32,7 @@ class QuantumPolicy(LearnedPolicy):
     so u is a saturated proportional law in (z, v_r) -- the LQR's form -- and training
     only tunes gains. Seeded noise of `init_spread` rad on every angle breaks the symmetry.
     `init="random"` is the engine's uniform [-pi, pi) draw. s starts at `s0`, b at `b0`.
+    `overshoot` > 0 lets the squashing reach the limits (`lqrl.policies.base.squash`).
     """
 
     def __init__(
@@ -51,8 +52,9 @@ class QuantumPolicy(LearnedPolicy):
         dtype: torch.dtype = torch.float32,
         generator: torch.Generator | None = None,
         noise: NoiseModel | None = None,
+        overshoot: float = 0.0,
     ) -> None:
-        super().__init__(u_min, u_max)
+        super().__init__(u_min, u_max, overshoot)
         self.vqc = VQC(
             n_qubits=3,
             n_layers=n_layers,

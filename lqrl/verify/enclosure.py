@@ -12,7 +12,7 @@ the whole box. Each controller gets the tightest cheap bound its structure allow
   angle interval, and each product's range is the exact product of independent intervals. Two
   enclosures of the sum are intersected: the natural one (term by term) and the mean-value one,
   <Z>(phi_m) + sum_i [d<Z>/dphi_i](box) [phi_i - phi_m,i], whose overestimate shrinks with the
-  square of the box's width. eq. 15's squashing is monotone;
+  square of the box's width. eq. 15's squashing is monotone (`lqrl.policies.base.squash`);
 - the MLP: interval bound propagation, layer by layer (|W| times the radius; tanh is monotone);
 - a controller with its own `enclose` (`Enclosable`): that, e.g. an SB3 agent's actor by
   interval bound propagation (`propagate`).
@@ -39,6 +39,7 @@ from lqrl.control import LinearController, ZeroController
 from lqrl.control.base import MemorylessController
 from lqrl.errors import InputError
 from lqrl.policies import LearnedPolicy, MLPPolicy, QuantumPolicy
+from lqrl.policies.base import squash
 from lqrl.quantum import fourier_coefficients
 from lqrl.shield import Shield
 
@@ -123,6 +124,7 @@ class QuantumEnclosure:
     b: float
     u_min: float
     u_max: float
+    overshoot: float
 
     @classmethod
     def of(cls, policy: QuantumPolicy) -> QuantumEnclosure:
@@ -144,6 +146,7 @@ class QuantumEnclosure:
             b=float(policy.b.detach()),
             u_min=policy.u_min,
             u_max=policy.u_max,
+            overshoot=policy.overshoot,
         )
 
     def angles(self, x: Tensor) -> Tensor:
@@ -179,9 +182,8 @@ class QuantumEnclosure:
         z_lo, z_hi = self.readout(lo, hi)
         a = torch.stack((self.s * z_lo + self.b, self.s * z_hi + self.b))
         a_lo, a_hi = a.min(0).values, a.max(0).values
-        half = 0.5 * (self.u_max - self.u_min)
-        u_lo = self.u_min + (torch.tanh(a_lo) + 1.0) * half
-        u_hi = self.u_min + (torch.tanh(a_hi) + 1.0) * half
+        u_lo = squash(a_lo, self.u_min, self.u_max, self.overshoot)
+        u_hi = squash(a_hi, self.u_min, self.u_max, self.overshoot)
         return _widen(u_lo, u_hi, abs(self.u_max) + abs(self.u_min))
 
 
@@ -219,18 +221,18 @@ class MLPEnclosure:
     scale: Tensor
     u_min: float
     u_max: float
+    overshoot: float
 
     @classmethod
     def of(cls, policy: MLPPolicy) -> MLPEnclosure:
         scale = policy.input_scale.detach().to(F64)
-        return cls(tuple(policy.net), scale, policy.u_min, policy.u_max)
+        return cls(tuple(policy.net), scale, policy.u_min, policy.u_max, policy.overshoot)
 
     def __call__(self, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
         with torch.no_grad():
             a_lo, a_hi = propagate(self.layers, lo / self.scale, hi / self.scale)
-        half = 0.5 * (self.u_max - self.u_min)
-        u_lo = self.u_min + (torch.tanh(a_lo[:, 0]) + 1.0) * half
-        u_hi = self.u_min + (torch.tanh(a_hi[:, 0]) + 1.0) * half
+        u_lo = squash(a_lo[:, 0], self.u_min, self.u_max, self.overshoot)
+        u_hi = squash(a_hi[:, 0], self.u_min, self.u_max, self.overshoot)
         return _widen(u_lo, u_hi, abs(self.u_max) + abs(self.u_min))
 
 
