@@ -136,12 +136,14 @@ LOG_COLUMNS = (
     "grad_norm",
     "wall_s",
     "circuit_evals",
+    "shots",
 )
 """training_log.csv: per episode, at theta before its update, over the episode's batch: J (eq. 10,
 with the barrier and region terms), the metrics `return`, `L_stab`, `violation_share` and
 `rmse_z` (`lqrl.results.METRICS`), the barrier and region terms `L_barrier`, `L_region`
-(`lqrl.train.Objective`), the gradient's norm before clipping; wall_s [s] and circuit_evals run
-totals."""
+(`lqrl.train.Objective`), the gradient's norm before clipping; wall_s [s], circuit_evals and
+shots (measurements drawn under `execution.shots`, shifted circuits included; 0 for exact
+<Z>) run totals."""
 
 
 class Checkpoint(BaseModel):
@@ -243,7 +245,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         # lqrl 0.1 trained without a barrier term, 0.2 without a region term: their log rows
         # have none to show.
         raw["log"] = [
-            {"L_barrier": 0.0, "L_region": 0.0, **row} if isinstance(row, dict) else row
+            {"L_barrier": 0.0, "L_region": 0.0, "shots": 0, **row} if isinstance(row, dict) else row
             for row in raw["log"]
         ]
     try:

@@ -78,6 +78,11 @@ NOISE_HELP = (
     "depolarizing, amplitude_damping, phase_damping, readout), or exact"
 )
 
+SHOTS_HELP = (
+    "estimate every <Z> of the policy circuit from N measurements (seeded by "
+    "execution.seed; in training, per update), or exact"
+)
+
 _OVERWRITE = "replace the run --out holds, once the new one is complete"
 
 
@@ -126,9 +131,29 @@ def _scenario_overrides(args: argparse.Namespace) -> list[str]:
         overrides.append(f"scenario.profile={json.dumps(args.profile)}")
     if args.shield:
         overrides.append("lyapunov.shield.enabled=true")
-    if getattr(args, "noise", None) is not None:
-        overrides.append(args.noise)
-    return overrides
+    return [*overrides, *_execution(args)]
+
+
+def _execution(args: argparse.Namespace) -> list[str]:
+    """The --set overrides of --noise and --shots, where given."""
+    return [v for v in (getattr(args, "noise", None), getattr(args, "shots", None)) if v]
+
+
+def _shots(text: str) -> str:
+    """--shots: a count N >= 1 or 'exact', as the --set of execution.shots."""
+    from lqrl.limits import MAX_SHOTS
+
+    if text.strip() in ("exact", "none"):
+        return "execution.shots=null"
+    try:
+        shots = int(text)
+    except ValueError:
+        shots = 0
+    if not 1 <= shots <= MAX_SHOTS or str(shots) != text.strip():
+        raise argparse.ArgumentTypeError(
+            f"must be an integer in [1, {MAX_SHOTS:.0e}] or exact, got {text!r}"
+        )
+    return f"execution.shots={shots}"
 
 
 def _noise(text: str) -> str:
@@ -271,7 +296,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     # a rollout.
     scenarios = parse_scenarios(args.scenarios)
     check_outside(args.out, [args.config, *args.agents, *map(_csv, scenarios)])
-    cfg = load_config(args.config, [*args.set, *([args.noise] if args.noise else [])])
+    cfg = load_config(args.config, [*args.set, *_execution(args)])
     contenders = [*classical_contenders(Experiment(cfg)), *load_contenders(args.agents)]
     with open_run(args.out, "compare", overwrite=args.overwrite) as run:
         rows = compare(
@@ -526,8 +551,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             extra.append(f"train.{key}={value}")
     if args.fd_mode is not None:
         extra.append(f"train.fd_mode={args.fd_mode}")
-    if args.noise is not None:
-        extra.append(args.noise)
+    extra += _execution(args)
     check_outside(args.out, [args.config])
     if args.resume and args.overwrite:
         raise InputError("--resume continues the run in --out, --overwrite replaces it: not both")
@@ -641,6 +665,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     sim.add_argument("--noise", type=_noise, metavar="SPEC", help=NOISE_HELP)
+    sim.add_argument("--shots", type=_shots, metavar="N", help=SHOTS_HELP)
     sim.set_defaults(func=_cmd_simulate)
 
     ana = sub.add_parser("analyze", help="Table I metrics of a simulation_log.csv")
@@ -681,6 +706,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument("--config", help="JSON config file (default: the embedded default)")
     cmp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     cmp.add_argument("--noise", type=_noise, metavar="SPEC", help=NOISE_HELP)
+    cmp.add_argument("--shots", type=_shots, metavar="N", help=SHOTS_HELP)
     cmp.set_defaults(func=_cmd_compare)
 
     pm = sub.add_parser("policy-map", help="u over (z, v_r) at slices of v_e, beside the LQR's")
@@ -784,6 +810,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     tr.add_argument("--noise", type=_noise, metavar="SPEC", help=NOISE_HELP)
+    tr.add_argument("--shots", type=_shots, metavar="N", help=SHOTS_HELP)
     tr.set_defaults(func=_cmd_train)
 
     gc = sub.add_parser("gradcheck", help="dJ/dtheta by autograd, param-shift and fd side by side")

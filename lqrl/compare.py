@@ -270,8 +270,8 @@ def compare(
                             lead,
                         )
                     label = contender.label
-                    if controller is not contender.controller and base.noise is not None:
-                        label += f" [noise {base.noise.text()}]"
+                    if controller is not contender.controller and base.execution_text:
+                        label += f" [{base.execution_text}]"
                     if on:
                         label += f" + shield ({own.config.lyapunov.candidate} V)"
                     # Judged under the scenario's own candidates, the same for every row.
@@ -293,13 +293,14 @@ def _verified(
     """Each memoryless contender's verified rho (`Experiment.certify`: the continuous
     condition at a_l = 0 on the default box, with the shield where the row has it), 0.0 where
     nothing outside the core is verified; None for a controller with memory (PID) and for a
-    circuit run under noise (the certificate is of the exact circuit)."""
+    circuit run under noise or shots (the certificate is of the exact circuit's expectation)."""
     out: dict[tuple[str, bool], float | None] = {}
     for contender in contenders:
         controller = experiment.executed(contender.controller)
-        noisy = getattr(getattr(controller, "vqc", None), "noise", None) is not None
+        vqc = getattr(controller, "vqc", None)
+        device_like = vqc is not None and (vqc.noise is not None or vqc.shots is not None)
         for on in settings:
-            if noisy or not isinstance(controller, MemorylessController):
+            if device_like or not isinstance(controller, MemorylessController):
                 out[contender.label, on] = None
                 continue
             cert = experiment.certify(controller, shield=on, kinds=("continuous",))

@@ -39,6 +39,7 @@ from lqrl.errors import InputError
 from lqrl.lyapunov import Candidate, CertifiedCandidate, Judges, PaperCandidate
 from lqrl.policies import LearnedPolicy, MLPPolicy, QuantumPolicy
 from lqrl.quantum import DiffMethod, NoiseModel
+from lqrl.quantum.shots import Shots
 from lqrl.shield import Barrier, Shield
 from lqrl.verify import CONDITIONS, DEFAULT_BOX, Box, Certificate, ClosedLoop, Condition, certify
 from lqrl.verify.region import DEFAULT_DEPTH, MAX_CELLS
@@ -212,6 +213,8 @@ class Experiment:
             dtype=dtype,
             generator=generator,
             noise=self.noise,
+            shots=self.config.execution.shots,
+            shot_generator=self.shot_generator(),
             overshoot=pol.head_overshoot,
         )
 
@@ -224,13 +227,29 @@ class Experiment:
         model = NoiseModel(**section.model_dump())
         return None if model.noiseless else model
 
+    @property
+    def execution_text(self) -> str | None:
+        """How the policy circuit is executed, e.g. 'noise depolarizing=0.01, 1000 shots'
+        (None: exactly)."""
+        shots = self.config.execution.shots
+        parts = [] if self.noise is None else [f"noise {self.noise.text()}"]
+        parts += [] if shots is None else [f"{shots} shots"]
+        return ", ".join(parts) or None
+
+    def shot_generator(self) -> torch.Generator:
+        """A fresh generator of the shots, seeded by `execution.seed`."""
+        return torch.Generator().manual_seed(self.config.execution.seed)
+
     def executed(self, controller: Controller) -> Controller:
         """`controller` as this config executes it: a quantum policy under `execution.noise`
-        (a copy; exact when there is none); any other controller as it is."""
+        and `execution.shots` (a copy, its shots drawn from `shot_generator`; exact when there
+        are neither); any other controller as it is."""
         if not isinstance(controller, QuantumPolicy):
             return controller
         own = copy.deepcopy(controller)
         own.vqc.noise = self.noise
+        shots = self.config.execution.shots
+        own.vqc.shots = None if shots is None else Shots(shots, self.shot_generator())
         return own
 
     def closed_loop(self, controller: Controller, shield: bool = False) -> ClosedLoop:

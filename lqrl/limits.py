@@ -7,6 +7,8 @@ with the limit it exceeds instead of exhausting memory or running for hours.
 - Memory of one rollout: episodes x steps x the bytes an episode-step keeps (`BYTES_PER_STEP`,
   measured in float64: about 1.2 kB when autograd records the rollout, 0.3 kB without), at most
   `MEMORY_SHARE` of this machine's physical memory.
+- Shots per circuit: at most `MAX_SHOTS`, far past where a binomial estimate's spread falls
+  below float32's resolution of <Z>.
 """
 
 from __future__ import annotations
@@ -15,7 +17,17 @@ import os
 
 from lqrl.errors import InputError
 
-__all__ = ["BYTES_PER_STEP", "MAX_STEPS", "MEMORY_SHARE", "check_rollout", "check_steps", "memory"]
+__all__ = [
+    "BYTES_PER_STEP",
+    "MAX_SHOTS",
+    "MAX_STEPS",
+    "MEMORY_SHARE",
+    "check_rollout",
+    "check_steps",
+    "memory",
+]
+
+MAX_SHOTS = 10**9
 
 MAX_STEPS = 100_000
 """The most steps one episode may have."""

@@ -29,7 +29,7 @@ from pydantic import (
     model_validator,
 )
 
-from lqrl.limits import check_steps
+from lqrl.limits import MAX_SHOTS, check_steps
 
 __all__ = [
     "CTHGains",
@@ -491,11 +491,18 @@ class NoiseConfig(_Section):
 
 
 class ExecutionConfig(_Section):
-    """How the policy circuit is executed: exactly (the statevector) or, with `noise`, as a
-    noisy device would run it (the density matrix). It is not part of the policy: a trained
-    agent runs under any execution, and `lqrl train` trains under the configured one."""
+    """How the policy circuit is executed: exactly (the statevector) or as a device would run
+    it, with `noise` (the density matrix) and `shots` (every <Z> estimated from that many
+    measurements of the readout wire, `lqrl.quantum.shots`). It is not part of the policy: a
+    trained agent runs under any execution, and `lqrl train` trains under the configured one.
+    `seed` draws the shots of `simulate` and `compare`; training draws each update's from
+    (train.seed, episode), so a resumed run draws what an unbroken one would."""
 
     noise: NoiseConfig | None = Field(None, description="noise channels (None: exact)")
+    shots: StrictInt | None = Field(
+        None, ge=1, le=MAX_SHOTS, description="measurements per circuit (None: exact <Z>)"
+    )
+    seed: StrictInt = Field(0, ge=0, le=2**63 - 1, description="seed of the shots")
 
 
 class Config(_Section):

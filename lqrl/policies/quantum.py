@@ -32,7 +32,8 @@ class QuantumPolicy(LearnedPolicy):
     so u is a saturated proportional law in (z, v_r) -- the LQR's form -- and training
     only tunes gains. Seeded noise of `init_spread` rad on every angle breaks the symmetry.
     `init="random"` is the engine's uniform [-pi, pi) draw. s starts at `s0`, b at `b0`.
-    `overshoot` > 0 lets the squashing reach the limits (`lqrl.policies.base.squash`).
+    `overshoot` > 0 lets the squashing reach the limits (`lqrl.policies.base.squash`); `noise`,
+    `shots` and `shot_generator` are the circuit's (`lqrl.quantum.VQC`).
     """
 
     def __init__(
@@ -52,6 +53,8 @@ class QuantumPolicy(LearnedPolicy):
         dtype: torch.dtype = torch.float32,
         generator: torch.Generator | None = None,
         noise: NoiseModel | None = None,
+        shots: int | None = None,
+        shot_generator: torch.Generator | None = None,
         overshoot: float = 0.0,
     ) -> None:
         super().__init__(u_min, u_max, overshoot)
@@ -65,6 +68,8 @@ class QuantumPolicy(LearnedPolicy):
             dtype=complex_dtype(dtype),
             generator=generator,
             noise=noise,
+            shots=shots,
+            shot_generator=shot_generator,
         )
         real = self.vqc.weights.dtype
         if init == "linear":

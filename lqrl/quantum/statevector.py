@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 
 from lqrl.quantum.gates import complex_dtype, real_dtype
+from lqrl.quantum.shots import estimate_expval
 
 
 def _check_qubits(n_qubits: int) -> None:
@@ -172,9 +173,5 @@ def sample_expval_z(
     What a device returns after `shots` measurements; its standard error is
     sqrt((1 - <Z>^2) / shots). Not differentiable.
     """
-    if not isinstance(shots, int) or shots < 1:
-        raise ValueError(f"shots must be an integer >= 1, got {shots!r}")
-    p0 = probabilities(state, n_qubits, [wire])[..., 0].detach().clamp(0, 1)
-    count = torch.full_like(p0, float(shots))
-    n0 = torch.binomial(count, p0, generator=generator)
-    return 2 * n0 / shots - 1
+    p0 = probabilities(state, n_qubits, [wire])[..., 0]
+    return estimate_expval(2.0 * p0 - 1.0, shots, generator)

@@ -12,6 +12,7 @@ from torch import Tensor, nn
 
 from lqrl.quantum import circuit, gradients, qasm
 from lqrl.quantum import noise as noisy
+from lqrl.quantum import shots as sampling
 from lqrl.quantum import statevector as sv
 from lqrl.quantum.gates import complex_dtype, real_dtype
 
@@ -63,6 +64,11 @@ class VQC(nn.Module):
         generator: seeds the initial weights, uniform in [-pi, pi).
         noise: a `lqrl.quantum.noise.NoiseModel`: forward evaluates the density matrix with its
             channels after every gate (None, or all strengths 0: the exact statevector paths).
+        shots: estimate every <Z> forward returns from this many measurements (`shots` module;
+            None: the exact expectation). Under "param-shift" and "finite-diff" each shifted
+            circuit gets its own `shots`, as on a device; "autograd" cannot differentiate a
+            sampled value and is refused where a gradient is asked for.
+        shot_generator: draws the shots (None: torch's global generator).
     """
 
     def __init__(
@@ -83,6 +89,8 @@ class VQC(nn.Module):
         device: torch.device | str | None = None,
         generator: torch.Generator | None = None,
         noise: noisy.NoiseModel | None = None,
+        shots: int | None = None,
+        shot_generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
         self.spec = circuit.CircuitSpec(n_qubits, n_layers, entangler, readout, encoding, reupload)
@@ -104,6 +112,7 @@ class VQC(nn.Module):
             )
         self.diff_method = DiffMethod(diff_method)
         self.noise = None if noise is None or noise.noiseless else noise
+        self.shots = None if shots is None else sampling.Shots(shots, shot_generator)
         self.fuse = fuse
         self.fd_step = fd_step
         self.encoding_scale = float(encoding_scale)
@@ -144,6 +153,14 @@ class VQC(nn.Module):
             evaluate = partial(
                 circuit.expval_fused if self.uses_fused else circuit.expval_gates, self.spec
             )
+        if self.shots is not None:
+            evaluate = self.shots.wrap(evaluate)
+            if self.diff_method == DiffMethod.AUTOGRAD and torch.is_grad_enabled():
+                if phi.requires_grad or self.weights.requires_grad:
+                    raise ValueError(
+                        "shots: autograd cannot differentiate a sampled <Z>; use "
+                        "diff_method param-shift or finite-diff, or evaluate under no_grad"
+                    )
         if self.diff_method == DiffMethod.AUTOGRAD:
             return evaluate(phi, self.weights)
         if self.diff_method == DiffMethod.PARAM_SHIFT:
@@ -162,7 +179,8 @@ class VQC(nn.Module):
         return sv.probabilities(self.state(x), self.n_qubits, wires)
 
     def sample(self, x: Tensor, shots: int, generator: torch.Generator | None = None) -> Tensor:
-        """A finite-shot estimate of <Z_readout> [*b], as a device would return it."""
+        """A finite-shot estimate of the exact circuit's <Z_readout> [*b], as a device would
+        return it (`shots` fixed at construction applies to forward instead)."""
         return sv.sample_expval_z(self.state(x), self.spec.readout, self.n_qubits, shots, generator)
 
     def to_qasm(self, x: Tensor, measure: bool = False) -> str:
@@ -184,4 +202,5 @@ class VQC(nn.Module):
             f"readout={s.readout}, encoding={s.encoding!r}, reupload={s.reupload}, "
             f"diff_method='{self.diff_method}', fused={self.uses_fused}"
             + ("" if self.noise is None else f", noise={self.noise.text()!r}")
+            + ("" if self.shots is None else f", shots={self.shots.shots}")
         )

@@ -22,7 +22,8 @@ import copy
 import math
 import subprocess
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from enum import Enum
 from pathlib import Path
@@ -130,6 +131,24 @@ REGION_SEED_STRIDE = 1_000_003
 """Seeds of the region term's draws: seed * stride + episode + 1
 (`_Training.objective_for_update`)."""
 
+SHOT_SEED_OFFSET = 2**62
+"""The shots of update `episode` are drawn from the region seed plus this offset
+(`_Training.reseed_shots`), a stream of their own."""
+
+
+@contextmanager
+def _exact_circuit(policy: LearnedPolicy) -> Iterator[None]:
+    """The policy's circuit without `execution.shots` inside the block."""
+    vqc = getattr(policy, "vqc", None)
+    shots = getattr(vqc, "shots", None)
+    if shots is not None:
+        vqc.shots = None
+    try:
+        yield
+    finally:
+        if shots is not None:
+            vqc.shots = shots
+
 
 class _Training:
     """One run's state: the policy, optimiser and generator, the log so far and the totals."""
@@ -139,6 +158,11 @@ class _Training:
         if tc.grad == GradMethod.PARAM_SHIFT and cfg.policy.kind != "quantum":
             raise InputError(
                 "train.grad=param-shift differentiates a circuit; policy.kind=mlp has none"
+            )
+        if tc.grad == GradMethod.AUTOGRAD and cfg.execution.shots is not None:
+            raise InputError(
+                "train.grad=autograd cannot differentiate a sampled <Z> (execution.shots); "
+                "train with --grad param-shift or --grad fd (--fd-mode spsa), as a device would"
             )
         self.cfg, self.device, self.dtype = cfg, device, DTYPES[tc.dtype]
         self.experiment = Experiment(cfg)
@@ -167,7 +191,7 @@ class _Training:
         else:
             self.optimizer = torch.optim.SGD(self.params, lr=tc.lr)
         self.rows: list[dict[str, Any]] = []
-        self.start, self.wall_before, self.evals = 0, 0.0, 0
+        self.start, self.wall_before, self.evals, self.shots_before = 0, 0.0, 0, 0
         self.git_commit = _git_commit()
 
     def resume(self, path: Path) -> None:
@@ -190,6 +214,24 @@ class _Training:
         self.policy.set_theta(saved_policy.theta())
         self.rows = copy.deepcopy(saved.log)
         self.start, self.wall_before, self.evals = saved.episode, saved.wall_s, saved.circuit_evals
+        self.shots_before = int(self.rows[-1]["shots"]) if self.rows else 0
+
+    def _update_seed(self, episode: int) -> int:
+        return (self.cfg.train.seed * REGION_SEED_STRIDE + episode + 1) % 2**63
+
+    def reseed_shots(self, episode: int) -> None:
+        """Under `execution.shots`, draw update `episode`'s shots from a generator of (seed,
+        episode) alone, like the region term's states."""
+        shots = getattr(getattr(self.policy, "vqc", None), "shots", None)
+        if shots is not None:
+            seed = (self._update_seed(episode) + SHOT_SEED_OFFSET) % 2**63
+            shots.generator = torch.Generator().manual_seed(seed)
+
+    @property
+    def shots_spent(self) -> int:
+        """Shots drawn by this run, earlier sessions of a resumed run included."""
+        shots = getattr(getattr(self.policy, "vqc", None), "shots", None)
+        return self.shots_before + (0 if shots is None else shots.spent)
 
     def objective_for_update(self, episode: int) -> Objective:
         """The objective of update `episode` (from 0): with `train.region`, its states drawn
@@ -199,8 +241,7 @@ class _Training:
         if region is None:
             return self.objective
         condition = self.experiment.condition(region.a_max, "continuous")
-        mixed = (self.cfg.train.seed * REGION_SEED_STRIDE + episode + 1) % 2**63
-        generator = torch.Generator().manual_seed(mixed)
+        generator = torch.Generator().manual_seed(self._update_seed(episode))
         states = condition.sample(*region.levels, region.v_e, region.samples, generator)
         plant = self.cfg.plant
         penalty = RegionPenalty(
@@ -270,6 +311,7 @@ class _Training:
             for episode in range(self.start, tc.episodes):
                 x0, lead = self.episodes.draw(tc.batch, self.generator, self.dtype, self.device)
                 objective = self.objective_for_update(episode)
+                self.reseed_shots(episode)
                 est = gradient(
                     tc.grad,
                     policy,
@@ -281,7 +323,8 @@ class _Training:
                     spsa_samples=tc.spsa_samples,
                     generator=self.generator,
                 )
-                with torch.no_grad():
+                # The log's region term is the exact circuit's: no shots spent on logging.
+                with torch.no_grad(), _exact_circuit(policy):
                     region = float(objective.region_term(policy)[0])
                 # The optimisers minimise: descend -J.
                 for p, g in zip(self.params, policy.unflatten(est.grad), strict=True):
@@ -307,6 +350,7 @@ class _Training:
                     "grad_norm": norm,
                     "wall_s": self.wall_before + time.perf_counter() - began,
                     "circuit_evals": self.evals,
+                    "shots": self.shots_spent,
                 }
                 self.rows.append(row)
                 latest = self.snapshot(episode + 1, row["wall_s"])

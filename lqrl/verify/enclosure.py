@@ -313,6 +313,10 @@ class ClosedLoop:
             # The enclosures hold the weights in float64; so does the exact evaluation, so
             # that both are of one function.
             controller = copy.deepcopy(controller).to(F64)
+        if getattr(getattr(controller, "vqc", None), "shots", None) is not None:
+            # The certificate is of the circuit's expectation, which finite shots estimate.
+            controller = copy.deepcopy(controller)
+            controller.vqc.shots = None
         return cls(controller, enclosure(controller), u_min, u_max, shield)
 
     def point(self, x: Tensor) -> Tensor:
