@@ -88,6 +88,7 @@ def test_a_0_3_agent_keeps_its_squashing_and_training(tmp_path) -> None:
     without the region term. The controls are what 0.3 computed for this agent."""
     checkpoint = load_checkpoint(DATA / "agent-0.3.pt")
     assert "overshoot" not in checkpoint.config["policy"]
+    assert [row["shots"] for row in checkpoint.log] == [0, 0, 0]  # 0.3 logged none
     policy, cfg = load_agent(DATA / "agent-0.3.pt")
     assert cfg.policy.head_overshoot == 0.0 and cfg.train.region is None
     assert cfg == load_config(DATA / "config-0.3.json")

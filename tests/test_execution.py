@@ -82,3 +82,65 @@ def test_noise_on_the_command_line(default_agents, tmp_path, capsys):
 
 
 NOISY_SET = 'execution.noise={"depolarizing": 0.05}'
+
+
+def test_shots_section_and_executed_copy():
+    cfg = apply_overrides(Config(), ["execution.shots=200", "execution.seed=3"])
+    experiment = Experiment(cfg)
+    assert experiment.execution_text == "200 shots"
+    policy = Experiment(Config()).policy(dtype=torch.float64)
+    run = experiment.executed(policy)
+    assert run.vqc.shots.shots == 200 and policy.vqc.shots is None
+    x = torch.tensor([[-0.3, 0.1, 20.0], [0.2, -0.2, 25.0]], dtype=torch.float64)  # unsaturated
+    with torch.no_grad():
+        # A fresh copy draws the same shots: the stream starts at execution.seed each time.
+        assert torch.equal(experiment.executed(policy)(x), experiment.executed(policy)(x))
+        assert not torch.equal(run(x), policy(x))
+    for bad in ("execution.shots=0", "execution.shots=1.5", "execution.shots=10000000000"):
+        with pytest.raises(InputError, match=r"execution\.shots") as err:
+            apply_overrides(Config(), [bad])
+        assert "\n" not in str(err.value)
+
+
+def test_training_under_shots_counts_them(tmp_path):
+    short = ["train.episodes=2", "train.batch=4", "train.duration=1.0", "execution.shots=100"]
+    ps = train(apply_overrides(Config(), [*short, "train.grad=param-shift"]), tmp_path / "ps")
+    log = ps.log
+    assert list(log["shots"]) == [100 * e for e in log["circuit_evals"]]
+    spsa = ["train.grad=fd", "train.fd_mode=spsa", "train.spsa_samples=2"]
+    fd = train(apply_overrides(Config(), [*short, *spsa]), tmp_path / "fd", progress=False)
+    assert list(fd.log["shots"]) == [100 * e for e in fd.log["circuit_evals"]]
+    exact = train(apply_overrides(Config(), short[:3]), tmp_path / "exact", progress=False)
+    assert list(exact.log["shots"]) == [0, 0]
+    with pytest.raises(InputError, match="autograd cannot differentiate a sampled"):
+        train(apply_overrides(Config(), short), tmp_path / "refused", progress=False)
+    assert not (tmp_path / "refused").exists()
+
+
+def test_shots_on_the_command_line(default_agents, tmp_path, capsys):
+    agent = default_agents["runs"] / "quantum"
+    out = tmp_path / "sim"
+    args = ["simulate", "--agent", str(agent), "--no-video", "--duration", "5", "--out", str(out)]
+    assert main([*args, "--shots", "100"]) == 0
+    first = (out / "simulation_log.csv").read_bytes()
+    assert json.loads((out / "config.json").read_text())["execution"]["shots"] == 100
+    assert main([*args, "--shots", "100", "--overwrite"]) == 0
+    assert (out / "simulation_log.csv").read_bytes() == first  # seeded: byte for byte
+    assert main([*args, "--shots", "exact", "--overwrite"]) == 0
+    assert (out / "simulation_log.csv").read_bytes() != first
+    cmp = tmp_path / "cmp"
+    rows = ["--agents", str(agent), "--scenarios", "paper", "--shield", "off", "--duration", "5"]
+    assert main(["compare", *rows, "--shots", "100", "--out", str(cmp)]) == 0
+    table = (cmp / "comparison.md").read_text()
+    row = next(line for line in table.splitlines() if "[100 shots]" in line)
+    assert row.rstrip().endswith("| n/a |")
+    capsys.readouterr()
+    for bad in ("0", "-5", "ten", "1e3"):
+        with pytest.raises(SystemExit) as stop:
+            main([*args, "--shots", bad])
+        assert stop.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert "--shots: must be an integer in [1, 1e+09] or exact" in err and "\n" not in err
+    assert main(["train", "--shots", "10", "--episodes", "1", "--out", str(tmp_path / "t")]) == 2
+    assert "autograd cannot differentiate" in capsys.readouterr().err
+    assert not (tmp_path / "t").exists()

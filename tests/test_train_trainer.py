@@ -62,10 +62,19 @@ def _without_wall(path) -> pd.DataFrame:
 
 
 @pytest.mark.parametrize(
-    ("method", "region"), [("autograd", False), ("fd", False), ("autograd", True)]
+    ("method", "region", "shots"),
+    [
+        ("autograd", False, None),
+        ("fd", False, None),
+        ("autograd", True, None),
+        ("param-shift", False, 100),
+        ("fd", False, 100),
+    ],
 )
-def test_interrupt_then_resume_equals_an_uninterrupted_run(method, region, tmp_path) -> None:
-    extra = ['train.region={"samples": 64}'] if region else []
+def test_interrupt_then_resume_equals_an_uninterrupted_run(method, region, shots, tmp_path) -> None:
+    extra = ['train.region={"samples": 64}'] if region else ["train.region=null"]
+    if shots is not None:
+        extra.append(f"execution.shots={shots}")
     cfg = _cfg(f"train.grad={method}", "train.episodes=4", "train.fd_mode=spsa", *extra)
     train(cfg, tmp_path / "whole", progress=False)
 
