@@ -110,13 +110,29 @@ def _cmd_qasm(args: argparse.Namespace) -> int:
 
     from lqrl.quantum import VQC
 
-    if len(args.x) != args.qubits:
-        raise InputError(f"--x: expected {args.qubits} values (one per qubit), got {len(args.x)}")
+    if args.agent is not None:
+        from lqrl.agents import load_agent
+
+        policy, _ = load_agent(args.agent)
+        circuit = getattr(policy, "vqc", None)
+        if not isinstance(circuit, VQC):
+            raise InputError(f"--agent {args.agent}: a {type(policy).__name__} has no circuit")
+    else:
+        generator = torch.Generator().manual_seed(args.seed)
+        circuit = VQC(n_qubits=args.qubits, n_layers=args.layers, generator=generator)
+    if len(args.x) != circuit.n_qubits:
+        raise InputError(
+            f"--x: expected {circuit.n_qubits} values (one per qubit), got {len(args.x)}"
+        )
     if not all(math.isfinite(v) for v in args.x):
         raise InputError(f"--x: values must be finite numbers, got {args.x}")
-    generator = torch.Generator().manual_seed(args.seed)
-    circuit = VQC(n_qubits=args.qubits, n_layers=args.layers, generator=generator)
-    sys.stdout.write(circuit.to_qasm(torch.tensor(args.x), measure=args.measure))
+    text = circuit.to_qasm(torch.tensor(args.x), measure=args.measure)
+    if args.transpile:
+        from lqrl.quantum.hardware import transpile_qasm
+
+        done = transpile_qasm(text, circuit.spec.readout, args.optimization_level, args.seed)
+        text = f"// {done.summary()}\n{done.qasm}\n"
+    sys.stdout.write(text)
     return 0
 
 
@@ -629,11 +645,29 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=_cmd_demo)
 
     qasm = sub.add_parser("qasm", help="OpenQASM 2.0 of the policy circuit bound to one input")
-    qasm.add_argument("--x", type=float, nargs="+", required=True, help="inputs, one per qubit")
+    qasm.add_argument(
+        "--x",
+        type=float,
+        nargs="+",
+        required=True,
+        help="inputs, one per qubit (with --agent the state z, v_r, v_e [m, m/s, m/s])",
+    )
+    qasm.add_argument("--agent", help="a trained run (DIR or DIR/agent.pt): its circuit")
     qasm.add_argument("--qubits", type=_bounded(int, 1, MAX_QUBITS), default=3)
     qasm.add_argument("--layers", type=_bounded(int, 1, MAX_LAYERS), default=2)
     qasm.add_argument("--seed", type=_seed, default=0, help="seed of the random weights")
     qasm.add_argument("--measure", action="store_true", help="append a readout measurement")
+    qasm.add_argument(
+        "--transpile",
+        action="store_true",
+        help="transpile for a generic heavy-hex backend; print its depth and two-qubit gates",
+    )
+    qasm.add_argument(
+        "--optimization-level",
+        type=_bounded(int, 0, 3),
+        default=3,
+        help="qiskit's transpiler optimization level (default 3)",
+    )
     qasm.set_defaults(func=_cmd_qasm)
 
     ctl = sub.add_parser("controllers", help="the classical controllers' table on a scenario")
