@@ -419,6 +419,51 @@ def _box(text: str) -> Box:
         raise argparse.ArgumentTypeError(str(err).removeprefix("--box ")) from None
 
 
+def _cmd_robustness(args: argparse.Namespace) -> int:
+    from lqrl.agents import check_same_plant
+    from lqrl.compare import load_contenders
+    from lqrl.config import apply_overrides, load_config
+    from lqrl.files import open_run, write_json
+    from lqrl.robustness import (
+        doubling,
+        parse_noise_sweep,
+        parse_shots,
+        plot_robustness,
+        robustness_markdown,
+    )
+    from lqrl.robustness import robustness as sweep
+
+    sweeps = [parse_shots(args.shots)] if args.shots else []
+    sweeps += [parse_noise_sweep(args.noise_sweep, args.points)] if args.noise_sweep else []
+    if not sweeps:
+        raise InputError("robustness: give --shots, --noise-sweep or both")
+    check_outside(args.out, [args.config, args.agent])
+    (agent,) = load_contenders([args.agent])
+    if not hasattr(agent.controller, "vqc"):
+        raise InputError(f"--agent {args.agent}: robustness sweeps a circuit; this agent has none")
+    assert agent.trained is not None
+    cfg = (
+        apply_overrides(agent.trained, args.set)
+        if args.config is None
+        else load_config(args.config, args.set)
+    )
+    check_same_plant(f"--agent {args.agent}", agent.trained, cfg, "robustness")
+    with open_run(args.out, "robustness", overwrite=args.overwrite) as run:
+        table = sweep(agent, cfg, sweeps, args.seeds, args.duration)
+        text = robustness_markdown(table)
+        notes = [f"{s.axis}: paper's RMSE_z {doubling(table, s.axis)}" for s in sweeps]
+        with run.staged() as stage:
+            table.to_csv(stage.path / "robustness.csv", index=False)
+            (stage.path / "robustness.md").write_text(text + "\n" + "\n".join(notes) + "\n")
+            plot_robustness(table, stage.path / "robustness.png")
+            write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
+    print(text)
+    print("\n".join(notes))
+    names = ("robustness.csv", "robustness.md", "robustness.png", "config.json")
+    print("wrote " + ", ".join(str(Path(args.out) / n) for n in names), file=sys.stderr)
+    return 0
+
+
 def _cmd_verify(args: argparse.Namespace) -> int:
     import json
 
@@ -765,6 +810,34 @@ def build_parser() -> argparse.ArgumentParser:
     pm.add_argument("--config", help="JSON config file (default: the agent's own, else embedded)")
     pm.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     pm.set_defaults(func=_cmd_policy_map)
+
+    rob = sub.add_parser(
+        "robustness", help="an agent's closed loop against shots and noise, over seeds"
+    )
+    rob.add_argument("--agent", required=True, help="a trained quantum agent: DIR/agent.pt")
+    rob.add_argument(
+        "--shots", metavar="N,N,...", help="shot counts to sweep, e.g. 10,100,1000,10000,exact"
+    )
+    rob.add_argument(
+        "--noise-sweep",
+        metavar="CHANNEL=LO:HI",
+        help="one channel's strengths, e.g. depolarizing=0:0.1 (--points of them) or "
+        "depolarizing=0,0.01,0.05",
+    )
+    rob.add_argument(
+        "--points", type=_bounded(int, 2, 50), default=6, help="strengths of LO:HI (default 6)"
+    )
+    rob.add_argument(
+        "--seeds", type=_bounded(int, 1, 100), default=3, help="shot seeds per setting (default 3)"
+    )
+    rob.add_argument(
+        "--duration", type=_positive_float, help="seconds of every episode (default: each's)"
+    )
+    rob.add_argument("--out", default="runs/robustness", help="output folder")
+    rob.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
+    rob.add_argument("--config", help="JSON config file (default: the agent's)")
+    rob.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    rob.set_defaults(func=_cmd_robustness)
 
     ver = sub.add_parser(
         "verify", help="a sound certificate: the largest sublevel set where V's decrease holds"

@@ -63,6 +63,7 @@ KNOWN_FILES = {
     "compare": ("comparison.md", "comparison.csv", "comparison.png"),
     "policy-map": ("policy_map.png", "policy_map.csv", "config.json"),
     "verify": ("certificate.json", "certificate.png", "config.json"),
+    "robustness": ("robustness.csv", "robustness.md", "robustness.png", "config.json"),
     "baseline": (
         "model.zip",
         "obs_norm.json",

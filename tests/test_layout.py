@@ -23,6 +23,7 @@ LAYERS = (
     ("lqrl.train", "lqrl.baselines"),
     ("lqrl.sim",),
     ("lqrl.compare", "lqrl.demo"),
+    ("lqrl.robustness",),
     ("lqrl.cli", "lqrl.__main__"),
 )
 """Lowest first; a module may import its own layer and the ones below."""

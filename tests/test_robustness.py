@@ -1,0 +1,91 @@
+"""`lqrl robustness`: an agent's closed loop swept over shots and noise, with intervals over
+seeds; its exact row is the comparison's, its intervals Student's, its bad input one line."""
+
+import math
+
+import pandas as pd
+import pytest
+
+from lqrl.cli import main
+from lqrl.errors import InputError
+from lqrl.robustness import _interval, doubling, parse_noise_sweep, parse_shots
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def test_interval_is_students_t():
+    mean, lo, hi = _interval([1.0, 2.0, 3.0])
+    # t(0.975, 2) = 4.302653 (tables); sd = 1, n = 3.
+    half = 4.302653 / math.sqrt(3)
+    assert (mean, lo, hi) == pytest.approx((2.0, 2.0 - half, 2.0 + half), rel=1e-6)
+    assert _interval([0.5]) == (0.5, 0.5, 0.5)
+    assert _interval([0.5, 0.5]) == (0.5, 0.5, 0.5)
+
+
+def test_sweeps_parse_and_refuse():
+    assert parse_shots("10,1000,exact").values == (10, 1000, None)
+    sweep = parse_noise_sweep("depolarizing=0:0.1", points=6)
+    assert sweep.axis == "depolarizing"
+    assert sweep.values == pytest.approx((0.0, 0.02, 0.04, 0.06, 0.08, 0.1))
+    assert parse_noise_sweep("readout=0,0.05").values == (0.0, 0.05)
+    for text, message in (
+        ("bitflip=0:0.1", "with a channel of depolarizing"),
+        ("depolarizing=0.1:0", "LO < HI"),
+        ("depolarizing=0:2", r"in \[0, 1\]"),
+        ("depolarizing", "CHANNEL=LO:HI"),
+    ):
+        with pytest.raises(InputError, match=message):
+            parse_noise_sweep(text)
+    for text in ("0", "ten", "100,-1", "1e3"):
+        with pytest.raises(InputError, match="counts >= 1 or exact"):
+            parse_shots(text)
+
+
+def test_doubling_finds_the_first_setting():
+    rows = [("exact", 0.04), (10_000, 0.05), (1000, 0.07), (100, 0.2), (10, 0.5)]
+    table = pd.DataFrame(
+        {"axis": "shots", "value": v, "scenario": "paper", "figure": "rmse_z", "mean": m}
+        for v, m in rows
+    )
+    assert doubling(table, "shots").startswith("doubles at 100 (0.2 m")
+    assert doubling(table[~table.value.isin([100, 10])], "shots").startswith("does not double")
+
+
+def test_robustness_command(default_agents, tmp_path, capsys):
+    agent = str(default_agents["runs"] / "quantum")
+    out = tmp_path / "rob"
+    args = ["robustness", "--agent", agent, "--duration", "4", "--out", str(out)]
+    sweep = ["--shots", "50,exact", "--noise-sweep", "depolarizing=0,0.05", "--seeds", "3"]
+    assert main([*args, *sweep]) == 0
+    printed = capsys.readouterr().out
+    assert "shots: paper's RMSE_z" in printed and "depolarizing: paper's RMSE_z" in printed
+    table = pd.read_csv(out / "robustness.csv")
+    assert set(table.scenario) == {"paper", "hard-brake"}
+    sampled = table[(table.axis == "shots") & (table.value == "50")]
+    assert set(sampled.seeds) == {3}
+    assert bool(((sampled.lo <= sampled["mean"]) & (sampled["mean"] <= sampled.hi)).all())
+    exact = table[(table.axis == "shots") & (table.value == "exact")]
+    assert set(exact.seeds) == {1} and bool((exact.lo == exact.hi).all())
+    # The exact row is the comparison's, and the noise axis's 0 is the same closed loop.
+    cmp = tmp_path / "cmp"
+    flags = ["--scenarios", "paper", "--shield", "off", "--duration", "4", "--out", str(cmp)]
+    assert main(["compare", "--agents", agent, *flags]) == 0
+    rows = pd.read_csv(cmp / "comparison.csv")
+    ours = rows[rows.controller.str.startswith("LQRL")].iloc[0]
+    rmse = exact[(exact.scenario == "paper") & (exact.figure == "rmse_z")]["mean"].iloc[0]
+    assert rmse == pytest.approx(ours.rmse_z, rel=1e-12)
+    zero = table[(table.axis == "depolarizing") & (table.value == "0.0")]
+    noisy = table[(table.axis == "depolarizing") & (table.value == "0.05")]
+    assert list(zero["mean"]) == pytest.approx(list(exact["mean"]), rel=1e-12)
+    assert not (list(noisy["mean"]) == pytest.approx(list(zero["mean"])))
+    assert (out / "robustness.png").stat().st_size > 10_000
+    capsys.readouterr()
+    assert main([*args, "--overwrite"]) == 2
+    assert "give --shots, --noise-sweep or both" in capsys.readouterr().err
+    assert main([*args, "--overwrite", "--noise-sweep", "bitflip=0:1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--noise-sweep" in err and "\n" not in err
+    baseline = ["robustness", "--controller", "lqr"]
+    with pytest.raises(SystemExit) as stop:
+        main(baseline)
+    assert stop.value.code == 2
