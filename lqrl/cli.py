@@ -78,6 +78,11 @@ NOISE_HELP = (
     "depolarizing, amplitude_damping, phase_damping, readout), or exact"
 )
 
+BACKEND_HELP = (
+    "run the policy circuit on lqrl's engine or, to validate it, every circuit on Qiskit Aer "
+    "(needs --shots; slow)"
+)
+
 SHOTS_HELP = (
     "estimate every <Z> of the policy circuit from N measurements (seeded by "
     "execution.seed; in training, per update), or exact"
@@ -151,8 +156,10 @@ def _scenario_overrides(args: argparse.Namespace) -> list[str]:
 
 
 def _execution(args: argparse.Namespace) -> list[str]:
-    """The --set overrides of --noise and --shots, where given."""
-    return [v for v in (getattr(args, "noise", None), getattr(args, "shots", None)) if v]
+    """The --set overrides of --noise, --shots and --backend, where given."""
+    backend = getattr(args, "backend", None)
+    given = (getattr(args, "noise", None), getattr(args, "shots", None))
+    return [v for v in given if v] + ([f"execution.backend={backend}"] if backend else [])
 
 
 def _shots(text: str) -> str:
@@ -745,6 +752,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     sim.add_argument("--noise", type=_noise, metavar="SPEC", help=NOISE_HELP)
     sim.add_argument("--shots", type=_shots, metavar="N", help=SHOTS_HELP)
+    sim.add_argument("--backend", choices=("lqrl", "aer"), help=BACKEND_HELP)
     sim.set_defaults(func=_cmd_simulate)
 
     ana = sub.add_parser("analyze", help="Table I metrics of a simulation_log.csv")
@@ -786,6 +794,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     cmp.add_argument("--noise", type=_noise, metavar="SPEC", help=NOISE_HELP)
     cmp.add_argument("--shots", type=_shots, metavar="N", help=SHOTS_HELP)
+    cmp.add_argument("--backend", choices=("lqrl", "aer"), help=BACKEND_HELP)
     cmp.set_defaults(func=_cmd_compare)
 
     pm = sub.add_parser("policy-map", help="u over (z, v_r) at slices of v_e, beside the LQR's")

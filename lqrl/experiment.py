@@ -234,6 +234,7 @@ class Experiment:
         shots = self.config.execution.shots
         parts = [] if self.noise is None else [f"noise {self.noise.text()}"]
         parts += [] if shots is None else [f"{shots} shots"]
+        parts += ["on Qiskit Aer"] if self.config.execution.backend == "aer" else []
         return ", ".join(parts) or None
 
     def shot_generator(self) -> torch.Generator:
@@ -248,8 +249,16 @@ class Experiment:
             return controller
         own = copy.deepcopy(controller)
         own.vqc.noise = self.noise
-        shots = self.config.execution.shots
+        execution = self.config.execution
+        shots = execution.shots
         own.vqc.shots = None if shots is None else Shots(shots, self.shot_generator())
+        own.vqc.aer = None
+        if execution.backend == "aer":
+            from lqrl.quantum.aer import AerBackend
+
+            assert shots is not None
+            own.vqc.shots = None
+            own.vqc.aer = AerBackend(own.vqc.spec, shots, self.noise, self.shot_generator())
         return own
 
     def closed_loop(self, controller: Controller, shield: bool = False) -> ClosedLoop:

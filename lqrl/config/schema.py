@@ -496,13 +496,24 @@ class ExecutionConfig(_Section):
     measurements of the readout wire, `lqrl.quantum.shots`). It is not part of the policy: a
     trained agent runs under any execution, and `lqrl train` trains under the configured one.
     `seed` draws the shots of `simulate` and `compare`; training draws each update's from
-    (train.seed, episode), so a resumed run draws what an unbroken one would."""
+    (train.seed, episode), so a resumed run draws what an unbroken one would. `backend` "aer"
+    runs every control step's circuits on Qiskit Aer instead (`lqrl.quantum.aer`), to validate
+    the native engine; it does not train."""
 
     noise: NoiseConfig | None = Field(None, description="noise channels (None: exact)")
     shots: StrictInt | None = Field(
         None, ge=1, le=MAX_SHOTS, description="measurements per circuit (None: exact <Z>)"
     )
     seed: StrictInt = Field(0, ge=0, le=2**63 - 1, description="seed of the shots")
+    backend: Literal["lqrl", "aer"] = Field(
+        "lqrl", description="lqrl's engine, or every circuit on Qiskit Aer (needs shots)"
+    )
+
+    @model_validator(mode="after")
+    def _aer_samples(self) -> ExecutionConfig:
+        if self.backend == "aer" and self.shots is None:
+            raise ValueError("backend=aer samples every circuit: set execution.shots too")
+        return self
 
 
 class Config(_Section):

@@ -15,6 +15,7 @@ from lqrl.quantum import noise as noisy
 from lqrl.quantum import shots as sampling
 from lqrl.quantum import statevector as sv
 from lqrl.quantum.gates import complex_dtype, real_dtype
+from lqrl.quantum.gradients import Evaluator
 
 
 class DiffMethod(StrEnum):
@@ -113,6 +114,7 @@ class VQC(nn.Module):
         self.diff_method = DiffMethod(diff_method)
         self.noise = None if noise is None or noise.noiseless else noise
         self.shots = None if shots is None else sampling.Shots(shots, shot_generator)
+        self.aer: Evaluator | None = None
         self.fuse = fuse
         self.fd_step = fd_step
         self.encoding_scale = float(encoding_scale)
@@ -145,8 +147,14 @@ class VQC(nn.Module):
         return phi.unsqueeze(-2).expand(*phi.shape[:-1], self.spec.encoding_repeats, self.n_qubits)
 
     def forward(self, x: Tensor) -> Tensor:
-        """<Z_readout> [*b] for inputs x [*b, n], differentiable by `diff_method`."""
+        """<Z_readout> [*b] for inputs x [*b, n], differentiable by `diff_method`; with `aer`
+        (an evaluator such as `lqrl.quantum.aer.AerBackend`) that backend's estimates, not
+        differentiable."""
         phi = self.encode(x)
+        if self.aer is not None:
+            if torch.is_grad_enabled() and (phi.requires_grad or self.weights.requires_grad):
+                raise ValueError("the aer backend runs circuits forward only; use no_grad")
+            return self.aer(phi.detach(), self.weights.detach())
         if self.noise is not None:
             evaluate = partial(noisy.expval_noisy, self.spec, noise=self.noise)
         else:

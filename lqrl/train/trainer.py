@@ -159,6 +159,11 @@ class _Training:
             raise InputError(
                 "train.grad=param-shift differentiates a circuit; policy.kind=mlp has none"
             )
+        if cfg.execution.backend == "aer":
+            raise InputError(
+                "execution.backend=aer is for validation runs (simulate, compare, robustness); "
+                "train on lqrl's engine (execution.backend=lqrl), shots and noise included"
+            )
         if tc.grad == GradMethod.AUTOGRAD and cfg.execution.shots is not None:
             raise InputError(
                 "train.grad=autograd cannot differentiate a sampled <Z> (execution.shots); "
