@@ -648,6 +648,11 @@ def _cmd_gradcheck(args: argparse.Namespace) -> int:
     from lqrl.train import Objective, compare_methods
 
     cfg = _training_setup(args, [f"train.seed={args.seed}"] if args.seed is not None else [])
+    if cfg.execution.shots is not None or cfg.execution.backend != "lqrl":
+        raise InputError(
+            "gradcheck compares the exact gradients; leave execution.shots and "
+            "execution.backend unset (train --grad param-shift --shots N trains under shots)"
+        )
     # The training episodes, cut to --steps.
     short = update_config(
         cfg, {"train": {"duration": args.steps * cfg.plant.dt}}, source="gradcheck --steps"

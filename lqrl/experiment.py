@@ -213,8 +213,6 @@ class Experiment:
             dtype=dtype,
             generator=generator,
             noise=self.noise,
-            shots=self.config.execution.shots,
-            shot_generator=self.shot_generator(),
             overshoot=pol.head_overshoot,
         )
 

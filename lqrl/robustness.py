@@ -148,6 +148,9 @@ def robustness(
                             per_seed.setdefault((row["scenario"], key), []).append(row[key])
             for (scenario, key), values in per_seed.items():
                 mean, lo, hi = _interval(values)
+                # The interval of a figure that cannot leave [0, 1] (shares) or [0, inf).
+                top = 1.0 if key in ("decrease_certified", "shield_share") else math.inf
+                lo, hi = max(lo, 0.0), min(hi, top)
                 rows.append(
                     {
                         "axis": sweep.axis,

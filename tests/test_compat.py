@@ -100,3 +100,6 @@ def test_a_0_3_agent_keeps_its_squashing_and_training(tmp_path) -> None:
     today = config_from_dict({"policy": {"kind": "quantum"}})
     assert today.policy.head_overshoot == 0.1 and today.train.region is not None
     assert config_from_dict({"policy": {"kind": "mlp"}}).policy.head_overshoot == 0.0
+    # Every section named, but not as 0.3 dumped them: today's defaults too.
+    sections = config_from_dict({name: {} for name in json.loads(OLD.read_text())})
+    assert sections.policy.head_overshoot == 0.1 and sections.train.region is not None

@@ -110,6 +110,8 @@ def test_training_under_shots_counts_them(tmp_path):
     spsa = ["train.grad=fd", "train.fd_mode=spsa", "train.spsa_samples=2"]
     fd = train(apply_overrides(Config(), [*short, *spsa]), tmp_path / "fd", progress=False)
     assert list(fd.log["shots"]) == [100 * e for e in fd.log["circuit_evals"]]
+    loaded, saved = load_agent(tmp_path / "ps")
+    assert saved.execution.shots == 100 and loaded.vqc.shots is None  # execution, not policy
     exact = train(apply_overrides(Config(), short[:3]), tmp_path / "exact", progress=False)
     assert list(exact.log["shots"]) == [0, 0]
     with pytest.raises(InputError, match="autograd cannot differentiate a sampled"):
@@ -143,4 +145,6 @@ def test_shots_on_the_command_line(default_agents, tmp_path, capsys):
         assert "--shots: must be an integer in [1, 1e+09] or exact" in err and "\n" not in err
     assert main(["train", "--shots", "10", "--episodes", "1", "--out", str(tmp_path / "t")]) == 2
     assert "autograd cannot differentiate" in capsys.readouterr().err
+    assert main(["gradcheck", "--set", "execution.shots=10"]) == 2
+    assert "gradcheck compares the exact gradients" in capsys.readouterr().err
     assert not (tmp_path / "t").exists()

@@ -39,8 +39,9 @@ def upgrade(data: Mapping[str, Any]) -> Mapping[str, Any]:
     Written by lqrl 0.1 (every section present, a shield section without `ego_decel`): the
     shield braked no harder than plant.u_min and enforced the Lyapunov decrease, training had
     no scenario mixture and no barrier term. Written before 0.4 (every 0.1 section present, a
-    policy section without `overshoot`): eq. 15's squashing as it stands, and no region term
-    unless the config names one. Anything else is returned as it is."""
+    policy section of exactly 0.3's fields, so without `overshoot`): eq. 15's squashing as it
+    stands, and no region term unless the config names one. Anything else is returned as it
+    is."""
     data = _before_0_4(data)
     shield = (
         data.get("lyapunov", {}).get("shield") if isinstance(data.get("lyapunov"), dict) else None
@@ -59,10 +60,27 @@ def upgrade(data: Mapping[str, Any]) -> Mapping[str, Any]:
     )
 
 
+POLICY_0_3 = (
+    "kind",
+    "input_scale",
+    "n_layers",
+    "entangler",
+    "encoding_scale",
+    "init",
+    "init_spread",
+    "s0",
+    "b0",
+    "hidden",
+    "mlp_init_gain",
+)
+"""Every field of the policy section as lqrl 0.1 to 0.3 wrote it (a dump, not a hand-written
+section, which takes today's defaults)."""
+
+
 def _before_0_4(data: Mapping[str, Any]) -> Mapping[str, Any]:
     policy, train = data.get("policy"), data.get("train")
     whole = set(SECTIONS_0_1) <= set(data)
-    if not whole or not isinstance(policy, dict) or "overshoot" in policy:
+    if not whole or not isinstance(policy, dict) or set(policy) != set(POLICY_0_3):
         return data
     changes: dict[str, Any] = {"policy": {"overshoot": 0.0}}
     if isinstance(train, dict) and "region" not in train:

@@ -62,9 +62,15 @@ def transpile_qasm(
     if optimization_level not in range(4):
         raise InputError(f"optimization level must be 0-3, got {optimization_level}")
     coupling = CouplingMap.from_heavy_hex(HEAVY_HEX_DISTANCE)
+    logical = qasm2.loads(text)
+    if logical.num_qubits > coupling.size():
+        raise InputError(
+            f"--transpile: the circuit has {logical.num_qubits} qubits; the heavy-hex backend "
+            f"has {coupling.size()}"
+        )
     backend = GenericBackendV2(num_qubits=coupling.size(), coupling_map=coupling, seed=seed)
     circuit = transpile(
-        qasm2.loads(text),
+        logical,
         backend=backend,
         optimization_level=optimization_level,
         seed_transpiler=seed,

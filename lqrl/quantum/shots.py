@@ -35,9 +35,10 @@ def estimate_expval(expval: Tensor, shots: int, generator: torch.Generator | Non
     """A `shots`-shot estimate of each <Z> in `expval` [*b] (not differentiable): 2 n0 / N - 1,
     n0 ~ Binomial(N, (1 + <Z>) / 2), in expval's dtype."""
     check_shots(shots)
-    p0 = (0.5 * (1.0 + expval.detach())).clamp(0.0, 1.0)
+    # Drawn on the CPU, so one seed gives the same shots on any device.
+    p0 = (0.5 * (1.0 + expval.detach())).clamp(0.0, 1.0).cpu()
     n0 = torch.binomial(torch.full_like(p0, float(shots)), p0, generator=generator)
-    return 2.0 * n0 / shots - 1.0
+    return (2.0 * n0 / shots - 1.0).to(expval.device)
 
 
 def standard_error(expval: Tensor, shots: int) -> Tensor:

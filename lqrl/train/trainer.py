@@ -48,8 +48,9 @@ from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.files import KNOWN_FILES, RunFolder, open_run, write_together
 from lqrl.limits import check_rollout
-from lqrl.policies import LearnedPolicy
+from lqrl.policies import LearnedPolicy, QuantumPolicy
 from lqrl.quantum import DiffMethod
+from lqrl.quantum.shots import Shots
 from lqrl.results import evaluate, measure
 from lqrl.train.gradients import gradient
 from lqrl.train.objective import Objective, RegionPenalty
@@ -167,7 +168,8 @@ class _Training:
         if tc.grad == GradMethod.AUTOGRAD and cfg.execution.shots is not None:
             raise InputError(
                 "train.grad=autograd cannot differentiate a sampled <Z> (execution.shots); "
-                "train with --grad param-shift or --grad fd (--fd-mode spsa), as a device would"
+                "train with --grad param-shift, or --grad fd --fd-mode spsa with a step above the "
+                "shot noise (e.g. --set train.fd_step=0.05), as a device would"
             )
         self.cfg, self.device, self.dtype = cfg, device, DTYPES[tc.dtype]
         self.experiment = Experiment(cfg)
@@ -180,6 +182,9 @@ class _Training:
         self.generator = torch.Generator().manual_seed(tc.seed)
         circuit = DiffMethod(tc.grad.value) if tc.grad != GradMethod.FD else DiffMethod.AUTOGRAD
         self.policy = self.experiment.policy(circuit, self.dtype, self.generator).to(device)
+        if cfg.execution.shots is not None and isinstance(self.policy, QuantumPolicy):
+            # Drawn per update (`reseed_shots`); a policy loaded later is the exact circuit's.
+            self.policy.vqc.shots = Shots(cfg.execution.shots)
         rows = 1
         if tc.grad == GradMethod.FD:
             rows += 2 * (self.policy.n_params if tc.fd_mode == "central" else tc.spsa_samples)

@@ -313,10 +313,11 @@ class ClosedLoop:
             # The enclosures hold the weights in float64; so does the exact evaluation, so
             # that both are of one function.
             controller = copy.deepcopy(controller).to(F64)
-        if getattr(getattr(controller, "vqc", None), "shots", None) is not None:
+        vqc = getattr(controller, "vqc", None)
+        if vqc is not None and (vqc.shots is not None or vqc.aer is not None):
             # The certificate is of the circuit's expectation, which finite shots estimate.
             controller = copy.deepcopy(controller)
-            controller.vqc.shots = None
+            controller.vqc.shots = controller.vqc.aer = None
         return cls(controller, enclosure(controller), u_min, u_max, shield)
 
     def point(self, x: Tensor) -> Tensor:

@@ -70,6 +70,18 @@ def test_aer_closed_loop_agrees_with_the_native_shot_path(default_agents) -> Non
     assert math.isfinite(float(spread.sum())) and float(spread.min()) > 0
 
 
+def test_the_certificate_and_its_counterexamples_use_the_exact_circuit(default_agents) -> None:
+    policy, _ = default_agents["quantum"]
+    cfg = apply_overrides(Config(), ["execution.shots=10", "execution.backend=aer"])
+    experiment = Experiment(cfg)
+    run = experiment.executed(policy)
+    assert run.vqc.aer is not None
+    loop = experiment.closed_loop(run)
+    x = torch.tensor([[0.3, -0.2, 20.0], [-0.5, 0.4, 10.0]], dtype=torch.float64)
+    exact = Experiment(Config()).closed_loop(policy).point(x)
+    assert torch.equal(loop.point(x), exact) and torch.equal(loop.point(x), exact)
+
+
 def test_aer_backend_needs_shots_and_does_not_train(tmp_path) -> None:
     with pytest.raises(InputError, match="backend=aer samples every circuit"):
         apply_overrides(Config(), ["execution.backend=aer"])

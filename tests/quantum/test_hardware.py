@@ -42,3 +42,7 @@ def test_qasm_transpile_on_the_command_line(default_agents, capsys) -> None:
     with pytest.raises(SystemExit) as stop:
         main(["qasm", "--x", "0", "0", "0", "--transpile", "--optimization-level", "4"])
     assert stop.value.code == 2
+    capsys.readouterr()
+    wide = ["qasm", "--qubits", "20", "--x", *["0"] * 20, "--transpile"]
+    assert main(wide) == 2
+    assert "has 20 qubits; the heavy-hex backend has 19" in capsys.readouterr().err
