@@ -308,6 +308,9 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         compare,
         load_contenders,
         parse_scenarios,
+        seed_groups,
+        seed_markdown,
+        seed_statistics,
         write_comparison,
     )
     from lqrl.config import load_config
@@ -330,9 +333,14 @@ def _cmd_compare(args: argparse.Namespace) -> int:
             episodes=args.episodes,
             duration=args.duration,
         )
+        seed_rows = seed_statistics(rows, seed_groups(contenders))
         with run.staged() as stage:
-            names = [path.name for path in write_comparison(rows, stage.path).values()]
+            written = write_comparison(rows, stage.path, seed_rows)
+            names = [path.name for path in written.values()]
     print(markdown(rows, COLUMNS))
+    if seed_rows:
+        print("\nOver seeds (interquartile mean, 95% bootstrap interval):\n")
+        print(seed_markdown(seed_rows))
     print("wrote " + ", ".join(str(Path(args.out) / name) for name in names), file=sys.stderr)
     return 0
 

@@ -20,6 +20,7 @@ from lqrl.experiment import Experiment
 from lqrl.files import atomic_path, open_run
 from lqrl.policies import LearnedPolicy, MLPPolicy
 from lqrl.results import frame, markdown, measure, plot_comparison
+from lqrl.results.statistics import iqm_interval
 
 __all__ = [
     "COLUMNS",
@@ -314,10 +315,93 @@ def _verified(
 OUTPUTS = {kind: f"comparison.{kind}" for kind in ("md", "csv", "png")}
 """The files of a comparison, by kind."""
 
+SEED_OUTPUTS = {kind: f"comparison_seeds.{kind}" for kind in ("md", "csv")}
+"""The files of the statistics over seeds, written where agents differ only by their seed."""
 
-def write_comparison(rows: Sequence[Mapping[str, Any]], folder: str | Path) -> dict[str, Path]:
+SEED_FIGURES = ("rmse_z", "return", "collisions", "decrease_certified")
+"""The figures reported over seeds."""
+
+
+def seed_groups(contenders: Sequence[Contender]) -> dict[str, list[str]]:
+    """Learned agents whose training configs differ only in train.seed, two or more: a group
+    label ("LQRL quantum, certified V, autograd (10 seeds)") -> its members' labels."""
+    groups: dict[str, list[Contender]] = {}
+    for contender in contenders:
+        if contender.trained is None or not isinstance(contender.controller, LearnedPolicy):
+            continue
+        key = update_config(contender.trained, {"train": {"seed": 0}}).model_dump_json()
+        groups.setdefault(key, []).append(contender)
+    out: dict[str, list[str]] = {}
+    for members in groups.values():
+        if len(members) > 1:
+            stem = members[0].label.rsplit(" (", 1)[0]
+            out[f"{stem} ({len(members)} seeds)"] = [m.label for m in members]
+    return out
+
+
+def seed_statistics(
+    rows: Sequence[Mapping[str, Any]], groups: Mapping[str, Sequence[str]]
+) -> list[dict[str, Any]]:
+    """Per group, scenario and row variant (shielded, executed under noise or shots): the IQM
+    of each of `SEED_FIGURES` over the members and its 95% bootstrap interval
+    (`lqrl.results.statistics`). Keys: scenario, controller, seeds, then FIGURE, FIGURE_lo,
+    FIGURE_hi for each figure."""
+    out = []
+    for label, members in groups.items():
+        cells: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
+        for row in rows:
+            member = next((m for m in members if str(row["controller"]).startswith(m)), None)
+            if member is not None:
+                variant = str(row["controller"])[len(member) :]
+                cells.setdefault((row["scenario"], variant), []).append(row)
+        for (scenario, variant), found in cells.items():
+            entry: dict[str, Any] = {
+                "scenario": scenario,
+                "controller": label + variant,
+                "seeds": len(found),
+            }
+            for key in SEED_FIGURES:
+                centre, low, high = iqm_interval([float(r[key]) for r in found])
+                entry |= {key: centre, f"{key}_lo": low, f"{key}_hi": high}
+            out.append(entry)
+    return out
+
+
+def seed_markdown(stats_rows: Sequence[Mapping[str, Any]]) -> str:
+    """The statistics over seeds as a Markdown table: IQM [95% interval] per figure."""
+    titles = {
+        "rmse_z": "RMSE_z [m]",
+        "return": "return",
+        "collisions": "collisions",
+        "decrease_certified": "decrease (certified V)",
+    }
+    head = "| scenario | controller | seeds | " + " | ".join(
+        f"{titles[k]}: IQM [95% CI]" for k in SEED_FIGURES
+    )
+    lines = [head + " |", "|---|---|---:|" + "---:|" * len(SEED_FIGURES)]
+    for row in stats_rows:
+        cells = []
+        for key in SEED_FIGURES:
+            fmt = "{:.1%}" if key == "decrease_certified" else "{:.4g}"
+            values = (row[key], row[f"{key}_lo"], row[f"{key}_hi"])
+            centre, low, high = (fmt.format(v) for v in values)
+            cells.append(f"{centre} [{low}, {high}]")
+        lines.append(
+            f"| {row['scenario']} | {row['controller']} | {row['seeds']} | "
+            + " | ".join(cells)
+            + " |"
+        )
+    return "\n".join(lines)
+
+
+def write_comparison(
+    rows: Sequence[Mapping[str, Any]],
+    folder: str | Path,
+    seed_rows: Sequence[Mapping[str, Any]] = (),
+) -> dict[str, Path]:
     """Write `OUTPUTS` (the Markdown table, the CSV and the bar plot) into `folder`, each
-    atomically; returns their paths by kind."""
+    atomically, and `SEED_OUTPUTS` where there are `seed_rows` (`seed_statistics`); returns
+    their paths by kind ("seeds_md", "seeds_csv" for the latter)."""
     folder = Path(folder)
     paths = {kind: folder / name for kind, name in OUTPUTS.items()}
     with atomic_path(paths["md"]) as tmp:
@@ -325,6 +409,12 @@ def write_comparison(rows: Sequence[Mapping[str, Any]], folder: str | Path) -> d
     with atomic_path(paths["csv"]) as tmp:
         frame(rows, COLUMNS).to_csv(tmp, index=False)
     plot_comparison(rows, paths["png"], PLOT_KEYS)
+    if seed_rows:
+        paths |= {f"seeds_{kind}": folder / name for kind, name in SEED_OUTPUTS.items()}
+        with atomic_path(paths["seeds_md"]) as tmp:
+            tmp.write_text(seed_markdown(seed_rows) + "\n", encoding="utf-8")
+        with atomic_path(paths["seeds_csv"]) as tmp:
+            pd.DataFrame(list(seed_rows)).to_csv(tmp, index=False)
     return paths
 
 
