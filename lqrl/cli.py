@@ -453,6 +453,8 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     if not sweeps:
         raise InputError("robustness: give --shots, --noise-sweep or both")
     check_outside(args.out, [args.config, args.agent])
+    if not Path(args.agent).exists():
+        raise InputError(f"--agent {args.agent}: no such run directory or agent.pt")
     (agent,) = load_contenders([args.agent])
     if not hasattr(agent.controller, "vqc"):
         raise InputError(f"--agent {args.agent}: robustness sweeps a circuit; this agent has none")

@@ -85,6 +85,9 @@ def test_robustness_command(default_agents, tmp_path, capsys):
     assert main([*args, "--overwrite", "--noise-sweep", "bitflip=0:1"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--noise-sweep" in err and "\n" not in err
+    missing = ["robustness", "--agent", str(tmp_path / "none"), "--shots", "10"]
+    assert main([*missing, "--out", str(tmp_path / "r2")]) == 2
+    assert "--agent " in capsys.readouterr().err
     baseline = ["robustness", "--controller", "lqr"]
     with pytest.raises(SystemExit) as stop:
         main(baseline)
