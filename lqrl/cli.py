@@ -165,18 +165,15 @@ def _execution(args: argparse.Namespace) -> list[str]:
 def _shots(text: str) -> str:
     """--shots: a count N >= 1 or 'exact', as the --set of execution.shots."""
     from lqrl.limits import MAX_SHOTS
+    from lqrl.quantum.shots import shot_count
 
-    if text.strip() in ("exact", "none"):
-        return "execution.shots=null"
     try:
-        shots = int(text)
+        shots = shot_count(text)
     except ValueError:
-        shots = 0
-    if not 1 <= shots <= MAX_SHOTS or str(shots) != text.strip():
         raise argparse.ArgumentTypeError(
             f"must be an integer in [1, {MAX_SHOTS:.0e}] or exact, got {text!r}"
-        )
-    return f"execution.shots={shots}"
+        ) from None
+    return f"execution.shots={'null' if shots is None else shots}"
 
 
 def _noise(text: str) -> str:

@@ -299,9 +299,7 @@ def _verified(
     for contender in contenders:
         controller = experiment.executed(contender.controller)
         vqc = getattr(controller, "vqc", None)
-        device_like = vqc is not None and (
-            vqc.noise is not None or vqc.shots is not None or vqc.aer is not None
-        )
+        device_like = vqc is not None and (vqc.noise is not None or vqc.sampled)
         for on in settings:
             if device_like or not isinstance(controller, MemorylessController):
                 out[contender.label, on] = None

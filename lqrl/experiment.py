@@ -248,15 +248,15 @@ class Experiment:
         own = copy.deepcopy(controller)
         own.vqc.noise = self.noise
         execution = self.config.execution
-        shots = execution.shots
-        own.vqc.shots = None if shots is None else Shots(shots, self.shot_generator())
-        own.vqc.aer = None
-        if execution.backend == "aer":
+        own.vqc.shots = own.vqc.aer = None
+        if execution.shots is not None and execution.backend == "aer":
             from lqrl.quantum.aer import AerBackend
 
-            assert shots is not None
-            own.vqc.shots = None
-            own.vqc.aer = AerBackend(own.vqc.spec, shots, self.noise, self.shot_generator())
+            own.vqc.aer = AerBackend(
+                own.vqc.spec, execution.shots, self.noise, self.shot_generator()
+            )
+        elif execution.shots is not None:
+            own.vqc.shots = Shots(execution.shots, self.shot_generator())
         return own
 
     def closed_loop(self, controller: Controller, shield: bool = False) -> ClosedLoop:

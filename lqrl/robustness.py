@@ -23,6 +23,7 @@ from lqrl.compare import Contender, compare
 from lqrl.config import Config, update_config
 from lqrl.errors import InputError
 from lqrl.quantum.noise import CHANNELS
+from lqrl.quantum.shots import shot_count
 
 __all__ = [
     "FIGURES",
@@ -57,15 +58,13 @@ class Sweep:
 def parse_shots(text: str) -> Sweep:
     """'10,100,1000,exact' -> the shots axis; counts are integers >= 1."""
     values: list[int | None] = []
-    for part in (p.strip() for p in text.split(",")):
-        if part in ("exact", "none"):
-            values.append(None)
-        elif part.isdigit() and int(part) >= 1:
-            values.append(int(part))
-        else:
+    for part in text.split(","):
+        try:
+            values.append(shot_count(part))
+        except ValueError:
             raise InputError(
-                f"--shots: expected comma-separated counts >= 1 or exact, got {part!r}"
-            )
+                f"--shots: expected comma-separated counts >= 1 or exact, got {part.strip()!r}"
+            ) from None
     return Sweep("shots", tuple(values))
 
 

@@ -18,7 +18,14 @@ from torch import Tensor
 
 from lqrl.limits import MAX_SHOTS
 
-__all__ = ["MAX_SHOTS", "Shots", "check_shots", "estimate_expval", "standard_error"]
+__all__ = [
+    "MAX_SHOTS",
+    "Shots",
+    "check_shots",
+    "estimate_expval",
+    "shot_count",
+    "standard_error",
+]
 
 
 Evaluator = Callable[[Tensor, Tensor], Tensor]
@@ -29,6 +36,16 @@ def check_shots(shots: object) -> int:
     if isinstance(shots, bool) or not isinstance(shots, int) or not 1 <= shots <= MAX_SHOTS:
         raise ValueError(f"shots must be an integer in [1, {MAX_SHOTS:.0e}], got {shots!r}")
     return shots
+
+
+def shot_count(text: str) -> int | None:
+    """'1000' -> 1000, 'exact' (or 'none') -> None; anything else is a ValueError."""
+    text = text.strip()
+    if text in ("exact", "none"):
+        return None
+    if not text.isdigit():
+        raise ValueError(f"shots must be an integer in [1, {MAX_SHOTS:.0e}], got {text!r}")
+    return check_shots(int(text))
 
 
 def estimate_expval(expval: Tensor, shots: int, generator: torch.Generator | None = None) -> Tensor:

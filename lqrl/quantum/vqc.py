@@ -128,6 +128,11 @@ class VQC(nn.Module):
         return self.spec.n_qubits
 
     @property
+    def sampled(self) -> bool:
+        """Whether forward returns estimates from shots (`shots` or `aer`), not <Z> itself."""
+        return self.shots is not None or self.aer is not None
+
+    @property
     def uses_fused(self) -> bool:
         """Whether forward evaluates with the fused observable."""
         if self.fuse is not None:

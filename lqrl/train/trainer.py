@@ -141,13 +141,13 @@ SHOT_SEED_OFFSET = 2**62
 def _exact_circuit(policy: LearnedPolicy) -> Iterator[None]:
     """The policy's circuit without `execution.shots` inside the block."""
     vqc = getattr(policy, "vqc", None)
-    shots = getattr(vqc, "shots", None)
-    if shots is not None:
+    shots = None if vqc is None else vqc.shots
+    if vqc is not None:
         vqc.shots = None
     try:
         yield
     finally:
-        if shots is not None:
+        if vqc is not None:
             vqc.shots = shots
 
 
@@ -182,9 +182,10 @@ class _Training:
         self.generator = torch.Generator().manual_seed(tc.seed)
         circuit = DiffMethod(tc.grad.value) if tc.grad != GradMethod.FD else DiffMethod.AUTOGRAD
         self.policy = self.experiment.policy(circuit, self.dtype, self.generator).to(device)
+        self.shots: Shots | None = None
         if cfg.execution.shots is not None and isinstance(self.policy, QuantumPolicy):
             # Drawn per update (`reseed_shots`); a policy loaded later is the exact circuit's.
-            self.policy.vqc.shots = Shots(cfg.execution.shots)
+            self.shots = self.policy.vqc.shots = Shots(cfg.execution.shots)
         rows = 1
         if tc.grad == GradMethod.FD:
             rows += 2 * (self.policy.n_params if tc.fd_mode == "central" else tc.spsa_samples)
@@ -232,16 +233,14 @@ class _Training:
     def reseed_shots(self, episode: int) -> None:
         """Under `execution.shots`, draw update `episode`'s shots from a generator of (seed,
         episode) alone, like the region term's states."""
-        shots = getattr(getattr(self.policy, "vqc", None), "shots", None)
-        if shots is not None:
+        if self.shots is not None:
             seed = (self._update_seed(episode) + SHOT_SEED_OFFSET) % 2**63
-            shots.generator = torch.Generator().manual_seed(seed)
+            self.shots.generator = torch.Generator().manual_seed(seed)
 
     @property
     def shots_spent(self) -> int:
         """Shots drawn by this run, earlier sessions of a resumed run included."""
-        shots = getattr(getattr(self.policy, "vqc", None), "shots", None)
-        return self.shots_before + (0 if shots is None else shots.spent)
+        return self.shots_before + (0 if self.shots is None else self.shots.spent)
 
     def objective_for_update(self, episode: int) -> Objective:
         """The objective of update `episode` (from 0): with `train.region`, its states drawn

@@ -313,8 +313,7 @@ class ClosedLoop:
             # The enclosures hold the weights in float64; so does the exact evaluation, so
             # that both are of one function.
             controller = copy.deepcopy(controller).to(F64)
-        vqc = getattr(controller, "vqc", None)
-        if vqc is not None and (vqc.shots is not None or vqc.aer is not None):
+        if getattr(getattr(controller, "vqc", None), "sampled", False):
             # The certificate is of the circuit's expectation, which finite shots estimate.
             controller = copy.deepcopy(controller)
             controller.vqc.shots = controller.vqc.aer = None
