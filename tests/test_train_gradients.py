@@ -161,7 +161,7 @@ def test_fd_is_one_batched_rollout_and_spsa_points_uphill() -> None:
 def test_circuit_evaluations_are_counted(method, monkeypatch) -> None:
     objective, policy, x0, lead = _setup(steps=10, batch=3)
     rows = []
-    for name in ("expval_fused", "expval_gates"):
+    for name in ("expval_fused", "expval_gates", "expval_observable"):
         real = getattr(circuit, name)
 
         def counting(spec, phi, weights, real=real):

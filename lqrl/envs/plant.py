@@ -13,7 +13,7 @@ stopped at 0 and its effective a_l is logged; the ego's speed is floored at 0), 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import torch
 from torch import Tensor
@@ -21,7 +21,7 @@ from torch import Tensor
 from lqrl.envs.dynamics import ErrorDynamics
 from lqrl.envs.reward import Reward
 
-__all__ = ["Filtered", "LyapunovFunction", "Plant", "PlantState", "SafetyFilter", "StepLog"]
+__all__ = ["Filtered", "LyapunovFunction", "Move", "Plant", "PlantState", "SafetyFilter", "StepLog"]
 
 
 class LyapunovFunction(Protocol):
@@ -90,6 +90,25 @@ class StepLog:
     shield_emergency: Tensor
 
 
+class Move(NamedTuple):
+    """What one step applied (`Plant.advance`), tensors [B] or [T, B]: the state x [..., 3]
+    the control was applied in, the gap d [m] and lead speed v_l [m/s] there, the applied u and
+    the control before it u_prev [m/s^2], the effective lead acceleration a_l [m/s^2], whether
+    the step counted, the collision flag after it and the shield's flags (`StepLog`)."""
+
+    x: Tensor
+    d: Tensor
+    v_l: Tensor
+    u: Tensor
+    u_prev: Tensor
+    a_l: Tensor
+    alive: Tensor
+    collided: Tensor
+    shield_active: Tensor
+    shield_feasible: Tensor
+    shield_emergency: Tensor
+
+
 @dataclass(frozen=True)
 class Plant:
     """The plant of eq. 1-4 at time step dt [s] with the comfort limits u_min, u_max [m/s^2]
@@ -137,10 +156,27 @@ class Plant:
         `a_l` is the lead's acceleration over the step; a replayed lead gives its next speed
         `v_l_next` instead of integrating a_l. `valid` marks episodes still inside their profile.
         A vehicle cutting in during the step leaves the share `cut` of the gap and changes the
-        lead's speed by `jump` [m/s] (`lqrl.envs.scenarios.Drawn`).
+        lead's speed by `jump` [m/s] (`lqrl.envs.scenarios.Drawn`). The step is `advance`
+        followed by `book`.
         """
+        move, nxt = self.advance(s, self.observe(s), u_raw, a_l, v_l_next, valid, cut, jump)
+        return self.book(move, valid), nxt
+
+    def advance(
+        self,
+        s: PlantState,
+        x: Tensor,
+        u_raw: Tensor,
+        a_l: Tensor,
+        v_l_next: Tensor | None = None,
+        valid: Tensor | None = None,
+        cut: Tensor | None = None,
+        jump: Tensor | None = None,
+    ) -> tuple[Move, PlantState]:
+        """The recursion of one step (`step`'s arguments; x = `observe(s)`): what was applied
+        in state s and the next state. Nothing here depends on the reward or the candidate,
+        so a rollout can `book` all its steps at once."""
         dt, model = self.dt, self.dynamics
-        x = self.observe(s)
         alive = ~s.collided if valid is None else ~s.collided & valid
         u = torch.clamp(u_raw, self.u_min, self.u_max)
         if v_l_next is None:
@@ -158,15 +194,6 @@ class Plant:
             d_next = d_next * cut
         if jump is not None:
             v_l_next = torch.clamp(v_l_next + jump, min=0.0)
-
-        z = x[..., 0]
-        r = self.reward(z, u, s.u_prev)
-        frozen = torch.full_like(r, -self.reward.collision_penalty)
-        if valid is not None:
-            frozen = torch.where(valid, frozen, torch.zeros_like(r))
-        value = self.candidate.value(x)
-        derivative = self.candidate.derivative(x, u, a_l)
-        penalty = self.candidate.penalty_of(value, derivative, a_l)
         collided = s.collided | (alive & (d_next <= 0))
         nxt = replace(
             s,
@@ -176,12 +203,29 @@ class Plant:
             u_prev=torch.where(alive, u, s.u_prev),
             collided=collided,
         )
-        log = StepLog(
+        move = Move(x, s.d, s.v_l, u, s.u_prev, a_l, alive, collided, active, feasible, emergency)
+        return move, nxt
+
+    def book(self, move: Move, valid: Tensor | None = None) -> StepLog:
+        """The log of `advance`'s moves, any leading shape ([B] for one step, [T, B] for a
+        whole rollout): the reward (eq. 9; `valid` as given to `advance`), and V, V_dot and
+        the penalty (eq. 8) of the candidate. Element by element, so booking a rollout at once
+        gives the numbers booking each step would."""
+        x, u, a_l, alive = move.x, move.u, move.a_l, move.alive
+        z = x[..., 0]
+        r = self.reward(z, u, move.u_prev)
+        frozen = torch.full_like(r, -self.reward.collision_penalty)
+        if valid is not None:
+            frozen = torch.where(valid, frozen, torch.zeros_like(r))
+        value = self.candidate.value(x)
+        derivative = self.candidate.derivative(x, u, a_l)
+        penalty = self.candidate.penalty_of(value, derivative, a_l)
+        return StepLog(
             z=z,
             v_r=x[..., 1],
-            v_e=s.v_e,
-            d=s.d,
-            v_l=s.v_l,
+            v_e=x[..., 2],
+            d=move.d,
+            v_l=move.v_l,
             u=u,
             a_l=a_l,
             V=value,
@@ -189,9 +233,8 @@ class Plant:
             penalty=torch.where(alive, penalty, torch.zeros_like(penalty)),
             reward=torch.where(alive, r, frozen),
             alive=alive,
-            collided=collided,
-            shield_active=active,
-            shield_feasible=feasible,
-            shield_emergency=emergency,
+            collided=move.collided,
+            shield_active=move.shield_active,
+            shield_feasible=move.shield_feasible,
+            shield_emergency=move.shield_emergency,
         )
-        return log, nxt

@@ -9,16 +9,24 @@ trajectory is `lqrl.results.metrics`'s business.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
 
-from lqrl.envs.plant import Plant, StepLog
+from lqrl.envs.plant import Move, Plant, StepLog
 from lqrl.envs.scenarios import LeadProfile
 from lqrl.limits import check_rollout
 
 __all__ = ["Controller", "Trajectory", "rollout"]
+
+
+@runtime_checkable
+class Bindable(Protocol):
+    """A controller that offers `bound()`: itself for one rollout, with what depends only on
+    its parameters computed once (`lqrl.policies.LearnedPolicy.bound`)."""
+
+    def bound(self) -> Controller: ...
 
 
 class Controller(Protocol):
@@ -107,13 +115,19 @@ def rollout(controller: Controller, plant: Plant, x0: Tensor, lead: LeadProfile)
         raise ValueError("x0's lead speed v_r0 + v_e0 differs from the replayed v_l(0)")
     cut = None if lead.cut is None else lead.cut.to(x0)
     jump = None if lead.jump is None else lead.jump.to(x0)
+    if isinstance(controller, Bindable):
+        controller = controller.bound()
     state = plant.initial(x0)
     memory = controller.initial_memory(x0)
-    logs: list[StepLog] = []
+    moves: list[Move] = []
+    # The loop holds only the recursion; what each step books (reward, V, penalty) is computed
+    # once over [T, B] afterwards, element by element, so the numbers are a per-step booking's.
     for k in range(lead.steps):
-        u, memory = controller.step(plant.observe(state), memory)
-        log, state = plant.step(
+        x = plant.observe(state)
+        u, memory = controller.step(x, memory)
+        move, state = plant.advance(
             state,
+            x,
             u,
             a_l[k],
             None if replay is None else replay[k + 1],
@@ -121,8 +135,9 @@ def rollout(controller: Controller, plant: Plant, x0: Tensor, lead: LeadProfile)
             None if cut is None else cut[k],
             None if jump is None else jump[k],
         )
-        logs.append(log)
-    stacked = {f.name: torch.stack([getattr(g, f.name) for g in logs]) for f in fields(StepLog)}
+        moves.append(move)
+    stacked = Move(*(torch.stack(column) for column in zip(*moves, strict=True)))
+    log = plant.book(stacked, valid)
     steps = torch.arange(lead.steps, dtype=torch.float64, device=x0.device) * lead.dt
     return Trajectory(
         t=steps.to(x0.dtype)[:, None].expand(-1, x0.shape[0]),
@@ -130,5 +145,5 @@ def rollout(controller: Controller, plant: Plant, x0: Tensor, lead: LeadProfile)
         d_final=state.d,
         dt=lead.dt,
         names=lead.names,
-        **stacked,
+        **{f.name: getattr(log, f.name) for f in fields(StepLog)},
     )

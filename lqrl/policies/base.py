@@ -105,6 +105,12 @@ class LearnedPolicy(MemorylessController):
         """u [m/s^2] from the pre-activation a: eq. 15 with this policy's overshoot (`squash`)."""
         return squash(a, self.u_min, self.u_max, self.overshoot)
 
+    def bound(self, theta: Tensor | None = None) -> MemorylessController:
+        """The policy as the controller of one rollout: its own theta (None) or K rows of theta
+        [K, P] over K x B episodes (`RowBatched`'s layout). A subclass may compute what depends
+        on theta alone once here instead of at every step, with the same numbers."""
+        return self if theta is None else RowBatched(self, theta)
+
     def rows(self, x: Tensor, theta: Tensor) -> Tensor:
         """u [K, B] for states x [K, B, 3] under parameter rows theta [K, P]."""
         parts = self.unflatten(theta)
@@ -126,6 +132,10 @@ class RowBatched(MemorylessController):
         super().__init__()
         self.policy = policy
         self.theta_rows = theta
+
+    def bound(self) -> MemorylessController:
+        """The rows as the controller of one rollout (`LearnedPolicy.bound`)."""
+        return self.policy.bound(self.theta_rows)
 
     def forward(self, x: Tensor) -> Tensor:
         k = self.theta_rows.shape[0]

@@ -8,9 +8,10 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from lqrl.control.base import MemorylessController
 from lqrl.errors import InputError
 from lqrl.policies.base import LearnedPolicy
-from lqrl.quantum import VQC, DiffMethod, NoiseModel
+from lqrl.quantum import VQC, DiffMethod, NoiseModel, circuit
 from lqrl.quantum.gates import complex_dtype
 
 __all__ = ["QuantumPolicy"]
@@ -94,3 +95,39 @@ class QuantumPolicy(LearnedPolicy):
     def forward(self, x: Tensor) -> Tensor:
         """u [*B] (m/s^2) for states x [*B, 3], the circuit differentiated by its diff_method."""
         return self.squash(self.s * self.vqc(x) + self.b)
+
+    def bound(self, theta: Tensor | None = None) -> MemorylessController:
+        """The policy for one rollout (`LearnedPolicy.bound`): where the circuit is evaluated
+        exactly by the fused observable and differentiated by autograd (or not at all), M =
+        U^H Z U is built once per rollout (per theta row) rather than at every step: same
+        forward numbers, and one backward pass through M instead of one per step."""
+        vqc = self.vqc
+        exact = vqc.uses_fused and vqc.noise is None and not vqc.sampled
+        if not exact or (vqc.diff_method != DiffMethod.AUTOGRAD and torch.is_grad_enabled()):
+            return super().bound(theta)
+        if theta is None:
+            return _FusedRollout(self, vqc.weights, self.s, self.b)
+        weights, s, b = self.unflatten(theta.to(vqc.weights.dtype))
+        return _FusedRollout(self, weights, s[:, None], b[:, None])
+
+
+class _FusedRollout(MemorylessController):
+    """`QuantumPolicy.forward` with the fused observable of each theta row computed once:
+    weights [L, n, 3] (one row) or [K, L, n, 3] with s, b [K, 1] over K x B episodes."""
+
+    def __init__(self, policy: QuantumPolicy, weights: Tensor, s: Tensor, b: Tensor) -> None:
+        super().__init__()
+        self.policy, self.s, self.b = policy, s, b
+        spec = policy.vqc.spec
+        self.rows = weights.shape[0] if weights.dim() == 4 else None
+        observable = circuit.fused_observable(spec, weights)
+        # The R_y encoding's state is real, so only Re(M) enters (`circuit.expval_fused`).
+        self.observable = observable.real if spec.encoding == "ry" else observable
+
+    def forward(self, x: Tensor) -> Tensor:
+        vqc = self.policy.vqc
+        if self.rows is not None:
+            x = x.reshape(self.rows, -1, x.shape[-1])
+        z = circuit.expval_observable(vqc.spec, vqc.encode(x), self.observable)
+        u = self.policy.squash(self.s * z + self.b)
+        return u.reshape(-1) if self.rows is not None else u

@@ -224,11 +224,23 @@ def expval_fused(spec: CircuitSpec, phi: Tensor, weights: Tensor) -> Tensor:
         # psi real and M Hermitian: psi^T M psi = psi^T Re(M) psi, all in real arithmetic.
         observable = observable.real
     if weights.dim() == 3:
-        # One observable for the whole batch: a single [B, 2^n] x [2^n, 2^n] matmul.
-        m_psi = psi @ observable.mT
-        return (psi.conj() * m_psi).real.sum(-1) if psi.is_complex() else (psi * m_psi).sum(-1)
+        return quadratic_form(psi, observable)
     # Row-batched observables (shifted circuits): einsum contracts without expanding psi.
     return torch.einsum("...i,...ij,...j->...", psi.conj(), observable, psi).real
+
+
+def expval_observable(spec: CircuitSpec, phi: Tensor, observable: Tensor) -> Tensor:
+    """<Z_readout> = psi(phi)^H M psi(phi) with the observable M [*k, 2^n, 2^n] of
+    `fused_observable` built beforehand (real for the R_y encoding), encoding angles phi
+    [*k, B, 1, n]; [*k, B]. What `expval_fused` computes, when M is shared by many calls."""
+    return quadratic_form(encoding_state(spec, phi), observable)
+
+
+def quadratic_form(psi: Tensor, observable: Tensor) -> Tensor:
+    """psi^H M psi for states psi [*k, B, 2^n] and one observable M [*k, 2^n, 2^n] per leading
+    index (real M for real psi: `expval_fused`), as one (batched) matmul; [*k, B]."""
+    m_psi = psi @ observable.mT
+    return (psi.conj() * m_psi).real.sum(-1) if psi.is_complex() else (psi * m_psi).sum(-1)
 
 
 FOURIER_BASIS = ("1", "cos", "sin")

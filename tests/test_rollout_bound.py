@@ -1,0 +1,144 @@
+"""The rollout's fast path gives the numbers of the plain one: the bookkeeping booked once over
+[T, B] (`Plant.book`) against a step-by-step booking, and a policy `bound` for the rollout
+(its fused observable built once) against the same policy evaluated afresh at every step."""
+
+from dataclasses import fields
+
+import pytest
+import torch
+
+from lqrl.config import Config, apply_overrides
+from lqrl.control.base import MemorylessController
+from lqrl.envs import StepLog, rollout
+from lqrl.experiment import Experiment
+from lqrl.policies import LearnedPolicy, QuantumPolicy
+from lqrl.policies.base import RowBatched
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+class _Unbound(MemorylessController):
+    """A controller that hides `bound`: the policy's forward at every step."""
+
+    def __init__(self, inner: MemorylessController) -> None:
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.inner(x)
+
+
+def _setup(
+    kind: str = "quantum",
+    scenario: str = "random",
+    batch: int = 6,
+    z0: str = "[-25, 5]",
+    v_r0: str = "[-12, 2]",
+):
+    cfg = apply_overrides(
+        Config(),
+        [
+            f"policy.kind={kind}",
+            f"scenario.name={scenario}",
+            "plant.duration=3.0",
+            "policy.init_spread=0.3",
+            f"plant.init.ranges.z0={z0}",
+            f"plant.init.ranges.v_r0={v_r0}",
+        ],
+    )
+    experiment = Experiment(cfg)
+    gen = torch.Generator().manual_seed(3)
+    policy = experiment.policy(dtype=torch.float64, generator=gen)
+    x0, lead = experiment.evaluation.draw(batch, gen, torch.float64)
+    return experiment, policy, x0, lead
+
+
+def _tensors(traj) -> dict[str, torch.Tensor]:
+    return {
+        f.name: getattr(traj, f.name)
+        for f in fields(traj)
+        if isinstance(getattr(traj, f.name), torch.Tensor)
+    }
+
+
+class _Throttle(MemorylessController):
+    """Full throttle: it closes in until it collides."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.full_like(x[..., 0], 2.0)
+
+
+@pytest.mark.parametrize("scenario", ["paper", "random", "hard-brake"])
+@pytest.mark.parametrize("shield", [False, True])
+def test_booking_a_rollout_at_once_is_booking_each_step(scenario: str, shield: bool) -> None:
+    experiment, _, x0, lead = _setup(scenario=scenario)
+    plant = experiment.plant_with(shield=shield)
+    policy = _Throttle()
+    with torch.no_grad():
+        traj = rollout(policy, plant, x0, lead)
+        state, logs = plant.initial(x0), []
+        for k in range(lead.steps):
+            u = policy(plant.observe(state))
+            log, state = plant.step(
+                state,
+                u,
+                lead.a_l[k].to(x0),
+                None if lead.v_l is None else lead.v_l[k + 1].to(x0),
+                lead.valid[k],
+                None if lead.cut is None else lead.cut[k].to(x0),
+                None if lead.jump is None else lead.jump[k].to(x0),
+            )
+            logs.append(log)
+    assert bool(traj.collided.any()) != shield
+    assert bool(traj.shield_active.any()) == shield
+    for f in fields(StepLog):
+        stepped = torch.stack([getattr(log, f.name) for log in logs])
+        assert torch.equal(getattr(traj, f.name), stepped), f.name
+
+
+@pytest.mark.parametrize("kind", ["quantum", "mlp"])
+@pytest.mark.parametrize("rows", [None, 3])
+def test_a_bound_policy_rolls_out_the_same_numbers(kind: str, rows: int | None) -> None:
+    # Near the reference, where u is off its limits and every step carries a gradient.
+    experiment, policy, x0, lead = _setup(kind=kind, z0="[-3, 3]", v_r0="[-1, 1]")
+    plant = experiment.plant
+    controller: MemorylessController = policy
+    params = [p for _, p in policy.theta_parameters()]
+    if rows is not None:
+        theta = policy.theta() + 0.05 * torch.randn(
+            rows, policy.n_params, generator=torch.Generator().manual_seed(1), dtype=torch.float64
+        )
+        params = [theta.requires_grad_()]
+        controller = RowBatched(policy, theta)
+        x0 = x0.repeat(rows, 1)
+        lead = lead.select(torch.arange(rows * lead.batch) % lead.batch)
+    assert isinstance(policy, LearnedPolicy)
+    if kind == "quantum" and rows is None:
+        assert type(policy.bound()) is not type(policy)
+
+    def run(c):
+        traj = rollout(c, plant, x0, lead)
+        J = traj.returns().sum() - traj.penalty.sum()
+        return _tensors(traj.detach()), torch.autograd.grad(J, params)
+
+    fast, fast_grad = run(controller)
+    plain, plain_grad = run(_Unbound(controller))
+    for name, value in plain.items():
+        if rows is None:
+            assert torch.equal(fast[name], value), name
+        else:
+            # Rows contract with one batched matmul where the plain path uses einsum.
+            torch.testing.assert_close(fast[name], value, rtol=1e-12, atol=1e-12)
+    assert float(torch.cat([g.reshape(-1) for g in fast_grad]).abs().max()) > 1e-3
+    for g_fast, g_plain in zip(fast_grad, plain_grad, strict=True):
+        torch.testing.assert_close(g_fast, g_plain, rtol=1e-12, atol=1e-12)
+
+
+def test_a_circuit_that_is_not_exact_is_evaluated_at_every_step() -> None:
+    _, policy, _, _ = _setup()
+    assert isinstance(policy, QuantumPolicy)
+    policy.vqc.shots = None
+    policy.vqc.diff_method = "param-shift"
+    assert policy.bound() is policy
+    with torch.no_grad():
+        assert policy.bound() is not policy
