@@ -602,7 +602,11 @@ def _training_setup(args: argparse.Namespace, extra: list[str]) -> Config:
     if args.config is not None:
         return load_config(args.config, overrides)
     if getattr(args, "resume", False):
-        path = Path(args.out) / "agent.pt"
+        from lqrl.train import parse_seeds
+
+        seeds = getattr(args, "seeds", None)
+        member = "" if seeds is None else f"seed-{parse_seeds(seeds)[0]}"
+        path = Path(args.out) / member / "agent.pt"
         saved = load_checkpoint(path)
         try:
             stored = config_from_dict(saved.config)
@@ -617,7 +621,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     from lqrl.experiment import Experiment
     from lqrl.results import CONTROLLER_TABLE, markdown
-    from lqrl.train import StopReason, evaluate_policy, train
+    from lqrl.train import StopReason, evaluate_policy, parse_seeds, train
 
     extra = []
     for flag, key in (("grad", "grad"), ("episodes", "episodes"), ("seed", "seed")):
@@ -630,9 +634,18 @@ def _cmd_train(args: argparse.Namespace) -> int:
     check_outside(args.out, [args.config])
     if args.resume and args.overwrite:
         raise InputError("--resume continues the run in --out, --overwrite replaces it: not both")
+    if args.seeds is not None and args.seed is not None:
+        raise InputError("--seed trains one run, --seeds a population: not both")
+    seeds = None if args.seeds is None else parse_seeds(args.seeds)
+    if args.checkpoint_every is not None and seeds is None:
+        raise InputError(
+            "--checkpoint-every is for a population (--seeds); one run checkpoints every episode"
+        )
     cfg = _training_setup(args, extra)
     if args.device == "cuda" and not torch.cuda.is_available():
         raise InputError("--device cuda: no CUDA device is available")
+    if seeds is not None:
+        return _train_population(args, cfg, seeds)
     result = train(cfg, args.out, resume=args.resume, overwrite=args.overwrite, device=args.device)
     if result.note is not None:
         print(f"lqrl train: {result.note}", file=sys.stderr)
@@ -641,6 +654,30 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if result.stop is not StopReason.ALREADY_DONE:
         names = ("agent.npy", "agent.pt", "training_log.csv", "config.json")
         print("wrote " + ", ".join(str(Path(args.out) / name) for name in names))
+    exits = {StopReason.INTERRUPTED: 130, StopReason.NOT_FINITE: 1}
+    return exits.get(result.stop, 0)
+
+
+def _train_population(args: argparse.Namespace, cfg: Config, seeds: list[int]) -> int:
+    from lqrl.train import StopReason, train_population
+    from lqrl.train.trainer import summary_markdown
+
+    result = train_population(
+        cfg,
+        seeds,
+        args.out,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        device=args.device,
+        checkpoint_every=args.checkpoint_every or 10,
+    )
+    if result.note is not None:
+        print(f"lqrl train: {result.note}", file=sys.stderr)
+    print(summary_markdown(result.summary), end="")
+    if result.stop is not StopReason.ALREADY_DONE:
+        print(
+            f"wrote {Path(args.out)}/seed-K/ for {len(seeds)} seeds, population.csv, population.md"
+        )
     exits = {StopReason.INTERRUPTED: 130, StopReason.NOT_FINITE: 1}
     return exits.get(result.stop, 0)
 
@@ -932,6 +969,18 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--fd-mode", choices=("central", "spsa"), help="fd: all coordinates or SPSA")
     tr.add_argument("--episodes", type=_positive_int, help="training episodes (updates)")
     tr.add_argument("--seed", type=_seed, help="seed of the run")
+    tr.add_argument(
+        "--seeds",
+        metavar="A:B|K,L,...",
+        help="train a population in one batched run, one member per seed (A:B: A to B-1); "
+        "--out then holds seed-K/ per member, population.csv and population.md",
+    )
+    tr.add_argument(
+        "--checkpoint-every",
+        type=_positive_int,
+        metavar="N",
+        help="with --seeds: write the members' files every N episodes (default 10)",
+    )
     tr.add_argument("--out", default="runs/train", help="run directory (default: runs/train)")
     tr.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out")

@@ -6,7 +6,7 @@ Files: every output is written under a temporary name beside its target and rena
 process are recognisable and removed by the next command that opens it.
 
 Run folders (`open_run`): the folder `--out` names holds one run of one kind (train, simulate,
-compare, policy-map, demo), recorded in its manifest `lqrl-run.json`. A command
+population, compare, policy-map, demo), recorded in its manifest `lqrl-run.json`. A command
 
 - refuses a folder that holds another kind of run, or files lqrl did not write;
 - refuses a folder that already holds a run of its kind unless asked to replace it
@@ -53,6 +53,7 @@ MANIFEST = "lqrl-run.json"
 
 KNOWN_FILES = {
     "train": ("agent.pt", "agent.npy", "training_log.csv", "config.json"),
+    "population": ("population.csv", "population.md"),
     "simulate": (
         "simulation_log.csv",
         "simulation_plots.png",

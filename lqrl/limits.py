@@ -19,6 +19,7 @@ from lqrl.errors import InputError
 
 __all__ = [
     "BYTES_PER_STEP",
+    "MAX_SEEDS",
     "MAX_SHOTS",
     "MAX_STEPS",
     "MEMORY_SHARE",
@@ -28,6 +29,9 @@ __all__ = [
 ]
 
 MAX_SHOTS = 10**9
+
+MAX_SEEDS = 65_536
+"""The most members one population may have (`lqrl train --seeds`)."""
 
 MAX_STEPS = 100_000
 """The most steps one episode may have."""

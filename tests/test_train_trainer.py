@@ -125,7 +125,7 @@ def test_files_round_trip(tmp_path) -> None:
 
 
 def test_non_finite_gradient_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
-    real = trainer_module.gradient
+    real = trainer_module.row_gradients
     calls = []
 
     def poisoned(*args, **kwargs):
@@ -135,7 +135,7 @@ def test_non_finite_gradient_stops_and_keeps_the_last_good_checkpoint(tmp_path, 
             return type(result)(result.grad * np.nan, result.J, result.traj, 0)
         return result
 
-    monkeypatch.setattr(trainer_module, "gradient", poisoned)
+    monkeypatch.setattr(trainer_module, "row_gradients", poisoned)
     result = train(_cfg(), tmp_path, progress=False)
     assert result.stop is StopReason.NOT_FINITE
     assert "episode 3" in result.note and "not finite" in result.note
@@ -252,7 +252,7 @@ def test_an_interrupt_inside_a_gradient_resumes_to_the_uninterrupted_run(
     cfg = _cfg("train.grad=param-shift", "train.episodes=4")
     train(cfg, tmp_path / "whole", progress=False)
 
-    real, calls = trainer_module.gradient, []
+    real, calls = trainer_module.row_gradients, []
 
     def interrupted(*args, **kwargs):
         calls.append(1)
@@ -260,9 +260,9 @@ def test_an_interrupt_inside_a_gradient_resumes_to_the_uninterrupted_run(
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(trainer_module, "gradient", interrupted)
+    monkeypatch.setattr(trainer_module, "row_gradients", interrupted)
     cut = train(cfg, tmp_path / "cut", progress=False)
-    monkeypatch.setattr(trainer_module, "gradient", real)
+    monkeypatch.setattr(trainer_module, "row_gradients", real)
     assert cut.stop is StopReason.INTERRUPTED
     assert cut.note.startswith("interrupted after episode 2")
     assert load_checkpoint(tmp_path / "cut/agent.pt").episode == 2

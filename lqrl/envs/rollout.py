@@ -18,7 +18,7 @@ from lqrl.envs.plant import Move, Plant, StepLog
 from lqrl.envs.scenarios import LeadProfile
 from lqrl.limits import check_rollout
 
-__all__ = ["Controller", "Trajectory", "rollout"]
+__all__ = ["Bindable", "Controller", "Trajectory", "over_steps", "rollout"]
 
 
 @runtime_checkable
@@ -72,7 +72,7 @@ class Trajectory(StepLog):
 
     def returns(self) -> Tensor:
         """The return of each episode [B]: the sum of r_t over steps (eq. 9; no dt)."""
-        return self.reward.sum(0)
+        return over_steps(self.reward)
 
     def select(self, index: int | slice | Tensor) -> Trajectory:
         """The trajectory of some of the episodes (batch columns)."""
@@ -98,6 +98,14 @@ class Trajectory(StepLog):
                 if isinstance(getattr(self, f.name), Tensor)
             },
         )
+
+
+def over_steps(values: Tensor) -> Tensor:
+    """The sum over steps of values [T, B], per episode [B], each episode summed as a row of its
+    own: a column-wise sum's order depends on how many episodes there are, and an episode's
+    figures should not depend on which batch it ran in (a population member's on its
+    population)."""
+    return values.t().contiguous().sum(1)
 
 
 def rollout(controller: Controller, plant: Plant, x0: Tensor, lead: LeadProfile) -> Trajectory:

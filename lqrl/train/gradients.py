@@ -20,6 +20,7 @@ unperturbed trajectory and the number of circuit evaluations it cost (one per <Z
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,7 +34,7 @@ from lqrl.policies import LearnedPolicy, QuantumPolicy, RowBatched
 from lqrl.quantum import DiffMethod
 from lqrl.train.objective import Objective
 
-__all__ = ["METHODS", "Gradient", "compare_methods", "gradient"]
+__all__ = ["METHODS", "Gradient", "RowGradients", "compare_methods", "gradient", "row_gradients"]
 
 METHODS = tuple(GradMethod)
 
@@ -44,6 +45,17 @@ class Gradient:
 
     grad: Tensor
     J: float
+    traj: Trajectory
+    circuit_evals: int
+
+
+@dataclass(frozen=True)
+class RowGradients:
+    """`row_gradients`: dJ_k/dtheta_k [K, P] (detached) and J_k [K] of K parameter rows, their
+    trajectory over K x B episodes (detached, row-major) and each row's circuit evaluations."""
+
+    grad: Tensor
+    J: Tensor
     traj: Trajectory
     circuit_evals: int
 
@@ -63,31 +75,75 @@ def gradient(
     """dJ/dtheta at the policy's current theta by `method` (see the module docstring).
 
     x0 [B, 3] and `lead` are the batch of episodes `objective` is taken over; `generator` draws
-    SPSA's directions.
+    SPSA's directions. One row of `row_gradients`.
+    """
+    rows = row_gradients(
+        method,
+        policy,
+        objective,
+        policy.theta()[None],
+        x0,
+        lead,
+        fd_mode=fd_mode,
+        fd_step=fd_step,
+        spsa_samples=spsa_samples,
+        generators=[generator],
+    )
+    return Gradient(rows.grad[0], float(rows.J[0]), rows.traj, rows.circuit_evals)
+
+
+def row_gradients(
+    method: str,
+    policy: LearnedPolicy,
+    objective: Objective,
+    theta: Tensor,
+    x0: Tensor,
+    lead: LeadProfile,
+    *,
+    fd_mode: str = "central",
+    fd_step: float = 1e-4,
+    spsa_samples: int = 8,
+    generators: Sequence[torch.Generator | None] | None = None,
+) -> RowGradients:
+    """dJ_k/dtheta_k for K independent rows theta [K, P] of the policy (a population), all
+    from ONE batched rollout: row k runs episodes x0[k * B : (k + 1) * B] of x0 [K * B, 3]
+    (and of `lead`) and its own region states when the objective's are [K, M, 3].
+    `generators[k]` draws row k's SPSA directions. The policy's own theta is not used.
     """
     if method not in METHODS:
         raise InputError(f"gradient method must be one of {', '.join(METHODS)}, got {method!r}")
     method = GradMethod(method)
+    k = theta.shape[0]
+    if x0.shape[0] % k:
+        raise ValueError(f"x0's {x0.shape[0]} episodes do not split into {k} rows")
     if method == GradMethod.FD:
+        chosen = [None] * k if generators is None else list(generators)
         return _finite_differences(
-            policy, objective, x0, lead, fd_mode, fd_step, spsa_samples, generator
+            policy, objective, theta, x0, lead, fd_mode, fd_step, spsa_samples, chosen
         )
-    return _backprop(method, policy, objective, x0, lead)
+    return _backprop(method, policy, objective, theta, x0, lead)
 
 
 def _backprop(
-    method: GradMethod, policy: LearnedPolicy, objective: Objective, x0: Tensor, lead: LeadProfile
-) -> Gradient:
-    steps, batch = lead.steps, x0.shape[0]
+    method: GradMethod,
+    policy: LearnedPolicy,
+    objective: Objective,
+    theta: Tensor,
+    x0: Tensor,
+    lead: LeadProfile,
+) -> RowGradients:
+    k = theta.shape[0]
+    steps, batch = lead.steps, x0.shape[0] // k
+    rows = theta.detach().clone().requires_grad_()
     if isinstance(policy, QuantumPolicy):
         previous = policy.vqc.diff_method
         policy.vqc.diff_method = DiffMethod(method.value)
         try:
-            J, traj = objective(policy, x0, lead)
-            grads = torch.autograd.grad(J, [p for _, p in policy.theta_parameters()])
+            J, traj = objective.rows(RowBatched(policy, rows), x0, lead, k)
+            (grad,) = torch.autograd.grad(J.sum(), [rows])
         finally:
             policy.vqc.diff_method = previous
-        sampled = 0 if objective.region is None else objective.region.states.shape[0]
+        sampled = 0 if objective.region is None else objective.region.states.shape[-2]
         evals = steps * batch + sampled
         if method == GradMethod.PARAM_SHIFT:
             k_w, k_phi = policy.vqc.weights.numel(), policy.vqc.n_qubits
@@ -98,51 +154,60 @@ def _backprop(
     elif method == GradMethod.PARAM_SHIFT:
         raise InputError("--grad param-shift differentiates a circuit; the mlp policy has none")
     else:
-        J, traj = objective(policy, x0, lead)
-        grads = torch.autograd.grad(J, [p for _, p in policy.theta_parameters()])
+        J, traj = objective.rows(RowBatched(policy, rows), x0, lead, k)
+        (grad,) = torch.autograd.grad(J.sum(), [rows])
         evals = 0
-    flat = torch.cat([g.reshape(-1) for g in grads])
-    return Gradient(flat, float(J.detach()), traj.detach(), evals)
+    return RowGradients(grad, J.detach(), traj.detach(), evals)
 
 
 def _finite_differences(
     policy: LearnedPolicy,
     objective: Objective,
+    theta: Tensor,
     x0: Tensor,
     lead: LeadProfile,
     mode: str,
     step: float,
     samples: int,
-    generator: torch.Generator | None,
-) -> Gradient:
-    theta = policy.theta()
-    n = theta.numel()
+    generators: list[torch.Generator | None],
+) -> RowGradients:
+    k, n = theta.shape
+    batch = x0.shape[0] // k
     if mode == "central":
-        directions = torch.eye(n, dtype=theta.dtype, device=theta.device)
+        directions = torch.eye(n, dtype=theta.dtype, device=theta.device).expand(k, n, n)
     elif mode == "spsa":
         # Rademacher directions, drawn on the CPU so a seed gives the same ones on any device.
-        signs = torch.randint(0, 2, (samples, n), generator=generator, dtype=torch.int64)
+        signs = torch.stack(
+            [
+                torch.randint(0, 2, (samples, n), generator=generator, dtype=torch.int64)
+                for generator in generators
+            ]
+        )
         directions = (2 * signs - 1).to(theta)
     else:
         raise InputError(f"train.fd_mode must be 'central' or 'spsa', got {mode!r}")
-    rows = torch.cat((theta[None], theta + step * directions, theta - step * directions))
-    k, batch = rows.shape[0], x0.shape[0]
+    centre = theta[:, None]
+    # Per row: the centre, then the + and the - perturbations ([K, R, P], R = 2m + 1).
+    rows = torch.cat((centre, centre + step * directions, centre - step * directions), 1)
+    r = rows.shape[1]
+    # Row k's episodes, once for each of its R perturbed rows.
+    episodes = (torch.arange(k)[:, None, None] * batch + torch.arange(batch)).expand(k, r, batch)
+    episodes = episodes.reshape(-1)
     with torch.no_grad():
-        batched = RowBatched(policy, rows)
-        traj = objective.rollout(
-            batched, x0.repeat(k, 1), lead.select(torch.arange(k * batch) % batch)
+        batched = RowBatched(policy, rows.reshape(k * r, n))
+        per_row, traj = objective.rows(
+            batched, x0[episodes.to(x0.device)], lead.select(episodes), k * r
         )
-        per_row = objective.per_episode(traj).reshape(k, batch).mean(1)
-        if objective.region is not None:
-            per_row = per_row - objective.region(batched, k).to(per_row.dtype)
-    m = directions.shape[0]
-    slopes = (per_row[1 : 1 + m] - per_row[1 + m :]) / (2.0 * step)
+        per_row = per_row.reshape(k, r)
+    m = directions.shape[1]
+    slopes = (per_row[:, 1 : 1 + m] - per_row[:, 1 + m :]) / (2.0 * step)
     # Central: slopes are the partial derivatives; SPSA: average of slope_s * Delta_s
     # (Delta_s has +-1 entries, so 1/Delta = Delta).
-    grad = slopes if mode == "central" else (slopes[:, None] * directions).mean(0)
-    sampled = 0 if objective.region is None else objective.region.states.shape[0]
-    evals = k * (batch * lead.steps + sampled) if isinstance(policy, QuantumPolicy) else 0
-    return Gradient(grad, float(per_row[0]), traj.select(slice(0, batch)), evals)
+    grad = slopes if mode == "central" else (slopes[..., None] * directions).mean(1)
+    sampled = 0 if objective.region is None else objective.region.states.shape[-2]
+    evals = r * (batch * lead.steps + sampled) if isinstance(policy, QuantumPolicy) else 0
+    centres = (torch.arange(k)[:, None] * r * batch + torch.arange(batch)).reshape(-1)
+    return RowGradients(grad, per_row[:, 0], traj.select(centres), evals)
 
 
 def compare_methods(

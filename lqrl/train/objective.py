@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from lqrl.envs import Controller, LeadProfile, Plant, Trajectory, rollout
+from lqrl.envs.rollout import Bindable, over_steps
 from lqrl.shield import Barrier
 from lqrl.verify import Condition
 
@@ -31,12 +32,13 @@ __all__ = ["Objective", "RegionPenalty", "episode_objective"]
 
 def episode_objective(traj: Trajectory) -> Tensor:
     """sum_t r_t - sum_t L_stab,t per episode [B] (eq. 10 before the mean)."""
-    return traj.returns() - traj.penalty.sum(0)
+    return traj.returns() - over_steps(traj.penalty)
 
 
 @dataclass(frozen=True)
 class RegionPenalty:
-    """lambda mean_x max(0, F(x, clip(u(x)))) over `states` [M, 3] (module docstring)."""
+    """lambda mean_x max(0, F(x, clip(u(x)))) over `states` [M, 3], or [K, M, 3] for K
+    members (module docstring)."""
 
     condition: Condition
     weight: float
@@ -45,9 +47,16 @@ class RegionPenalty:
     u_max: float
 
     def __call__(self, controller: Controller, rows: int = 1) -> Tensor:
-        """The term [rows] for a controller of `rows` parameter rows (`RowBatched`: each row
-        sees every state)."""
-        x = self.states.repeat(rows, 1)
+        """The term [rows] for a controller of `rows` parameter rows (`RowBatched`). States
+        [M, 3] are seen by every row; states [K, M, 3] (one set per member of a population)
+        by K consecutive groups of rows / K rows each."""
+        if isinstance(controller, Bindable):
+            controller = controller.bound()
+        if self.states.dim() == 2:
+            x = self.states.repeat(rows, 1)
+        else:
+            k, m = self.states.shape[:2]
+            x = self.states[:, None].expand(k, rows // k, m, 3).reshape(-1, 3)
         u = torch.clamp(controller(x), self.u_min, self.u_max)
         f = self.condition.value(x[:, :2], u.to(x.dtype)).reshape(rows, -1)
         return self.weight * torch.relu(f).mean(1)
@@ -74,7 +83,7 @@ class Objective:
         if self.barrier is None or self.barrier_weight == 0:
             return torch.zeros_like(traj.z[0])
         shortfall = torch.relu(-self.barrier(traj.state())) * traj.alive
-        return self.barrier_weight * (shortfall**2).sum(0)
+        return self.barrier_weight * over_steps(shortfall**2)
 
     def per_episode(self, traj: Trajectory) -> Tensor:
         """J's summand per episode [B]."""
@@ -83,6 +92,18 @@ class Objective:
     def rollout(self, controller: Controller, x0: Tensor, lead: LeadProfile) -> Trajectory:
         """The episodes x0 [B, 3] under `controller` on the objective's plant."""
         return rollout(controller, self.plant, x0, lead)
+
+    def rows(
+        self, controller: Controller, x0: Tensor, lead: LeadProfile, rows: int
+    ) -> tuple[Tensor, Trajectory]:
+        """(J [rows], trajectory) of a controller of `rows` parameter rows (`RowBatched`) over
+        x0 [rows * B, 3], row-major: each row's J over its own B episodes, less its region
+        term."""
+        traj = self.rollout(controller, x0, lead)
+        J = self.per_episode(traj).reshape(rows, -1).mean(1)
+        if self.region is not None:
+            J = J - self.region(controller, rows).to(J.dtype)
+        return J, traj
 
     def __call__(
         self, controller: Controller, x0: Tensor, lead: LeadProfile

@@ -14,6 +14,14 @@ far; read with weights_only=True), `training_log.csv` (one row per episode) and 
 always those of the last complete one: a non-finite J or gradient stops training and leaves them
 as they are, Ctrl-C leaves a checkpoint that `resume=True` continues to the same result as an
 uninterrupted run. Why training stopped is a `StopReason`.
+
+A population (`train_population`, `lqrl train --seeds 0:64`) trains P independent members, one
+per seed, in ONE batched run: theta is [P, n], every member has its own generator (initial
+weights, episodes, SPSA directions), region states, optimiser state, gradient clipping and NaN
+stop, and their episodes are rows of one rollout (`lqrl.train.gradients.row_gradients`). Member K
+writes DIR/seed-K/ as a single run of train.seed = K would (resumable on its own), DIR holds
+population.csv and population.md (each member's figures, the interquartile mean and its
+bootstrap interval over members). A single run is a population of one.
 """
 
 from __future__ import annotations
@@ -22,15 +30,17 @@ import copy
 import math
 import subprocess
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import torch
+from torch import Tensor
 from tqdm import tqdm
 
 from lqrl import __version__
@@ -43,19 +53,31 @@ from lqrl.agents import (
     load_checkpoint,
     policy_from_checkpoint,
 )
-from lqrl.config import Config, GradMethod
+from lqrl.config import Config, GradMethod, update_config
+from lqrl.envs import rollout
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.files import KNOWN_FILES, RunFolder, open_run, write_together
-from lqrl.limits import check_rollout
-from lqrl.policies import LearnedPolicy, QuantumPolicy
+from lqrl.limits import MAX_SEEDS, check_rollout
+from lqrl.policies import LearnedPolicy, QuantumPolicy, RowBatched
 from lqrl.quantum import DiffMethod
 from lqrl.quantum.shots import Shots
 from lqrl.results import evaluate, measure
-from lqrl.train.gradients import gradient
+from lqrl.results.statistics import iqm_interval
+from lqrl.train.gradients import row_gradients
 from lqrl.train.objective import Objective, RegionPenalty
 
-__all__ = ["LOG_COLUMNS", "StopReason", "TrainResult", "evaluate_policy", "train"]
+__all__ = [
+    "LOG_COLUMNS",
+    "PopulationResult",
+    "StopReason",
+    "TrainResult",
+    "evaluate_policy",
+    "member_folder",
+    "parse_seeds",
+    "train",
+    "train_population",
+]
 
 _MEASURED = ("return", "L_stab", "violation_share", "rmse_z")
 
@@ -83,6 +105,65 @@ class TrainResult:
     config: Config
     stop: StopReason
     note: str | None = None
+
+
+@dataclass(frozen=True)
+class PopulationResult:
+    """`train_population`: each member's `TrainResult` in seed order, the population summary
+    (one row per member, `SUMMARY_COLUMNS`), why the population stopped (`StopReason`:
+    completed only when every member did) and, unless it completed, a one-line account."""
+
+    members: list[TrainResult]
+    summary: pd.DataFrame
+    stop: StopReason
+    note: str | None = None
+
+
+SUMMARY_COLUMNS = (
+    "seed",
+    "episodes",
+    "stop",
+    "J",
+    "rmse_z",
+    "return",
+    "collisions",
+    "lqr_return",
+)
+"""population.csv: per member, its episodes done and why it stopped, its last training J and,
+on the evaluation episodes (plant.init, scenario), RMSE_z [m], return and collisions beside
+the LQR's return."""
+
+POPULATION_FILES = ("population.csv", "population.md")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """The seeds of `--seeds`: "A:B" (A, A+1, ..., B-1) or a comma list "K,L,...", each in
+    [0, 2^63 - 1], distinct, at most `MAX_SEEDS`; anything else is an `InputError`."""
+    allowed = '"A:B" (seeds A to B-1) or "K,L,..." of integers >= 0'
+    try:
+        if ":" in text:
+            low, high = (int(part) for part in text.split(":"))
+            seeds = list(range(low, high)) if high - low <= MAX_SEEDS else []
+            if high - low > MAX_SEEDS:
+                raise InputError(f"--seeds {text}: at most {MAX_SEEDS} seeds")
+        else:
+            seeds = [int(part) for part in text.split(",")]
+    except ValueError:
+        raise InputError(f"--seeds: expected {allowed}, got {text!r}") from None
+    if not seeds:
+        raise InputError(f"--seeds {text}: no seeds (A:B needs B > A)")
+    if len(seeds) > MAX_SEEDS:
+        raise InputError(f"--seeds: at most {MAX_SEEDS} seeds, got {len(seeds)}")
+    if min(seeds) < 0 or max(seeds) > 2**63 - 1:
+        raise InputError(f"--seeds {text}: seeds lie in [0, 2^63 - 1]")
+    if len(set(seeds)) != len(seeds):
+        raise InputError(f"--seeds {text}: each seed once")
+    return seeds
+
+
+def member_folder(seed: int) -> str:
+    """The folder of a population's member of seed `seed`: "seed-K"."""
+    return f"seed-{seed}"
 
 
 def evaluate_policy(
@@ -151,26 +232,62 @@ def _exact_circuit(policy: LearnedPolicy) -> Iterator[None]:
             vqc.shots = shots
 
 
-class _Training:
-    """One run's state: the policy, optimiser and generator, the log so far and the totals."""
+@dataclass
+class _Member:
+    """One member's own state: its seed and config, generator, log, totals and files."""
 
-    def __init__(self, cfg: Config, device: str) -> None:
+    seed: int
+    cfg: Config
+    generator: torch.Generator
+    done: int = 0
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    wall_before: float = 0.0
+    evals: int = 0
+    shots_before: int = 0
+    folder: Path | None = None
+    stop: StopReason | None = None
+    note: str | None = None
+    good_generator: torch.Tensor | None = None
+    written: int = 0
+
+    def update_seed(self, episode: int) -> int:
+        """The seed of update `episode`'s region states (and shots): (seed, episode) alone."""
+        return (self.seed * REGION_SEED_STRIDE + episode + 1) % 2**63
+
+
+def _refuse(cfg: Config, population: bool) -> None:
+    """What `lqrl train` cannot train, as one line."""
+    tc = cfg.train
+    if tc.grad == GradMethod.PARAM_SHIFT and cfg.policy.kind != "quantum":
+        raise InputError(
+            "train.grad=param-shift differentiates a circuit; policy.kind=mlp has none"
+        )
+    if cfg.execution.backend == "aer":
+        raise InputError(
+            "execution.backend=aer is for validation runs (simulate, compare, robustness); "
+            "train on lqrl's engine (execution.backend=lqrl), shots and noise included"
+        )
+    if tc.grad == GradMethod.AUTOGRAD and cfg.execution.shots is not None:
+        raise InputError(
+            "train.grad=autograd cannot differentiate a sampled <Z> (execution.shots); "
+            "train with --grad param-shift, or --grad fd --fd-mode spsa with a step above the "
+            "shot noise (e.g. --set train.fd_step=0.05), as a device would"
+        )
+    if population and cfg.execution.shots is not None:
+        raise InputError(
+            "--seeds trains a population on the exact or noisy circuit; under execution.shots "
+            "train one seed per run (--seed)"
+        )
+
+
+class _Training:
+    """A run's state: the members, their parameter rows theta [P, n] and one optimiser over
+    them (element-wise, so each row steps as its own optimiser would), the shared experiment."""
+
+    def __init__(self, cfg: Config, device: str, seeds: Sequence[int] | None = None) -> None:
+        population = seeds is not None
+        _refuse(cfg, population)
         tc = cfg.train
-        if tc.grad == GradMethod.PARAM_SHIFT and cfg.policy.kind != "quantum":
-            raise InputError(
-                "train.grad=param-shift differentiates a circuit; policy.kind=mlp has none"
-            )
-        if cfg.execution.backend == "aer":
-            raise InputError(
-                "execution.backend=aer is for validation runs (simulate, compare, robustness); "
-                "train on lqrl's engine (execution.backend=lqrl), shots and noise included"
-            )
-        if tc.grad == GradMethod.AUTOGRAD and cfg.execution.shots is not None:
-            raise InputError(
-                "train.grad=autograd cannot differentiate a sampled <Z> (execution.shots); "
-                "train with --grad param-shift, or --grad fd --fd-mode spsa with a step above the "
-                "shot noise (e.g. --set train.fd_step=0.05), as a device would"
-            )
         self.cfg, self.device, self.dtype = cfg, device, DTYPES[tc.dtype]
         self.experiment = Experiment(cfg)
         self.objective = Objective(
@@ -179,9 +296,20 @@ class _Training:
             tc.barrier,
         )
         self.episodes = self.experiment.training
-        self.generator = torch.Generator().manual_seed(tc.seed)
+        self.condition = (
+            None if tc.region is None else self.experiment.condition(tc.region.a_max, "continuous")
+        )
         circuit = DiffMethod(tc.grad.value) if tc.grad != GradMethod.FD else DiffMethod.AUTOGRAD
-        self.policy = self.experiment.policy(circuit, self.dtype, self.generator).to(device)
+        self.members: list[_Member] = []
+        thetas = []
+        for seed in [tc.seed] if seeds is None else seeds:
+            member_cfg = cfg if seeds is None else update_config(cfg, {"train": {"seed": seed}})
+            generator = torch.Generator().manual_seed(seed)
+            policy = self.experiment.policy(circuit, self.dtype, generator)
+            thetas.append(policy.theta())
+            self.members.append(_Member(seed, member_cfg, generator))
+        # The template evaluates every row; for a single run it is also the returned policy.
+        self.policy = policy.to(device)
         self.shots: Shots | None = None
         if cfg.execution.shots is not None and isinstance(self.policy, QuantumPolicy):
             # Drawn per update (`reseed_shots`); a policy loaded later is the exact circuit's.
@@ -189,206 +317,395 @@ class _Training:
         rows = 1
         if tc.grad == GradMethod.FD:
             rows += 2 * (self.policy.n_params if tc.fd_mode == "central" else tc.spsa_samples)
-        check_rollout(tc.batch * rows, self.episodes.steps, grad=tc.grad != GradMethod.FD)
+        check_rollout(
+            tc.batch * rows * len(self.members), self.episodes.steps, grad=tc.grad != GradMethod.FD
+        )
         # A batch that does not tile the recordings surfaces here, before anything is written;
         # a throwaway generator keeps the run's draws.
         try:
             self.episodes.draw(tc.batch, torch.Generator().manual_seed(0), self.dtype)
         except InputError as err:
             raise InputError(f"train.batch / scenario: {err}") from None
-        self.params = [p for _, p in self.policy.theta_parameters()]
+        self.theta = torch.nn.Parameter(torch.stack(thetas).to(device))
         if tc.optimizer == "adam":
-            self.optimizer: torch.optim.Optimizer = torch.optim.Adam(self.params, lr=tc.lr)
+            self.optimizer: torch.optim.Optimizer = torch.optim.Adam([self.theta], lr=tc.lr)
         else:
-            self.optimizer = torch.optim.SGD(self.params, lr=tc.lr)
-        self.rows: list[dict[str, Any]] = []
-        self.start, self.wall_before, self.evals, self.shots_before = 0, 0.0, 0, 0
+            self.optimizer = torch.optim.SGD([self.theta], lr=tc.lr)
+        self.start = 0
         self.git_commit = _git_commit()
 
-    def resume(self, path: Path) -> None:
-        """Continue from the checkpoint at `path`: the same config (train.episodes may grow)."""
-        saved = load_checkpoint(path)
-        saved_policy, saved_cfg = policy_from_checkpoint(saved, path)
-        _check_resumable(self.cfg, saved_cfg, path)
-        if saved.episode > self.cfg.train.episodes:
-            raise InputError(
-                f"{path}: --resume: the run has done {saved.episode} episodes; "
-                f"train.episodes {self.cfg.train.episodes} would train none (ask for more)"
-            )
-        try:
-            self.optimizer.load_state_dict(saved.optimizer)
-            self.generator.set_state(saved.generator)
-        except (ValueError, KeyError, TypeError, RuntimeError, IndexError) as err:
-            raise InputError(
-                f"{path}: damaged checkpoint: optimizer or generator ({err})"
-            ) from None
-        self.policy.set_theta(saved_policy.theta())
-        self.rows = copy.deepcopy(saved.log)
-        self.start, self.wall_before, self.evals = saved.episode, saved.wall_s, saved.circuit_evals
-        self.shots_before = int(self.rows[-1]["shots"]) if self.rows else 0
+    # -- optimiser state: one flat state over [P, n] <-> each member's single-run state dict
 
-    def _update_seed(self, episode: int) -> int:
-        return (self.cfg.train.seed * REGION_SEED_STRIDE + episode + 1) % 2**63
+    def member_optimizer(self, k: int) -> dict[str, Any]:
+        """Member k's optimiser state as its single run's optimiser would hold it (one entry
+        per parameter of `theta_parameters`)."""
+        full = self.optimizer.state_dict()
+        group = {**full["param_groups"][0]}
+        names = self.policy.parameter_names
+        group["params"] = list(range(len(names)))
+        flat = full["state"].get(0, {})
+        member = self.members[k]
+        state: dict[int, dict[str, Any]] = {}
+        if flat and member.done > 0:
+            for j in range(len(names)):
+                state[j] = {}
+            for key, value in flat.items():
+                if key == "step":
+                    for j in range(len(names)):
+                        state[j][key] = torch.tensor(float(member.done), dtype=value.dtype)
+                    continue
+                for j, part in enumerate(self.policy.unflatten(value[k].detach().cpu())):
+                    state[j][key] = part.clone()
+        return {"state": state, "param_groups": [group]}
+
+    def load_member_optimizers(self, states: list[dict[str, Any]], path: Path) -> None:
+        """The flat state from each member's single-run state dict (members behind the others
+        keep theirs, frozen, `run`)."""
+        live = [(k, st) for k, st in enumerate(states) if st.get("state")]
+        if not live:
+            return
+        keys = [key for key in live[0][1]["state"][0] if key != "step"]
+        flat: dict[str, Any] = {}
+        try:
+            for key in keys:
+                rows = torch.zeros_like(self.theta.detach())
+                for k, st in live:
+                    parts = [st["state"][j][key].reshape(-1) for j in sorted(st["state"])]
+                    rows[k] = torch.cat(parts).to(rows)
+                flat[key] = rows
+            steps = [st["state"][0]["step"] for k, st in live if self.members[k].done == self.start]
+            flat["step"] = (steps or [live[0][1]["state"][0]["step"]])[0].clone()
+            group = {**states[live[0][0]]["param_groups"][0], "params": [0]}
+            self.optimizer.load_state_dict({"state": {0: flat}, "param_groups": [group]})
+        except (ValueError, KeyError, TypeError, RuntimeError, IndexError) as err:
+            raise InputError(f"{path}: damaged checkpoint: optimizer ({err})") from None
+
+    # -- resume
+
+    def resume(self, paths: Sequence[Path]) -> None:
+        """Continue from each member's checkpoint (`paths` in member order): the same config
+        (train.episodes may grow). Members behind the others (stopped on a non-finite value)
+        stay where they stopped."""
+        states = []
+        thetas = self.theta.detach().clone()
+        for k, (member, path) in enumerate(zip(self.members, paths, strict=True)):
+            saved = load_checkpoint(path)
+            saved_policy, saved_cfg = policy_from_checkpoint(saved, path)
+            _check_resumable(member.cfg, saved_cfg, path)
+            if saved.episode > self.cfg.train.episodes:
+                raise InputError(
+                    f"{path}: --resume: the run has done {saved.episode} episodes; "
+                    f"train.episodes {self.cfg.train.episodes} would train none (ask for more)"
+                )
+            try:
+                member.generator.set_state(saved.generator)
+            except (ValueError, RuntimeError) as err:
+                raise InputError(f"{path}: damaged checkpoint: generator ({err})") from None
+            thetas[k] = saved_policy.theta().to(thetas)
+            member.rows = copy.deepcopy(saved.log)
+            member.done, member.wall_before, member.evals = (
+                saved.episode,
+                saved.wall_s,
+                saved.circuit_evals,
+            )
+            member.shots_before = int(member.rows[-1]["shots"]) if member.rows else 0
+            states.append(saved.optimizer)
+        with torch.no_grad():
+            self.theta.copy_(thetas)
+        self.start = max(m.done for m in self.members)
+        for member in self.members:
+            if member.done < self.start:
+                member.stop = StopReason.NOT_FINITE
+                member.note = (
+                    f"seed {member.seed} stopped at episode {member.done} (not finite) and "
+                    "stays there"
+                )
+        self.load_member_optimizers(states, paths[0])
+
+    # -- one update's inputs
 
     def reseed_shots(self, episode: int) -> None:
-        """Under `execution.shots`, draw update `episode`'s shots from a generator of (seed,
-        episode) alone, like the region term's states."""
+        """Under `execution.shots` (a single run), draw update `episode`'s shots from a
+        generator of (seed, episode) alone, like the region term's states."""
         if self.shots is not None:
-            seed = (self._update_seed(episode) + SHOT_SEED_OFFSET) % 2**63
+            seed = (self.members[0].update_seed(episode) + SHOT_SEED_OFFSET) % 2**63
             self.shots.generator = torch.Generator().manual_seed(seed)
 
-    @property
-    def shots_spent(self) -> int:
+    def shots_spent(self, member: _Member) -> int:
         """Shots drawn by this run, earlier sessions of a resumed run included."""
-        return self.shots_before + (0 if self.shots is None else self.shots.spent)
+        return member.shots_before + (0 if self.shots is None else self.shots.spent)
 
-    def objective_for_update(self, episode: int) -> Objective:
-        """The objective of update `episode` (from 0): with `train.region`, its states drawn
-        from a generator of (seed, episode) alone, so that the term leaves the episodes'
-        draws as they were and a resumed run draws what an unbroken one would."""
+    def objective_for_update(self, episode: int, members: Sequence[_Member]) -> Objective:
+        """The objective of update `episode` (from 0): with `train.region`, each member's
+        states drawn from a generator of (seed, episode) alone, so that the term leaves the
+        episodes' draws as they were and a resumed run draws what an unbroken one would."""
         region = self.cfg.train.region
-        if region is None:
+        if region is None or self.condition is None:
             return self.objective
-        condition = self.experiment.condition(region.a_max, "continuous")
-        generator = torch.Generator().manual_seed(self._update_seed(episode))
-        states = condition.sample(*region.levels, region.v_e, region.samples, generator)
+        states = [
+            self.condition.sample(
+                *region.levels,
+                region.v_e,
+                region.samples,
+                torch.Generator().manual_seed(member.update_seed(episode)),
+            )
+            for member in members
+        ]
         plant = self.cfg.plant
         penalty = RegionPenalty(
-            condition,
+            self.condition,
             region.weight,
-            states.to(self.dtype).to(self.device),
+            torch.stack(states).to(self.dtype).to(self.device),
             plant.u_min,
             plant.u_max,
         )
         return replace(self.objective, region=penalty)
 
-    def snapshot(self, episode: int, wall: float) -> Checkpoint:
+    # -- files
+
+    def checkpoint(self, k: int) -> Checkpoint:
+        """Member k's checkpoint as it stands (its last complete episode)."""
+        member = self.members[k]
+        state = member.good_generator
         return Checkpoint(
             format=CHECKPOINT_FORMAT,
             version=__version__,
             git_commit=self.git_commit,
             method=str(self.cfg.train.grad),
-            seed=self.cfg.train.seed,
-            config=self.cfg.model_dump(mode="json"),
-            episode=episode,
-            theta=self.policy.theta().cpu(),
-            optimizer=copy.deepcopy(self.optimizer.state_dict()),
-            generator=self.generator.get_state(),
-            log=copy.deepcopy(self.rows),
-            wall_s=float(wall),
-            circuit_evals=self.evals,
+            seed=member.seed,
+            config=member.cfg.model_dump(mode="json"),
+            episode=member.done,
+            theta=self.theta[k].detach().cpu().clone(),
+            optimizer=self.member_optimizer(k),
+            generator=member.generator.get_state() if state is None else state,
+            log=copy.deepcopy(member.rows),
+            wall_s=float(member.rows[-1]["wall_s"] if member.rows else member.wall_before),
+            circuit_evals=member.evals,
         )
 
-    def write(self, folder: Path, checkpoint: Checkpoint, run: RunFolder | None) -> None:
-        """config.json, agent.pt, agent.npy and training_log.csv of one checkpoint, together;
-        the first complete set commits the run folder (`run`, when writing into it directly)."""
+    def write(self, k: int) -> None:
+        """Member k's config.json, agent.pt, agent.npy and training_log.csv, together."""
+        member = self.members[k]
+        if member.folder is None:
+            return
+        checkpoint = self.checkpoint(k)
         log = pd.DataFrame(checkpoint.log, columns=list(LOG_COLUMNS)).to_csv(index=False)
-        config = self.cfg.model_dump_json(indent=2) + "\n"
-        write_together(
-            folder,
-            {
-                "config.json": lambda path: path.write_text(config, encoding="utf-8"),
-                **checkpoint_files(checkpoint),
-                "training_log.csv": lambda path: path.write_text(log, encoding="utf-8"),
-            },
-        )
-        if run is not None and not run.committed:
-            run.commit(KNOWN_FILES["train"])
+        config = member.cfg.model_dump_json(indent=2) + "\n"
+        member.folder.mkdir(exist_ok=True)
+        try:
+            write_together(
+                member.folder,
+                {
+                    "config.json": lambda path: path.write_text(config, encoding="utf-8"),
+                    **checkpoint_files(checkpoint),
+                    "training_log.csv": lambda path: path.write_text(log, encoding="utf-8"),
+                },
+            )
+        except InputError as err:
+            raise InputError(
+                f"{err}; stopped, {member.folder} keeps the checkpoint of episode {member.written}"
+            ) from None
+        member.written = checkpoint.episode
+
+    # -- the loop
 
     def run(
         self,
-        folder: Path | None,
-        run: RunFolder | None,
+        commit: Callable[[], None] | None,
         progress: bool | None,
-        on_episode: Callable[[int, dict[str, Any]], None] | None,
-    ) -> TrainResult:
-        """Train from `start` to train.episodes, writing each checkpoint into `folder`."""
+        on_episode: Callable[[int, dict[int, dict[str, Any]]], None] | None,
+        checkpoint_every: int = 1,
+    ) -> StopReason:
+        """Train from `start` to train.episodes, writing each member's files every
+        `checkpoint_every` episodes, at the end and when a member stops; `commit` is called
+        once the first complete set is on disk."""
         tc, policy = self.cfg.train, self.policy
-        good = self.snapshot(self.start, self.wall_before)
-        if folder is not None and (run is None or not run.committed):
-            self.write(folder, good, run)
-        stop, note = StopReason.COMPLETED, None
+        members = self.members
+        for member in members:
+            member.good_generator = member.generator.get_state()
+        for k in range(len(members)):
+            self.write(k)
+        if commit is not None:
+            commit()
+        stop = StopReason.COMPLETED
         began = time.perf_counter()
         bar = tqdm(
             total=tc.episodes,
             initial=self.start,
-            desc=f"train {tc.grad}",
+            desc=f"train {tc.grad}" + (f" x{len(members)}" if len(members) > 1 else ""),
             unit="ep",
             disable=None if progress is None else not progress,
         )
+        snapshot: dict[str, Any] | None = None
         try:
             for episode in range(self.start, tc.episodes):
-                x0, lead = self.episodes.draw(tc.batch, self.generator, self.dtype, self.device)
-                objective = self.objective_for_update(episode)
+                active = [k for k, m in enumerate(members) if m.stop is None]
+                if not active:
+                    break
+                live = [members[k] for k in active]
+                snapshot = {
+                    "episode": episode,
+                    "theta": self.theta.detach().clone(),
+                    "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+                    "members": [(m.generator.get_state(), m.evals) for m in members],
+                }
+                draws = [
+                    self.episodes.draw(tc.batch, m.generator, self.dtype, self.device) for m in live
+                ]
+                x0 = torch.cat([x for x, _ in draws])
+                lead = (
+                    draws[0][1]
+                    if len(draws) == 1
+                    else type(draws[0][1]).concat([d[1] for d in draws])
+                )
+                objective = self.objective_for_update(episode, live)
                 self.reseed_shots(episode)
-                est = gradient(
+                index = torch.tensor(active, device=self.theta.device)
+                theta = self.theta.detach()[index]
+                est = row_gradients(
                     tc.grad,
                     policy,
                     objective,
+                    theta,
                     x0,
                     lead,
                     fd_mode=tc.fd_mode,
                     fd_step=tc.fd_step,
                     spsa_samples=tc.spsa_samples,
-                    generator=self.generator,
+                    generators=[m.generator for m in live],
                 )
                 # The log's region term is the exact circuit's: no shots spent on logging.
                 with torch.no_grad(), _exact_circuit(policy):
-                    region = float(objective.region_term(policy)[0])
-                # The optimisers minimise: descend -J.
-                for p, g in zip(self.params, policy.unflatten(est.grad), strict=True):
-                    p.grad = -g
-                norm = float(torch.nn.utils.clip_grad_norm_(self.params, tc.clip or math.inf))
-                if not (math.isfinite(est.J) and math.isfinite(norm)):
-                    stop = StopReason.NOT_FINITE
-                    note = (
-                        f"episode {episode + 1}: J = {est.J} or its gradient (norm {norm}) is "
-                        f"not finite; stopped, keeping the checkpoint of episode {episode}"
-                    )
-                    break
+                    region = objective.region_term(RowBatched(policy, theta), len(live))
+                # The optimisers minimise: descend -J; each row clipped as its own run would.
+                grad = -est.grad
+                norms = _norms(policy, grad)
+                limit = math.inf if tc.clip is None else tc.clip
+                grad = grad * torch.clamp(limit / (norms + 1e-6), max=1.0)[:, None]
+                finite = torch.isfinite(est.J.to(norms)) & torch.isfinite(norms)
+                full = torch.zeros_like(self.theta)
+                full[index] = torch.where(finite[:, None], grad, torch.zeros_like(grad))
+                self.theta.grad = full
                 self.optimizer.step()
-                self.evals += est.circuit_evals
-                measured = measure(est.traj, _MEASURED, self.experiment.judges)
-                barrier = float(objective.barrier_term(est.traj).mean())
-                row = {
-                    "episode": episode + 1,
-                    "J": est.J,
-                    **measured,
-                    "L_barrier": barrier,
-                    "L_region": region,
-                    "grad_norm": norm,
-                    "wall_s": self.wall_before + time.perf_counter() - began,
-                    "circuit_evals": self.evals,
-                    "shots": self.shots_spent,
-                }
-                self.rows.append(row)
-                latest = self.snapshot(episode + 1, row["wall_s"])
-                if folder is not None:
-                    try:
-                        self.write(folder, latest, run)
-                    except InputError as err:
-                        raise InputError(
-                            f"{err}; stopped, {folder} keeps the checkpoint of episode "
-                            f"{good.episode}"
-                        ) from None
-                good = latest
+                frozen = torch.ones(len(members), dtype=torch.bool, device=self.theta.device)
+                frozen[index[finite]] = False
+                self._restore(snapshot, frozen)
+                wall = time.perf_counter() - began
+                barrier = objective.barrier_term(est.traj).reshape(len(live), -1).mean(1)
+                reported: dict[int, dict[str, Any]] = {}
+                for i, (k, member) in enumerate(zip(active, live, strict=True)):
+                    if not bool(finite[i]):
+                        member.stop = StopReason.NOT_FINITE
+                        member.note = (
+                            f"episode {episode + 1}: J = {float(est.J[i])} or its gradient (norm "
+                            f"{float(norms[i])}) is not finite; stopped, keeping the checkpoint "
+                            f"of episode {episode}"
+                            + ("" if len(members) == 1 else f" (seed {member.seed})")
+                        )
+                        member.generator.set_state(member.good_generator)
+                        self.write(k)
+                        continue
+                    member.evals += est.circuit_evals
+                    part = est.traj.select(slice(i * tc.batch, (i + 1) * tc.batch))
+                    row = {
+                        "episode": episode + 1,
+                        "J": float(est.J[i]),
+                        **measure(part, _MEASURED, self.experiment.judges),
+                        "L_barrier": float(barrier[i]),
+                        "L_region": float(region[i]),
+                        "grad_norm": float(norms[i]),
+                        "wall_s": member.wall_before + wall,
+                        "circuit_evals": member.evals,
+                        "shots": self.shots_spent(member),
+                    }
+                    member.rows.append(row)
+                    member.done = episode + 1
+                    member.good_generator = member.generator.get_state()
+                    reported[member.seed] = row
+                if (episode + 1 - self.start) % checkpoint_every == 0 or episode + 1 == tc.episodes:
+                    for k in active:
+                        if members[k].stop is None:
+                            self.write(k)
+                snapshot = None
                 bar.update()
-                bar.set_postfix(J=f"{est.J:.4g}", rmse_z=f"{measured['rmse_z']:.3g}")
+                if reported:
+                    js = sorted(r["J"] for r in reported.values())
+                    rmse = sorted(r["rmse_z"] for r in reported.values())
+                    bar.set_postfix(
+                        J=f"{js[len(js) // 2]:.4g}", rmse_z=f"{rmse[len(rmse) // 2]:.3g}"
+                    )
                 if on_episode is not None:
-                    on_episode(episode + 1, row)
+                    on_episode(episode + 1, reported)
         except KeyboardInterrupt:
             stop = StopReason.INTERRUPTED
-            note = f"interrupted after episode {good.episode}; continue with --resume"
-            # An interrupt inside an update may leave theta half-stepped: back to the last good
-            # one, and write the files again as one set (the interrupt may have come during a
-            # write, which then left the earlier set in place).
-            policy.set_theta(good.theta)
-            if folder is not None:
-                self.write(folder, good, run)
+            # An interrupt inside an update may leave theta half-stepped: back to the last
+            # complete episode of every member, and write the files again as one set (the
+            # interrupt may have come during a write, which then left the earlier set).
+            if snapshot is not None:
+                self._restore(snapshot, torch.ones(len(members), dtype=torch.bool))
+                for member, (state, evals) in zip(members, snapshot["members"], strict=True):
+                    if member.done == snapshot["episode"] + 1:
+                        member.rows.pop()
+                        member.done -= 1
+                    if member.stop is None:
+                        member.evals = evals
+                        member.good_generator = state
+            for k, member in enumerate(members):
+                if member.good_generator is not None:
+                    member.generator.set_state(member.good_generator)
+                self.write(k)
         finally:
             bar.close()
-        log = pd.DataFrame(good.log, columns=list(LOG_COLUMNS))
-        return TrainResult(policy=policy, log=log, config=self.cfg, stop=stop, note=note)
+        if stop is StopReason.COMPLETED and any(m.stop is not None for m in members):
+            stop = StopReason.NOT_FINITE
+        for member in members:
+            if member.stop is None:
+                member.stop = stop if stop is StopReason.INTERRUPTED else StopReason.COMPLETED
+        return stop
+
+    def _restore(self, snapshot: dict[str, Any], rows: Tensor) -> None:
+        """Put `rows` (a mask over members) of theta and of the optimiser state back as they
+        were in `snapshot`: members that did not step this update stay as they were."""
+        if not bool(rows.any()):
+            return
+        rows = rows.to(self.theta.device)
+        with torch.no_grad():
+            self.theta[rows] = snapshot["theta"][rows]
+            before = snapshot["optimizer"]["state"].get(0, {})
+            for key, value in self.optimizer.state[self.theta].items():
+                if isinstance(value, Tensor) and value.shape == self.theta.shape:
+                    if key in before:
+                        value[rows] = before[key][rows]
+                    else:
+                        value[rows] = 0
+
+    def policy_of(self, k: int) -> LearnedPolicy:
+        """Member k's trained policy."""
+        policy = self.policy if len(self.members) == 1 else copy.deepcopy(self.policy)
+        policy.set_theta(self.theta[k].detach())
+        if policy is not self.policy and isinstance(policy, QuantumPolicy):
+            policy.vqc.shots = None
+        return policy
+
+    def result(self, k: int, note: str | None = None) -> TrainResult:
+        member = self.members[k]
+        log = pd.DataFrame(member.rows, columns=list(LOG_COLUMNS))
+        stop = member.stop or StopReason.COMPLETED
+        return TrainResult(self.policy_of(k), log, member.cfg, stop, note or member.note)
+
+
+def _norms(policy: LearnedPolicy, grad: Tensor) -> Tensor:
+    """Each row's gradient norm [K] as `torch.nn.utils.clip_grad_norm_` takes it over the
+    policy's parameters: the norm of the per-parameter norms."""
+    parts = policy.unflatten(grad)
+    per = torch.stack(
+        [torch.linalg.vector_norm(p.reshape(grad.shape[0], -1), dim=1) for p in parts]
+    )
+    return torch.linalg.vector_norm(per, dim=0)
+
+
+def _interrupted_note(done: int) -> str:
+    return f"interrupted after episode {done}; continue with --resume"
 
 
 def train(
@@ -416,23 +733,204 @@ def train(
         on_episode: called after each episode's checkpoint with (episode, log row).
     """
     session = _Training(cfg, device)
+    hook = None
+    if on_episode is not None:
+
+        def hook(episode: int, rows: dict[int, dict[str, Any]]) -> None:
+            for row in rows.values():
+                on_episode(episode, row)
+
+    def finish(stop: StopReason) -> TrainResult:
+        member = session.members[0]
+        note = member.note if stop is StopReason.NOT_FINITE else None
+        if stop is StopReason.INTERRUPTED:
+            note = _interrupted_note(member.done)
+        return replace(session.result(0), stop=stop, note=note)
+
     if out is None:
         if resume:
             raise InputError("--resume needs --out, the run directory to continue")
-        return session.run(None, None, progress, on_episode)
+        return finish(session.run(None, progress, hook))
     with open_run(out, "train", overwrite=overwrite, resume=resume) as run:
         if resume:
-            session.resume(run.path / "agent.pt")
+            session.resume([run.path / "agent.pt"])
             if session.start == cfg.train.episodes:
-                log = pd.DataFrame(session.rows, columns=list(LOG_COLUMNS))
                 note = f"the run is complete ({session.start} episodes); nothing to resume"
-                return TrainResult(session.policy, log, cfg, StopReason.ALREADY_DONE, note)
-        elif run.found == "train":
+                return replace(session.result(0), stop=StopReason.ALREADY_DONE, note=note)
+        if run.found == "train" and not resume:
             with run.staged() as stage:
-                result = session.run(stage.path, None, progress, on_episode)
+                session.members[0].folder = stage.path
+                result = finish(session.run(None, progress, hook))
                 if result.stop is StopReason.INTERRUPTED:
                     stage.discard()
                     note = f"interrupted; {out} still holds the run it held before"
-                    return TrainResult(result.policy, result.log, cfg, result.stop, note)
+                    return replace(result, note=note)
             return result
-        return session.run(run.path, run, progress, on_episode)
+        session.members[0].folder = run.path
+
+        def commit() -> None:
+            if not run.committed:
+                run.commit(KNOWN_FILES["train"])
+
+        return finish(session.run(commit, progress, hook))
+
+
+def train_population(
+    cfg: Config,
+    seeds: Sequence[int],
+    out: str | Path | None = None,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    device: str = "cpu",
+    progress: bool | None = None,
+    checkpoint_every: int = 10,
+    on_episode: Callable[[int, dict[int, dict[str, Any]]], None] | None = None,
+) -> PopulationResult:
+    """Train one member per seed of `seeds` in one batched run (module docstring).
+
+    `out` is the population folder: member K in out/seed-K/ (a training run of its own),
+    population.csv and population.md beside them. Each member's files are written every
+    `checkpoint_every` episodes, when it stops and at the end; Ctrl-C writes every member's
+    last complete episode, which `resume=True` continues to the same result. `on_episode` is
+    called after each episode with (episode, {seed: log row}). Other arguments as `train`.
+    """
+    seeds = list(seeds)
+    if not seeds:
+        raise InputError("--seeds: no seeds given")
+    if len(set(seeds)) != len(seeds):
+        raise InputError("--seeds: each seed once")
+    if checkpoint_every < 1:
+        raise InputError(f"--checkpoint-every must be >= 1, got {checkpoint_every}")
+    session = _Training(cfg, device, seeds)
+
+    def finish(stop: StopReason, base: Path | None) -> PopulationResult:
+        note = None
+        if stop is StopReason.INTERRUPTED:
+            note = _interrupted_note(max(m.done for m in session.members))
+        elif stop is StopReason.NOT_FINITE:
+            stopped = [m.seed for m in session.members if m.stop is StopReason.NOT_FINITE]
+            note = (
+                f"{len(stopped)} of {len(seeds)} members stopped on a non-finite J or gradient "
+                f"(seeds {', '.join(map(str, stopped))}); each keeps its last good checkpoint"
+            )
+        results = [session.result(k) for k in range(len(seeds))]
+        summary = population_summary(session, results)
+        if base is not None and stop is not StopReason.INTERRUPTED:
+            write_summary(summary, base)
+        return PopulationResult(results, summary, stop, note)
+
+    if out is None:
+        if resume:
+            raise InputError("--resume needs --out, the run directory to continue")
+        return finish(session.run(None, progress, on_episode, checkpoint_every), None)
+    with open_run(out, "population", overwrite=overwrite, resume=resume) as run:
+        entries = [member_folder(seed) for seed in seeds]
+        if resume:
+            held = sorted(e for e in run.previous if e.startswith("seed-"))
+            if held != sorted(entries):
+                raise InputError(
+                    f"--out {out}: --resume continues the population's own seeds "
+                    f"({_seed_list(held)}); --seeds asked for {_seed_list(entries)}"
+                )
+            session.resume([run.path / e / "agent.pt" for e in entries])
+            if session.start == cfg.train.episodes:
+                result = finish(StopReason.COMPLETED, None)
+                note = f"the population is complete ({session.start} episodes); nothing to resume"
+                return replace(result, stop=StopReason.ALREADY_DONE, note=note)
+        if run.found == "population" and not resume:
+            with run.staged() as stage:
+                for member, name in zip(session.members, entries, strict=True):
+                    member.folder = stage.path / name
+                stop = session.run(None, progress, on_episode, checkpoint_every)
+                _commit_members(session)
+                result = finish(stop, stage.path)
+                if stop is StopReason.INTERRUPTED:
+                    stage.discard()
+                    note = f"interrupted; {out} still holds the population it held before"
+                    return replace(result, note=note)
+            return result
+        for member, name in zip(session.members, entries, strict=True):
+            member.folder = run.path / name
+
+        def commit() -> None:
+            _commit_members(session)
+            if not run.committed:
+                run.commit([*entries, *POPULATION_FILES])
+
+        return finish(session.run(commit, progress, on_episode, checkpoint_every), run.path)
+
+
+def _seed_list(entries: Sequence[str]) -> str:
+    return ", ".join(e.removeprefix("seed-") for e in entries) or "none"
+
+
+def _commit_members(session: _Training) -> None:
+    """Each member folder a training run of its own (its manifest), so that `lqrl train
+    --resume`, `simulate` and `compare` take it as one."""
+    for member in session.members:
+        if member.folder is not None and not (member.folder / "lqrl-run.json").exists():
+            RunFolder(member.folder, "train", None, []).commit(KNOWN_FILES["train"])
+
+
+def population_summary(session: _Training, results: Sequence[TrainResult]) -> pd.DataFrame:
+    """`SUMMARY_COLUMNS` per member: every member evaluated in one batched rollout."""
+    experiment = session.experiment
+    policy = session.policy
+    x0, lead = experiment.evaluation.draw(dtype=policy.dtype, device=session.device)
+    k, batch = len(results), x0.shape[0]
+    with torch.no_grad(), _exact_circuit(policy):
+        controller = RowBatched(policy, session.theta.detach())
+        episodes = torch.arange(k * batch) % batch
+        traj = rollout(controller, experiment.plant, x0.repeat(k, 1), lead.select(episodes))
+        lqr = evaluate(
+            {"lqr": experiment.controller("lqr")}, experiment.plant, x0, lead, experiment.judges
+        )[0]
+    rows = []
+    for i, (member, result) in enumerate(zip(session.members, results, strict=True)):
+        part = traj.select(slice(i * batch, (i + 1) * batch))
+        figures = measure(part, ("rmse_z", "return", "collisions"), experiment.judges)
+        rows.append(
+            {
+                "seed": member.seed,
+                "episodes": member.done,
+                "stop": result.stop.value,
+                "J": float(result.log["J"].iloc[-1]) if len(result.log) else math.nan,
+                "rmse_z": float(figures["rmse_z"]),
+                "return": float(figures["return"]),
+                "collisions": int(figures["collisions"]),
+                "lqr_return": float(lqr["return"]),
+            }
+        )
+    return pd.DataFrame(rows, columns=list(SUMMARY_COLUMNS))
+
+
+def summary_markdown(summary: pd.DataFrame) -> str:
+    """population.md: the interquartile mean of each figure over the members with its 95%
+    bootstrap interval, then one row per member."""
+    lines = [f"# Population of {len(summary)} seeds", ""]
+    lines += ["| figure | IQM | 95% interval |", "|---|---:|---|"]
+    for name in ("rmse_z", "return", "collisions", "J"):
+        values = summary[name].to_numpy(dtype=float)
+        values = values[np.isfinite(values)]
+        if values.size:
+            centre, lo, hi = iqm_interval(values)
+            lines.append(f"| {name} | {centre:.4g} | [{lo:.4g}, {hi:.4g}] |")
+    lines += ["", "| " + " | ".join(SUMMARY_COLUMNS) + " |", "|" + "---|" * len(SUMMARY_COLUMNS)]
+    for row in summary.itertuples(index=False):
+        cells = [f"{v:.4g}" if isinstance(v, float) else str(v) for v in row]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_summary(summary: pd.DataFrame, folder: Path) -> None:
+    """population.csv and population.md into `folder`, together."""
+    csv = summary.to_csv(index=False)
+    md = summary_markdown(summary)
+    write_together(
+        folder,
+        {
+            "population.csv": lambda path: path.write_text(csv, encoding="utf-8"),
+            "population.md": lambda path: path.write_text(md, encoding="utf-8"),
+        },
+    )

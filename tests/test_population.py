@@ -1,0 +1,175 @@
+"""Population training (`lqrl train --seeds`): P members in one batched run, each what its own
+single-seed run would be, with its own stop, checkpoints, resume and Ctrl-C."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from lqrl.agents import load_agent, load_checkpoint
+from lqrl.cli import main
+from lqrl.config import Config, apply_overrides
+from lqrl.errors import InputError
+from lqrl.train import StopReason, parse_seeds, train, train_population
+from lqrl.train import trainer as trainer_module
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+SHORT = ["train.duration=1.0", "train.batch=4", "train.episodes=4"]
+SEEDS = [0, 5, 2]
+
+
+def _cfg(*extra: str) -> Config:
+    return apply_overrides(Config(), [*SHORT, *extra])
+
+
+def _log(path) -> pd.DataFrame:
+    return pd.read_csv(path).drop(columns=["wall_s"])
+
+
+@pytest.mark.parametrize(
+    ("method", "kind"),
+    [("autograd", "quantum"), ("param-shift", "quantum"), ("fd", "quantum"), ("autograd", "mlp")],
+)
+def test_each_member_is_its_single_seed_run_byte_for_byte(tmp_path, method, kind) -> None:
+    extra = [f"train.grad={method}", f"policy.kind={kind}"]
+    if method == "fd":
+        extra.append("train.fd_mode=spsa")
+    cfg = _cfg(*extra)
+    pop = train_population(cfg, SEEDS, tmp_path / "pop", progress=False)
+    assert pop.stop is StopReason.COMPLETED and pop.note is None
+    for k, seed in enumerate(SEEDS):
+        single = tmp_path / f"single-{seed}"
+        one = train(apply_overrides(cfg, [f"train.seed={seed}"]), single, progress=False)
+        member = tmp_path / "pop" / f"seed-{seed}"
+        assert torch.equal(pop.members[k].policy.theta(), one.policy.theta())
+        for name in ("agent.npy", "config.json"):
+            assert (member / name).read_bytes() == (single / name).read_bytes(), name
+        pd.testing.assert_frame_equal(
+            _log(member / "training_log.csv"), _log(single / "training_log.csv")
+        )
+        mine, theirs = load_checkpoint(member / "agent.pt"), load_checkpoint(single / "agent.pt")
+        assert mine.seed == seed and mine.episode == theirs.episode == 4
+        assert torch.equal(mine.generator, theirs.generator)
+        for j, state in theirs.optimizer["state"].items():
+            for key, value in state.items():
+                assert torch.equal(mine.optimizer["state"][j][key], value), (j, key)
+    seeds = pop.summary["seed"].tolist()
+    assert seeds == SEEDS and (pop.summary["episodes"] == 4).all()
+    assert pd.read_csv(tmp_path / "pop/population.csv")["seed"].tolist() == SEEDS
+    assert "IQM" in (tmp_path / "pop/population.md").read_text()
+
+
+def test_a_member_resumes_as_a_single_run(tmp_path) -> None:
+    cfg = _cfg("train.episodes=2")
+    train_population(cfg, SEEDS, tmp_path / "pop", progress=False)
+    member = tmp_path / "pop/seed-5"
+    grown = apply_overrides(cfg, ["train.seed=5", "train.episodes=4"])
+    train(grown, member, resume=True, progress=False)
+    train(grown, tmp_path / "single", progress=False)
+    assert (member / "agent.npy").read_bytes() == (tmp_path / "single/agent.npy").read_bytes()
+
+
+def test_an_interrupt_resumes_every_member_to_the_uninterrupted_run(tmp_path, monkeypatch):
+    cfg = _cfg("train.episodes=5")
+    train_population(cfg, SEEDS, tmp_path / "whole", progress=False)
+    real, calls = trainer_module.row_gradients, []
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(trainer_module, "row_gradients", interrupted)
+    cut = train_population(cfg, SEEDS, tmp_path / "cut", progress=False, checkpoint_every=2)
+    monkeypatch.setattr(trainer_module, "row_gradients", real)
+    assert cut.stop is StopReason.INTERRUPTED and cut.note.startswith("interrupted after episode 3")
+    for seed in SEEDS:
+        assert load_checkpoint(tmp_path / f"cut/seed-{seed}/agent.pt").episode == 3
+    resumed = train_population(cfg, SEEDS, tmp_path / "cut", resume=True, progress=False)
+    assert resumed.stop is StopReason.COMPLETED
+    for seed in SEEDS:
+        whole, cut_dir = tmp_path / f"whole/seed-{seed}", tmp_path / f"cut/seed-{seed}"
+        assert (whole / "agent.npy").read_bytes() == (cut_dir / "agent.npy").read_bytes()
+        pd.testing.assert_frame_equal(
+            _log(whole / "training_log.csv"), _log(cut_dir / "training_log.csv")
+        )
+    again = train_population(cfg, SEEDS, tmp_path / "cut", resume=True, progress=False)
+    assert again.stop is StopReason.ALREADY_DONE
+
+
+def test_a_member_that_hits_nan_stops_alone_and_keeps_its_last_good_checkpoint(
+    tmp_path, monkeypatch
+) -> None:
+    real, calls = trainer_module.row_gradients, []
+
+    def poisoned(*args, **kwargs):
+        result = real(*args, **kwargs)
+        calls.append(1)
+        if len(calls) == 3:
+            grad = result.grad.clone()
+            grad[1] = np.nan
+            return type(result)(grad, result.J, result.traj, result.circuit_evals)
+        return result
+
+    monkeypatch.setattr(trainer_module, "row_gradients", poisoned)
+    cfg = _cfg("train.episodes=5")
+    pop = train_population(cfg, SEEDS, tmp_path / "pop", progress=False, checkpoint_every=10)
+    monkeypatch.setattr(trainer_module, "row_gradients", real)
+    assert pop.stop is StopReason.NOT_FINITE and "seeds 5" in pop.note
+    stops = [m.stop for m in pop.members]
+    assert stops == [StopReason.COMPLETED, StopReason.NOT_FINITE, StopReason.COMPLETED]
+    assert "episode 3" in pop.members[1].note and len(pop.members[1].log) == 2
+    assert load_checkpoint(tmp_path / "pop/seed-5/agent.pt").episode == 2
+    # The stopped member is its single run after 2 episodes; the others ran on unaffected.
+    two = train(apply_overrides(cfg, ["train.seed=5", "train.episodes=2"]), progress=False)
+    assert torch.equal(load_agent(tmp_path / "pop/seed-5")[0].theta(), two.policy.theta())
+    five = train(apply_overrides(cfg, ["train.seed=2"]), progress=False)
+    assert torch.equal(pop.members[2].policy.theta(), five.policy.theta())
+    assert pd.read_csv(tmp_path / "pop/population.csv")["stop"].tolist()[1] == "not finite"
+    # Resumed, the stopped member stays where it stopped and the population is done.
+    again = train_population(cfg, SEEDS, tmp_path / "pop", resume=True, progress=False)
+    assert again.stop is StopReason.ALREADY_DONE
+
+
+@pytest.mark.parametrize(("text", "seeds"), [("0:3", [0, 1, 2]), ("7", [7]), ("4,1,9", [4, 1, 9])])
+def test_seed_lists_parse(text, seeds) -> None:
+    assert parse_seeds(text) == seeds
+
+
+@pytest.mark.parametrize("text", ["3:1", "a:b", "1,1", "-1:2", "0:100000", ""])
+def test_bad_seed_lists_are_refused(text) -> None:
+    with pytest.raises(InputError, match="--seeds"):
+        parse_seeds(text)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--seeds", "0:x"], "--seeds: expected"),
+        (["--seeds", "0:2", "--seed", "1"], "not both"),
+        (["--checkpoint-every", "3"], "--checkpoint-every is for a population"),
+        (["--seeds", "0:2", "--shots", "100", "--grad", "param-shift"], "one seed per run"),
+    ],
+)
+def test_bad_population_arguments_are_one_line_exit_2(tmp_path, capsys, args, message) -> None:
+    assert main(["train", "--out", str(tmp_path / "run"), *args]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_cli_trains_a_population_and_its_folder_is_its_own_kind(tmp_path, capsys) -> None:
+    out = tmp_path / "pop"
+    sets = [arg for item in SHORT for arg in ("--set", item)]
+    assert main(["train", "--seeds", "0:2", "--out", str(out), *sets]) == 0
+    assert "IQM" in capsys.readouterr().out
+    manifest = json.loads((out / "lqrl-run.json").read_text())
+    assert manifest["kind"] == "population" and "seed-1" in manifest["entries"]
+    assert main(["train", "--out", str(out), *sets]) == 2
+    assert "holds a population run" in capsys.readouterr().err
+    assert main(["train", "--seeds", "0:3", "--resume", "--out", str(out)]) == 2
+    assert "own seeds (0, 1)" in capsys.readouterr().err
