@@ -431,6 +431,18 @@ def _box(text: str) -> Box:
         raise argparse.ArgumentTypeError(str(err).removeprefix("--box ")) from None
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from lqrl.sweep import markdown, run_sweep
+
+    def report(line: str) -> None:
+        print(f"lqrl sweep: {line}", file=sys.stderr)
+
+    result = run_sweep(args.spec, args.out, address=args.address, report=report)
+    print(markdown(result.spec, result.ranked), end="")
+    print(f"ran {result.ran} trial(s), skipped {result.skipped} finished")
+    return 0
+
+
 def _cmd_robustness(args: argparse.Namespace) -> int:
     from lqrl.agents import check_same_plant
     from lqrl.compare import load_contenders
@@ -896,6 +908,18 @@ def build_parser() -> argparse.ArgumentParser:
     rob.add_argument("--config", help="JSON config file (default: the agent's)")
     rob.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     rob.set_defaults(func=_cmd_robustness)
+
+    sw = sub.add_parser(
+        "sweep", help="config fields x seed populations on Ray: sweep.csv, sweep.md, sweep.png"
+    )
+    sw.add_argument("spec", help="the sweep spec (JSON; e.g. configs/sweeps/*.json)")
+    sw.add_argument(
+        "--address",
+        help="join a running Ray cluster: auto or ray://HOST:PORT (default: start a local one "
+        "with this machine's CPUs, on loopback)",
+    )
+    sw.add_argument("--out", help="sweep folder (default: runs/sweeps/NAME); reruns skip finished")
+    sw.set_defaults(func=_cmd_sweep)
 
     ver = sub.add_parser(
         "verify", help="a sound certificate: the largest sublevel set where V's decrease holds"

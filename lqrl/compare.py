@@ -96,15 +96,32 @@ def classical_contenders(experiment: Experiment) -> list[Contender]:
     return [Contender(names[key], ctl) for key, ctl in experiment.controllers().items()]
 
 
+def _expand_populations(paths: Iterable[str | Path]) -> list[str | Path]:
+    """Each population folder (`lqrl train --seeds`) as its members' run folders, in seed
+    order, so that its members form one seed group."""
+    out: list[str | Path] = []
+    for given in paths:
+        path = Path(given)
+        if path.is_dir() and (path / "population.csv").is_file():
+            members = [m for m in path.glob("seed-*") if (m / "agent.pt").is_file()]
+            if not members:
+                raise InputError(f"--agents {given}: a population folder without members")
+            out += sorted(members, key=lambda m: int(m.name.removeprefix("seed-")))
+        else:
+            out.append(given)
+    return out
+
+
 def load_contenders(paths: Iterable[str | Path]) -> list[Contender]:
-    """The agents in run directories (or their agent.pt), labelled from their checkpoint:
+    """The agents in run directories (or their agent.pt; a population folder stands for its
+    members), labelled from their checkpoint:
     policy kind, Lyapunov candidate, gradient method and the run's directory name (its full
     path where two names clash); a `lqrl baseline` run as "SAC (SB3, no Lyapunov) (name)".
     Ordered SB3 baselines first, then the MLP, quantum with the paper's V, quantum with the
     certified V; the order given within each. A missing or foreign checkpoint is an
     `InputError`."""
     loaded: list[tuple[Path, Any, Config, str | None]] = []
-    for given in paths:
+    for given in _expand_populations(paths):
         path = Path(given)
         if not path.exists():
             raise InputError(f"--agents {given}: no such run directory or agent.pt")

@@ -54,6 +54,7 @@ MANIFEST = "lqrl-run.json"
 KNOWN_FILES = {
     "train": ("agent.pt", "agent.npy", "training_log.csv", "config.json"),
     "population": ("population.csv", "population.md"),
+    "sweep": ("trials", "sweep.csv", "sweep.md", "sweep.png", "sweep.json"),
     "simulate": (
         "simulation_log.csv",
         "simulation_plots.png",

@@ -57,3 +57,27 @@ def test_compare_groups_seeds(tmp_path, capsys):
     alone = tmp_path / "alone"
     assert main(["compare", "--agents", runs[0], *flags[:-1], str(alone)]) == 0
     assert not (alone / "comparison_seeds.csv").exists()
+
+
+def test_compare_takes_a_population_folder_as_its_seed_group(tmp_path, capsys):
+    short = ["--episodes", "2", "--set", "train.batch=4", "--set", "train.duration=1.0"]
+    flags = ["--scenarios", "paper", "--shield", "off", "--duration", "3"]
+    separate = []
+    for seed in (0, 1, 2):
+        out = tmp_path / "runs" / f"seed-{seed}"
+        assert main(["train", *short, "--seed", str(seed), "--out", str(out)]) == 0
+        separate.append(str(out))
+    pop = tmp_path / "pop"
+    assert main(["train", *short, "--seeds", "0:3", "--out", str(pop)]) == 0
+    one, two = tmp_path / "cmp-runs", tmp_path / "cmp-pop"
+    assert main(["compare", "--agents", *separate, *flags, "--out", str(one)]) == 0
+    assert main(["compare", "--agents", str(pop), *flags, "--out", str(two)]) == 0
+    capsys.readouterr()
+    a, b = pd.read_csv(one / "comparison_seeds.csv"), pd.read_csv(two / "comparison_seeds.csv")
+    assert list(b.controller) == ["LQRL quantum, certified V, autograd (3 seeds)"]
+    pd.testing.assert_frame_equal(a, b)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "population.csv").write_text("seed\n")
+    assert main(["compare", "--agents", str(empty), *flags, "--out", str(tmp_path / "c")]) == 2
+    assert "a population folder without members" in capsys.readouterr().err
