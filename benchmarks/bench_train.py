@@ -1,42 +1,110 @@
-"""Training benchmark: each gradient method on a config, judged on the evaluation scenario.
+"""Training benchmark: each gradient method, then the training path's speed against a baseline.
 
     .venv/bin/python benchmarks/bench_train.py                      # the embedded default
     .venv/bin/python benchmarks/bench_train.py --config configs/paper.json
+    .venv/bin/python benchmarks/bench_train.py --skip-methods --population 64 --baseline 82f71ef
 
-For each method: final J (training objective, last episode's batch), then on the evaluation
+Methods: for each, final J (training objective, last episode's batch), then on the evaluation
 episodes (plant.init, scenario: the paper's 30 s run from z0 = v_r0 = 0, v0 = 20 m/s) RMSE_z,
-return and collisions beside the LQR's, the training wall time and circuit evaluations. One
-thread (these tensors are tiny; intra-op threads only add contention). Prints a Markdown table.
+return and collisions beside the LQR's, the training wall time and circuit evaluations.
+
+Speed (autograd on the config): the time per step of one forward + backward of the training
+objective (its rollout of train.batch episodes over train.duration), the wall time of one
+seed's whole run and of a population of `--population` seeds in one batched run, each beside
+the same measurement of the `--baseline` git revision (default: lqrl 0.4.0, before the rollout
+was cut and populations existed), run by this script in a subprocess on a copy of that
+revision, in the same command. The baseline trains P seeds as P runs, so its P-seed wall is P
+times its one-seed wall. One thread throughout (these tensors are tiny; intra-op threads only
+add contention). Prints Markdown tables.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import torch
 
-from lqrl.config import Config, apply_overrides, load_config
-from lqrl.experiment import Experiment
-from lqrl.train import METHODS, evaluate_policy, train
+BASELINE = "82f71ef"
+"""lqrl 0.4.0: the last revision before the rollout's cut and population training."""
+
+REPEATS = 5
+"""Forward + backward passes timed for the per-step figure (after one untimed)."""
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", help="JSON config (default: the embedded default)")
-    parser.add_argument("--methods", nargs="+", default=[str(m) for m in METHODS], choices=METHODS)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    overrides = [*args.set, f"train.seed={args.seed}"]
-    base = load_config(args.config, overrides) if args.config else None
+def _per_step(cfg) -> float:
+    """Seconds per step of one forward + backward of J over train.batch episodes (no region
+    term: the rollout's cost). Written against the API both revisions share."""
+    from lqrl.experiment import Experiment
+    from lqrl.train import Objective, gradient
+
+    experiment = Experiment(cfg)
+    generator = torch.Generator().manual_seed(0)
+    policy = experiment.policy(dtype=torch.float64, generator=generator)
+    x0, lead = experiment.training.draw(cfg.train.batch, generator, torch.float64)
+    objective = Objective(
+        experiment.plant_with(shield=False), experiment.training_barrier, cfg.train.barrier
+    )
+    gradient("autograd", policy, objective, x0, lead)
+    start = time.perf_counter()
+    for _ in range(REPEATS):
+        gradient("autograd", policy, objective, x0, lead)
+    return (time.perf_counter() - start) / REPEATS / lead.steps
+
+
+def _one_seed(cfg) -> tuple[float, float]:
+    """(wall [s], J of the last episode) of one seed's run."""
+    from lqrl.train import train
+
+    start = time.perf_counter()
+    result = train(cfg, progress=False)
+    return time.perf_counter() - start, float(result.log["J"].iloc[-1])
+
+
+def _measure(config: str | None, overrides: list[str]) -> dict[str, float]:
+    from lqrl.config import Config, apply_overrides, load_config
+
+    cfg = load_config(config, overrides) if config else apply_overrides(Config(), overrides)
+    cfg = apply_overrides(cfg, ["train.grad=autograd"])
+    step = _per_step(cfg)
+    wall, J = _one_seed(cfg)
+    return {"per_step_s": step, "one_seed_s": wall, "J": J}
+
+
+def _baseline(revision: str, config: str | None, overrides: list[str]) -> dict[str, float]:
+    """`_measure` on a copy of `revision`, in a subprocess that imports it instead of this
+    tree."""
+    root = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory(prefix="lqrl-baseline-") as tmp:
+        archive = subprocess.run(
+            ["git", "-C", str(root), "archive", revision], check=True, capture_output=True
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        env = {**os.environ, "PYTHONPATH": tmp}
+        argv = [sys.executable, __file__, "--worker", *(["--config", config] if config else [])]
+        for item in overrides:
+            argv += ["--set", item]
+        done = subprocess.run(argv, env=env, check=True, capture_output=True, text=True)
+    return json.loads(done.stdout.splitlines()[-1])
+
+
+def _methods(base, overrides: list[str], methods: list[str]) -> None:
+    from lqrl.config import Config, apply_overrides
+    from lqrl.experiment import Experiment
+    from lqrl.train import evaluate_policy, train
+
     print(
         "| method | episodes | final J | RMSE_z [m] | return | LQR return | collisions "
         "| wall [s] | circuit evals |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
-    for method in args.methods:
+    for method in methods:
         cfg = apply_overrides(base or Config(), [*overrides, f"train.grad={method}"])
         start = time.perf_counter()
         result = train(cfg, progress=False)
@@ -50,6 +118,61 @@ def main() -> None:
             f"| {wall:.1f} | {int(last['circuit_evals']):,} |"
             + (f" stopped: {result.note}" if result.note else "")
         )
+
+
+def _speed(config: str | None, overrides: list[str], population: int, revision: str) -> None:
+    from lqrl.config import Config, apply_overrides, load_config
+    from lqrl.train import train_population
+
+    print()
+    old = _baseline(revision, config, overrides)
+    new = _measure(config, overrides)
+    cfg = load_config(config, overrides) if config else apply_overrides(Config(), overrides)
+    cfg = apply_overrides(cfg, ["train.grad=autograd"])
+    start = time.perf_counter()
+    result = train_population(cfg, range(population), progress=False)
+    many = time.perf_counter() - start
+    same = result.members[0].log["J"].iloc[-1] == new["J"]
+    rows = [
+        ("per step, forward + backward [ms]", old["per_step_s"] * 1e3, new["per_step_s"] * 1e3),
+        ("one seed, whole run [s]", old["one_seed_s"], new["one_seed_s"]),
+        (f"{population} seeds [s]", population * old["one_seed_s"], many),
+    ]
+    print(f"| autograd, {cfg.train.episodes} episodes | {revision} | this tree | speed-up |")
+    print("|---|---:|---:|---:|")
+    for name, before, after in rows:
+        print(f"| {name} | {before:.3g} | {after:.3g} | {before / after:.1f}x |")
+    print(
+        f"\n{population} seeds in one run: {many / new['one_seed_s']:.2f}x one seed's wall; "
+        f"member 0's last J {'equals' if same else 'differs from'} the single run's "
+        f"({new['J']:.10g}); the baseline's last J {old['J']:.10g}."
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", help="JSON config (default: the embedded default)")
+    parser.add_argument("--methods", nargs="+", default=["fd", "param-shift", "autograd"])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--population", type=int, default=64, help="seeds of the population")
+    parser.add_argument("--baseline", default=BASELINE, help="git revision to compare with")
+    parser.add_argument("--skip-methods", action="store_true", help="only the speed table")
+    parser.add_argument("--skip-speed", action="store_true", help="only the methods table")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    overrides = [*args.set, f"train.seed={args.seed}"]
+    if args.worker:
+        print(json.dumps(_measure(args.config, overrides)))
+        return
+    from lqrl.config import load_config
+
+    if not args.skip_methods:
+        base = load_config(args.config, overrides) if args.config else None
+        _methods(base, overrides, args.methods)
+    if not args.skip_speed:
+        _speed(args.config, overrides, args.population, args.baseline)
 
 
 if __name__ == "__main__":

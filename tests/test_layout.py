@@ -23,7 +23,7 @@ LAYERS = (
     ("lqrl.train", "lqrl.baselines"),
     ("lqrl.sim",),
     ("lqrl.compare", "lqrl.demo"),
-    ("lqrl.robustness",),
+    ("lqrl.robustness", "lqrl.sweep"),
     ("lqrl.cli", "lqrl.__main__"),
 )
 """Lowest first; a module may import its own layer and the ones below."""

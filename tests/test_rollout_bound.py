@@ -10,6 +10,7 @@ import torch
 from lqrl.config import Config, apply_overrides
 from lqrl.control.base import MemorylessController
 from lqrl.envs import StepLog, rollout
+from lqrl.envs import plant as plant_module
 from lqrl.experiment import Experiment
 from lqrl.policies import LearnedPolicy, QuantumPolicy
 from lqrl.policies.base import RowBatched
@@ -142,3 +143,78 @@ def test_a_circuit_that_is_not_exact_is_evaluated_at_every_step() -> None:
     assert policy.bound() is policy
     with torch.no_grad():
         assert policy.bound() is not policy
+
+
+@pytest.mark.parametrize("overshoot", [0.0, 0.1])
+@pytest.mark.parametrize("rows", [None, 3])
+def test_the_fused_policy_step_has_autograds_gradient(overshoot: float, rows: int | None) -> None:
+    """States from near the reference to far off it, so that some controls are clipped: the
+    step's written-out backward against autograd through `QuantumPolicy.forward`."""
+    _, policy, _, _ = _setup()
+    assert isinstance(policy, QuantumPolicy)
+    policy.overshoot = overshoot
+    gen = torch.Generator().manual_seed(5)
+    k = 1 if rows is None else rows
+    x = torch.randn(k * 40, 3, generator=gen, dtype=torch.float64) * torch.tensor([6.0, 4.0, 5.0])
+    x = (x + torch.tensor([0.0, 0.0, 20.0])).requires_grad_()
+    weight = torch.rand(k * 40, generator=gen, dtype=torch.float64)
+    theta = policy.theta() + 0.2 * torch.randn(k, policy.n_params, generator=gen).double()
+    theta = theta.requires_grad_()
+    if rows is None:
+        policy.set_theta(theta.detach()[0])
+        params = [p for _, p in policy.theta_parameters()]
+    else:
+        params = [theta]
+    fused = policy.bound(theta if rows is not None else None)
+    plain = RowBatched(policy, theta) if rows is not None else _Unbound(policy)
+    grads = []
+    for controller in (fused, plain):
+        u = controller(x)
+        grads.append(torch.autograd.grad((u * weight).sum(), [x, *params]))
+    clipped = (u == policy.u_min) | (u == policy.u_max)
+    assert bool(clipped.any()) == (overshoot > 0)
+    for g_fused, g_plain in zip(*grads, strict=True):
+        torch.testing.assert_close(g_fused, g_plain, rtol=1e-11, atol=1e-13)
+
+
+class _Gains(MemorylessController):
+    """u = k_z z + k_vr v_r, differentiable in its gains."""
+
+    def __init__(self, k: torch.Tensor) -> None:
+        super().__init__()
+        self.k = k
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x[..., 0] * self.k[0] + x[..., 1] * self.k[1]
+
+
+@pytest.mark.parametrize("scenario", ["random", "cut-in", "hard-brake"])
+def test_the_fused_plant_step_has_autograds_gradient(scenario: str, monkeypatch) -> None:
+    """Gains that clip u, a lead that cuts in or brakes hard, and episodes that collide: the
+    recursion's written-out backward against autograd through `Plant._recursion`, in the
+    gains and in x0."""
+    experiment, _, x0, lead = _setup(scenario=scenario, batch=12)
+    plant = experiment.plant_with(shield=False)
+    gains = torch.tensor([0.9, 1.6], dtype=torch.float64, requires_grad=True)
+    x0 = x0.clone().requires_grad_()
+
+    def grads():
+        traj = rollout(_Gains(gains), plant, x0, lead)
+        J = (traj.returns() - traj.penalty.sum(0)).sum() + traj.x_final.sum()
+        return traj.detach(), torch.autograd.grad(J, (gains, x0))
+
+    fused_traj, fused = grads()
+    clipped = (fused_traj.u == plant.u_max) | (fused_traj.u == plant.u_min)
+    assert bool(fused_traj.collided.any()) and bool(clipped.any())
+    composite = plant_module.Plant._recursion
+
+    def plain(plant_, d, v_l, v_e, u_prev, collided, u_raw, alive, cut):
+        state = plant_module.PlantState(d, v_l, v_e, u_prev, collided)
+        return composite(plant_, state, u_raw, alive, cut)
+
+    monkeypatch.setattr(plant_module._Recursion, "apply", plain)
+    plain_traj, reference = grads()
+    for name, value in _tensors(plain_traj).items():
+        assert torch.equal(getattr(fused_traj, name), value), name
+    for g_fused, g_plain in zip(fused, reference, strict=True):
+        torch.testing.assert_close(g_fused, g_plain, rtol=1e-11, atol=1e-11)

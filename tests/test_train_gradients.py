@@ -161,12 +161,12 @@ def test_fd_is_one_batched_rollout_and_spsa_points_uphill() -> None:
 def test_circuit_evaluations_are_counted(method, monkeypatch) -> None:
     objective, policy, x0, lead = _setup(steps=10, batch=3)
     rows = []
-    for name in ("expval_fused", "expval_gates", "expval_observable"):
+    for name in ("expval_fused", "expval_gates", "encoded_expval"):
         real = getattr(circuit, name)
 
         def counting(spec, phi, weights, real=real):
             out = real(spec, phi, weights)
-            rows.append(out.numel())
+            rows.append((out[0] if isinstance(out, tuple) else out).numel())
             return out
 
         monkeypatch.setattr(circuit, name, counting)

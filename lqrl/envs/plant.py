@@ -12,11 +12,12 @@ stopped at 0 and its effective a_l is logged; the ego's speed is floored at 0), 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from lqrl.envs.dynamics import ErrorDynamics
 from lqrl.envs.reward import Reward
@@ -178,33 +179,63 @@ class Plant:
         so a rollout can `book` all its steps at once."""
         dt, model = self.dt, self.dynamics
         alive = ~s.collided if valid is None else ~s.collided & valid
-        u = torch.clamp(u_raw, self.u_min, self.u_max)
         if v_l_next is None:
             a_l, v_l_next = model.next_lead(s.v_l, a_l, dt)
+        if jump is not None:
+            v_l_next = torch.clamp(v_l_next + jump, min=0.0)
         no = torch.zeros_like(alive)
         active, feasible, emergency = no, no, no
-        if self.shield is not None:
+        if self.shield is None:
+            if torch.is_grad_enabled() and any(
+                t.requires_grad for t in (u_raw, s.d, s.v_l, s.v_e, s.u_prev)
+            ):
+                u, d, v_e, u_prev, collided = _Recursion.apply(
+                    self, s.d, s.v_l, s.v_e, s.u_prev, s.collided, u_raw, alive, cut
+                )
+            else:
+                u, d, v_e, u_prev, collided = self._recursion(s, u_raw, alive, cut)
+        else:
+            u = torch.clamp(u_raw, self.u_min, self.u_max)
             shielded = self.shield.project(x, u, a_l)
             u, feasible = shielded.u, shielded.feasible
             active, emergency = shielded.active & alive, shielded.emergency & alive
-        u = torch.where(alive, u, torch.zeros_like(u))
-        d_next = model.next_gap(s.d, s.v_l - s.v_e, dt)
-        v_e_next = model.next_speed(s.v_e, u, dt)
-        if cut is not None:
-            d_next = d_next * cut
-        if jump is not None:
-            v_l_next = torch.clamp(v_l_next + jump, min=0.0)
-        collided = s.collided | (alive & (d_next <= 0))
-        nxt = replace(
-            s,
-            d=torch.where(alive, d_next, s.d),
+            u, d, v_e, u_prev, collided = self._recursion(s, u, alive, cut, clip=False)
+        nxt = PlantState(
+            d=d,
             v_l=torch.where(alive, v_l_next, s.v_l),
-            v_e=torch.where(alive, v_e_next, s.v_e),
-            u_prev=torch.where(alive, u, s.u_prev),
+            v_e=v_e,
+            u_prev=u_prev,
             collided=collided,
         )
         move = Move(x, s.d, s.v_l, u, s.u_prev, a_l, alive, collided, active, feasible, emergency)
         return move, nxt
+
+    def _recursion(
+        self,
+        s: PlantState,
+        u_raw: Tensor,
+        alive: Tensor,
+        cut: Tensor | None,
+        clip: bool = True,
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """(applied u, next d, next v_e, next u_prev, collided) of one Euler step (eq. 2-4 on
+        the gap and speeds): u_raw clipped to the limits (unless `clip` is False: already
+        filtered), zero where the step does not count, which also keeps the state there."""
+        model = self.dynamics
+        u = torch.clamp(u_raw, self.u_min, self.u_max) if clip else u_raw
+        u = torch.where(alive, u, torch.zeros_like(u))
+        d_next = model.next_gap(s.d, s.v_l - s.v_e, self.dt)
+        v_e_next = model.next_speed(s.v_e, u, self.dt)
+        if cut is not None:
+            d_next = d_next * cut
+        collided = s.collided | (alive & (d_next <= 0))
+        return (
+            u,
+            torch.where(alive, d_next, s.d),
+            torch.where(alive, v_e_next, s.v_e),
+            torch.where(alive, u, s.u_prev),
+            collided,
+        )
 
     def book(self, move: Move, valid: Tensor | None = None) -> StepLog:
         """The log of `advance`'s moves, any leading shape ([B] for one step, [T, B] for a
@@ -238,3 +269,42 @@ class Plant:
             shield_feasible=move.shield_feasible,
             shield_emergency=move.shield_emergency,
         )
+
+
+class _Recursion(torch.autograd.Function):
+    """`Plant._recursion` as one node of a rollout's graph (no shield): the forward is that
+    function, so its numbers are the same; the backward is its derivative written out, which
+    replaces the dozen nodes autograd would record and walk at every step. With a = alive, c
+    the cut-in's share and the clips' masks (u_min <= u_raw <= u_max, v_e + dt u >= 0):
+
+        u = a clip(u_raw),  d' = a (d + dt (v_l - v_e)) c + (1 - a) d,
+        v_e' = a max(0, v_e + dt u) + (1 - a) v_e,  u_prev' = a u + (1 - a) u_prev.
+    """
+
+    @staticmethod
+    def forward(ctx, plant, d, v_l, v_e, u_prev, collided, u_raw, alive, cut):  # type: ignore[override]
+        state = PlantState(d, v_l, v_e, u_prev, collided)
+        u, d_next, v_e_next, u_prev_next, collided = plant._recursion(state, u_raw, alive, cut)
+        ctx.save_for_backward(u_raw, u, v_e, alive, cut)
+        ctx.plant, ctx.has_cut = plant, cut is not None
+        ctx.mark_non_differentiable(collided)
+        return u, d_next, v_e_next, u_prev_next, collided
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_u, g_d, g_ve, g_up, _):  # type: ignore[override]
+        u_raw, u, v_e, alive, cut = ctx.saved_tensors
+        plant, dt = ctx.plant, ctx.plant.dt
+        zero = torch.zeros_like(g_d)
+        g_d_next = torch.where(alive, g_d, zero)
+        g_v_next = torch.where(alive, g_ve, zero) * (v_e + dt * u >= 0)
+        if ctx.has_cut:
+            g_d_next = g_d_next * cut
+        g_u_total = g_u + torch.where(alive, g_up, zero) + dt * g_v_next
+        inside = (u_raw >= plant.u_min) & (u_raw <= plant.u_max)
+        g_u_raw = torch.where(alive, g_u_total, zero) * inside
+        g_d_prev = torch.where(alive, zero, g_d) + g_d_next
+        g_ve_prev = torch.where(alive, zero, g_ve) + g_v_next - dt * g_d_next
+        g_up_prev = torch.where(alive, zero, g_up)
+        g_vl_prev = dt * g_d_next
+        return None, g_d_prev, g_vl_prev, g_ve_prev, g_up_prev, None, g_u_raw, None, None

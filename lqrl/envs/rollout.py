@@ -75,7 +75,16 @@ class Trajectory(StepLog):
         return over_steps(self.reward)
 
     def select(self, index: int | slice | Tensor) -> Trajectory:
-        """The trajectory of some of the episodes (batch columns)."""
+        """The trajectory of some of the episodes (batch columns); a slice gives views."""
+        if isinstance(index, slice):
+            update = {
+                f.name: getattr(self, f.name)[:, index]
+                for f in fields(self)
+                if isinstance(getattr(self, f.name), Tensor)
+                and f.name not in ("x_final", "d_final")
+            }
+            update["x_final"], update["d_final"] = self.x_final[index], self.d_final[index]
+            return replace(self, names=self.names[index], **update)
         keep = torch.arange(self.batch)[index].reshape(-1)
         update = {}
         for f in fields(self):

@@ -7,6 +7,7 @@ from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 from lqrl.control.base import MemorylessController
 from lqrl.errors import InputError
@@ -126,8 +127,69 @@ class _FusedRollout(MemorylessController):
 
     def forward(self, x: Tensor) -> Tensor:
         vqc = self.policy.vqc
-        if self.rows is not None:
-            x = x.reshape(self.rows, -1, x.shape[-1])
-        z = circuit.expval_observable(vqc.spec, vqc.encode(x), self.observable)
-        u = self.policy.squash(self.s * z + self.b)
-        return u.reshape(-1) if self.rows is not None else u
+        if vqc.spec.encoding != "ry":
+            if self.rows is not None:
+                x = x.reshape(self.rows, -1, x.shape[-1])
+            z = circuit.expval_observable(vqc.spec, vqc.encode(x), self.observable)
+            u = self.policy.squash(self.s * z + self.b)
+            return u.reshape(-1) if self.rows is not None else u
+        return _PolicyStep.apply(x, self.observable, self.s, self.b, self.policy, self.rows)
+
+
+class _PolicyStep(torch.autograd.Function):
+    """One step of a bound quantum policy (R_y encoding) as one node of the rollout's graph:
+    the forward is `QuantumPolicy.forward`'s ops with the observable M given, so its numbers
+    are that path's; the backward is their derivative written out, which replaces the ~35
+    nodes autograd would record and walk at every step.
+
+    u = squash(s q + b), q = psi^T M psi, psi = (x) over qubits of (cos h_i, sin h_i),
+    h = phi / 2, phi = a tanh(x / scale): dq/dpsi = (M + M^T) psi, dq/dM = psi psi^T, and
+    d psi / d h_i is psi with qubit i's amplitudes rotated (`circuit.half_angle_derivative`).
+    """
+
+    @staticmethod
+    def forward(ctx, x, observable, s, b, policy, rows):  # type: ignore[override]
+        vqc = policy.vqc
+        xs = x if rows is None else x.reshape(rows, -1, x.shape[-1])
+        scaled = xs.to(vqc.weights.dtype) / vqc.input_scale
+        t = torch.tanh(scaled)
+        phi = (vqc.encoding_scale * t).unsqueeze(-2)
+        q, psi, m_psi = circuit.encoded_expval(vqc.spec, phi, observable)
+        pre = s * q + b
+        u = policy.squash(pre)
+        ctx.save_for_backward(t, psi, m_psi, q, pre, observable, s, b)
+        ctx.policy, ctx.shape, ctx.dtype = policy, x.shape, x.dtype
+        return u.reshape(-1) if rows is not None else u
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_u):  # type: ignore[override]
+        t, psi, m_psi, q, pre, observable, s, b = ctx.saved_tensors
+        policy = ctx.policy
+        vqc = policy.vqc
+        grad_u = grad_u.reshape(q.shape)
+        reach, span = 1.0 + policy.overshoot, policy.u_max - policy.u_min
+        th = torch.tanh(pre)
+        g_pre = grad_u * (0.5 * reach * span) * (1.0 - th * th)
+        if policy.overshoot != 0.0:
+            # The clip's gradient passes where the value lies within the limits, ends included.
+            v = policy.u_min + 0.5 * (reach * th + 1.0) * span
+            g_pre = g_pre * ((v >= policy.u_min) & (v <= policy.u_max))
+        grad_s = grad_b = grad_m = grad_x = None
+        if ctx.needs_input_grad[3]:
+            grad_b = g_pre.sum_to_size(b.shape)
+        if ctx.needs_input_grad[2]:
+            grad_s = (g_pre * q).sum_to_size(s.shape)
+        g_q = (g_pre * s)[..., None]
+        if ctx.needs_input_grad[1]:
+            grad_m = ((g_q * psi).mT @ psi).sum_to_size(observable.shape)
+        if ctx.needs_input_grad[0]:
+            g_psi = g_q * (m_psi + psi @ observable)
+            n, size = vqc.n_qubits, psi.shape[-1]
+            derivative = circuit.half_angle_derivative(vqc.spec, psi.dtype, psi.device)
+            d_psi = (psi @ derivative.mT).reshape(*psi.shape[:-1], n, size)
+            # dq/dh_i = sum_k g_psi[k] d psi[k] / d h_i, h = phi / 2.
+            g_phi = (g_psi[..., None, :] * d_psi).sum(-1) / 2
+            g_scaled = g_phi * vqc.encoding_scale * (1.0 - t * t)
+            grad_x = (g_scaled / vqc.input_scale).to(ctx.dtype).reshape(ctx.shape)
+        return grad_x, grad_m, grad_s, grad_b, None, None

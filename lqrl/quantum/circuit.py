@@ -18,6 +18,7 @@ product encoding state and U the trainable block's 2^n x 2^n unitary, built once
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -233,13 +234,44 @@ def expval_observable(spec: CircuitSpec, phi: Tensor, observable: Tensor) -> Ten
     """<Z_readout> = psi(phi)^H M psi(phi) with the observable M [*k, 2^n, 2^n] of
     `fused_observable` built beforehand (real for the R_y encoding), encoding angles phi
     [*k, B, 1, n]; [*k, B]. What `expval_fused` computes, when M is shared by many calls."""
-    return quadratic_form(encoding_state(spec, phi), observable)
+    return encoded_expval(spec, phi, observable)[0]
+
+
+def encoded_expval(
+    spec: CircuitSpec, phi: Tensor, observable: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """(`expval_observable`, the encoding state psi [*k, B, 2^n], M psi): <Z> with what its
+    derivative needs."""
+    psi = encoding_state(spec, phi)
+    m_psi = psi @ observable.mT
+    return _contract(psi, m_psi), psi, m_psi
+
+
+@functools.lru_cache(maxsize=64)
+def half_angle_derivative(spec: CircuitSpec, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """D [n 2^n, 2^n] with (D psi)[i 2^n + k] = d psi[k] / d h_i for the product state psi of
+    (cos h_i, sin h_i) (`encoding_state`, h = phi / 2): d/dh (cos, sin) = (-sin, cos), so
+    basis state k takes the amplitude of k with bit i flipped, negated where bit i of k is 0.
+    A signed permutation per qubit, so psi @ D^T is exact. Cached: the backward of every
+    rollout step asks for it."""
+    n = spec.n_qubits
+    size = 2**n
+    matrix = torch.zeros(n * size, size, dtype=dtype)
+    for i in range(n):
+        bit = 1 << (n - 1 - i)
+        for k in range(size):
+            matrix[i * size + k, k ^ bit] = -1.0 if not k & bit else 1.0
+    return matrix.to(device)
 
 
 def quadratic_form(psi: Tensor, observable: Tensor) -> Tensor:
     """psi^H M psi for states psi [*k, B, 2^n] and one observable M [*k, 2^n, 2^n] per leading
     index (real M for real psi: `expval_fused`), as one (batched) matmul; [*k, B]."""
-    m_psi = psi @ observable.mT
+    return _contract(psi, psi @ observable.mT)
+
+
+def _contract(psi: Tensor, m_psi: Tensor) -> Tensor:
+    """psi^H (M psi) from psi and M psi, [*k, B]."""
     return (psi.conj() * m_psi).real.sum(-1) if psi.is_complex() else (psi * m_psi).sum(-1)
 
 

@@ -275,3 +275,20 @@ def test_fourier_closed_form_refuses_what_it_cannot_write():
     for spec in (CircuitSpec(encoding="rx"), CircuitSpec(n_layers=2, reupload=True)):
         with pytest.raises(ValueError, match="R_y encoding without re-uploading"):
             circuit.fourier_coefficients(spec, w)
+
+
+def test_the_half_angle_derivative_is_the_encoding_states_jacobian() -> None:
+    """`half_angle_derivative` (the policy step's backward uses it) against autograd's
+    Jacobian of the product state in the half angles h = phi / 2."""
+    for n in (1, 2, 3, 4):
+        spec = circuit.CircuitSpec(n_qubits=n, n_layers=1)
+        phi = torch.rand(n, dtype=torch.float64, generator=torch.Generator().manual_seed(n)) * 6
+        derivative = circuit.half_angle_derivative(spec, torch.float64, torch.device("cpu"))
+        psi = circuit.encoding_state(spec, phi[None])
+
+        def state(half: torch.Tensor, spec=spec) -> torch.Tensor:
+            return circuit.encoding_state(spec, 2 * half[None])
+
+        jacobian = torch.autograd.functional.jacobian(state, phi / 2)  # [2^n, n]
+        mine = (psi @ derivative.mT).reshape(n, 2**n)
+        torch.testing.assert_close(mine, jacobian.T, rtol=0, atol=1e-15)
