@@ -415,6 +415,7 @@ def figure(spec: SweepSpec, ranked: pd.DataFrame) -> Any:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
 
     metric = spec.metric
     fig, ax = plt.subplots(figsize=(8, 0.45 * len(ranked) + 1.5))
@@ -425,9 +426,14 @@ def figure(spec: SweepSpec, ranked: pd.DataFrame) -> Any:
     ax.errorbar(centre, y, xerr=[low, high], fmt="o", capsize=3)
     ax.set_yticks(y, ranked["configuration"].tolist(), fontsize=8)
     ax.set_xlabel(f"{metric}: IQM over seeds, 95% bootstrap interval")
-    ax.set_title(f"sweep {spec.name} ({spec.seeds} seeds each)")
+    seeds = int(ranked["seeds"].max()) if len(ranked) else 0
+    ax.set_title(f"sweep {spec.name} ({seeds} seeds each)")
     if metric == "rmse_z" and bool((ranked[f"{metric}_lo"] > 0).all()):
         ax.set_xscale("log")
+        ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.grid(axis="x", which="both", alpha=0.3)
     fig.tight_layout()
     return fig
 

@@ -122,8 +122,10 @@ class _FusedRollout(MemorylessController):
         spec = policy.vqc.spec
         self.rows = weights.shape[0] if weights.dim() == 4 else None
         observable = circuit.fused_observable(spec, weights)
-        # The R_y encoding's state is real, so only Re(M) enters (`circuit.expval_fused`).
-        self.observable = observable.real if spec.encoding == "ry" else observable
+        # The R_y encoding's state is real, so only Re(M) enters (`circuit.expval_fused`);
+        # contiguous, because a batched matmul with the strided view of the real parts falls
+        # back to a copy per row, ten times slower for a population.
+        self.observable = observable.real.contiguous() if spec.encoding == "ry" else observable
 
     def forward(self, x: Tensor) -> Tensor:
         vqc = self.policy.vqc

@@ -204,11 +204,13 @@ def encoding_state(spec: CircuitSpec, phi: Tensor) -> Tensor:
     if spec.encoding == "rx":
         cdt = gates.complex_dtype(phi.dtype)
         c, s = c.to(cdt), -1j * s.to(cdt)
-    amplitudes = torch.stack((c, s), -1)
-    psi = amplitudes[..., 0, :]
+    # Qubit-major with the batch innermost ([n, 2, *b]): every product below runs over
+    # contiguous batch vectors, where [*b, n, 2] would multiply 2 x 2 blocks.
+    amplitudes = torch.stack((c, s)).movedim(-1, 0).contiguous()
+    psi = amplitudes[0]
     for q in range(1, spec.n_qubits):
-        psi = (psi[..., :, None] * amplitudes[..., q, None, :]).flatten(-2)
-    return psi
+        psi = (psi[:, None] * amplitudes[q][None]).flatten(0, 1)
+    return psi.movedim(0, -1).contiguous()
 
 
 def expval_fused(spec: CircuitSpec, phi: Tensor, weights: Tensor) -> Tensor:
