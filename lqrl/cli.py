@@ -687,9 +687,8 @@ def _train_population(args: argparse.Namespace, cfg: Config, seeds: list[int]) -
         print(f"lqrl train: {result.note}", file=sys.stderr)
     print(summary_markdown(result.summary), end="")
     if result.stop is not StopReason.ALREADY_DONE:
-        print(
-            f"wrote {Path(args.out)}/seed-K/ for {len(seeds)} seeds, population.csv, population.md"
-        )
+        where = Path(args.out)
+        print(f"wrote {where}/seed-K/ for {len(seeds)} seeds, {where}/population.csv and .md")
     exits = {StopReason.INTERRUPTED: 130, StopReason.NOT_FINITE: 1}
     return exits.get(result.stop, 0)
 
