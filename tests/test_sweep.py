@@ -33,9 +33,27 @@ def _spec(tmp_path, **fields) -> str:
 def test_a_four_trial_sweep_runs_on_local_ray_and_a_rerun_skips_all(tmp_path, monkeypatch):
     ray = pytest.importorskip("ray")
     spec, out = _spec(tmp_path), tmp_path / "sweep"
+    # Ctrl-C while the trials run: the tasks are cancelled, Ray is shut down, the folder kept.
+    real_start = sweep_module._start_ray
+
+    def interrupted_start(address):
+        started = real_start(address)
+
+        def wait(*args, **kwargs):
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(started, "wait", wait)
+        return started
+
+    monkeypatch.setattr(sweep_module, "_start_ray", interrupted_start)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(spec, out)
+    assert not ray.is_initialized()
+    assert json.loads((out / "lqrl-run.json").read_text())["kind"] == "sweep"
+    monkeypatch.undo()
     first = run_sweep(spec, out)
     assert not ray.is_initialized()
-    assert (first.ran, first.skipped) == (4, 0)
+    assert first.ran + first.skipped == 4 and first.ran >= 1
     members = pd.read_csv(out / "sweep.csv")
     assert len(members) == 8 and set(members["seed"]) == {0, 1}
     assert (members["episodes"] == 2).all() and (members["stop"] == "completed").all()
