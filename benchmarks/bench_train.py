@@ -82,9 +82,15 @@ def _baseline(revision: str, config: str | None, overrides: list[str]) -> dict[s
     tree."""
     root = Path(__file__).resolve().parents[1]
     with tempfile.TemporaryDirectory(prefix="lqrl-baseline-") as tmp:
-        archive = subprocess.run(
-            ["git", "-C", str(root), "archive", revision], check=True, capture_output=True
-        ).stdout
+        try:
+            archive = subprocess.run(
+                ["git", "-C", str(root), "archive", revision], check=True, capture_output=True
+            ).stdout
+        except (OSError, subprocess.CalledProcessError) as err:
+            raise SystemExit(
+                f"bench_train: no baseline: git cannot archive {revision!r} here ({err}); "
+                "pass --baseline REV of this repository, or --skip-speed"
+            ) from None
         subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
         env = {**os.environ, "PYTHONPATH": tmp}
         argv = [sys.executable, __file__, "--worker", *(["--config", config] if config else [])]

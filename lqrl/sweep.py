@@ -263,10 +263,15 @@ LOOPBACK = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 local Ray (read by Ray's processes from the environment, by this one from its constants)."""
 
 
+_BEFORE: dict[str, Any] = {}
+"""This process's Ray switch before a local sweep set it (`_stop_ray` puts it back)."""
+
+
 def _start_ray(address: str | None) -> Any:
     """Ray, started locally with this machine's CPUs on loopback (None) or joined to the
     cluster at `address`."""
     if address is None:
+        _BEFORE["environ"] = os.environ.get(LOOPBACK)
         os.environ[LOOPBACK] = "0"
     import ray
     from ray._private import ray_constants
@@ -274,6 +279,7 @@ def _start_ray(address: str | None) -> Any:
     if address is None:
         # Otherwise Ray resolves 127.0.0.1 to this host's outward address and listens on all
         # interfaces: a sweep on one machine has nothing to serve to others.
+        _BEFORE["constant"] = ray_constants.ENABLE_RAY_CLUSTER
         ray_constants.ENABLE_RAY_CLUSTER = False
         ray.init(
             num_cpus=os.cpu_count() or 1,
@@ -287,6 +293,22 @@ def _start_ray(address: str | None) -> Any:
         except (ConnectionError, RuntimeError, ValueError) as err:
             raise InputError(f"--address {address}: cannot join the Ray cluster ({err})") from None
     return ray
+
+
+def _stop_ray(ray: Any, address: str | None) -> None:
+    """Shut a local Ray down and put the process's Ray switch back; a joined cluster stays."""
+    if address is not None:
+        return
+    ray.shutdown()
+    from ray._private import ray_constants
+
+    if "constant" in _BEFORE:
+        ray_constants.ENABLE_RAY_CLUSTER = _BEFORE.pop("constant")
+    previous = _BEFORE.pop("environ", None)
+    if previous is None:
+        os.environ.pop(LOOPBACK, None)
+    else:
+        os.environ[LOOPBACK] = previous
 
 
 def run_sweep(
@@ -347,8 +369,7 @@ def run_sweep(
                         ray.cancel(ref)
                     raise
             finally:
-                if address is None:
-                    ray.shutdown()
+                _stop_ray(ray, address)
         members = _members(trials, folders)
         ranked = rank(members, trials, spec.metric)
         _write(run.path, spec, members, ranked)

@@ -2,6 +2,7 @@
 trials, and specs refused before Ray starts."""
 
 import json
+import os
 
 import pandas as pd
 import pytest
@@ -52,7 +53,7 @@ def test_a_four_trial_sweep_runs_on_local_ray_and_a_rerun_skips_all(tmp_path, mo
     assert json.loads((out / "lqrl-run.json").read_text())["kind"] == "sweep"
     monkeypatch.undo()
     first = run_sweep(spec, out)
-    assert not ray.is_initialized()
+    assert not ray.is_initialized() and sweep_module.LOOPBACK not in os.environ
     assert first.ran + first.skipped == 4 and first.ran >= 1
     members = pd.read_csv(out / "sweep.csv")
     assert len(members) == 8 and set(members["seed"]) == {0, 1}
