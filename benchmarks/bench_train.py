@@ -67,11 +67,15 @@ def _one_seed(cfg) -> tuple[float, float]:
     return time.perf_counter() - start, float(result.log["J"].iloc[-1])
 
 
-def _measure(config: str | None, overrides: list[str]) -> dict[str, float]:
-    from lqrl.config import Config, apply_overrides, load_config
+def _autograd_config(config: str | None, overrides: list[str]):
+    """The config (file or embedded default) with the overrides, trained by autograd."""
+    from lqrl.config import load_config
 
-    cfg = load_config(config, overrides) if config else apply_overrides(Config(), overrides)
-    cfg = apply_overrides(cfg, ["train.grad=autograd"])
+    return load_config(config, [*overrides, "train.grad=autograd"])
+
+
+def _measure(config: str | None, overrides: list[str]) -> dict[str, float]:
+    cfg = _autograd_config(config, overrides)
     step = _per_step(cfg)
     wall, J = _one_seed(cfg)
     return {"per_step_s": step, "one_seed_s": wall, "J": J}
@@ -127,14 +131,12 @@ def _methods(base, overrides: list[str], methods: list[str]) -> None:
 
 
 def _speed(config: str | None, overrides: list[str], population: int, revision: str) -> None:
-    from lqrl.config import Config, apply_overrides, load_config
     from lqrl.train import train_population
 
     print()
     old = _baseline(revision, config, overrides)
     new = _measure(config, overrides)
-    cfg = load_config(config, overrides) if config else apply_overrides(Config(), overrides)
-    cfg = apply_overrides(cfg, ["train.grad=autograd"])
+    cfg = _autograd_config(config, overrides)
     start = time.perf_counter()
     result = train_population(cfg, range(population), progress=False)
     many = time.perf_counter() - start

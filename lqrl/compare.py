@@ -20,7 +20,7 @@ from lqrl.experiment import Experiment
 from lqrl.files import atomic_path, open_run
 from lqrl.policies import LearnedPolicy, MLPPolicy
 from lqrl.results import frame, markdown, measure, plot_comparison
-from lqrl.results.statistics import iqm_interval
+from lqrl.results.statistics import interval_text, iqm_interval
 
 __all__ = [
     "COLUMNS",
@@ -398,9 +398,7 @@ def seed_markdown(stats_rows: Sequence[Mapping[str, Any]]) -> str:
         cells = []
         for key in SEED_FIGURES:
             fmt = "{:.1%}" if key == "decrease_certified" else "{:.4g}"
-            values = (row[key], row[f"{key}_lo"], row[f"{key}_hi"])
-            centre, low, high = (fmt.format(v) for v in values)
-            cells.append(f"{centre} [{low}, {high}]")
+            cells.append(interval_text(row[key], row[f"{key}_lo"], row[f"{key}_hi"], fmt))
         lines.append(
             f"| {row['scenario']} | {row['controller']} | {row['seeds']} | "
             + " | ".join(cells)

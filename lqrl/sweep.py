@@ -46,8 +46,8 @@ from pydantic import (
 from lqrl.config import Config, load_config, update_config
 from lqrl.config.validation import format_validation_error
 from lqrl.errors import InputError, shorten
-from lqrl.files import open_run, write_together
-from lqrl.results.statistics import iqm_interval
+from lqrl.files import KNOWN_FILES, open_run, write_together
+from lqrl.results.statistics import interval_text, iqm_columns
 
 __all__ = [
     "FIGURES",
@@ -373,11 +373,8 @@ def run_sweep(
         members = _members(trials, folders)
         ranked = rank(members, trials, spec.metric)
         _write(run.path, spec, members, ranked)
-        run.commit([TRIALS, *SWEEP_FILES])
+        run.commit(KNOWN_FILES["sweep"])
     return SweepResult(spec, trials, len(todo), skipped, members, ranked)
-
-
-SWEEP_FILES = ("sweep.csv", "sweep.md", "sweep.png", "sweep.json")
 
 
 def _members(trials: Sequence[Trial], folders: Mapping[str, Path]) -> pd.DataFrame:
@@ -400,10 +397,7 @@ def rank(members: pd.DataFrame, trials: Sequence[Trial], metric: str) -> pd.Data
         row: dict[str, Any] = {"trial": trial.key, "configuration": trial.label}
         row["seeds"] = len(part)
         for figure in FIGURES:
-            values = part[figure].to_numpy(dtype=float)
-            values = values[np.isfinite(values)]
-            centre, lo, hi = iqm_interval(values) if values.size else (math.nan,) * 3
-            row.update({figure: centre, f"{figure}_lo": lo, f"{figure}_hi": hi})
+            row |= iqm_columns(part[figure].to_numpy(dtype=float), figure)
         rows.append(row)
     table = pd.DataFrame(rows)
     return table.sort_values(
@@ -424,7 +418,7 @@ def markdown(spec: SweepSpec, ranked: pd.DataFrame) -> str:
     lines += ["", "| rank | configuration | seeds | " + " | ".join(FIGURES) + " |"]
     lines.append("|---:|---|---:|" + "---|" * len(FIGURES))
     for i, row in enumerate(ranked.to_dict("records"), start=1):
-        cells = [f"{row[f]:.4g} [{row[f + '_lo']:.4g}, {row[f + '_hi']:.4g}]" for f in FIGURES]
+        cells = [interval_text(row[f], row[f"{f}_lo"], row[f"{f}_hi"]) for f in FIGURES]
         label = f"| {i} | {row['configuration']} | {row['seeds']} | "
         lines.append(label + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -99,12 +99,15 @@ class QuantumPolicy(LearnedPolicy):
 
     def bound(self, theta: Tensor | None = None) -> MemorylessController:
         """The policy for one rollout (`LearnedPolicy.bound`): where the circuit is evaluated
-        exactly by the fused observable and differentiated by autograd (or not at all), M =
-        U^H Z U is built once per rollout (per theta row) rather than at every step: same
+        exactly by the fused observable, its encoding state is real (R_y) and it is
+        differentiated by autograd (or not at all), M = U^H Z U is built once per rollout (per
+        theta row) rather than at every step and each step is one `_PolicyStep`: the same
         forward numbers, and one backward pass through M instead of one per step."""
         vqc = self.vqc
         exact = vqc.uses_fused and vqc.noise is None and not vqc.sampled
-        if not exact or (vqc.diff_method != DiffMethod.AUTOGRAD and torch.is_grad_enabled()):
+        real = vqc.spec.encoding == "ry"
+        differentiable = vqc.diff_method == DiffMethod.AUTOGRAD or not torch.is_grad_enabled()
+        if not (exact and real and differentiable):
             return super().bound(theta)
         if theta is None:
             return _FusedRollout(self, vqc.weights, self.s, self.b)
@@ -113,28 +116,21 @@ class QuantumPolicy(LearnedPolicy):
 
 
 class _FusedRollout(MemorylessController):
-    """`QuantumPolicy.forward` with the fused observable of each theta row computed once:
-    weights [L, n, 3] (one row) or [K, L, n, 3] with s, b [K, 1] over K x B episodes."""
+    """`QuantumPolicy.forward` (R_y encoding) with the fused observable of each theta row
+    computed once: weights [L, n, 3] (one row) or [K, L, n, 3] with s, b [K, 1] over K x B
+    episodes."""
 
     def __init__(self, policy: QuantumPolicy, weights: Tensor, s: Tensor, b: Tensor) -> None:
         super().__init__()
         self.policy, self.s, self.b = policy, s, b
         spec = policy.vqc.spec
         self.rows = weights.shape[0] if weights.dim() == 4 else None
-        observable = circuit.fused_observable(spec, weights)
         # The R_y encoding's state is real, so only Re(M) enters (`circuit.expval_fused`);
         # contiguous, because a batched matmul with the strided view of the real parts falls
         # back to a copy per row, ten times slower for a population.
-        self.observable = observable.real.contiguous() if spec.encoding == "ry" else observable
+        self.observable = circuit.fused_observable(spec, weights).real.contiguous()
 
     def forward(self, x: Tensor) -> Tensor:
-        vqc = self.policy.vqc
-        if vqc.spec.encoding != "ry":
-            if self.rows is not None:
-                x = x.reshape(self.rows, -1, x.shape[-1])
-            z = circuit.expval_observable(vqc.spec, vqc.encode(x), self.observable)
-            u = self.policy.squash(self.s * z + self.b)
-            return u.reshape(-1) if self.rows is not None else u
         return _PolicyStep.apply(x, self.observable, self.s, self.b, self.policy, self.rows)
 
 

@@ -232,18 +232,13 @@ def expval_fused(spec: CircuitSpec, phi: Tensor, weights: Tensor) -> Tensor:
     return torch.einsum("...i,...ij,...j->...", psi.conj(), observable, psi).real
 
 
-def expval_observable(spec: CircuitSpec, phi: Tensor, observable: Tensor) -> Tensor:
-    """<Z_readout> = psi(phi)^H M psi(phi) with the observable M [*k, 2^n, 2^n] of
-    `fused_observable` built beforehand (real for the R_y encoding), encoding angles phi
-    [*k, B, 1, n]; [*k, B]. What `expval_fused` computes, when M is shared by many calls."""
-    return encoded_expval(spec, phi, observable)[0]
-
-
 def encoded_expval(
     spec: CircuitSpec, phi: Tensor, observable: Tensor
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """(`expval_observable`, the encoding state psi [*k, B, 2^n], M psi): <Z> with what its
-    derivative needs."""
+    """(<Z_readout> = psi(phi)^H M psi(phi), the encoding state psi [*k, B, 2^n], M psi) for
+    encoding angles phi [*k, B, 1, n] and the observable M [*k, 2^n, 2^n] of
+    `fused_observable` built beforehand (real for the R_y encoding): what `expval_fused`
+    computes when M is shared by many calls, with what its derivative needs."""
     psi = encoding_state(spec, phi)
     m_psi = psi @ observable.mT
     return _contract(psi, m_psi), psi, m_psi

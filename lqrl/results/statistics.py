@@ -9,12 +9,13 @@ scenario the seeds are the only stratum, so the stratified bootstrap of that pap
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
 from scipy import stats
 
-__all__ = ["BOOTSTRAP_RESAMPLES", "iqm", "iqm_interval"]
+__all__ = ["BOOTSTRAP_RESAMPLES", "interval_text", "iqm", "iqm_columns", "iqm_interval"]
 
 BOOTSTRAP_RESAMPLES = 2000
 """Bootstrap resamples per interval."""
@@ -44,3 +45,17 @@ def iqm_interval(
     )
     low, high = result.confidence_interval
     return centre, float(low), float(high)
+
+
+def iqm_columns(values: Sequence[float] | np.ndarray, name: str) -> dict[str, float]:
+    """{name: IQM, name_lo: low, name_hi: high} of `iqm_interval` over the finite values (a
+    member stopped before its figures exist has none), NaN when there are none."""
+    data = np.asarray(values, dtype=np.float64)
+    data = data[np.isfinite(data)]
+    centre, low, high = iqm_interval(data) if data.size else (math.nan,) * 3
+    return {name: centre, f"{name}_lo": low, f"{name}_hi": high}
+
+
+def interval_text(centre: float, low: float, high: float, fmt: str = "{:.4g}") -> str:
+    """ "IQM [low, high]", each number in `fmt`: how every table shows a figure over seeds."""
+    return f"{fmt.format(centre)} [{fmt.format(low)}, {fmt.format(high)}]"

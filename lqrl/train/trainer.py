@@ -37,7 +37,6 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 import torch
 from torch import Tensor
@@ -63,7 +62,7 @@ from lqrl.policies import LearnedPolicy, QuantumPolicy, RowBatched
 from lqrl.quantum import DiffMethod
 from lqrl.quantum.shots import Shots
 from lqrl.results import evaluate, measure
-from lqrl.results.statistics import iqm_interval
+from lqrl.results.statistics import interval_text, iqm_columns
 from lqrl.train.gradients import row_gradients
 from lqrl.train.objective import Objective, RegionPenalty
 
@@ -132,8 +131,6 @@ SUMMARY_COLUMNS = (
 """population.csv: per member, its episodes done and why it stopped, its last training J and,
 on the evaluation episodes (plant.init, scenario), RMSE_z [m], return and collisions beside
 the LQR's return."""
-
-POPULATION_FILES = ("population.csv", "population.md")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -856,7 +853,7 @@ def train_population(
         def commit() -> None:
             _commit_members(session)
             if not run.committed:
-                run.commit([*entries, *POPULATION_FILES])
+                run.commit([*entries, *KNOWN_FILES["population"]])
 
         return finish(session.run(commit, progress, on_episode, checkpoint_every), run.path)
 
@@ -909,13 +906,12 @@ def summary_markdown(summary: pd.DataFrame) -> str:
     """population.md: the interquartile mean of each figure over the members with its 95%
     bootstrap interval, then one row per member."""
     lines = [f"# Population of {len(summary)} seeds", ""]
-    lines += ["| figure | IQM | 95% interval |", "|---|---:|---|"]
+    lines += ["| figure | IQM [95% interval] |", "|---|---:|"]
     for name in ("rmse_z", "return", "collisions", "J"):
-        values = summary[name].to_numpy(dtype=float)
-        values = values[np.isfinite(values)]
-        if values.size:
-            centre, lo, hi = iqm_interval(values)
-            lines.append(f"| {name} | {centre:.4g} | [{lo:.4g}, {hi:.4g}] |")
+        row = iqm_columns(summary[name].to_numpy(dtype=float), name)
+        if math.isfinite(row[name]):
+            shown = interval_text(row[name], row[f"{name}_lo"], row[f"{name}_hi"])
+            lines.append(f"| {name} | {shown} |")
     lines += ["", "| " + " | ".join(SUMMARY_COLUMNS) + " |", "|" + "---|" * len(SUMMARY_COLUMNS)]
     for row in summary.itertuples(index=False):
         cells = [f"{v:.4g}" if isinstance(v, float) else str(v) for v in row]
