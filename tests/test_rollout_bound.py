@@ -1,6 +1,8 @@
 """The rollout's fast path gives the numbers of the plain one: the bookkeeping booked once over
-[T, B] (`Plant.book`) against a step-by-step booking, and a policy `bound` for the rollout
-(its fused observable built once) against the same policy evaluated afresh at every step."""
+[T, B] (`Plant.book`) against a step-by-step booking, a policy `bound` for the rollout (its
+fused observable built once) against the same policy evaluated afresh at every step, and the
+closed loop's adjoint (the rollout differentiated once, `lqrl.envs.rollout`) against autograd
+recording every step."""
 
 from dataclasses import fields
 
@@ -10,10 +12,10 @@ import torch
 from lqrl.config import Config, apply_overrides
 from lqrl.control.base import MemorylessController
 from lqrl.envs import StepLog, rollout
-from lqrl.envs import plant as plant_module
 from lqrl.experiment import Experiment
 from lqrl.policies import LearnedPolicy, QuantumPolicy
 from lqrl.policies.base import RowBatched
+from lqrl.quantum.shots import Shots
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -60,6 +62,24 @@ def _tensors(traj) -> dict[str, torch.Tensor]:
         for f in fields(traj)
         if isinstance(getattr(traj, f.name), torch.Tensor)
     }
+
+
+class _Recorded(MemorylessController):
+    """A controller that is not `deterministic`: the rollout records every step's graph and
+    autograd walks it, the reference for the closed loop's adjoint."""
+
+    deterministic = False
+
+    def __init__(self, inner: MemorylessController) -> None:
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.inner(x)
+
+
+def _adjoint_taken(traj) -> bool:
+    return type(traj.u.grad_fn).__name__ == "_ClosedLoopBackward"
 
 
 class _Throttle(MemorylessController):
@@ -117,13 +137,14 @@ def test_a_bound_policy_rolls_out_the_same_numbers(kind: str, rows: int | None) 
     if kind == "quantum" and rows is None:
         assert type(policy.bound()) is not type(policy)
 
-    def run(c):
+    def run(c, adjoint: bool):
         traj = rollout(c, plant, x0, lead)
+        assert _adjoint_taken(traj) == adjoint
         J = traj.returns().sum() - traj.penalty.sum()
         return _tensors(traj.detach()), torch.autograd.grad(J, params)
 
-    fast, fast_grad = run(controller)
-    plain, plain_grad = run(_Unbound(controller))
+    fast, fast_grad = run(controller, adjoint=True)
+    plain, plain_grad = run(_Recorded(_Unbound(controller)), adjoint=False)
     for name, value in plain.items():
         if rows is None:
             assert torch.equal(fast[name], value), name
@@ -132,7 +153,11 @@ def test_a_bound_policy_rolls_out_the_same_numbers(kind: str, rows: int | None) 
             torch.testing.assert_close(fast[name], value, rtol=1e-12, atol=1e-12)
     assert float(torch.cat([g.reshape(-1) for g in fast_grad]).abs().max()) > 1e-3
     for g_fast, g_plain in zip(fast_grad, plain_grad, strict=True):
-        torch.testing.assert_close(g_fast, g_plain, rtol=1e-12, atol=1e-12)
+        # Relative to the gradient's scale: the last layer's R_z angles commute with the Z
+        # readout, so their gradient is 0, and both paths give the round-off of summing terms
+        # of the scale (the adjoint sums in another order than autograd).
+        scale = float(g_plain.abs().max())
+        torch.testing.assert_close(g_fast, g_plain, rtol=1e-12, atol=1e-14 * scale)
 
 
 def test_a_circuit_that_is_not_exact_is_evaluated_at_every_step() -> None:
@@ -147,9 +172,10 @@ def test_a_circuit_that_is_not_exact_is_evaluated_at_every_step() -> None:
 
 @pytest.mark.parametrize("overshoot", [0.0, 0.1])
 @pytest.mark.parametrize("rows", [None, 3])
-def test_the_fused_policy_step_has_autograds_gradient(overshoot: float, rows: int | None) -> None:
+def test_a_bound_policy_has_the_plain_gradient(overshoot: float, rows: int | None) -> None:
     """States from near the reference to far off it, so that some controls are clipped: the
-    step's written-out backward against autograd through `QuantumPolicy.forward`."""
+    bound policy (its observable built once per theta row) against autograd through
+    `QuantumPolicy.forward`, in the states and in theta."""
     _, policy, _, _ = _setup()
     assert isinstance(policy, QuantumPolicy)
     policy.overshoot = overshoot
@@ -189,32 +215,42 @@ class _Gains(MemorylessController):
 
 
 @pytest.mark.parametrize("scenario", ["random", "cut-in", "hard-brake"])
-def test_the_fused_plant_step_has_autograds_gradient(scenario: str, monkeypatch) -> None:
-    """Gains that clip u, a lead that cuts in or brakes hard, and episodes that collide: the
-    recursion's written-out backward against autograd through `Plant._recursion`, in the
-    gains and in x0."""
+def test_the_closed_loops_adjoint_is_autograds_gradient(scenario: str) -> None:
+    """Gains that clip u, a lead that cuts in or brakes hard, episodes that collide and a loss
+    on the final state too: the adjoint of the rollout against autograd through every step,
+    with the same trajectory."""
     experiment, _, x0, lead = _setup(scenario=scenario, batch=12)
     plant = experiment.plant_with(shield=False)
     gains = torch.tensor([0.9, 1.6], dtype=torch.float64, requires_grad=True)
-    x0 = x0.clone().requires_grad_()
 
-    def grads():
-        traj = rollout(_Gains(gains), plant, x0, lead)
+    def grads(controller, adjoint: bool):
+        traj = rollout(controller, plant, x0, lead)
+        assert _adjoint_taken(traj) == adjoint
         J = (traj.returns() - traj.penalty.sum(0)).sum() + traj.x_final.sum()
-        return traj.detach(), torch.autograd.grad(J, (gains, x0))
+        J = J + (traj.d_final * traj.v_e[-1]).sum()
+        return traj.detach(), torch.autograd.grad(J, gains)[0]
 
-    fused_traj, fused = grads()
-    clipped = (fused_traj.u == plant.u_max) | (fused_traj.u == plant.u_min)
-    assert bool(fused_traj.collided.any()) and bool(clipped.any())
-    composite = plant_module.Plant._recursion
-
-    def plain(plant_, d, v_l, v_e, u_prev, collided, u_raw, alive, cut):
-        state = plant_module.PlantState(d, v_l, v_e, u_prev, collided)
-        return composite(plant_, state, u_raw, alive, cut)
-
-    monkeypatch.setattr(plant_module._Recursion, "apply", plain)
-    plain_traj, reference = grads()
+    fast_traj, fast = grads(_Gains(gains), adjoint=True)
+    clipped = (fast_traj.u == plant.u_max) | (fast_traj.u == plant.u_min)
+    assert bool(fast_traj.collided.any()) and bool(clipped.any())
+    plain_traj, reference = grads(_Recorded(_Gains(gains)), adjoint=False)
     for name, value in _tensors(plain_traj).items():
-        assert torch.equal(getattr(fused_traj, name), value), name
-    for g_fused, g_plain in zip(fused, reference, strict=True):
-        torch.testing.assert_close(g_fused, g_plain, rtol=1e-11, atol=1e-11)
+        assert torch.equal(getattr(fast_traj, name), value), name
+    assert float(reference.abs().min()) > 1.0
+    torch.testing.assert_close(fast, reference, rtol=1e-11, atol=0)
+
+
+def test_a_rollout_differentiated_in_x0_records_every_step() -> None:
+    """The adjoint covers the controller's parameters; a gradient in x0 (or in the lead)
+    takes the recorded path, and a shield or a sampled circuit does too."""
+    experiment, policy, x0, lead = _setup()
+    gains = torch.tensor([0.9, 1.6], dtype=torch.float64, requires_grad=True)
+    plant = experiment.plant_with(shield=False)
+    assert _adjoint_taken(rollout(_Gains(gains), plant, x0, lead))
+    assert not _adjoint_taken(rollout(_Gains(gains), plant, x0.clone().requires_grad_(), lead))
+    assert not _adjoint_taken(rollout(_Gains(gains), experiment.plant_with(True), x0, lead))
+    assert isinstance(policy, QuantumPolicy)
+    policy.vqc.shots = Shots(64, torch.Generator().manual_seed(0))
+    policy.vqc.diff_method = "param-shift"
+    assert not policy.deterministic
+    assert not _adjoint_taken(rollout(policy, plant, x0, lead))

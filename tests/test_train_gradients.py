@@ -161,12 +161,15 @@ def test_fd_is_one_batched_rollout_and_spsa_points_uphill() -> None:
 def test_circuit_evaluations_are_counted(method, monkeypatch) -> None:
     objective, policy, x0, lead = _setup(steps=10, batch=3)
     rows = []
-    for name in ("expval_fused", "expval_gates", "encoded_expval"):
+    # Every fused evaluation builds its encoding states [*k, 2^n, B] (one per circuit), the
+    # gate path not.
+    for name in ("product_amplitudes", "expval_gates"):
         real = getattr(circuit, name)
 
-        def counting(spec, phi, weights, real=real):
-            out = real(spec, phi, weights)
-            rows.append((out[0] if isinstance(out, tuple) else out).numel())
+        def counting(spec, *args, real=real, name=name):
+            out = real(spec, *args)
+            fused = name == "product_amplitudes"
+            rows.append(out.numel() // out.shape[-2] if fused else out.numel())
             return out
 
         monkeypatch.setattr(circuit, name, counting)

@@ -220,7 +220,8 @@ def test_train_and_gradcheck_commands(tmp_path, capsys) -> None:
     assert main(["gradcheck", "--steps", "20", "--batch", "2", "--json"]) == 0
     rows = {r["method"]: r for r in json.loads(capsys.readouterr().out)["rows"]}
     assert rows["param-shift"]["max_rel_diff"] < 1e-8 and rows["fd"]["max_rel_diff"] < 1e-4
-    assert rows["autograd"]["circuit_evals"] == 40
+    # 20 steps x 2 episodes in the rollout, and once more all at once for its adjoint.
+    assert rows["autograd"]["circuit_evals"] == 2 * 40
 
 
 def test_shipped_paper_config_is_table_iii() -> None:

@@ -17,12 +17,20 @@ from typing import NamedTuple, Protocol
 
 import torch
 from torch import Tensor
-from torch.autograd.function import once_differentiable
 
 from lqrl.envs.dynamics import ErrorDynamics
 from lqrl.envs.reward import Reward
 
-__all__ = ["Filtered", "LyapunovFunction", "Move", "Plant", "PlantState", "SafetyFilter", "StepLog"]
+__all__ = [
+    "Filtered",
+    "Linearisation",
+    "LyapunovFunction",
+    "Move",
+    "Plant",
+    "PlantState",
+    "SafetyFilter",
+    "StepLog",
+]
 
 
 class LyapunovFunction(Protocol):
@@ -110,6 +118,24 @@ class Move(NamedTuple):
     shield_emergency: Tensor
 
 
+class Linearisation(NamedTuple):
+    """The derivative of `Plant.advance` (no shield) at each of a rollout's moves, in the
+    coordinates s = (d, v_e, u_prev) [m, m/s, m/s^2] the control acts on (the lead's speed does
+    not depend on it), by partial, tensors [T, B]: `d_d` = dd'/dd, `d_v` = dd'/dv_e,
+    `v_v` = dv_e'/dv_e, `p_p` = du_prev'/du_prev, and for the applied control u `v_u` = dv_e'/du,
+    `p_u` = du_prev'/du (the other partials are 0); `passes` marks where du/du_raw = 1 (the step
+    counts and u_raw lies within the limits; 0 elsewhere). x = (z, v_r, v_e) (eq. 1) has
+    dz/dd = 1, dz/dv_e = -h, dv_r/dv_e = -1, dv_e/dv_e = 1."""
+
+    d_d: Tensor
+    d_v: Tensor
+    v_v: Tensor
+    p_p: Tensor
+    v_u: Tensor
+    p_u: Tensor
+    passes: Tensor
+
+
 @dataclass(frozen=True)
 class Plant:
     """The plant of eq. 1-4 at time step dt [s] with the comfort limits u_min, u_max [m/s^2]
@@ -186,14 +212,7 @@ class Plant:
         no = torch.zeros_like(alive)
         active, feasible, emergency = no, no, no
         if self.shield is None:
-            if torch.is_grad_enabled() and any(
-                t.requires_grad for t in (u_raw, s.d, s.v_l, s.v_e, s.u_prev)
-            ):
-                u, d, v_e, u_prev, collided = _Recursion.apply(
-                    self, s.d, s.v_l, s.v_e, s.u_prev, s.collided, u_raw, alive, cut
-                )
-            else:
-                u, d, v_e, u_prev, collided = self._recursion(s, u_raw, alive, cut)
+            u, d, v_e, u_prev, collided = self._recursion(s, u_raw, alive, cut)
         else:
             u = torch.clamp(u_raw, self.u_min, self.u_max)
             shielded = self.shield.project(x, u, a_l)
@@ -237,6 +256,31 @@ class Plant:
             collided,
         )
 
+    def linearise(self, move: Move, u_raw: Tensor, cut: Tensor | None) -> Linearisation:
+        """The derivative of `advance` without a shield at its moves [T, B] (stacked), given the
+        controls u_raw [T, B] it was asked for and the cut-in shares it applied (None: none).
+        With a = alive, c the share and the clips' masks (u_min <= u_raw <= u_max,
+        v_e + dt u >= 0), `_recursion` is
+
+            u = a clip(u_raw),  d' = a (d + dt (v_l - v_e)) c + (1 - a) d,
+            v_e' = a max(0, v_e + dt u) + (1 - a) v_e,  u_prev' = a u + (1 - a) u_prev,
+
+        and x = (d - d0 - h v_e, v_l - v_e, v_e) (eq. 1). Clips pass the gradient on their
+        ends, as torch.clamp does."""
+        dt, alive = self.dt, move.alive
+        one, zero = torch.ones_like(move.u), torch.zeros_like(move.u)
+        share = one if cut is None else cut
+        moving = (move.x[..., 2] + dt * move.u >= 0).to(move.u.dtype)
+        return Linearisation(
+            d_d=torch.where(alive, share, one),
+            d_v=torch.where(alive, -dt * share, zero),
+            v_v=torch.where(alive, moving, one),
+            p_p=torch.where(alive, zero, one),
+            v_u=torch.where(alive, dt * moving, zero),
+            p_u=torch.where(alive, one, zero),
+            passes=alive & (u_raw >= self.u_min) & (u_raw <= self.u_max),
+        )
+
     def book(self, move: Move, valid: Tensor | None = None) -> StepLog:
         """The log of `advance`'s moves, any leading shape ([B] for one step, [T, B] for a
         whole rollout): the reward (eq. 9; `valid` as given to `advance`), and V, V_dot and
@@ -269,42 +313,3 @@ class Plant:
             shield_feasible=move.shield_feasible,
             shield_emergency=move.shield_emergency,
         )
-
-
-class _Recursion(torch.autograd.Function):
-    """`Plant._recursion` as one node of a rollout's graph (no shield): the forward is that
-    function, so its numbers are the same; the backward is its derivative written out, which
-    replaces the dozen nodes autograd would record and walk at every step. With a = alive, c
-    the cut-in's share and the clips' masks (u_min <= u_raw <= u_max, v_e + dt u >= 0):
-
-        u = a clip(u_raw),  d' = a (d + dt (v_l - v_e)) c + (1 - a) d,
-        v_e' = a max(0, v_e + dt u) + (1 - a) v_e,  u_prev' = a u + (1 - a) u_prev.
-    """
-
-    @staticmethod
-    def forward(ctx, plant, d, v_l, v_e, u_prev, collided, u_raw, alive, cut):  # type: ignore[override]
-        state = PlantState(d, v_l, v_e, u_prev, collided)
-        u, d_next, v_e_next, u_prev_next, collided = plant._recursion(state, u_raw, alive, cut)
-        ctx.save_for_backward(u_raw, u, v_e, alive, cut)
-        ctx.plant, ctx.has_cut = plant, cut is not None
-        ctx.mark_non_differentiable(collided)
-        return u, d_next, v_e_next, u_prev_next, collided
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, g_u, g_d, g_ve, g_up, _):  # type: ignore[override]
-        u_raw, u, v_e, alive, cut = ctx.saved_tensors
-        plant, dt = ctx.plant, ctx.plant.dt
-        zero = torch.zeros_like(g_d)
-        g_d_next = torch.where(alive, g_d, zero)
-        g_v_next = torch.where(alive, g_ve, zero) * (v_e + dt * u >= 0)
-        if ctx.has_cut:
-            g_d_next = g_d_next * cut
-        g_u_total = g_u + torch.where(alive, g_up, zero) + dt * g_v_next
-        inside = (u_raw >= plant.u_min) & (u_raw <= plant.u_max)
-        g_u_raw = torch.where(alive, g_u_total, zero) * inside
-        g_d_prev = torch.where(alive, zero, g_d) + g_d_next
-        g_ve_prev = torch.where(alive, zero, g_ve) + g_v_next - dt * g_d_next
-        g_up_prev = torch.where(alive, zero, g_up)
-        g_vl_prev = dt * g_d_next
-        return None, g_d_prev, g_vl_prev, g_ve_prev, g_up_prev, None, g_u_raw, None, None

@@ -4,21 +4,39 @@ Built from torch ops over the batch, with the only Python loop over time, so aut
 differentiates a whole rollout end to end (through u into the controller's parameters and into
 x0). The trainer, the simulator (log, video) and every table use it; what is measured on a
 trajectory is `lqrl.results.metrics`'s business.
+
+Where a rollout is differentiated only in the controller's parameters (x0 and the lead are
+data), the plant has no shield and the controller is `Pointwise`, the loop runs without
+recording a graph and the rollout is differentiated once, as a whole: its adjoint. With
+s = (d, v_e, u_prev) the plant's state the control acts on, the closed loop's step is
+s' = f(s, u), u = clip(pi(x(s))), and the gradient of a loss L booked on the states and controls
+runs backwards over the steps,
+
+    lambda_k = dL/ds_k + (F_s + F_u (du/ds))^T lambda_{k+1} + (du/ds)^T dL/du_k,
+    dL/du_raw_k = (du/du_raw) (dL/du_k + F_u . lambda_{k+1}),
+
+F_s, F_u the plant's derivative at step k (`Plant.linearise`) and du/ds = (du/du_raw)
+(dpi/dx)(dx/ds). The policy's slope dpi/dx and its parameters' share of the gradient come from
+ONE evaluation of the policy on every step's states at once (`Pointwise.forward_steps`), so a
+step costs its forward ops and three small ones backwards, where recording it would cost a graph
+of every step's ops. The trajectory's numbers are the loop's, the gradient autograd's to
+round-off (tests/test_rollout_bound.py).
 """
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from dataclasses import dataclass, fields, replace
 from typing import Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
 
-from lqrl.envs.plant import Move, Plant, StepLog
+from lqrl.envs.plant import Linearisation, Move, Plant, PlantState, StepLog
 from lqrl.envs.scenarios import LeadProfile
 from lqrl.limits import check_rollout
 
-__all__ = ["Bindable", "Controller", "Trajectory", "over_steps", "rollout"]
+__all__ = ["Bindable", "Controller", "Pointwise", "Trajectory", "over_steps", "rollout"]
 
 
 @runtime_checkable
@@ -39,6 +57,20 @@ class Controller(Protocol):
     def initial_memory(self, x0: Tensor) -> Tensor: ...
 
     def step(self, x: Tensor, memory: Tensor) -> tuple[Tensor, Tensor]: ...
+
+
+@runtime_checkable
+class Pointwise(Protocol):
+    """A memoryless controller (`lqrl.control.base.MemorylessController`) whose u for an episode
+    depends on that episode's state alone. `linearise(x)` takes the states x [T, B, 3] of every
+    step of a rollout at once and gives (u_raw [T, B], carrying the graph to the controller's
+    parameters, and its slope du_raw/dx [T, B, 3], without one). `deterministic`: the same u
+    for the same x at every call (no sampled estimate), so that this evaluation differentiates
+    what the rollout applied."""
+
+    deterministic: bool
+
+    def linearise(self, x: Tensor) -> tuple[Tensor, Tensor]: ...
 
 
 @dataclass(frozen=True)
@@ -134,26 +166,39 @@ def rollout(controller: Controller, plant: Plant, x0: Tensor, lead: LeadProfile)
     jump = None if lead.jump is None else lead.jump.to(x0)
     if isinstance(controller, Bindable):
         controller = controller.bound()
+    at_once = (
+        torch.is_grad_enabled()
+        and plant.shield is None
+        and isinstance(controller, Pointwise)
+        and controller.deterministic
+        and not any(t is not None and t.requires_grad for t in (x0, a_l, replay, cut, jump))
+    )
     state = plant.initial(x0)
     memory = controller.initial_memory(x0)
     moves: list[Move] = []
+    asked: list[Tensor] = []
     # The loop holds only the recursion; what each step books (reward, V, penalty) is computed
     # once over [T, B] afterwards, element by element, so the numbers are a per-step booking's.
-    for k in range(lead.steps):
-        x = plant.observe(state)
-        u, memory = controller.step(x, memory)
-        move, state = plant.advance(
-            state,
-            x,
-            u,
-            a_l[k],
-            None if replay is None else replay[k + 1],
-            valid[k],
-            None if cut is None else cut[k],
-            None if jump is None else jump[k],
-        )
-        moves.append(move)
+    with torch.no_grad() if at_once else nullcontext():
+        for k in range(lead.steps):
+            x = plant.observe(state)
+            u, memory = controller.step(x, memory)
+            move, state = plant.advance(
+                state,
+                x,
+                u,
+                a_l[k],
+                None if replay is None else replay[k + 1],
+                valid[k],
+                None if cut is None else cut[k],
+                None if jump is None else jump[k],
+            )
+            moves.append(move)
+            asked.append(u)
     stacked = Move(*(torch.stack(column) for column in zip(*moves, strict=True)))
+    if at_once:
+        assert isinstance(controller, Pointwise)
+        stacked, state = _differentiated(controller, plant, stacked, torch.stack(asked), state, cut)
     log = plant.book(stacked, valid)
     steps = torch.arange(lead.steps, dtype=torch.float64, device=x0.device) * lead.dt
     return Trajectory(
@@ -164,3 +209,76 @@ def rollout(controller: Controller, plant: Plant, x0: Tensor, lead: LeadProfile)
         names=lead.names,
         **{f.name: getattr(log, f.name) for f in fields(StepLog)},
     )
+
+
+def _differentiated(
+    controller: Pointwise,
+    plant: Plant,
+    moves: Move,
+    asked: Tensor,
+    final: PlantState,
+    cut: Tensor | None,
+) -> tuple[Move, PlantState]:
+    """The moves [T, B] and final state of a rollout run without a graph, with the gradient
+    attached to what depends on the controller: x, d, u and u_prev of every step and the final
+    state (module docstring). `asked` [T, B] are the controls the controller gave."""
+    u_raw, slope = controller.linearise(moves.x)
+    if not u_raw.requires_grad:
+        return moves, final
+    states = (
+        torch.cat((moves.d, final.d[None])),
+        torch.cat((moves.x[..., 2], final.v_e[None])),
+        torch.cat((moves.u_prev, final.u_prev[None])),
+    )
+    linear = plant.linearise(moves, asked, cut)
+    d, v_e, u_prev, u = _ClosedLoop.apply(
+        u_raw, (*states, moves.u), linear, slope, plant.dynamics.h
+    )
+    x = plant.dynamics.observe(d[:-1], moves.v_l, v_e[:-1])
+    moves = moves._replace(x=x, d=d[:-1], u=u, u_prev=u_prev[:-1])
+    return moves, replace(final, d=d[-1], v_e=v_e[-1], u_prev=u_prev[-1])
+
+
+class _ClosedLoop(torch.autograd.Function):
+    """The states d, v_e, u_prev [T + 1, B] and the applied controls u [T, B] of a rollout as a
+    function of the controls u_raw [T, B] its controller gave (a graph back to the controller's
+    parameters): the forward returns the rollout's values as they are, the backward is the
+    closed loop's adjoint (module docstring), which gives dL/du_raw. Component by component:
+    with e = du/ds = (du/du_raw)(dpi/dx)(dx/ds) and mu the total dL/du_k,
+
+        mu = dL/du_k + v_u lam_v + p_u lam_p,
+        lam_d <- dL/dd_k + d_d lam_d + e_d mu,
+        lam_v <- dL/dv_k + d_v lam_d + v_v lam_v + e_v mu,
+        lam_p <- dL/dp_k + p_p lam_p          (x does not depend on u_prev: e_p = 0),
+
+    the partials those of `Plant.linearise`; dL/du_raw_k = (du/du_raw) mu."""
+
+    @staticmethod
+    def forward(ctx, u_raw, values, linear, slope, h):  # type: ignore[override]
+        ctx.linear, ctx.slope, ctx.h = linear, slope, h
+        return values
+
+    @staticmethod
+    def backward(ctx, g_d, g_v, g_p, g_u):  # type: ignore[override]
+        linear: Linearisation = ctx.linear
+        zero = torch.zeros_like(g_u)
+        slope_z, slope_vr, slope_ve = ctx.slope.unbind(-1)
+        # dx/ds by eq. 1: z = d - d0 - h v_e, v_r = v_l - v_e.
+        e_d = torch.where(linear.passes, slope_z, zero)
+        e_v = torch.where(linear.passes, slope_ve - slope_vr - ctx.h * slope_z, zero)
+        planes = (g_d, g_v, g_p, g_u, e_d, e_v, *linear[:6])
+        lam_d, lam_v, lam_p = g_d[-1], g_v[-1], g_p[-1]
+        totals = []
+        for k in range(g_u.shape[0] - 1, -1, -1):
+            gd, gv, gp, gu, ed, ev, d_d, d_v, v_v, p_p, v_u, p_u = (plane[k] for plane in planes)
+            mu = gu + v_u * lam_v + p_u * lam_p
+            totals.append(mu)
+            if k:
+                lam_d, lam_v, lam_p = (
+                    gd + d_d * lam_d + ed * mu,
+                    gv + d_v * lam_d + v_v * lam_v + ev * mu,
+                    gp + p_p * lam_p,
+                )
+        totals.reverse()
+        g_u_raw = torch.where(linear.passes, torch.stack(totals), zero)
+        return g_u_raw, None, None, None, None

@@ -11,7 +11,7 @@ from torch.nn.utils import parameters_to_vector, vector_to_parameters
 from lqrl.control.base import MemorylessController
 from lqrl.errors import InputError
 
-__all__ = ["LearnedPolicy", "RowBatched", "squash"]
+__all__ = ["LearnedPolicy", "RowBatched", "by_rows", "rows_first", "squash", "steps_first"]
 
 
 def squash(a: Tensor, u_min: float, u_max: float, overshoot: float = 0.0) -> Tensor:
@@ -20,10 +20,12 @@ def squash(a: Tensor, u_min: float, u_max: float, overshoot: float = 0.0) -> Ten
     the limits, so eq. 15 commands u_max only as a -> infinity; with overshoot > 0 the limits
     are reached at |a| = atanh(1 / (1 + overshoot)) and held beyond, as the LQR is clipped.
     Non-decreasing in a, so a bound on a bounds u."""
+    # Halving is exact, so (y / 2) span and y (span / 2) are the same number: one op fewer.
+    half_span = 0.5 * (u_max - u_min)
     if overshoot == 0.0:
-        return u_min + 0.5 * (torch.tanh(a) + 1.0) * (u_max - u_min)
+        return u_min + (torch.tanh(a) + 1.0) * half_span
     reach = 1.0 + overshoot
-    return (u_min + 0.5 * (reach * torch.tanh(a) + 1.0) * (u_max - u_min)).clamp(u_min, u_max)
+    return (u_min + (reach * torch.tanh(a) + 1.0) * half_span).clamp(u_min, u_max)
 
 
 class LearnedPolicy(MemorylessController):
@@ -105,11 +107,28 @@ class LearnedPolicy(MemorylessController):
         """u [m/s^2] from the pre-activation a: eq. 15 with this policy's overshoot (`squash`)."""
         return squash(a, self.u_min, self.u_max, self.overshoot)
 
+    def squash_slope(self, a: Tensor) -> tuple[Tensor, Tensor]:
+        """(u, du/da) of `squash` at a: (1 + overshoot) (u_max - u_min) / 2 (1 - tanh^2 a),
+        zero where the clip holds u at a limit (its gradient passes on the ends, as autograd's
+        does)."""
+        th = torch.tanh(a)
+        reach, half_span = 1.0 + self.overshoot, 0.5 * (self.u_max - self.u_min)
+        slope = (reach * half_span) * (1.0 - th * th)
+        if self.overshoot == 0.0:
+            return self.u_min + (th + 1.0) * half_span, slope
+        value = self.u_min + (reach * th + 1.0) * half_span
+        inside = (value >= self.u_min) & (value <= self.u_max)
+        return value.clamp(self.u_min, self.u_max), slope * inside
+
     def bound(self, theta: Tensor | None = None) -> MemorylessController:
         """The policy as the controller of one rollout: its own theta (None) or K rows of theta
         [K, P] over K x B episodes (`RowBatched`'s layout). A subclass may compute what depends
         on theta alone once here instead of at every step, with the same numbers."""
         return self if theta is None else RowBatched(self, theta)
+
+    def forward_steps(self, x: Tensor) -> Tensor:
+        """u [T, B] at the states x [T, B, 3] of every step of a rollout, in one call."""
+        return self(x)
 
     def rows(self, x: Tensor, theta: Tensor) -> Tensor:
         """u [K, B] for states x [K, B, 3] under parameter rows theta [K, P]."""
@@ -137,6 +156,38 @@ class RowBatched(MemorylessController):
         """The rows as the controller of one rollout (`LearnedPolicy.bound`)."""
         return self.policy.bound(self.theta_rows)
 
+    @property
+    def deterministic(self) -> bool:  # type: ignore[override]
+        return self.policy.deterministic
+
     def forward(self, x: Tensor) -> Tensor:
         k = self.theta_rows.shape[0]
         return self.policy.rows(x.reshape(k, -1, 3), self.theta_rows).reshape(-1)
+
+    def forward_steps(self, x: Tensor) -> Tensor:
+        """u [T, K * B] at the states x [T, K * B, 3] of every step, in one call (`by_rows`)."""
+        return by_rows(self, x, self.theta_rows.shape[0])
+
+
+def by_rows(controller: MemorylessController, x: Tensor, rows: int) -> Tensor:
+    """u [T, K * B] of a controller of K parameter rows over K x B episodes (`RowBatched`'s
+    layout) at the states x [T, K * B, 3] of every step: one call on each row's T x B states,
+    gathered row by row."""
+    grouped = rows_first(x, rows)
+    u = controller(grouped.reshape(-1, grouped.shape[-1]))
+    return steps_first(u.reshape(grouped.shape[:2]), x.shape[0])
+
+
+def rows_first(x: Tensor, rows: int) -> Tensor:
+    """x [T, K * B, *e] (every step of K rows' episodes) -> [K, T * B, *e], each row's steps
+    together (a copy)."""
+    steps, n = x.shape[:2]
+    grouped = x.reshape(steps, rows, n // rows, *x.shape[2:]).transpose(0, 1)
+    return grouped.reshape(rows, steps * (n // rows), *x.shape[2:])
+
+
+def steps_first(y: Tensor, steps: int) -> Tensor:
+    """The inverse of `rows_first`: y [K, T * B, *e] -> [T, K * B, *e]."""
+    rows, n = y.shape[:2]
+    split = y.reshape(rows, steps, n // steps, *y.shape[2:]).transpose(0, 1)
+    return split.reshape(steps, rows * (n // steps), *y.shape[2:])

@@ -11,7 +11,7 @@ from torch.autograd.function import once_differentiable
 
 from lqrl.control.base import MemorylessController
 from lqrl.errors import InputError
-from lqrl.policies.base import LearnedPolicy
+from lqrl.policies.base import LearnedPolicy, by_rows, rows_first, steps_first
 from lqrl.quantum import VQC, DiffMethod, NoiseModel, circuit
 from lqrl.quantum.gates import complex_dtype
 
@@ -93,6 +93,11 @@ class QuantumPolicy(LearnedPolicy):
         """theta = (circuit weights, s, b), the paper's order (appendix A)."""
         return [("vqc.weights", self.vqc.weights), ("s", self.s), ("b", self.b)]
 
+    @property
+    def deterministic(self) -> bool:  # type: ignore[override]
+        """Whether u is the circuit's <Z> itself, not an estimate from shots."""
+        return not self.vqc.sampled
+
     def forward(self, x: Tensor) -> Tensor:
         """u [*B] (m/s^2) for states x [*B, 3], the circuit differentiated by its diff_method."""
         return self.squash(self.s * self.vqc(x) + self.b)
@@ -101,8 +106,7 @@ class QuantumPolicy(LearnedPolicy):
         """The policy for one rollout (`LearnedPolicy.bound`): where the circuit is evaluated
         exactly by the fused observable, its encoding state is real (R_y) and it is
         differentiated by autograd (or not at all), M = U^H Z U is built once per rollout (per
-        theta row) rather than at every step and each step is one `_PolicyStep`: the same
-        forward numbers, and one backward pass through M instead of one per step."""
+        theta row) rather than at every step (`_FusedRollout`): the same numbers."""
         vqc = self.vqc
         exact = vqc.uses_fused and vqc.noise is None and not vqc.sampled
         real = vqc.spec.encoding == "ry"
@@ -118,76 +122,76 @@ class QuantumPolicy(LearnedPolicy):
 class _FusedRollout(MemorylessController):
     """`QuantumPolicy.forward` (R_y encoding) with the fused observable of each theta row
     computed once: weights [L, n, 3] (one row) or [K, L, n, 3] with s, b [K, 1] over K x B
-    episodes."""
+    episodes. u = squash(s q + b), q = psi^T M psi, psi the encoding state of
+    phi = a tanh(x / scale): the ops of that path, M given."""
 
     def __init__(self, policy: QuantumPolicy, weights: Tensor, s: Tensor, b: Tensor) -> None:
         super().__init__()
         self.policy, self.s, self.b = policy, s, b
-        spec = policy.vqc.spec
         self.rows = weights.shape[0] if weights.dim() == 4 else None
         # The R_y encoding's state is real, so only Re(M) enters (`circuit.expval_fused`);
         # contiguous, because a batched matmul with the strided view of the real parts falls
         # back to a copy per row, ten times slower for a population.
-        self.observable = circuit.fused_observable(spec, weights).real.contiguous()
+        self.observable = circuit.fused_observable(policy.vqc.spec, weights).real.contiguous()
 
     def forward(self, x: Tensor) -> Tensor:
-        return _PolicyStep.apply(x, self.observable, self.s, self.b, self.policy, self.rows)
+        vqc = self.policy.vqc
+        xs = x if self.rows is None else x.reshape(self.rows, -1, x.shape[-1])
+        # h = phi / 2 = (a / 2) tanh(x / scale): halving is exact, so these are phi's bits / 2.
+        t = torch.tanh(xs.to(vqc.weights.dtype) / vqc.input_scale)
+        psi = circuit.product_state(vqc.spec, (vqc.encoding_scale / 2) * t)
+        u = self.policy.squash(self.s * circuit.quadratic_form(psi, self.observable) + self.b)
+        return u if self.rows is None else u.reshape(-1)
+
+    def forward_steps(self, x: Tensor) -> Tensor:
+        """u [T, B] at the states x [T, B, 3] of every step, in one call (`by_rows`)."""
+        return self(x) if self.rows is None else by_rows(self, x, self.rows)
+
+    def linearise(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(u, du/dx) at the states x [T, B, 3] of every step (`Pointwise.linearise`) in closed
+        form, each theta row's steps together: with pre = s q + b and h = (a / 2) tanh(x / scale),
+
+            du/dx_i = u'(pre) s dq/dh_i (a / 2) (1 - tanh^2(x_i / scale_i)) / scale_i,
+
+        dq/dh from `circuit.encoding_slope`; u carries `_Pullback`, the parameters' share."""
+        policy, vqc = self.policy, self.policy.vqc
+        with torch.no_grad():
+            # Each row's states as [K, 3, T B], the batch innermost (`product_amplitudes`).
+            xs = rows_first(x, self.rows or 1).to(vqc.weights.dtype).transpose(-1, -2)
+            t = torch.tanh(xs / vqc.input_scale[:, None])
+            psi = circuit.product_amplitudes(vqc.spec, (vqc.encoding_scale / 2) * t)
+            m_psi = self.observable @ psi
+            q = (psi * m_psi).sum(-2)
+            u, slope_pre = policy.squash_slope(self.s * q + self.b)
+            dq_dh = circuit.encoding_slope(vqc.spec, psi, m_psi)
+            gain = (vqc.encoding_scale / 2) * (1.0 - t * t) / vqc.input_scale[:, None]
+            slope = ((slope_pre * self.s)[..., None, :] * dq_dh * gain).transpose(-1, -2)
+        u = _Pullback.apply(self.observable, self.s, self.b, u, (psi, q, slope_pre))
+        steps = x.shape[0]
+        return steps_first(u, steps).to(x.dtype), steps_first(slope, steps).to(x.dtype)
 
 
-class _PolicyStep(torch.autograd.Function):
-    """One step of a bound quantum policy (R_y encoding) as one node of the rollout's graph:
-    the forward is `QuantumPolicy.forward`'s ops with the observable M given, so its numbers
-    are that path's; the backward is their derivative written out, which replaces the ~35
-    nodes autograd would record and walk at every step.
-
-    u = squash(s q + b), q = psi^T M psi, psi = (x) over qubits of (cos h_i, sin h_i),
-    h = phi / 2, phi = a tanh(x / scale): dq/dpsi = (M + M^T) psi, dq/dM = psi psi^T, and
-    d psi / d h_i is psi with qubit i's amplitudes rotated (`circuit.half_angle_derivative`).
-    """
+class _Pullback(torch.autograd.Function):
+    """u [K, T B] of a bound quantum policy as a function of its observable M, s and b, at
+    states whose psi [K, 2^n, T B] (basis-major), q and du/dpre were computed
+    (`_FusedRollout.linearise`): the forward
+    returns u as given, the backward the vector-Jacobian product, du/dM = u'(pre) s psi psi^T,
+    du/ds = u'(pre) q, du/db = u'(pre), summed over each row's steps."""
 
     @staticmethod
-    def forward(ctx, x, observable, s, b, policy, rows):  # type: ignore[override]
-        vqc = policy.vqc
-        xs = x if rows is None else x.reshape(rows, -1, x.shape[-1])
-        scaled = xs.to(vqc.weights.dtype) / vqc.input_scale
-        t = torch.tanh(scaled)
-        phi = (vqc.encoding_scale * t).unsqueeze(-2)
-        q, psi, m_psi = circuit.encoded_expval(vqc.spec, phi, observable)
-        pre = s * q + b
-        u = policy.squash(pre)
-        ctx.save_for_backward(t, psi, m_psi, q, pre, observable, s, b)
-        ctx.policy, ctx.shape, ctx.dtype = policy, x.shape, x.dtype
-        return u.reshape(-1) if rows is not None else u
+    def forward(ctx, observable, s, b, u, saved):  # type: ignore[override]
+        ctx.saved, ctx.shapes = saved, (observable.shape, s.shape, b.shape)
+        ctx.save_for_backward(s)
+        return u
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, grad_u):  # type: ignore[override]
-        t, psi, m_psi, q, pre, observable, s, b = ctx.saved_tensors
-        policy = ctx.policy
-        vqc = policy.vqc
-        grad_u = grad_u.reshape(q.shape)
-        reach, span = 1.0 + policy.overshoot, policy.u_max - policy.u_min
-        th = torch.tanh(pre)
-        g_pre = grad_u * (0.5 * reach * span) * (1.0 - th * th)
-        if policy.overshoot != 0.0:
-            # The clip's gradient passes where the value lies within the limits, ends included.
-            v = policy.u_min + 0.5 * (reach * th + 1.0) * span
-            g_pre = g_pre * ((v >= policy.u_min) & (v <= policy.u_max))
-        grad_s = grad_b = grad_m = grad_x = None
-        if ctx.needs_input_grad[3]:
-            grad_b = g_pre.sum_to_size(b.shape)
-        if ctx.needs_input_grad[2]:
-            grad_s = (g_pre * q).sum_to_size(s.shape)
-        g_q = (g_pre * s)[..., None]
-        if ctx.needs_input_grad[1]:
-            grad_m = ((g_q * psi).mT @ psi).sum_to_size(observable.shape)
-        if ctx.needs_input_grad[0]:
-            g_psi = g_q * (m_psi + psi @ observable)
-            n, size = vqc.n_qubits, psi.shape[-1]
-            derivative = circuit.half_angle_derivative(vqc.spec, psi.dtype, psi.device)
-            d_psi = (psi @ derivative.mT).reshape(*psi.shape[:-1], n, size)
-            # dq/dh_i = sum_k g_psi[k] d psi[k] / d h_i, h = phi / 2.
-            g_phi = (g_psi[..., None, :] * d_psi).sum(-1) / 2
-            g_scaled = g_phi * vqc.encoding_scale * (1.0 - t * t)
-            grad_x = (g_scaled / vqc.input_scale).to(ctx.dtype).reshape(ctx.shape)
-        return grad_x, grad_m, grad_s, grad_b, None, None
+    def backward(ctx, g_u):  # type: ignore[override]
+        psi, q, slope_pre = ctx.saved
+        m_shape, s_shape, b_shape = ctx.shapes
+        g_pre = g_u * slope_pre
+        grad_b = g_pre.sum(-1, keepdim=True).sum_to_size(b_shape)
+        grad_s = (g_pre * q).sum(-1, keepdim=True).sum_to_size(s_shape)
+        (s,) = ctx.saved_tensors
+        grad_m = ((psi * (g_pre * s)[..., None, :]) @ psi.mT).sum_to_size(m_shape)
+        return grad_m, grad_s, grad_b, None, None

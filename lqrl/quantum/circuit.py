@@ -18,7 +18,6 @@ product encoding state and U the trainable block's 2^n x 2^n unitary, built once
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -199,18 +198,30 @@ def encoding_state(spec: CircuitSpec, phi: Tensor) -> Tensor:
 
     Real for the R_y encoding (amplitudes cos(phi/2), sin(phi/2)); complex for R_x.
     """
-    half = phi[..., 0, :] / 2
+    return product_state(spec, phi[..., 0, :] / 2)
+
+
+def product_state(spec: CircuitSpec, half: Tensor) -> Tensor:
+    """The encoding state (`encoding_state`) of the half angles h = phi / 2 [*b, n] (rad),
+    [*b, 2^n]."""
+    n = spec.n_qubits
+    amplitudes = product_amplitudes(spec, half.reshape(-1, n).T.contiguous())
+    return amplitudes.T.contiguous().reshape(*half.shape[:-1], 2**n)
+
+
+def product_amplitudes(spec: CircuitSpec, half: Tensor) -> Tensor:
+    """The encoding state of half angles [*k, n, B] laid out basis-major, [*k, 2^n, B]: each
+    basis state's amplitudes over the batch, innermost, so that every product below runs over
+    contiguous batch vectors (where [B, n, 2] would multiply 2 x 2 blocks)."""
     c, s = torch.cos(half), torch.sin(half)
     if spec.encoding == "rx":
-        cdt = gates.complex_dtype(phi.dtype)
+        cdt = gates.complex_dtype(half.dtype)
         c, s = c.to(cdt), -1j * s.to(cdt)
-    # Qubit-major with the batch innermost ([n, 2, *b]): every product below runs over
-    # contiguous batch vectors, where [*b, n, 2] would multiply 2 x 2 blocks.
-    amplitudes = torch.stack((c, s)).movedim(-1, 0).contiguous()
-    psi = amplitudes[0]
+    amplitudes = torch.stack((c, s), -2)
+    psi = amplitudes[..., 0, :, :]
     for q in range(1, spec.n_qubits):
-        psi = (psi[:, None] * amplitudes[q][None]).flatten(0, 1)
-    return psi.movedim(0, -1).contiguous()
+        psi = (psi[..., :, None, :] * amplitudes[..., q, None, :, :]).flatten(-3, -2)
+    return psi
 
 
 def expval_fused(spec: CircuitSpec, phi: Tensor, weights: Tensor) -> Tensor:
@@ -232,33 +243,23 @@ def expval_fused(spec: CircuitSpec, phi: Tensor, weights: Tensor) -> Tensor:
     return torch.einsum("...i,...ij,...j->...", psi.conj(), observable, psi).real
 
 
-def encoded_expval(
-    spec: CircuitSpec, phi: Tensor, observable: Tensor
-) -> tuple[Tensor, Tensor, Tensor]:
-    """(<Z_readout> = psi(phi)^H M psi(phi), the encoding state psi [*k, B, 2^n], M psi) for
-    encoding angles phi [*k, B, 1, n] and the observable M [*k, 2^n, 2^n] of
-    `fused_observable` built beforehand (real for the R_y encoding): what `expval_fused`
-    computes when M is shared by many calls, with what its derivative needs."""
-    psi = encoding_state(spec, phi)
-    m_psi = psi @ observable.mT
-    return _contract(psi, m_psi), psi, m_psi
-
-
-@functools.lru_cache(maxsize=64)
-def half_angle_derivative(spec: CircuitSpec, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """D [n 2^n, 2^n] with (D psi)[i 2^n + k] = d psi[k] / d h_i for the product state psi of
-    (cos h_i, sin h_i) (`encoding_state`, h = phi / 2): d/dh (cos, sin) = (-sin, cos), so
-    basis state k takes the amplitude of k with bit i flipped, negated where bit i of k is 0.
-    A signed permutation per qubit, so psi @ D^T is exact. Cached: the backward of every
-    rollout step asks for it."""
+def encoding_slope(spec: CircuitSpec, psi: Tensor, m_psi: Tensor) -> Tensor:
+    """d(psi^T M psi)/dh_i [*k, n, B] for the real product state psi [*k, 2^n, B] of the half
+    angles h, basis-major (`product_amplitudes`), and M psi [*k, 2^n, B] (M real symmetric,
+    as Re of the fused observable is). d/dh_i (cos h_i, sin h_i) = (-sin h_i, cos h_i), so
+    d psi/dh_i pairs each basis state whose bit i is 0 with its partner whose bit i is 1: the
+    derivative is 2 sum over pairs of ((M psi)_1 psi_0 - (M psi)_0 psi_1)."""
     n = spec.n_qubits
-    size = 2**n
-    matrix = torch.zeros(n * size, size, dtype=dtype)
+    slopes = []
     for i in range(n):
-        bit = 1 << (n - 1 - i)
-        for k in range(size):
-            matrix[i * size + k, k ^ bit] = -1.0 if not k & bit else 1.0
-    return matrix.to(device)
+        shape = (*psi.shape[:-2], 2**i, 2, 2 ** (n - 1 - i), psi.shape[-1])
+        pairs, m_pairs = psi.reshape(shape), m_psi.reshape(shape)
+        term = (
+            m_pairs[..., 1, :, :] * pairs[..., 0, :, :]
+            - m_pairs[..., 0, :, :] * pairs[..., 1, :, :]
+        )
+        slopes.append(2 * term.sum((-3, -2)))
+    return torch.stack(slopes, -2)
 
 
 def quadratic_form(psi: Tensor, observable: Tensor) -> Tensor:

@@ -144,13 +144,18 @@ def _backprop(
         finally:
             policy.vqc.diff_method = previous
         sampled = 0 if objective.region is None else objective.region.states.shape[-2]
-        evals = steps * batch + sampled
+        # Differentiated as a whole (`lqrl.envs.rollout`), the rollout evaluates the circuit on
+        # every step's states once more, all at once; recorded step by step it does not.
+        adjoint = policy.deterministic and objective.plant.shield is None
+        evals = steps * batch * (2 if adjoint else 1) + sampled
         if method == GradMethod.PARAM_SHIFT:
             k_w, k_phi = policy.vqc.weights.numel(), policy.vqc.n_qubits
-            # Every step shifts each weight twice per episode; from the second step on the
-            # state depends on theta, so each encoding angle is shifted too (the first step's
-            # state x0 is a constant and needs no input gradient, nor do sampled states).
-            evals += batch * 2 * (k_w + (steps - 1) * (k_w + k_phi)) + sampled * 2 * k_w
+            # Every step shifts each weight twice per episode, and each encoding angle: the
+            # state depends on theta from the second step on, and the adjoint asks for the
+            # slope at the first step too, where a recorded rollout's constant x0 needs none.
+            # Sampled states need no input gradient.
+            phi_steps = steps if adjoint else steps - 1
+            evals += batch * 2 * (steps * k_w + phi_steps * k_phi) + sampled * 2 * k_w
     elif method == GradMethod.PARAM_SHIFT:
         raise InputError("--grad param-shift differentiates a circuit; the mlp policy has none")
     else:

@@ -694,11 +694,11 @@ class _Training:
 def _norms(policy: LearnedPolicy, grad: Tensor) -> Tensor:
     """Each row's gradient norm [K] as `torch.nn.utils.clip_grad_norm_` takes it over the
     policy's parameters: the norm of the per-parameter norms."""
-    parts = policy.unflatten(grad)
-    per = torch.stack(
-        [torch.linalg.vector_norm(p.reshape(grad.shape[0], -1), dim=1) for p in parts]
-    )
-    return torch.linalg.vector_norm(per, dim=0)
+    # Each row contiguous: a reduction over a strided view of a wider row takes another path,
+    # whose last bit may differ from the single run's (whose one row is contiguous).
+    parts = [p.reshape(grad.shape[0], -1).contiguous() for p in policy.unflatten(grad)]
+    per = torch.stack([torch.linalg.vector_norm(p, dim=1) for p in parts], dim=1)
+    return torch.linalg.vector_norm(per, dim=1)
 
 
 def _interrupted_note(done: int) -> str:

@@ -277,18 +277,20 @@ def test_fourier_closed_form_refuses_what_it_cannot_write():
             circuit.fourier_coefficients(spec, w)
 
 
-def test_the_half_angle_derivative_is_the_encoding_states_jacobian() -> None:
-    """`half_angle_derivative` (the policy step's backward uses it) against autograd's
-    Jacobian of the product state in the half angles h = phi / 2."""
+def test_the_encoding_slope_is_autograds_derivative_in_the_half_angles() -> None:
+    """`encoding_slope` (a rollout's adjoint uses it) against autograd through
+    `product_state` and the quadratic form of a random real symmetric M."""
     for n in (1, 2, 3, 4):
         spec = circuit.CircuitSpec(n_qubits=n, n_layers=1)
-        phi = torch.rand(n, dtype=torch.float64, generator=torch.Generator().manual_seed(n)) * 6
-        derivative = circuit.half_angle_derivative(spec, torch.float64, torch.device("cpu"))
-        psi = circuit.encoding_state(spec, phi[None])
-
-        def state(half: torch.Tensor, spec=spec) -> torch.Tensor:
-            return circuit.encoding_state(spec, 2 * half[None])
-
-        jacobian = torch.autograd.functional.jacobian(state, phi / 2)  # [2^n, n]
-        mine = (psi @ derivative.mT).reshape(n, 2**n)
-        torch.testing.assert_close(mine, jacobian.T, rtol=0, atol=1e-15)
+        gen = torch.Generator().manual_seed(n)
+        half = (torch.rand(5, n, dtype=F64, generator=gen) * 6).requires_grad_()
+        m = torch.randn(2**n, 2**n, dtype=F64, generator=gen)
+        m = m + m.T
+        psi = circuit.product_state(spec, half)
+        q = circuit.quadratic_form(psi, m)
+        (reference,) = torch.autograd.grad(q.sum(), half)
+        basis_major = circuit.product_amplitudes(spec, half.detach().T)
+        assert torch.equal(basis_major.T, psi.detach())
+        mine = circuit.encoding_slope(spec, basis_major, m @ basis_major)
+        assert float(reference.abs().max()) > 0.1
+        torch.testing.assert_close(mine.T, reference, rtol=0, atol=1e-13)
