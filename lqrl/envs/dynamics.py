@@ -67,12 +67,14 @@ class ErrorDynamics:
         reverse [m/s]."""
         return torch.clamp(v + dt * a, min=0.0)
 
-    @classmethod
-    def next_lead(cls, v_l: Tensor, a_l: Tensor, dt: float) -> tuple[Tensor, Tensor]:
+    @staticmethod
+    def next_lead(v_l: Tensor, a_l: Tensor, dt: float) -> tuple[Tensor, Tensor]:
         """(effective a_l, next v_l) of a lead asked to accelerate at a_l: where it would
         reverse within the step it stops, so its effective acceleration is -v_l / dt."""
-        effective = torch.where(v_l + dt * a_l < 0, -v_l / dt, a_l)
-        return effective, cls.next_speed(v_l, a_l, dt)
+        unfloored = v_l + dt * a_l
+        effective = torch.where(unfloored < 0, v_l / -dt, a_l)
+        # `next_speed` of the same sum: computed once.
+        return effective, torch.clamp(unfloored, min=0.0)
 
     @property
     def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
