@@ -10,12 +10,13 @@ return and collisions beside the LQR's, the training wall time and circuit evalu
 
 Speed (autograd on the config): the time per step of one forward + backward of the training
 objective (its rollout of train.batch episodes over train.duration), the wall time of one
-seed's whole run and of a population of `--population` seeds in one batched run, each beside
-the same measurement of the `--baseline` git revision (default: lqrl 0.4.0, before the rollout
-was cut and populations existed), run by this script in a subprocess on a copy of that
-revision, in the same command. The baseline trains P seeds as P runs, so its P-seed wall is P
-times its one-seed wall. One thread throughout (these tensors are tiny; intra-op threads only
-add contention). Prints Markdown tables.
+seed's whole run (warm: the better of two, after an untimed one-episode run) and of a
+population of `--population` seeds in one batched run, each beside the same measurement of the
+`--baseline` git revision (default: lqrl 0.4.0, before the rollout was cut and populations
+existed), run by this script in a subprocess on a copy of that revision, in the same command.
+The baseline trains P seeds as P runs, so its P-seed wall is P times its one-seed wall. One
+thread throughout (these tensors are tiny; intra-op threads only add contention). Prints
+Markdown tables.
 """
 
 from __future__ import annotations
@@ -36,6 +37,9 @@ BASELINE = "82f71ef"
 
 REPEATS = 5
 """Forward + backward passes timed for the per-step figure (after one untimed)."""
+
+RUNS = 2
+"""Whole one-seed runs timed; the better counts (the machine is shared)."""
 
 
 def _per_step(cfg) -> float:
@@ -59,12 +63,19 @@ def _per_step(cfg) -> float:
 
 
 def _one_seed(cfg) -> tuple[float, float]:
-    """(wall [s], J of the last episode) of one seed's run."""
+    """(wall [s], J of the last episode) of one seed's run: the better of `RUNS`, after an
+    untimed run of one episode, so that what a process pays once (the modules torch.optim
+    imports on first use, about 1.5 s here; first-call caches) is not counted as the run's."""
+    from lqrl.config import apply_overrides
     from lqrl.train import train
 
-    start = time.perf_counter()
-    result = train(cfg, progress=False)
-    return time.perf_counter() - start, float(result.log["J"].iloc[-1])
+    train(apply_overrides(cfg, ["train.episodes=1"]), progress=False)
+    walls = []
+    for _ in range(RUNS):
+        start = time.perf_counter()
+        result = train(cfg, progress=False)
+        walls.append(time.perf_counter() - start)
+    return min(walls), float(result.log["J"].iloc[-1])
 
 
 def _autograd_config(config: str | None, overrides: list[str]):
