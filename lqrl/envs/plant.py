@@ -242,7 +242,7 @@ class Plant:
         filtered), zero where the step does not count, which also keeps the state there."""
         model = self.dynamics
         u = torch.clamp(u_raw, self.u_min, self.u_max) if clip else u_raw
-        u = torch.where(alive, u, 0.0)
+        u = torch.where(alive, u, torch.zeros_like(u))
         d_next = model.next_gap(s.d, s.v_l - s.v_e, self.dt)
         v_e_next = model.next_speed(s.v_e, u, self.dt)
         if cut is not None:

@@ -179,20 +179,17 @@ def rollout(controller: Controller, plant: Plant, x0: Tensor, lead: LeadProfile)
     asked: list[Tensor] = []
     # The loop holds only the recursion; what each step books (reward, V, penalty) is computed
     # once over [T, B] afterwards, element by element, so the numbers are a per-step booking's.
+    # Each step's slice of the lead, taken at once.
+    none = (None,) * lead.steps
+    speeds = none if replay is None else replay[1:].unbind(0)
+    cuts = none if cut is None else cut.unbind(0)
+    jumps = none if jump is None else jump.unbind(0)
+    per_step = zip(a_l.unbind(0), speeds, valid.unbind(0), cuts, jumps, strict=True)
     with torch.no_grad() if at_once else nullcontext():
-        for k in range(lead.steps):
+        for a_k, v_k, valid_k, cut_k, jump_k in per_step:
             x = plant.observe(state)
             u, memory = controller.step(x, memory)
-            move, state = plant.advance(
-                state,
-                x,
-                u,
-                a_l[k],
-                None if replay is None else replay[k + 1],
-                valid[k],
-                None if cut is None else cut[k],
-                None if jump is None else jump[k],
-            )
+            move, state = plant.advance(state, x, u, a_k, v_k, valid_k, cut_k, jump_k)
             moves.append(move)
             asked.append(u)
     stacked = Move(*(torch.stack(column) for column in zip(*moves, strict=True)))

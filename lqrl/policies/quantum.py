@@ -128,20 +128,24 @@ class _FusedRollout(MemorylessController):
     def __init__(self, policy: QuantumPolicy, weights: Tensor, s: Tensor, b: Tensor) -> None:
         super().__init__()
         self.policy, self.s, self.b = policy, s, b
+        vqc = policy.vqc
         self.rows = weights.shape[0] if weights.dim() == 4 else None
         # The R_y encoding's state is real, so only Re(M) enters (`circuit.expval_fused`);
         # contiguous, because a batched matmul with the strided view of the real parts falls
         # back to a copy per row, ten times slower for a population.
-        self.observable = circuit.fused_observable(policy.vqc.spec, weights).real.contiguous()
+        self.observable = circuit.fused_observable(vqc.spec, weights).real.contiguous()
+        # What every step reads, looked up once (a step is a few microseconds).
+        self.spec, self.real, self.input_scale = vqc.spec, vqc.weights.dtype, vqc.input_scale
+        self.half_scale, self.readout = vqc.encoding_scale / 2, self.observable.mT
 
     def forward(self, x: Tensor) -> Tensor:
-        vqc = self.policy.vqc
-        xs = x if self.rows is None else x.reshape(self.rows, -1, x.shape[-1])
+        xs = x if self.rows is None else x.view(self.rows, -1, x.shape[-1])
         # h = phi / 2 = (a / 2) tanh(x / scale): halving is exact, so these are phi's bits / 2.
-        t = torch.tanh(xs.to(vqc.weights.dtype) / vqc.input_scale)
-        psi = circuit.product_state(vqc.spec, (vqc.encoding_scale / 2) * t)
-        u = self.policy.squash(self.s * circuit.quadratic_form(psi, self.observable) + self.b)
-        return u if self.rows is None else u.reshape(-1)
+        t = torch.tanh((xs if xs.dtype == self.real else xs.to(self.real)) / self.input_scale)
+        psi = circuit.product_state(self.spec, self.half_scale * t)
+        q = (psi * torch.matmul(psi, self.readout)).sum(-1)
+        u = self.policy.squash(self.s * q + self.b)
+        return u if self.rows is None else u.view(-1)
 
     def forward_steps(self, x: Tensor) -> Tensor:
         """u [T, B] at the states x [T, B, 3] of every step, in one call (`by_rows`)."""

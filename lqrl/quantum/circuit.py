@@ -217,10 +217,10 @@ def product_amplitudes(spec: CircuitSpec, half: Tensor) -> Tensor:
     if spec.encoding == "rx":
         cdt = gates.complex_dtype(half.dtype)
         c, s = c.to(cdt), -1j * s.to(cdt)
-    amplitudes = torch.stack((c, s), -2)
-    psi = amplitudes[..., 0, :, :]
-    for q in range(1, spec.n_qubits):
-        psi = (psi[..., :, None, :] * amplitudes[..., q, None, :, :]).flatten(-3, -2)
+    factors = torch.stack((c, s), -2).unbind(-3)
+    psi = factors[0]
+    for factor in factors[1:]:
+        psi = (psi.unsqueeze(-2) * factor.unsqueeze(-3)).flatten(-3, -2)
     return psi
 
 
