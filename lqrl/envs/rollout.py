@@ -177,14 +177,14 @@ def rollout(controller: Controller, plant: Plant, x0: Tensor, lead: LeadProfile)
     memory = controller.initial_memory(x0)
     moves: list[Move] = []
     asked: list[Tensor] = []
-    # The loop holds only the recursion; what each step books (reward, V, penalty) is computed
-    # once over [T, B] afterwards, element by element, so the numbers are a per-step booking's.
     # Each step's slice of the lead, taken at once.
     none = (None,) * lead.steps
     speeds = none if replay is None else replay[1:].unbind(0)
     cuts = none if cut is None else cut.unbind(0)
     jumps = none if jump is None else jump.unbind(0)
     per_step = zip(a_l.unbind(0), speeds, valid.unbind(0), cuts, jumps, strict=True)
+    # The loop holds only the recursion; what each step books (reward, V, penalty) is computed
+    # once over [T, B] afterwards, element by element, so the numbers are a per-step booking's.
     with torch.no_grad() if at_once else nullcontext():
         for a_k, v_k, valid_k, cut_k, jump_k in per_step:
             x = plant.observe(state)
@@ -263,19 +263,18 @@ class _ClosedLoop(torch.autograd.Function):
         # dx/ds by eq. 1: z = d - d0 - h v_e, v_r = v_l - v_e.
         e_d = torch.where(linear.passes, slope_z, zero)
         e_v = torch.where(linear.passes, slope_ve - slope_vr - ctx.h * slope_z, zero)
-        planes = (g_d, g_v, g_p, g_u, e_d, e_v, *linear[:6])
+        planes = (g_d[:-1], g_v[:-1], g_p[:-1], g_u, e_d, e_v, *linear[:6])
+        per_step = list(zip(*(plane.unbind(0) for plane in planes), strict=True))
         lam_d, lam_v, lam_p = g_d[-1], g_v[-1], g_p[-1]
         totals = []
-        for k in range(g_u.shape[0] - 1, -1, -1):
-            gd, gv, gp, gu, ed, ev, d_d, d_v, v_v, p_p, v_u, p_u = (plane[k] for plane in planes)
+        for gd, gv, gp, gu, ed, ev, d_d, d_v, v_v, p_p, v_u, p_u in reversed(per_step):
             mu = gu + v_u * lam_v + p_u * lam_p
             totals.append(mu)
-            if k:
-                lam_d, lam_v, lam_p = (
-                    gd + d_d * lam_d + ed * mu,
-                    gv + d_v * lam_d + v_v * lam_v + ev * mu,
-                    gp + p_p * lam_p,
-                )
+            lam_d, lam_v, lam_p = (
+                gd + d_d * lam_d + ed * mu,
+                gv + d_v * lam_d + v_v * lam_v + ev * mu,
+                gp + p_p * lam_p,
+            )
         totals.reverse()
         g_u_raw = torch.where(linear.passes, torch.stack(totals), zero)
         return g_u_raw, None, None, None, None

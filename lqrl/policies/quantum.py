@@ -11,7 +11,7 @@ from torch.autograd.function import once_differentiable
 
 from lqrl.control.base import MemorylessController
 from lqrl.errors import InputError
-from lqrl.policies.base import LearnedPolicy, by_rows, rows_first, steps_first
+from lqrl.policies.base import LearnedPolicy, rows_first, steps_first
 from lqrl.quantum import VQC, DiffMethod, NoiseModel, circuit
 from lqrl.quantum.gates import complex_dtype
 
@@ -123,7 +123,8 @@ class _FusedRollout(MemorylessController):
     """`QuantumPolicy.forward` (R_y encoding) with the fused observable of each theta row
     computed once: weights [L, n, 3] (one row) or [K, L, n, 3] with s, b [K, 1] over K x B
     episodes. u = squash(s q + b), q = psi^T M psi, psi the encoding state of
-    phi = a tanh(x / scale): the ops of that path, M given."""
+    phi = a tanh(x / scale): the ops of that path, M given; `linearise` gives a rollout's
+    slope and the parameters' share of its gradient in closed form."""
 
     def __init__(self, policy: QuantumPolicy, weights: Tensor, s: Tensor, b: Tensor) -> None:
         super().__init__()
@@ -147,10 +148,6 @@ class _FusedRollout(MemorylessController):
         u = self.policy.squash(self.s * q + self.b)
         return u if self.rows is None else u.view(-1)
 
-    def forward_steps(self, x: Tensor) -> Tensor:
-        """u [T, B] at the states x [T, B, 3] of every step, in one call (`by_rows`)."""
-        return self(x) if self.rows is None else by_rows(self, x, self.rows)
-
     def linearise(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """(u, du/dx) at the states x [T, B, 3] of every step (`Pointwise.linearise`) in closed
         form, each theta row's steps together: with pre = s q + b and h = (a / 2) tanh(x / scale),
@@ -170,21 +167,22 @@ class _FusedRollout(MemorylessController):
             dq_dh = circuit.encoding_slope(vqc.spec, psi, m_psi)
             gain = (vqc.encoding_scale / 2) * (1.0 - t * t) / vqc.input_scale[:, None]
             slope = ((slope_pre * self.s)[..., None, :] * dq_dh * gain).transpose(-1, -2)
-        u = _Pullback.apply(self.observable, self.s, self.b, u, (psi, q, slope_pre))
+        u = _Pullback.apply(self.observable, self.s, self.b, (u, psi, q, slope_pre))
         steps = x.shape[0]
         return steps_first(u, steps).to(x.dtype), steps_first(slope, steps).to(x.dtype)
 
 
 class _Pullback(torch.autograd.Function):
     """u [K, T B] of a bound quantum policy as a function of its observable M, s and b, at
-    states whose psi [K, 2^n, T B] (basis-major), q and du/dpre were computed
-    (`_FusedRollout.linearise`): the forward
-    returns u as given, the backward the vector-Jacobian product, du/dM = u'(pre) s psi psi^T,
-    du/ds = u'(pre) q, du/db = u'(pre), summed over each row's steps."""
+    states whose u, psi [K, 2^n, T B] (basis-major), q and du/dpre were computed
+    (`_FusedRollout.linearise`): the forward returns u as given, the backward the
+    vector-Jacobian product, du/dM = u'(pre) s psi psi^T, du/ds = u'(pre) q, du/db = u'(pre),
+    summed over each row's steps."""
 
     @staticmethod
-    def forward(ctx, observable, s, b, u, saved):  # type: ignore[override]
-        ctx.saved, ctx.shapes = saved, (observable.shape, s.shape, b.shape)
+    def forward(ctx, observable, s, b, computed):  # type: ignore[override]
+        u, *ctx.saved = computed
+        ctx.shapes = (observable.shape, s.shape, b.shape)
         ctx.save_for_backward(s)
         return u
 
@@ -198,4 +196,4 @@ class _Pullback(torch.autograd.Function):
         grad_s = (g_pre * q).sum(-1, keepdim=True).sum_to_size(s_shape)
         (s,) = ctx.saved_tensors
         grad_m = ((psi * (g_pre * s)[..., None, :]) @ psi.mT).sum_to_size(m_shape)
-        return grad_m, grad_s, grad_b, None, None
+        return grad_m, grad_s, grad_b, None
