@@ -175,7 +175,8 @@ def test_a_circuit_that_is_not_exact_is_evaluated_at_every_step() -> None:
 def test_a_bound_policy_has_the_plain_gradient(overshoot: float, rows: int | None) -> None:
     """States from near the reference to far off it, so that some controls are clipped: the
     bound policy (its observable built once per theta row) against autograd through
-    `QuantumPolicy.forward`, in the states and in theta."""
+    `QuantumPolicy.forward`, in the states and in theta, step by step and over every step of a
+    rollout at once (`linearise` in closed form against autograd on the same batch)."""
     _, policy, _, _ = _setup()
     assert isinstance(policy, QuantumPolicy)
     policy.overshoot = overshoot
@@ -201,6 +202,17 @@ def test_a_bound_policy_has_the_plain_gradient(overshoot: float, rows: int | Non
     assert bool(clipped.any()) == (overshoot > 0)
     for g_fused, g_plain in zip(*grads, strict=True):
         torch.testing.assert_close(g_fused, g_plain, rtol=1e-11, atol=1e-13)
+    # The same states as 4 steps of 10 episodes a row: [T, K * B, 3], row-major.
+    steps = x.detach().reshape(k, 4, 10, 3).transpose(0, 1).reshape(4, k * 10, 3)
+    weights = weight.reshape(k, 4, 10).transpose(0, 1).reshape(4, k * 10)
+    fused = policy.bound(theta if rows is not None else None)  # its M's graph was walked
+    closed, reference = fused.linearise(steps), MemorylessController.linearise(plain, steps)
+    torch.testing.assert_close(closed[0], reference[0], rtol=1e-13, atol=1e-13)
+    torch.testing.assert_close(closed[1], reference[1], rtol=1e-11, atol=1e-13)
+    pulled = [torch.autograd.grad((u * weights).sum(), params) for u, _ in (closed, reference)]
+    for g_closed, g_reference in zip(*pulled, strict=True):
+        torch.testing.assert_close(g_closed, g_reference, rtol=1e-11, atol=1e-13)
+    assert float(closed[1].abs().max()) > 0.1
 
 
 class _Gains(MemorylessController):
