@@ -15,6 +15,7 @@ from lqrl.envs import StepLog, rollout
 from lqrl.experiment import Experiment
 from lqrl.policies import LearnedPolicy, QuantumPolicy
 from lqrl.policies.base import RowBatched
+from lqrl.quantum import gradients as gradients_module
 from lqrl.quantum.shots import Shots
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -160,14 +161,36 @@ def test_a_bound_policy_rolls_out_the_same_numbers(kind: str, rows: int | None) 
         torch.testing.assert_close(g_fast, g_plain, rtol=1e-12, atol=1e-14 * scale)
 
 
-def test_a_circuit_that_is_not_exact_is_evaluated_at_every_step() -> None:
-    _, policy, _, _ = _setup()
+def test_a_circuit_differentiated_by_shifts_keeps_them_for_its_gradients(monkeypatch) -> None:
+    """param-shift: the bound policy evaluates the fused circuit only without a graph; the
+    rollout's gradient is the shift rule's (its backward walked twice, for the slope and the
+    weights' share), the exact one to round-off. A sampled circuit is not bound at all."""
+    experiment, policy, x0, lead = _setup(z0="[-3, 3]", v_r0="[-1, 1]")
     assert isinstance(policy, QuantumPolicy)
-    policy.vqc.shots = None
-    policy.vqc.diff_method = "param-shift"
+    weights = policy.vqc.weights
+
+    def gradient(method: str):
+        policy.vqc.diff_method = method
+        traj = rollout(policy, experiment.plant, x0, lead)
+        assert _adjoint_taken(traj)
+        return torch.autograd.grad(traj.returns().sum(), [weights])[0]
+
+    shifts = []
+    real = gradients_module._ShiftRuleFunction.backward
+
+    def counting(ctx, grad):
+        shifts.append(grad.shape)
+        return real(ctx, grad)
+
+    monkeypatch.setattr(gradients_module._ShiftRuleFunction, "backward", staticmethod(counting))
+    exact = gradient("autograd")
+    assert not shifts
+    shifted = gradient("param-shift")
+    assert len(shifts) == 2 and type(policy.bound()) is not type(policy)
+    assert float(exact.abs().max()) > 1e-3
+    torch.testing.assert_close(shifted, exact, rtol=1e-10, atol=1e-12)
+    policy.vqc.shots = Shots(64, torch.Generator().manual_seed(0))
     assert policy.bound() is policy
-    with torch.no_grad():
-        assert policy.bound() is not policy
 
 
 @pytest.mark.parametrize("overshoot", [0.0, 0.1])

@@ -104,19 +104,20 @@ class QuantumPolicy(LearnedPolicy):
 
     def bound(self, theta: Tensor | None = None) -> MemorylessController:
         """The policy for one rollout (`LearnedPolicy.bound`): where the circuit is evaluated
-        exactly by the fused observable, its encoding state is real (R_y) and it is
-        differentiated by autograd (or not at all), M = U^H Z U is built once per rollout (per
-        theta row) rather than at every step (`_FusedRollout`): the same numbers."""
+        exactly by the fused observable and its encoding state is real (R_y), M = U^H Z U is
+        built once per rollout (per theta row) rather than at every step (`_FusedRollout`): the
+        same numbers. A circuit differentiated by shifts (param-shift, finite-diff) keeps them
+        for its gradients: the policy as it is (`generic`) differentiates it, the fused
+        evaluation only gives the values of a rollout run without a graph."""
         vqc = self.vqc
         exact = vqc.uses_fused and vqc.noise is None and not vqc.sampled
-        real = vqc.spec.encoding == "ry"
-        differentiable = vqc.diff_method == DiffMethod.AUTOGRAD or not torch.is_grad_enabled()
-        if not (exact and real and differentiable):
+        if not (exact and vqc.spec.encoding == "ry"):
             return super().bound(theta)
+        generic = None if vqc.diff_method == DiffMethod.AUTOGRAD else super().bound(theta)
         if theta is None:
-            return _FusedRollout(self, vqc.weights, self.s, self.b)
+            return _FusedRollout(self, vqc.weights, self.s, self.b, generic)
         weights, s, b = self.unflatten(theta.to(vqc.weights.dtype))
-        return _FusedRollout(self, weights, s[:, None], b[:, None])
+        return _FusedRollout(self, weights, s[:, None], b[:, None], generic)
 
 
 class _FusedRollout(MemorylessController):
@@ -124,11 +125,19 @@ class _FusedRollout(MemorylessController):
     computed once: weights [L, n, 3] (one row) or [K, L, n, 3] with s, b [K, 1] over K x B
     episodes. u = squash(s q + b), q = psi^T M psi, psi the encoding state of
     phi = a tanh(x / scale): the ops of that path, M given; `linearise` gives a rollout's
-    slope and the parameters' share of its gradient in closed form."""
+    slope and the parameters' share of its gradient in closed form. With `generic` (a circuit
+    differentiated by shifts), everything that records a graph goes to it."""
 
-    def __init__(self, policy: QuantumPolicy, weights: Tensor, s: Tensor, b: Tensor) -> None:
+    def __init__(
+        self,
+        policy: QuantumPolicy,
+        weights: Tensor,
+        s: Tensor,
+        b: Tensor,
+        generic: MemorylessController | None = None,
+    ) -> None:
         super().__init__()
-        self.policy, self.s, self.b = policy, s, b
+        self.policy, self.s, self.b, self.generic = policy, s, b, generic
         vqc = policy.vqc
         self.rows = weights.shape[0] if weights.dim() == 4 else None
         # The R_y encoding's state is real, so only Re(M) enters (`circuit.expval_fused`);
@@ -140,6 +149,8 @@ class _FusedRollout(MemorylessController):
         self.half_scale, self.readout = vqc.encoding_scale / 2, self.observable.mT
 
     def forward(self, x: Tensor) -> Tensor:
+        if self.generic is not None and torch.is_grad_enabled():
+            return self.generic(x)
         xs = x if self.rows is None else x.view(self.rows, -1, x.shape[-1])
         # h = phi / 2 = (a / 2) tanh(x / scale): halving is exact, so these are phi's bits / 2.
         t = torch.tanh((xs if xs.dtype == self.real else xs.to(self.real)) / self.input_scale)
@@ -154,7 +165,10 @@ class _FusedRollout(MemorylessController):
 
             du/dx_i = u'(pre) s dq/dh_i (a / 2) (1 - tanh^2(x_i / scale_i)) / scale_i,
 
-        dq/dh from `circuit.encoding_slope`; u carries `_Pullback`, the parameters' share."""
+        dq/dh from `circuit.encoding_slope`; u carries `_Pullback`, the parameters' share. A
+        circuit differentiated by shifts is linearised by them (`generic`)."""
+        if self.generic is not None:
+            return self.generic.linearise(x)
         policy, vqc = self.policy, self.policy.vqc
         with torch.no_grad():
             # Each row's states as [K, 3, T B], the batch innermost (`product_amplitudes`).
