@@ -17,10 +17,10 @@ runs backwards over the steps,
 
 F_s, F_u the plant's derivative at step k (`Plant.linearise`) and du/ds = (du/du_raw)
 (dpi/dx)(dx/ds). The policy's slope dpi/dx and its parameters' share of the gradient come from
-ONE evaluation of the policy on every step's states at once (`Pointwise.forward_steps`), so a
-step costs its forward ops and three small ones backwards, where recording it would cost a graph
-of every step's ops. The trajectory's numbers are the loop's, the gradient autograd's to
-round-off (tests/test_rollout_bound.py).
+ONE evaluation of the policy on every step's states at once (`Pointwise.linearise`), so a
+step costs its forward ops and some 16 elementwise ones backwards, where recording it would
+cost a graph of every step's ops. The trajectory's numbers are the loop's, the gradient
+autograd's to round-off (tests/test_rollout_bound.py).
 """
 
 from __future__ import annotations
