@@ -37,8 +37,9 @@ MAX_STEPS = 100_000
 """The most steps one episode may have."""
 
 BYTES_PER_STEP = {True: 2048, False: 512}
-"""Bytes an episode-step may take, with and without autograd recording it (twice what was
-measured for the embedded default in float64, for headroom)."""
+"""Bytes an episode-step may take, with and without a gradient (the peak of one training
+gradient at 2048 episodes, float64, measured 750 for the embedded quantum policy and 1,700 for
+the MLP, which evaluates its hidden layer on every step's states at once)."""
 
 MEMORY_SHARE = 0.5
 """The share of physical memory one rollout may plan to use."""
