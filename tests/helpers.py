@@ -1,10 +1,12 @@
-"""Small shortcuts the tests share: episodes and rollouts of a config."""
+"""Small shortcuts the tests share: episodes and rollouts of a config, and a controller
+differentiable in its gains."""
 
 from __future__ import annotations
 
 import torch
 
 from lqrl.config import Config
+from lqrl.control.base import MemorylessController
 from lqrl.envs import Controller, LeadProfile, Trajectory, rollout
 from lqrl.experiment import Experiment
 from lqrl.results import measure
@@ -39,3 +41,14 @@ def metric(traj: Trajectory, key: str, experiment: Experiment | None = None) -> 
     """One metric of a trajectory (pooled over its episodes)."""
     judges = None if experiment is None else experiment.judges
     return measure(traj, [key], judges)[key]
+
+
+class Gains(MemorylessController):
+    """u = k_z z + k_vr v_r with gains k [2], a tensor the rollout is differentiable in."""
+
+    def __init__(self, k: torch.Tensor) -> None:
+        super().__init__()
+        self.k = k
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x[..., 0] * self.k[0] + x[..., 1] * self.k[1]

@@ -17,6 +17,7 @@ from lqrl.policies import LearnedPolicy, QuantumPolicy
 from lqrl.policies.base import RowBatched
 from lqrl.quantum import gradients as gradients_module
 from lqrl.quantum.shots import Shots
+from tests.helpers import Gains
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -238,17 +239,6 @@ def test_a_bound_policy_has_the_plain_gradient(overshoot: float, rows: int | Non
     assert float(closed[1].abs().max()) > 0.1
 
 
-class _Gains(MemorylessController):
-    """u = k_z z + k_vr v_r, differentiable in its gains."""
-
-    def __init__(self, k: torch.Tensor) -> None:
-        super().__init__()
-        self.k = k
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x[..., 0] * self.k[0] + x[..., 1] * self.k[1]
-
-
 @pytest.mark.parametrize("scenario", ["random", "cut-in", "hard-brake"])
 def test_the_closed_loops_adjoint_is_autograds_gradient(scenario: str) -> None:
     """Gains that clip u, a lead that cuts in or brakes hard, episodes that collide and a loss
@@ -265,10 +255,10 @@ def test_the_closed_loops_adjoint_is_autograds_gradient(scenario: str) -> None:
         J = J + (traj.d_final * traj.v_e[-1]).sum()
         return traj.detach(), torch.autograd.grad(J, gains)[0]
 
-    fast_traj, fast = grads(_Gains(gains), adjoint=True)
+    fast_traj, fast = grads(Gains(gains), adjoint=True)
     clipped = (fast_traj.u == plant.u_max) | (fast_traj.u == plant.u_min)
     assert bool(fast_traj.collided.any()) and bool(clipped.any())
-    plain_traj, reference = grads(_Recorded(_Gains(gains)), adjoint=False)
+    plain_traj, reference = grads(_Recorded(Gains(gains)), adjoint=False)
     for name, value in _tensors(plain_traj).items():
         assert torch.equal(getattr(fast_traj, name), value), name
     assert float(reference.abs().min()) > 1.0
@@ -281,9 +271,9 @@ def test_a_rollout_differentiated_in_x0_records_every_step() -> None:
     experiment, policy, x0, lead = _setup()
     gains = torch.tensor([0.9, 1.6], dtype=torch.float64, requires_grad=True)
     plant = experiment.plant_with(shield=False)
-    assert _adjoint_taken(rollout(_Gains(gains), plant, x0, lead))
-    assert not _adjoint_taken(rollout(_Gains(gains), plant, x0.clone().requires_grad_(), lead))
-    assert not _adjoint_taken(rollout(_Gains(gains), experiment.plant_with(True), x0, lead))
+    assert _adjoint_taken(rollout(Gains(gains), plant, x0, lead))
+    assert not _adjoint_taken(rollout(Gains(gains), plant, x0.clone().requires_grad_(), lead))
+    assert not _adjoint_taken(rollout(Gains(gains), experiment.plant_with(True), x0, lead))
     assert isinstance(policy, QuantumPolicy)
     policy.vqc.shots = Shots(64, torch.Generator().manual_seed(0))
     policy.vqc.diff_method = "param-shift"

@@ -8,7 +8,7 @@ from lqrl.config import Config, apply_overrides
 from lqrl.control import LinearController, LQRController, MemorylessController, ZeroController
 from lqrl.envs import paper_lead, rollout
 from lqrl.experiment import Experiment
-from tests.helpers import episodes, metric, run
+from tests.helpers import Gains, episodes, metric, run
 
 # The paper's own candidate (eq. 5-8); the embedded default uses the certified one.
 PAPER = apply_overrides(Config(), ["lyapunov.candidate=paper"])
@@ -84,16 +84,8 @@ def test_rollout_is_differentiable_in_gains_and_initial_state() -> None:
     gains = torch.tensor([0.5, 0.7], dtype=F64, requires_grad=True)
     x0 = x0.clone().requires_grad_()
 
-    class Linear(MemorylessController):
-        def __init__(self, k: torch.Tensor) -> None:
-            super().__init__()
-            self.k = k
-
-        def forward(self, x: torch.Tensor) -> torch.Tensor:
-            return x[..., 0] * self.k[0] + x[..., 1] * self.k[1]
-
     def objective(k: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
-        traj = rollout(Linear(k), experiment.plant, start, lead)
+        traj = rollout(Gains(k), experiment.plant, start, lead)
         return traj.returns().sum() - traj.penalty.sum()
 
     dk, dx = torch.autograd.grad(objective(gains, x0), (gains, x0))
