@@ -36,7 +36,15 @@ from lqrl.envs.plant import Linearisation, Move, Plant, PlantState, StepLog
 from lqrl.envs.scenarios import LeadProfile
 from lqrl.limits import check_rollout
 
-__all__ = ["Bindable", "Controller", "Pointwise", "Trajectory", "over_steps", "rollout"]
+__all__ = [
+    "Bindable",
+    "Controller",
+    "Pointwise",
+    "Trajectory",
+    "over_steps",
+    "rollout",
+    "takes_adjoint",
+]
 
 
 @runtime_checkable
@@ -166,13 +174,7 @@ def rollout(controller: Controller, plant: Plant, x0: Tensor, lead: LeadProfile)
     jump = None if lead.jump is None else lead.jump.to(x0)
     if isinstance(controller, Bindable):
         controller = controller.bound()
-    at_once = (
-        torch.is_grad_enabled()
-        and plant.shield is None
-        and isinstance(controller, Pointwise)
-        and controller.deterministic
-        and not any(t is not None and t.requires_grad for t in (x0, a_l, replay, cut, jump))
-    )
+    at_once = takes_adjoint(controller, plant, x0, a_l, replay, cut, jump)
     state = plant.initial(x0)
     memory = controller.initial_memory(x0)
     moves: list[Move] = []
@@ -205,6 +207,19 @@ def rollout(controller: Controller, plant: Plant, x0: Tensor, lead: LeadProfile)
         dt=lead.dt,
         names=lead.names,
         **{f.name: getattr(log, f.name) for f in fields(StepLog)},
+    )
+
+
+def takes_adjoint(controller: Controller, plant: Plant, *data: Tensor | None) -> bool:
+    """Whether `rollout` differentiates this controller on this plant by the adjoint (module
+    docstring): a gradient is being recorded, the plant has no shield, the controller is
+    `Pointwise` and deterministic and none of the data (x0, the lead's tensors) requires one."""
+    return (
+        torch.is_grad_enabled()
+        and plant.shield is None
+        and isinstance(controller, Pointwise)
+        and controller.deterministic
+        and not any(t is not None and t.requires_grad for t in data)
     )
 
 

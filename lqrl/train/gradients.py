@@ -29,6 +29,7 @@ from torch import Tensor
 
 from lqrl.config import GradMethod
 from lqrl.envs import LeadProfile, Trajectory
+from lqrl.envs.rollout import takes_adjoint
 from lqrl.errors import InputError
 from lqrl.policies import LearnedPolicy, QuantumPolicy, RowBatched
 from lqrl.quantum import DiffMethod
@@ -138,15 +139,16 @@ def _backprop(
     if isinstance(policy, QuantumPolicy):
         previous = policy.vqc.diff_method
         policy.vqc.diff_method = DiffMethod(method.value)
+        controller = RowBatched(policy, rows)
+        # Differentiated as a whole (`lqrl.envs.rollout`), the rollout evaluates the circuit on
+        # every step's states once more, all at once; recorded step by step it does not.
+        adjoint = takes_adjoint(controller, objective.plant)
         try:
-            J, traj = objective.rows(RowBatched(policy, rows), x0, lead, k)
+            J, traj = objective.rows(controller, x0, lead, k)
             (grad,) = torch.autograd.grad(J.sum(), [rows])
         finally:
             policy.vqc.diff_method = previous
         sampled = 0 if objective.region is None else objective.region.states.shape[-2]
-        # Differentiated as a whole (`lqrl.envs.rollout`), the rollout evaluates the circuit on
-        # every step's states once more, all at once; recorded step by step it does not.
-        adjoint = policy.deterministic and objective.plant.shield is None
         evals = steps * batch * (2 if adjoint else 1) + sampled
         if method == GradMethod.PARAM_SHIFT:
             k_w, k_phi = policy.vqc.weights.numel(), policy.vqc.n_qubits

@@ -109,9 +109,6 @@ class Objective:
         self, controller: Controller, x0: Tensor, lead: LeadProfile
     ) -> tuple[Tensor, Trajectory]:
         """(J, trajectory): J the mean of `per_episode` over the batch x0 [B, 3], less the
-        region term."""
-        traj = self.rollout(controller, x0, lead)
-        J = self.per_episode(traj).mean()
-        if self.region is not None:
-            J = J - self.region(controller)[0].to(J.dtype)
-        return J, traj
+        region term; `rows` of one row."""
+        J, traj = self.rows(controller, x0, lead, 1)
+        return J[0], traj
