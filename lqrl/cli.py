@@ -70,6 +70,12 @@ _positive_int = _bounded(int, 1)
 _positive_float = _bounded(float, 0, strict=True)
 _seed = _bounded(int, 0, 2**63 - 1)
 
+
+def _workers(text: str) -> int | None:
+    """--workers: "auto" (None: one per usable CPU) or an integer >= 1."""
+    return None if text == "auto" else _bounded(int, 1)(text)  # type: ignore[return-value]
+
+
 # What `lqrl qasm` writes grows as qubits x layers; these keep it to a few thousand lines.
 MAX_QUBITS, MAX_LAYERS = 64, 1024
 
@@ -653,6 +659,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise InputError(
             "--checkpoint-every is for a population (--seeds); one run checkpoints every episode"
         )
+    if args.workers is not None and seeds is None:
+        raise InputError("--workers is for a population (--seeds); one run is one process")
     cfg = _training_setup(args, extra)
     if args.device == "cuda" and not torch.cuda.is_available():
         raise InputError("--device cuda: no CUDA device is available")
@@ -682,6 +690,7 @@ def _train_population(args: argparse.Namespace, cfg: Config, seeds: list[int]) -
         overwrite=args.overwrite,
         device=args.device,
         checkpoint_every=args.checkpoint_every or 10,
+        workers=args.workers,
     )
     if result.note is not None:
         print(f"lqrl train: {result.note}", file=sys.stderr)
@@ -1003,6 +1012,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_int,
         metavar="N",
         help="with --seeds: write the members' files every N episodes (default 10)",
+    )
+    tr.add_argument(
+        "--workers",
+        type=_workers,
+        metavar="N|auto",
+        default="auto",
+        help="with --seeds: processes that share the members, the same results with any "
+        "number (default auto: one per usable CPU; one on cuda)",
     )
     tr.add_argument("--out", default="runs/train", help="run directory (default: runs/train)")
     tr.add_argument("--device", choices=("cpu", "cuda"), default="cpu")

@@ -255,7 +255,10 @@ def _train_trial(config: dict[str, Any], seeds: list[int], folder: str, every: i
     torch.set_num_threads(1)
     cfg = config_from_dict(config)
     resume = (Path(folder) / "lqrl-run.json").is_file()
-    train_population(cfg, seeds, folder, resume=resume, checkpoint_every=every, progress=False)
+    # Ray gives the trial its CPU: the population stays in this process.
+    train_population(
+        cfg, seeds, folder, resume=resume, checkpoint_every=every, progress=False, workers=1
+    )
 
 
 LOOPBACK = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"

@@ -2,6 +2,11 @@
 single-seed run would be, with its own stop, checkpoints, resume and Ctrl-C."""
 
 import json
+import multiprocessing
+import os
+import signal
+import subprocess
+import sys
 
 import numpy as np
 import pandas as pd
@@ -14,6 +19,8 @@ from lqrl.config import Config, apply_overrides
 from lqrl.errors import InputError
 from lqrl.train import StopReason, parse_seeds, train, train_population
 from lqrl.train import trainer as trainer_module
+from lqrl.train.lockstep import run_in_lockstep, usable_cpus
+from lqrl.train.trainer import resolve_workers
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -38,7 +45,7 @@ def test_each_member_is_its_single_seed_run_byte_for_byte(tmp_path, method, kind
     if method == "fd":
         extra.append("train.fd_mode=spsa")
     cfg = _cfg(*extra)
-    pop = train_population(cfg, SEEDS, tmp_path / "pop", progress=False)
+    pop = train_population(cfg, SEEDS, tmp_path / "pop", progress=False, workers=2)
     assert pop.stop is StopReason.COMPLETED and pop.note is None
     for k, seed in enumerate(SEEDS):
         single = tmp_path / f"single-{seed}"
@@ -72,9 +79,12 @@ def test_a_member_resumes_as_a_single_run(tmp_path) -> None:
     assert (member / "agent.npy").read_bytes() == (tmp_path / "single/agent.npy").read_bytes()
 
 
-def test_an_interrupt_resumes_every_member_to_the_uninterrupted_run(tmp_path, monkeypatch):
+@pytest.mark.parametrize("workers", [1, 2])
+def test_an_interrupt_resumes_every_member_to_the_uninterrupted_run(
+    tmp_path, monkeypatch, workers
+) -> None:
     cfg = _cfg("train.episodes=5")
-    train_population(cfg, SEEDS, tmp_path / "whole", progress=False)
+    train_population(cfg, SEEDS, tmp_path / "whole", progress=False, workers=workers)
     real, calls = trainer_module.row_gradients, []
 
     def interrupted(*args, **kwargs):
@@ -84,12 +94,16 @@ def test_an_interrupt_resumes_every_member_to_the_uninterrupted_run(tmp_path, mo
         return real(*args, **kwargs)
 
     monkeypatch.setattr(trainer_module, "row_gradients", interrupted)
-    cut = train_population(cfg, SEEDS, tmp_path / "cut", progress=False, checkpoint_every=2)
+    cut = train_population(
+        cfg, SEEDS, tmp_path / "cut", progress=False, checkpoint_every=2, workers=workers
+    )
     monkeypatch.setattr(trainer_module, "row_gradients", real)
     assert cut.stop is StopReason.INTERRUPTED and cut.note.startswith("interrupted after episode 3")
     for seed in SEEDS:
         assert load_checkpoint(tmp_path / f"cut/seed-{seed}/agent.pt").episode == 3
-    resumed = train_population(cfg, SEEDS, tmp_path / "cut", resume=True, progress=False)
+    resumed = train_population(
+        cfg, SEEDS, tmp_path / "cut", resume=True, progress=False, workers=workers
+    )
     assert resumed.stop is StopReason.COMPLETED
     for seed in SEEDS:
         whole, cut_dir = tmp_path / f"whole/seed-{seed}", tmp_path / f"cut/seed-{seed}"
@@ -101,15 +115,17 @@ def test_an_interrupt_resumes_every_member_to_the_uninterrupted_run(tmp_path, mo
     assert again.stop is StopReason.ALREADY_DONE
 
 
+@pytest.mark.parametrize("workers", [1, 2])
 def test_a_member_that_hits_nan_stops_alone_and_keeps_its_last_good_checkpoint(
-    tmp_path, monkeypatch
+    tmp_path, monkeypatch, workers
 ) -> None:
     real, calls = trainer_module.row_gradients, []
 
     def poisoned(*args, **kwargs):
         result = real(*args, **kwargs)
         calls.append(1)
-        if len(calls) == 3:
+        # Row 1 is seed 5 in one process and in the first of two shards ([0, 5], [2]).
+        if len(calls) == 3 and result.grad.shape[0] > 1:
             grad = result.grad.clone()
             grad[1] = np.nan
             return type(result)(grad, result.J, result.traj, result.circuit_evals)
@@ -117,7 +133,9 @@ def test_a_member_that_hits_nan_stops_alone_and_keeps_its_last_good_checkpoint(
 
     monkeypatch.setattr(trainer_module, "row_gradients", poisoned)
     cfg = _cfg("train.episodes=5")
-    pop = train_population(cfg, SEEDS, tmp_path / "pop", progress=False, checkpoint_every=10)
+    pop = train_population(
+        cfg, SEEDS, tmp_path / "pop", progress=False, checkpoint_every=10, workers=workers
+    )
     monkeypatch.setattr(trainer_module, "row_gradients", real)
     assert pop.stop is StopReason.NOT_FINITE and "seeds 5" in pop.note
     stops = [m.stop for m in pop.members]
@@ -173,3 +191,181 @@ def test_the_cli_trains_a_population_and_its_folder_is_its_own_kind(tmp_path, ca
     assert "holds a population run" in capsys.readouterr().err
     assert main(["train", "--seeds", "0:3", "--resume", "--out", str(out)]) == 2
     assert "own seeds (0, 1)" in capsys.readouterr().err
+
+
+# -- a population over several processes
+
+
+def _files(folder) -> dict:
+    """What a member folder holds that must not depend on how it was trained (not wall time)."""
+    saved = load_checkpoint(folder / "agent.pt")
+    return {
+        "agent.npy": (folder / "agent.npy").read_bytes(),
+        "config.json": (folder / "config.json").read_bytes(),
+        "log": _log(folder / "training_log.csv").to_csv(),
+        "generator": saved.generator.tolist(),
+        "optimizer": {
+            (j, key): value.tolist()
+            for j, state in saved.optimizer["state"].items()
+            for key, value in state.items()
+        },
+    }
+
+
+@pytest.mark.parametrize("extra", [[], ["train.grad=fd", "train.fd_mode=spsa"]])
+def test_workers_change_nothing_but_the_wall_time(tmp_path, extra) -> None:
+    cfg = _cfg(*extra)
+    runs = {
+        w: train_population(cfg, SEEDS, tmp_path / f"w{w}", progress=False, workers=w)
+        for w in (1, 2, 3)
+    }
+    for w in (2, 3):
+        for mine, theirs in zip(runs[w].members, runs[1].members, strict=True):
+            assert torch.equal(mine.policy.theta(), theirs.policy.theta())
+            pd.testing.assert_frame_equal(
+                mine.log.drop(columns="wall_s"), theirs.log.drop(columns="wall_s")
+            )
+        pd.testing.assert_frame_equal(runs[w].summary, runs[1].summary)
+        for seed in SEEDS:
+            member = f"seed-{seed}"
+            assert _files(tmp_path / f"w{w}" / member) == _files(tmp_path / "w1" / member)
+    assert not multiprocessing.active_children()
+
+
+@pytest.mark.parametrize("how", ["raise", "signal"])
+def test_ctrl_c_stops_every_shard_after_the_same_episode(tmp_path, how) -> None:
+    """Raised in the caller's callback, the interrupt stops the shards where one process would
+    stop (the episode just reported); as a signal, after the episode under way."""
+    cfg = _cfg("train.episodes=5")
+
+    def stop(episode: int, rows: dict) -> None:
+        if episode == 2:
+            if how == "raise":
+                raise KeyboardInterrupt
+            os.kill(os.getpid(), signal.SIGINT)
+
+    cut = train_population(cfg, SEEDS, tmp_path / "cut", progress=False, workers=2, on_episode=stop)
+    done = 2 if how == "raise" else 3
+    assert cut.stop is StopReason.INTERRUPTED
+    assert cut.note.startswith(f"interrupted after episode {done}")
+    for seed in SEEDS:
+        assert load_checkpoint(tmp_path / f"cut/seed-{seed}/agent.pt").episode == done
+    assert not multiprocessing.active_children()
+    resumed = train_population(cfg, SEEDS, tmp_path / "cut", resume=True, progress=False)
+    whole = train_population(cfg, SEEDS, progress=False, workers=1)
+    for mine, theirs in zip(resumed.members, whole.members, strict=True):
+        assert torch.equal(mine.policy.theta(), theirs.policy.theta())
+
+
+def _fail_in_the_shard_of_seed_2(monkeypatch, fail) -> None:
+    real = trainer_module.row_gradients
+
+    def failing(method, policy, objective, theta, *args, **kwargs):
+        if theta.shape[0] == 1:  # the shard [2] of [0, 5], [2]
+            fail()
+        return real(method, policy, objective, theta, *args, **kwargs)
+
+    monkeypatch.setattr(trainer_module, "row_gradients", failing)
+
+
+def _boom() -> None:
+    raise ValueError("boom")
+
+
+def _bad_input() -> None:
+    raise InputError("a bad thing, in one line")
+
+
+@pytest.mark.parametrize(
+    ("fail", "error", "message"),
+    [
+        (_bad_input, InputError, r"^a bad thing, in one line$"),
+        (_boom, RuntimeError, "(?s)the worker training seeds 2:.*ValueError: boom"),
+        (lambda: os._exit(3), RuntimeError, r"seeds 2 died \(exit code 3\)"),
+    ],
+)
+def test_a_failing_worker_stops_the_others_and_its_error_is_raised(
+    tmp_path, monkeypatch, fail, error, message
+) -> None:
+    _fail_in_the_shard_of_seed_2(monkeypatch, fail)
+    with pytest.raises(error, match=message):
+        train_population(_cfg(), SEEDS, tmp_path / "pop", progress=False, workers=2)
+    assert not multiprocessing.active_children()
+    # The other shard finished the episode under way (the first), then stopped at its step
+    # with its members' files written there.
+    for seed in (0, 5):
+        assert load_checkpoint(tmp_path / f"pop/seed-{seed}/agent.pt").episode == 1
+
+
+def test_how_many_workers() -> None:
+    assert resolve_workers(None, 64) == min(usable_cpus(), 64)
+    assert resolve_workers(8, 3) == 3 and resolve_workers(2, 3) == 2
+    assert resolve_workers(4, 64, "cuda") == 1
+    with pytest.raises(InputError, match="--workers must be >= 1"):
+        resolve_workers(0, 3)
+
+
+def _steps(count: int, name: str):
+    def task(step):
+        for k in range(count):
+            step(k, f"{name}{k}")
+        return name
+
+    return task
+
+
+def _refuses(step):
+    step(0, "x")
+    raise InputError("refused")
+
+
+def test_lockstep_steps_every_running_task_together() -> None:
+    seen = []
+    results = run_in_lockstep(
+        [_steps(3, "a"), _steps(1, "b"), _steps(2, "c")],
+        lambda key, payloads: seen.append((key, payloads)),
+        ["a", "b", "c"],
+    )
+    assert results == ["a", "b", "c"]
+    assert seen == [(0, ["a0", "b0", "c0"]), (1, ["a1", "c1"]), (2, ["a2"])]
+    with pytest.raises(InputError, match=r"^refused$"):
+        run_in_lockstep([_steps(5, "a"), _refuses], lambda *_: None, ["a", "r"])
+    assert not multiprocessing.active_children()
+
+
+def test_the_cli_takes_workers_for_a_population_only(tmp_path, capsys) -> None:
+    for args, message in [
+        (["--workers", "2"], "--workers is for a population"),
+        (["--seeds", "0:2", "--workers", "0"], "--workers: expected an integer >= 1"),
+    ]:
+        with pytest.raises(SystemExit) as exc:
+            raise SystemExit(main(["train", "--out", str(tmp_path / "run"), *args]))
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_workers_forked_after_openmp_ran_on_several_threads_do_not_hang(tmp_path) -> None:
+    """OpenMP's threads do not survive a fork; a worker that kept its caller's thread count
+    would wait for them forever at its first parallel op. Run apart, with a time limit."""
+    script = f"""
+import torch
+from lqrl.config import Config, apply_overrides
+from lqrl.train import train_population
+torch.set_num_threads(2)
+torch.randn(4_000_000).sum()  # starts OpenMP's team
+cfg = apply_overrides(Config(), {SHORT!r})
+print(train_population(cfg, [0, 1], progress=False, workers=2).stop.value)
+"""
+    # A session of its own, so that a hang is killed with its workers.
+    run = subprocess.Popen(
+        [sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        out, _ = run.communicate(timeout=120)
+    finally:
+        if run.poll() is None:
+            os.killpg(run.pid, signal.SIGKILL)
+            run.wait()
+    assert run.returncode == 0 and out.strip() == "completed"

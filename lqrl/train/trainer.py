@@ -30,10 +30,12 @@ import copy
 import math
 import subprocess
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Hashable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from enum import Enum
+from functools import partial
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +66,7 @@ from lqrl.quantum.shots import Shots
 from lqrl.results import evaluate, measure
 from lqrl.results.statistics import interval_text, iqm_columns
 from lqrl.train.gradients import row_gradients
+from lqrl.train.lockstep import Step, can_fork, run_in_lockstep, usable_cpus
 from lqrl.train.objective import Objective, RegionPenalty
 
 __all__ = [
@@ -74,6 +77,7 @@ __all__ = [
     "evaluate_policy",
     "member_folder",
     "parse_seeds",
+    "resolve_workers",
     "train",
     "train_population",
 ]
@@ -324,12 +328,17 @@ class _Training:
         except InputError as err:
             raise InputError(f"train.batch / scenario: {err}") from None
         self.theta = torch.nn.Parameter(torch.stack(thetas).to(device))
-        if tc.optimizer == "adam":
-            self.optimizer: torch.optim.Optimizer = torch.optim.Adam([self.theta], lr=tc.lr)
-        else:
-            self.optimizer = torch.optim.SGD([self.theta], lr=tc.lr)
+        self.optimizer = self.optimizer_of(self.theta)
         self.start = 0
         self.git_commit = _git_commit()
+
+    def optimizer_of(self, theta: torch.nn.Parameter) -> torch.optim.Optimizer:
+        """train.optimizer over the rows theta [P, n] (element-wise: each row steps as its own
+        run's optimiser would)."""
+        tc = self.cfg.train
+        if tc.optimizer == "adam":
+            return torch.optim.Adam([theta], lr=tc.lr)
+        return torch.optim.SGD([theta], lr=tc.lr)
 
     # -- optimiser state: one flat state over [P, n] <-> each member's single-run state dict
 
@@ -526,13 +535,7 @@ class _Training:
             commit()
         stop = StopReason.COMPLETED
         began = time.perf_counter()
-        bar = tqdm(
-            total=tc.episodes,
-            initial=self.start,
-            desc=f"train {tc.grad}" + (f" x{len(members)}" if len(members) > 1 else ""),
-            unit="ep",
-            disable=None if progress is None else not progress,
-        )
+        bar = self.progress_bar(progress)
         snapshot: dict[str, Any] | None = None
         try:
             for episode in range(self.start, tc.episodes):
@@ -624,13 +627,7 @@ class _Training:
                         if members[k].stop is None:
                             self.write(k)
                 snapshot = None
-                bar.update()
-                if reported:
-                    js = sorted(r["J"] for r in reported.values())
-                    rmse = sorted(r["rmse_z"] for r in reported.values())
-                    bar.set_postfix(
-                        J=f"{js[len(js) // 2]:.4g}", rmse_z=f"{rmse[len(rmse) // 2]:.3g}"
-                    )
+                _advance_bar(bar, reported)
                 if on_episode is not None:
                     on_episode(episode + 1, reported)
         except KeyboardInterrupt:
@@ -660,6 +657,84 @@ class _Training:
                 member.stop = stop if stop is StopReason.INTERRUPTED else StopReason.COMPLETED
         return stop
 
+    def progress_bar(self, progress: bool | None) -> tqdm:
+        """The run's tqdm bar over episodes (`progress` as `train`'s)."""
+        tc, count = self.cfg.train, len(self.members)
+        return tqdm(
+            total=tc.episodes,
+            initial=self.start,
+            desc=f"train {tc.grad}" + (f" x{count}" if count > 1 else ""),
+            unit="ep",
+            disable=None if progress is None else not progress,
+        )
+
+    # -- a population over several processes
+
+    def run_sharded(
+        self,
+        workers: int,
+        commit: Callable[[], None] | None,
+        progress: bool | None,
+        on_episode: Callable[[int, dict[int, dict[str, Any]]], None] | None,
+        checkpoint_every: int,
+    ) -> StopReason:
+        """`run`, the members split into `workers` contiguous shards, each trained by a forked
+        process in lockstep with the others (`lqrl.train.lockstep`): every member computes
+        what it computes in one process, since no member's numbers depend on the others', so
+        the files and the results are the same bytes (wall times aside). Afterwards theta and
+        the members' logs and stops here are the shards' (the optimiser state is not: the
+        shards wrote it)."""
+        shards = [list(part) for part in _split(len(self.members), workers)]
+        bar = self.progress_bar(progress)
+
+        def on_step(key: Hashable, reports: list[dict[int, dict[str, Any]]]) -> None:
+            if key == _WRITTEN:
+                if commit is not None:
+                    commit()
+                return
+            reported = {seed: row for part in reports for seed, row in part.items()}
+            _advance_bar(bar, reported)
+            if on_episode is not None:
+                on_episode(key, reported)  # type: ignore[arg-type]
+
+        tasks = [partial(_shard_task, self.subset(part), checkpoint_every) for part in shards]
+        names = [f"seeds {', '.join(str(self.members[k].seed) for k in part)}" for part in shards]
+        try:
+            outcomes = run_in_lockstep(tasks, on_step, names)
+        finally:
+            bar.close()
+        for part, (_, theta, states) in zip(shards, outcomes, strict=True):
+            with torch.no_grad():
+                self.theta[torch.tensor(part)] = torch.from_numpy(theta).to(self.theta)
+            for k, state in zip(part, states, strict=True):
+                for name, value in state.items():
+                    setattr(self.members[k], name, value)
+        stops = {stop for stop, _, _ in outcomes}
+        for reason in (StopReason.INTERRUPTED, StopReason.NOT_FINITE):
+            if reason in stops:
+                return reason
+        return StopReason.COMPLETED
+
+    def subset(self, indices: Sequence[int]) -> _Training:
+        """A run of some of the members (a shard): their rows of theta and of the optimiser
+        state, everything else shared."""
+        part = copy.copy(self)
+        part.members = [self.members[k] for k in indices]
+        index = torch.tensor(list(indices), device=self.theta.device)
+        part.theta = torch.nn.Parameter(self.theta.detach()[index].clone())
+        part.optimizer = self.optimizer_of(part.theta)
+        state = self.optimizer.state_dict()
+        flat = state["state"].get(0)
+        if flat:
+            rows = {
+                key: value[index] if _per_row(value, self.theta) else value
+                for key, value in flat.items()
+            }
+            part.optimizer.load_state_dict(
+                {"state": {0: rows}, "param_groups": state["param_groups"]}
+            )
+        return part
+
     def _restore(self, snapshot: dict[str, Any], rows: Tensor) -> None:
         """Put `rows` (a mask over members) of theta and of the optimiser state back as they
         were in `snapshot`: members that did not step this update stay as they were."""
@@ -670,7 +745,7 @@ class _Training:
             self.theta[rows] = snapshot["theta"][rows]
             before = snapshot["optimizer"]["state"].get(0, {})
             for key, value in self.optimizer.state[self.theta].items():
-                if isinstance(value, Tensor) and value.shape == self.theta.shape:
+                if _per_row(value, self.theta):
                     if key in before:
                         value[rows] = before[key][rows]
                     else:
@@ -689,6 +764,44 @@ class _Training:
         log = pd.DataFrame(member.rows, columns=list(LOG_COLUMNS))
         stop = member.stop or StopReason.COMPLETED
         return TrainResult(self.policy_of(k), log, member.cfg, stop, note or member.note)
+
+
+_WRITTEN = "written"
+"""The shards' first step: each has written its members' first files (`run_sharded`)."""
+
+_RETURNED = ("done", "rows", "evals", "stop", "note", "wall_before", "written")
+"""The `_Member` fields a shard sends back."""
+
+
+def _shard_task(
+    part: _Training, checkpoint_every: int, step: Step
+) -> tuple[StopReason, Any, list[dict[str, Any]]]:
+    """A shard's run in its worker: (why it stopped, theta [k, n] as numpy, each member's
+    `_RETURNED` fields)."""
+    stop = part.run(lambda: step(_WRITTEN, None), False, step, checkpoint_every)
+    states = [{name: getattr(m, name) for name in _RETURNED} for m in part.members]
+    return stop, part.theta.detach().cpu().numpy(), states
+
+
+def _split(count: int, shards: int) -> list[range]:
+    """0 .. count - 1 in `shards` contiguous runs, the first ones one longer where needed."""
+    size, extra = divmod(count, shards)
+    bounds = [k * size + min(k, extra) for k in range(shards + 1)]
+    return [range(a, b) for a, b in pairwise(bounds)]
+
+
+def _advance_bar(bar: tqdm, reported: dict[int, dict[str, Any]]) -> None:
+    """One episode on the bar, with the members' median J and RMSE_z."""
+    bar.update()
+    if reported:
+        js = sorted(r["J"] for r in reported.values())
+        rmse = sorted(r["rmse_z"] for r in reported.values())
+        bar.set_postfix(J=f"{js[len(js) // 2]:.4g}", rmse_z=f"{rmse[len(rmse) // 2]:.3g}")
+
+
+def _per_row(value: Any, theta: Tensor) -> bool:
+    """Whether an optimiser state entry holds one row per member (as theta does)."""
+    return isinstance(value, Tensor) and value.shape == theta.shape
 
 
 def _norms(policy: LearnedPolicy, grad: Tensor) -> Tensor:
@@ -783,6 +896,7 @@ def train_population(
     progress: bool | None = None,
     checkpoint_every: int = 10,
     on_episode: Callable[[int, dict[int, dict[str, Any]]], None] | None = None,
+    workers: int | None = None,
 ) -> PopulationResult:
     """Train one member per seed of `seeds` in one batched run (module docstring).
 
@@ -790,7 +904,10 @@ def train_population(
     population.csv and population.md beside them. Each member's files are written every
     `checkpoint_every` episodes, when it stops and at the end; Ctrl-C writes every member's
     last complete episode, which `resume=True` continues to the same result. `on_episode` is
-    called after each episode with (episode, {seed: log row}). Other arguments as `train`.
+    called after each episode with (episode, {seed: log row}). `workers` processes share the
+    members (`_Training.run_sharded`; None: one per usable CPU, on the CPU and where the
+    platform forks; at most one per member), with the same results as one. Other arguments as
+    `train`.
     """
     seeds = list(seeds)
     if not seeds:
@@ -799,7 +916,13 @@ def train_population(
         raise InputError("--seeds: each seed once")
     if checkpoint_every < 1:
         raise InputError(f"--checkpoint-every must be >= 1, got {checkpoint_every}")
+    shards = resolve_workers(workers, len(seeds), device)
     session = _Training(cfg, device, seeds)
+
+    def run_members(commit: Callable[[], None] | None) -> StopReason:
+        if shards == 1:
+            return session.run(commit, progress, on_episode, checkpoint_every)
+        return session.run_sharded(shards, commit, progress, on_episode, checkpoint_every)
 
     def finish(stop: StopReason, base: Path | None) -> PopulationResult:
         note = None
@@ -820,7 +943,7 @@ def train_population(
     if out is None:
         if resume:
             raise InputError("--resume needs --out, the run directory to continue")
-        return finish(session.run(None, progress, on_episode, checkpoint_every), None)
+        return finish(run_members(None), None)
     with open_run(out, "population", overwrite=overwrite, resume=resume) as run:
         entries = [member_folder(seed) for seed in seeds]
         if resume:
@@ -839,7 +962,7 @@ def train_population(
             with run.staged() as stage:
                 for member, name in zip(session.members, entries, strict=True):
                     member.folder = stage.path / name
-                stop = session.run(None, progress, on_episode, checkpoint_every)
+                stop = run_members(None)
                 _commit_members(session)
                 result = finish(stop, stage.path)
                 if stop is StopReason.INTERRUPTED:
@@ -855,7 +978,18 @@ def train_population(
             if not run.committed:
                 run.commit([*entries, *KNOWN_FILES["population"]])
 
-        return finish(session.run(commit, progress, on_episode, checkpoint_every), run.path)
+        return finish(run_members(commit), run.path)
+
+
+def resolve_workers(workers: int | None, members: int, device: str = "cpu") -> int:
+    """The processes a population of `members` trains in: `workers` (>= 1), or None for one per
+    usable CPU; never more than the members, and one on a GPU (whose batch is the point) or
+    where the platform cannot fork."""
+    if workers is not None and workers < 1:
+        raise InputError(f"--workers must be >= 1 (or auto), got {workers}")
+    if device != "cpu" or not can_fork():
+        return 1
+    return max(1, min(usable_cpus() if workers is None else workers, members))
 
 
 def _seed_list(entries: Sequence[str]) -> str:

@@ -1,0 +1,228 @@
+"""Tasks in forked worker processes that advance in lockstep: how a population spreads over the
+machine's cores (`lqrl.train.train_population`, `workers`).
+
+Each task runs in a child forked from the caller, so it starts with everything the caller built
+(nothing is imported again or pickled on the way in) and only its reports and its result cross
+back. A task calls `step(key, payload)` wherever the tasks must agree (after each training
+episode): the call sends the payload and returns once every running task has reached the same
+step and the caller has taken all their payloads (`on_step`). So the tasks stop together, where
+one process running them all would:
+
+- Ctrl-C reaches the caller alone (the workers ignore SIGINT). It, or a KeyboardInterrupt raised
+  by `on_step`, stops every running task at its next step, where `step` raises
+  KeyboardInterrupt in the task for the task's own handling (the trainer writes its members'
+  last complete episode and returns), and the caller gets every task's result.
+- A task that raises stops the others the same way, and its error is raised in the caller (an
+  `InputError` as itself, anything else as a RuntimeError carrying the worker's traceback); a
+  worker that dies does the same. A worker whose caller has died stops at its next step.
+
+A worker computes on one intra-op thread (`_work`).
+
+Processes, not threads: a population's update is a few thousand small torch ops, and threads
+would wait for the GIL at every one; forked processes share nothing and scale with the cores.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import threading
+import traceback
+from collections.abc import Callable, Hashable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from multiprocessing.connection import Connection, wait
+from multiprocessing.process import BaseProcess
+from typing import Any
+
+import torch
+
+from lqrl.errors import InputError
+
+__all__ = ["Step", "can_fork", "run_in_lockstep", "usable_cpus"]
+
+Step = Callable[[Hashable, Any], None]
+"""What a task is given: `step(key, payload)` (module docstring)."""
+
+_GO, _STOP = "go", "stop"
+
+
+def can_fork() -> bool:
+    """Whether this platform forks processes (Linux, macOS; not Windows)."""
+    return "fork" in multiprocessing.get_all_start_methods()
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity where the platform tells it)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def run_in_lockstep(
+    tasks: Sequence[Callable[[Step], Any]],
+    on_step: Callable[[Hashable, list[Any]], None],
+    names: Sequence[str],
+) -> list[Any]:
+    """Run each task in a forked worker and return their results in task order (module
+    docstring). `on_step(key, payloads)` is called in this process once every running task has
+    reached step `key`, with their payloads in task order (a task that has returned gives
+    none); `names` say whose error a worker's is."""
+    context = multiprocessing.get_context("fork")
+    workers: list[_Worker] = []
+    with _interrupts() as interrupted:
+        try:
+            for task, name in zip(tasks, names, strict=True):
+                mine, theirs = context.Pipe()
+                process = context.Process(target=_work, args=(theirs, task), daemon=True)
+                process.start()
+                theirs.close()
+                workers.append(_Worker(process, mine, name))
+            _advance(workers, on_step, interrupted)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            for worker in workers:
+                worker.stop()
+    for worker in workers:
+        if worker.error is not None:
+            raise worker.error
+    if any(worker.interrupted for worker in workers):
+        raise KeyboardInterrupt
+    return [worker.result for worker in workers]
+
+
+@dataclass
+class _Worker:
+    """The caller's side of one worker: its process and pipe, whether it waits at a step (and
+    with which key and payload), and how it ended."""
+
+    process: BaseProcess
+    conn: Connection
+    name: str
+    running: bool = True
+    waiting: bool = False
+    key: Hashable = None
+    payload: Any = None
+    result: Any = None
+    error: Exception | None = None
+    interrupted: bool = False
+
+    def receive(self) -> None:
+        """Take the worker's next message: a step (it now waits) or how it ended."""
+        try:
+            message = self.conn.recv()
+        except (EOFError, OSError):
+            self.process.join()
+            self.running = False
+            self.error = RuntimeError(
+                f"the worker training {self.name} died (exit code {self.process.exitcode})"
+            )
+            return
+        kind, *rest = message
+        if kind == "step":
+            self.waiting, (self.key, self.payload) = True, rest
+            return
+        self.running = False
+        if kind == "done":
+            (self.result,) = rest
+        elif kind == "interrupted":
+            self.interrupted = True
+        else:
+            user, text = rest
+            where = f"the worker training {self.name}"
+            self.error = InputError(text) if user else RuntimeError(f"{where}:\n{text}")
+
+    def reply(self, word: str) -> None:
+        self.waiting = False
+        try:
+            self.conn.send(word)
+        except OSError:
+            pass  # it died; its next receive says so
+
+    def stop(self) -> None:
+        """Stop the worker at its next step (or take its end) and wait for it to exit."""
+        while self.running:
+            if self.waiting:
+                self.reply(_STOP)
+            self.receive()
+        self.process.join()
+        self.conn.close()
+
+
+def _advance(
+    workers: list[_Worker],
+    on_step: Callable[[Hashable, list[Any]], None],
+    interrupted: threading.Event,
+) -> None:
+    """Step the workers together until every one has ended or one has failed."""
+    while True:
+        pending = [w for w in workers if w.running and not w.waiting]
+        while pending:
+            if interrupted.is_set():
+                raise KeyboardInterrupt
+            ready = wait([w.conn for w in pending], timeout=0.2)
+            for worker in pending:
+                if worker.conn in ready:
+                    worker.receive()
+            pending = [w for w in pending if w.running and not w.waiting]
+        if any(w.error is not None or w.interrupted for w in workers):
+            return
+        arrived = [w for w in workers if w.waiting]
+        if not arrived:
+            return
+        keys = {w.key for w in arrived}
+        if len(keys) > 1:
+            raise RuntimeError(f"the workers are out of step: at {sorted(map(str, keys))}")
+        on_step(arrived[0].key, [w.payload for w in arrived])
+        for worker in arrived:
+            worker.reply(_GO)
+
+
+@contextmanager
+def _interrupts() -> Iterator[threading.Event]:
+    """Ctrl-C as an event while the block runs (in the main thread; elsewhere none arrives),
+    so that it never lands inside a read from a worker's pipe."""
+    event = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield event
+        return
+    previous = signal.signal(signal.SIGINT, lambda *_: event.set())
+    try:
+        yield event
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _work(conn: Connection, task: Callable[[Step], Any]) -> None:
+    """A worker's life: run the task, stepping with the caller, and send how it ended."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # OpenMP's threads do not survive a fork: a parallel region would wait for them forever
+    # (torch's DataLoader workers do the same). One thread is also the CLI's setting.
+    torch.set_num_threads(1)
+
+    def step(key: Hashable, payload: Any) -> None:
+        conn.send(("step", key, payload))
+        try:
+            reply = conn.recv()
+        except (EOFError, OSError):
+            reply = _STOP  # the caller is gone
+        if reply == _STOP:
+            raise KeyboardInterrupt
+
+    try:
+        message: tuple[Any, ...] = ("done", task(step))
+    except KeyboardInterrupt:
+        message = ("interrupted",)
+    except InputError as err:
+        message = ("error", True, str(err))
+    except BaseException:
+        message = ("error", False, traceback.format_exc())
+    try:
+        conn.send(message)
+    except OSError:
+        pass  # the caller is gone: nobody to tell
+    finally:
+        conn.close()
