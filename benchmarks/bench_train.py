@@ -11,11 +11,12 @@ return and collisions beside the LQR's, the training wall time and circuit evalu
 Speed (autograd on the config): the time per step of one forward + backward of the training
 objective (its rollout of train.batch episodes over train.duration), the wall time of one
 seed's whole run (warm: the better of two, after an untimed one-episode run) and of a
-population of `--population` seeds in one batched run, each beside the same measurement of the
+population of `--population` seeds in one batched run (in one process, and in one worker
+process per usable CPU: `lqrl.train.lockstep`), each beside the same measurement of the
 `--baseline` git revision (default: lqrl 0.4.0, before the rollout was cut and populations
 existed), run by this script in a subprocess on a copy of that revision, in the same command.
 The baseline trains P seeds as P runs, so its P-seed wall is P times its one-seed wall. One
-thread throughout (these tensors are tiny; intra-op threads only add contention). Prints
+intra-op thread per process throughout (these tensors are tiny; more only add contention). Prints
 Markdown tables.
 """
 
@@ -141,30 +142,41 @@ def _methods(base, overrides: list[str], methods: list[str]) -> None:
         )
 
 
-def _speed(config: str | None, overrides: list[str], population: int, revision: str) -> None:
+def _population(cfg, population: int, workers: int) -> tuple[float, float]:
+    """(wall [s], member 0's last J) of a population run in `workers` processes."""
     from lqrl.train import train_population
+
+    start = time.perf_counter()
+    result = train_population(cfg, range(population), progress=False, workers=workers)
+    return time.perf_counter() - start, float(result.members[0].log["J"].iloc[-1])
+
+
+def _speed(config: str | None, overrides: list[str], population: int, revision: str) -> None:
+    from lqrl.train.trainer import resolve_workers
 
     print()
     old = _baseline(revision, config, overrides)
     new = _measure(config, overrides)
     cfg = _autograd_config(config, overrides)
-    start = time.perf_counter()
-    result = train_population(cfg, range(population), progress=False)
-    many = time.perf_counter() - start
-    same = result.members[0].log["J"].iloc[-1] == new["J"]
+    workers = resolve_workers(None, population)
+    one, one_J = _population(cfg, population, 1)
+    many, many_J = _population(cfg, population, workers)
     rows = [
         ("per step, forward + backward [ms]", old["per_step_s"] * 1e3, new["per_step_s"] * 1e3),
         ("one seed, whole run [s]", old["one_seed_s"], new["one_seed_s"]),
-        (f"{population} seeds [s]", population * old["one_seed_s"], many),
+        (f"{population} seeds, one process [s]", population * old["one_seed_s"], one),
+        (f"{population} seeds, {workers} processes [s]", population * old["one_seed_s"], many),
     ]
     print(f"| autograd, {cfg.train.episodes} episodes | {revision} | this tree | speed-up |")
     print("|---|---:|---:|---:|")
     for name, before, after in rows:
         print(f"| {name} | {before:.3g} | {after:.3g} | {before / after:.1f}x |")
+    same = one_J == new["J"] and many_J == new["J"]
     print(
-        f"\n{population} seeds in one run: {many / new['one_seed_s']:.2f}x one seed's wall; "
+        f"\n{population} seeds in one run: {one / new['one_seed_s']:.2f}x one seed's wall in "
+        f"one process, {many / new['one_seed_s']:.2f}x in {workers} (one per usable CPU); "
         f"member 0's last J {'equals' if same else 'differs from'} the single run's "
-        f"({new['J']:.10g}); the baseline's last J {old['J']:.10g}."
+        f"({new['J']:.10g}) in both; the baseline's last J {old['J']:.10g}."
     )
 
 

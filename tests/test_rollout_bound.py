@@ -279,3 +279,26 @@ def test_a_rollout_differentiated_in_x0_records_every_step() -> None:
     policy.vqc.diff_method = "param-shift"
     assert not policy.deterministic
     assert not _adjoint_taken(rollout(policy, plant, x0, lead))
+
+
+def test_a_row_linearised_beside_others_is_linearised_alone() -> None:
+    """A row's u, slope and gradient beside two other rows are its own bit for bit (a member's
+    bytes are its single run's)."""
+    _, policy, _, _ = _setup()
+    gen = torch.Generator().manual_seed(9)
+    x = torch.randn(10, 3 * 8, 3, generator=gen, dtype=torch.float64) * 5.0
+    weights = torch.rand(10, 3 * 8, generator=gen, dtype=torch.float64)
+    theta = policy.theta() + 0.2 * torch.randn(3, policy.n_params, generator=gen).double()
+
+    def linearised(rows: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> list[torch.Tensor]:
+        rows = rows.clone().requires_grad_()
+        u, slope = policy.bound(rows).linearise(x)
+        (grad,) = torch.autograd.grad((u * w).sum(), [rows])
+        return [u.detach(), slope, grad]
+
+    together = linearised(theta, x, weights)
+    # Row 1 alone: its episodes are columns 8 .. 15 of every step.
+    alone = linearised(theta[1:2], x[:, 8:16], weights[:, 8:16])
+    mine = [together[0][:, 8:16], together[1][:, 8:16], together[2][1:2]]
+    for value, reference in zip(mine, alone, strict=True):
+        assert torch.equal(value, reference)
