@@ -369,3 +369,17 @@ print(train_population(cfg, [0, 1], progress=False, workers=2).stop.value)
             os.killpg(run.pid, signal.SIGKILL)
             run.wait()
     assert run.returncode == 0 and out.strip() == "completed"
+
+
+def test_an_error_in_the_callers_callback_stops_the_workers_and_is_raised(tmp_path) -> None:
+    def fail(episode: int, rows: dict) -> None:
+        if episode == 2:
+            raise ValueError("the callback's own error")
+
+    with pytest.raises(ValueError, match="the callback's own error"):
+        train_population(
+            _cfg(), SEEDS, tmp_path / "pop", progress=False, workers=2, on_episode=fail
+        )
+    assert not multiprocessing.active_children()
+    for seed in SEEDS:
+        assert load_checkpoint(tmp_path / f"pop/seed-{seed}/agent.pt").episode == 2

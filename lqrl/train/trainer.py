@@ -21,7 +21,9 @@ weights, episodes, SPSA directions), region states, optimiser state, gradient cl
 stop, and their episodes are rows of one rollout (`lqrl.train.gradients.row_gradients`). Member K
 writes DIR/seed-K/ as a single run of train.seed = K would (resumable on its own), DIR holds
 population.csv and population.md (each member's figures, the interquartile mean and its
-bootstrap interval over members). A single run is a population of one.
+bootstrap interval over members). A single run is a population of one. The members may be
+shared out over worker processes that step together (`_Training.run_sharded`,
+`lqrl.train.lockstep`; one per usable CPU by default), with the same bytes as one.
 """
 
 from __future__ import annotations
