@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pandas as pd
@@ -383,3 +384,42 @@ def test_an_error_in_the_callers_callback_stops_the_workers_and_is_raised(tmp_pa
     assert not multiprocessing.active_children()
     for seed in SEEDS:
         assert load_checkpoint(tmp_path / f"pop/seed-{seed}/agent.pt").episode == 2
+
+
+def test_workers_whose_caller_dies_stop_at_their_next_step(tmp_path) -> None:
+    """The caller exits abruptly in its callback after episode 2 (no clean-up runs), while the
+    workers wait at that step: each finds its pipe closed, writes its members' episode 2 and
+    exits."""
+    script = f"""
+import os
+from lqrl.config import Config, apply_overrides
+from lqrl.train import train_population
+cfg = apply_overrides(Config(), {[*SHORT, "train.episodes=50"]!r})
+
+def die(episode, rows):
+    if episode == 2:
+        os._exit(0)
+
+train_population(cfg, {SEEDS!r}, {str(tmp_path / "pop")!r}, workers=2, on_episode=die)
+"""
+    run = subprocess.Popen([sys.executable, "-c", script], start_new_session=True)
+    try:
+        assert run.wait(timeout=120) == 0
+        deadline = time.monotonic() + 60
+        while _alive(run.pid) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not _alive(run.pid), "a worker outlived its caller"
+    finally:
+        if _alive(run.pid):
+            os.killpg(run.pid, signal.SIGKILL)
+    episodes = {load_checkpoint(tmp_path / f"pop/seed-{seed}/agent.pt").episode for seed in SEEDS}
+    assert episodes == {2}
+
+
+def _alive(group: int) -> bool:
+    """Whether any process of the process group `group` is left."""
+    try:
+        os.killpg(group, 0)
+    except ProcessLookupError:
+        return False
+    return True

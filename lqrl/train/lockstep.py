@@ -76,7 +76,8 @@ def run_in_lockstep(
         try:
             for task, name in zip(tasks, names, strict=True):
                 mine, theirs = context.Pipe()
-                process = context.Process(target=_work, args=(theirs, task), daemon=True)
+                ours = [*(w.conn for w in workers), mine]
+                process = context.Process(target=_work, args=(theirs, task, ours), daemon=True)
                 process.start()
                 theirs.close()
                 workers.append(_Worker(process, mine, name))
@@ -196,8 +197,12 @@ def _interrupts() -> Iterator[threading.Event]:
         signal.signal(signal.SIGINT, previous)
 
 
-def _work(conn: Connection, task: Callable[[Step], Any]) -> None:
-    """A worker's life: run the task, stepping with the caller, and send how it ended."""
+def _work(conn: Connection, task: Callable[[Step], Any], ours: list[Connection]) -> None:
+    """A worker's life: run the task, stepping with the caller, and send how it ended. `ours`
+    are the caller's ends of the pipes, which the fork copied: closed, so that the caller's
+    death closes this worker's pipe."""
+    for end in ours:
+        end.close()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # OpenMP's threads do not survive a fork: a parallel region would wait for them forever
     # (torch's DataLoader workers do the same). One thread is also the CLI's setting.
