@@ -347,31 +347,6 @@ def test_the_cli_takes_workers_for_a_population_only(tmp_path, capsys) -> None:
     assert not (tmp_path / "run").exists()
 
 
-def test_workers_forked_after_openmp_ran_on_several_threads_do_not_hang(tmp_path) -> None:
-    """OpenMP's threads do not survive a fork; a worker that kept its caller's thread count
-    would wait for them forever at its first parallel op. Run apart, with a time limit."""
-    script = f"""
-import torch
-from lqrl.config import Config, apply_overrides
-from lqrl.train import train_population
-torch.set_num_threads(2)
-torch.randn(4_000_000).sum()  # starts OpenMP's team
-cfg = apply_overrides(Config(), {SHORT!r})
-print(train_population(cfg, [0, 1], progress=False, workers=2).stop.value)
-"""
-    # A session of its own, so that a hang is killed with its workers.
-    run = subprocess.Popen(
-        [sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, start_new_session=True
-    )
-    try:
-        out, _ = run.communicate(timeout=120)
-    finally:
-        if run.poll() is None:
-            os.killpg(run.pid, signal.SIGKILL)
-            run.wait()
-    assert run.returncode == 0 and out.strip() == "completed"
-
-
 def test_an_error_in_the_callers_callback_stops_the_workers_and_is_raised(tmp_path) -> None:
     def fail(episode: int, rows: dict) -> None:
         if episode == 2:
@@ -386,14 +361,19 @@ def test_an_error_in_the_callers_callback_stops_the_workers_and_is_raised(tmp_pa
         assert load_checkpoint(tmp_path / f"pop/seed-{seed}/agent.pt").episode == 2
 
 
-def test_workers_whose_caller_dies_stop_at_their_next_step(tmp_path) -> None:
-    """The caller exits abruptly in its callback after episode 2 (no clean-up runs), while the
-    workers wait at that step: each finds its pipe closed, writes its members' episode 2 and
-    exits."""
+def test_workers_forked_after_openmp_ran_and_whose_caller_dies_stop_and_exit(tmp_path) -> None:
+    """Apart, in a process group of its own and with time limits: a caller that has run
+    OpenMP on two threads (whose threads do not survive a fork: a worker that kept them would
+    wait for them forever at its first parallel op) trains a population and exits abruptly in
+    its callback after episode 2 (no clean-up runs), while the workers wait at that step: each
+    finds its pipe closed, writes its members' episode 2 and exits."""
     script = f"""
 import os
+import torch
 from lqrl.config import Config, apply_overrides
 from lqrl.train import train_population
+torch.set_num_threads(2)
+torch.randn(4_000_000).sum()  # starts OpenMP's team
 cfg = apply_overrides(Config(), {[*SHORT, "train.episodes=50"]!r})
 
 def die(episode, rows):
