@@ -700,7 +700,7 @@ class _Training:
                 on_episode(key, reported)  # type: ignore[arg-type]
 
         tasks = [partial(_shard_task, self.subset(part), checkpoint_every) for part in shards]
-        names = [f"seeds {', '.join(str(self.members[k].seed) for k in part)}" for part in shards]
+        names = [_seed_names([self.members[k].seed for k in part]) for part in shards]
         try:
             outcomes = run_in_lockstep(tasks, on_step, names)
         finally:
@@ -783,6 +783,14 @@ def _shard_task(
     stop = part.run(lambda: step(_WRITTEN, None), False, step, checkpoint_every)
     states = [{name: getattr(m, name) for name in _RETURNED} for m in part.members]
     return stop, part.theta.detach().cpu().numpy(), states
+
+
+def _seed_names(seeds: Sequence[int]) -> str:
+    """A shard's seeds in one short line: "seeds 3, 5", or for many "seeds 0, 1, ..., 31 (32
+    seeds)"."""
+    if len(seeds) <= 4:
+        return "seeds " + ", ".join(map(str, seeds))
+    return f"seeds {seeds[0]}, {seeds[1]}, ..., {seeds[-1]} ({len(seeds)} seeds)"
 
 
 def _split(count: int, shards: int) -> list[range]:
