@@ -169,17 +169,17 @@ class _FusedRollout(MemorylessController):
         circuit differentiated by shifts is linearised by them (`generic`)."""
         if self.generic is not None:
             return self.generic.linearise(x)
-        policy, vqc = self.policy, self.policy.vqc
+        scale = self.input_scale[:, None]
         with torch.no_grad():
             # Each row's states as [K, 3, T B], the batch innermost (`product_amplitudes`).
-            xs = rows_first(x, self.rows or 1).to(vqc.weights.dtype).transpose(-1, -2)
-            t = torch.tanh(xs / vqc.input_scale[:, None])
-            psi = circuit.product_amplitudes(vqc.spec, (vqc.encoding_scale / 2) * t)
+            xs = rows_first(x, self.rows or 1).to(self.real).transpose(-1, -2)
+            t = torch.tanh(xs / scale)
+            psi = circuit.product_amplitudes(self.spec, self.half_scale * t)
             m_psi = self.observable @ psi
             q = (psi * m_psi).sum(-2)
-            u, slope_pre = policy.squash_slope(self.s * q + self.b)
-            dq_dh = circuit.encoding_slope(vqc.spec, psi, m_psi)
-            gain = (vqc.encoding_scale / 2) * (1.0 - t * t) / vqc.input_scale[:, None]
+            u, slope_pre = self.policy.squash_slope(self.s * q + self.b)
+            dq_dh = circuit.encoding_slope(self.spec, psi, m_psi)
+            gain = self.half_scale * (1.0 - t * t) / scale
             slope = ((slope_pre * self.s)[..., None, :] * dq_dh * gain).transpose(-1, -2)
         u = _Pullback.apply(self.observable, self.s, self.b, (u, psi, q, slope_pre))
         steps = x.shape[0]

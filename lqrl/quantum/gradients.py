@@ -80,14 +80,13 @@ class _ShiftRuleFunction(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):  # type: ignore[override]
+        phi, weights = ctx.saved_tensors
         # A graph walked twice (a rollout's adjoint asks for the slope in the inputs, then for
         # the weights' share) evaluates its shifted circuits once.
         if not hasattr(ctx, "differences"):
-            phi, weights = ctx.saved_tensors
             ctx.differences = shifted_evaluations(
                 ctx.evaluate, phi, weights, ctx.shift, with_phi=ctx.needs_input_grad[0]
             )
-        phi, weights = ctx.saved_tensors
         d_phi, d_w = ctx.differences
         grad_phi = grad_w = None
         if ctx.needs_input_grad[0]:

@@ -771,8 +771,9 @@ class _Training:
 _WRITTEN = "written"
 """The shards' first step: each has written its members' first files (`run_sharded`)."""
 
-_RETURNED = ("done", "rows", "evals", "stop", "note", "wall_before", "written")
-"""The `_Member` fields a shard sends back."""
+_RETURNED = ("done", "rows", "stop", "note")
+"""The `_Member` fields a shard sends back: what the caller's results and summary read (the
+shard wrote the checkpoints)."""
 
 
 def _shard_task(
