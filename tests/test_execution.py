@@ -114,6 +114,11 @@ def test_training_under_shots_counts_them(tmp_path):
     assert saved.execution.shots == 100 and loaded.vqc.shots is None  # execution, not policy
     exact = train(apply_overrides(Config(), short[:3]), tmp_path / "exact", progress=False)
     assert list(exact.log["shots"]) == [0, 0]
+    # The log's region term is the exact circuit's under shots too: at the first episode (the
+    # same theta and states) it equals an exact run's, which reads it off J.
+    exact_ps = apply_overrides(Config(), [*short[:3], "train.grad=param-shift"])
+    first = train(exact_ps, tmp_path / "ps-exact", progress=False).log["L_region"][0]
+    assert first > 0 and log["L_region"][0] == first
     with pytest.raises(InputError, match="autograd cannot differentiate a sampled"):
         train(apply_overrides(Config(), short), tmp_path / "refused", progress=False)
     assert not (tmp_path / "refused").exists()

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -129,7 +130,7 @@ def test_a_member_that_hits_nan_stops_alone_and_keeps_its_last_good_checkpoint(
         if len(calls) == 3 and result.grad.shape[0] > 1:
             grad = result.grad.clone()
             grad[1] = np.nan
-            return type(result)(grad, result.J, result.traj, result.circuit_evals)
+            return replace(result, grad=grad)
         return result
 
     monkeypatch.setattr(trainer_module, "row_gradients", poisoned)

@@ -1,6 +1,7 @@
 """The trainer and `lqrl train`: improvement, determinism, resume, files, and bad input."""
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -132,7 +133,7 @@ def test_non_finite_gradient_stops_and_keeps_the_last_good_checkpoint(tmp_path, 
         result = real(*args, **kwargs)
         calls.append(1)
         if len(calls) == 3:
-            return type(result)(result.grad * np.nan, result.J, result.traj, 0)
+            return replace(result, grad=result.grad * np.nan, circuit_evals=0)
         return result
 
     monkeypatch.setattr(trainer_module, "row_gradients", poisoned)

@@ -95,20 +95,19 @@ class Objective:
 
     def rows(
         self, controller: Controller, x0: Tensor, lead: LeadProfile, rows: int
-    ) -> tuple[Tensor, Trajectory]:
-        """(J [rows], trajectory) of a controller of `rows` parameter rows (`RowBatched`) over
-        x0 [rows * B, 3], row-major: each row's J over its own B episodes, less its region
-        term."""
+    ) -> tuple[Tensor, Trajectory, Tensor]:
+        """(J [rows], trajectory, region term [rows]) of a controller of `rows` parameter rows
+        (`RowBatched`) over x0 [rows * B, 3], row-major: each row's J over its own B episodes,
+        less its region term (zeros without one)."""
         traj = self.rollout(controller, x0, lead)
         J = self.per_episode(traj).reshape(rows, -1).mean(1)
-        if self.region is not None:
-            J = J - self.region(controller, rows).to(J.dtype)
-        return J, traj
+        region = self.region_term(controller, rows).to(J)
+        return J - region, traj, region
 
     def __call__(
         self, controller: Controller, x0: Tensor, lead: LeadProfile
     ) -> tuple[Tensor, Trajectory]:
         """(J, trajectory): J the mean of `per_episode` over the batch x0 [B, 3], less the
         region term; `rows` of one row."""
-        J, traj = self.rows(controller, x0, lead, 1)
+        J, traj, _ = self.rows(controller, x0, lead, 1)
         return J[0], traj

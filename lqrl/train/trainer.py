@@ -577,8 +577,10 @@ class _Training:
                     generators=[m.generator for m in live],
                 )
                 # The log's region term is the exact circuit's: no shots spent on logging.
-                with torch.no_grad(), _exact_circuit(policy):
-                    region = objective.region_term(RowBatched(policy, theta), len(live))
+                region = est.region
+                if self.shots is not None:
+                    with torch.no_grad(), _exact_circuit(policy):
+                        region = objective.region_term(RowBatched(policy, theta), len(live))
                 # The optimisers minimise: descend -J; each row clipped as its own run would.
                 grad = -est.grad
                 norms = _norms(policy, grad)
