@@ -169,21 +169,38 @@ class _FusedRollout(MemorylessController):
         circuit differentiated by shifts is linearised by them (`generic`)."""
         if self.generic is not None:
             return self.generic.linearise(x)
-        scale = self.input_scale[:, None]
         with torch.no_grad():
             # Each row's states as [K, 3, T B], the batch innermost (`product_amplitudes`).
             xs = rows_first(x, self.rows or 1).to(self.real).transpose(-1, -2)
-            t = torch.tanh(xs / scale)
-            psi = circuit.product_amplitudes(self.spec, self.half_scale * t)
-            m_psi = self.observable @ psi
-            q = (psi * m_psi).sum(-2)
-            u, slope_pre = self.policy.squash_slope(self.s * q + self.b)
-            dq_dh = circuit.encoding_slope(self.spec, psi, m_psi)
-            gain = self.half_scale * (1.0 - t * t) / scale
-            slope = ((slope_pre * self.s)[..., None, :] * dq_dh * gain).transpose(-1, -2)
+            if self.rows is None:
+                u, psi, q, slope_pre, slope = self._closed_form(xs, self.observable, self.s, self.b)
+            else:
+                # A row at a time: its planes stay in the cache from one op to the next, where
+                # a population's spill to memory (1.3x on the whole linearisation).
+                rows = [slice(k, k + 1) for k in range(self.rows)]
+                parts = [
+                    self._closed_form(xs[k], self.observable[k], self.s[k], self.b[k]) for k in rows
+                ]
+                u, psi, q, slope_pre, slope = (torch.cat(p) for p in zip(*parts, strict=True))
         u = _Pullback.apply(self.observable, self.s, self.b, (u, psi, q, slope_pre))
         steps = x.shape[0]
         return steps_first(u, steps).to(x.dtype), steps_first(slope, steps).to(x.dtype)
+
+    def _closed_form(
+        self, xs: Tensor, observable: Tensor, s: Tensor, b: Tensor
+    ) -> tuple[Tensor, ...]:
+        """`linearise` of rows with states xs [k, 3, T B] (basis-major): u, psi, q, du/dpre and
+        du/dx [k, T B, 3]."""
+        scale = self.input_scale[:, None]
+        t = torch.tanh(xs / scale)
+        psi = circuit.product_amplitudes(self.spec, self.half_scale * t)
+        m_psi = observable @ psi
+        q = (psi * m_psi).sum(-2)
+        u, slope_pre = self.policy.squash_slope(s * q + b)
+        dq_dh = circuit.encoding_slope(self.spec, psi, m_psi)
+        gain = self.half_scale * (1.0 - t * t) / scale
+        slope = ((slope_pre * s)[..., None, :] * dq_dh * gain).transpose(-1, -2)
+        return u, psi, q, slope_pre, slope
 
 
 class _Pullback(torch.autograd.Function):
