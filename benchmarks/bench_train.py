@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_train.py                      # the embedded default
     .venv/bin/python benchmarks/bench_train.py --config configs/paper.json
-    .venv/bin/python benchmarks/bench_train.py --skip-methods --population 64 --baseline 82f71ef
+    .venv/bin/python benchmarks/bench_train.py --skip-methods --population 64 --rounds 3
 
 Methods: for each, final J (training objective, last episode's batch), then on the evaluation
 episodes (plant.init, scenario: the paper's 30 s run from z0 = v_r0 = 0, v0 = 20 m/s) RMSE_z,
@@ -10,14 +10,16 @@ return and collisions beside the LQR's, the training wall time and circuit evalu
 
 Speed (autograd on the config): the time per step of one forward + backward of the training
 objective (its rollout of train.batch episodes over train.duration), the wall time of one
-seed's whole run (warm: the better of two, after an untimed one-episode run) and of a
-population of `--population` seeds in one batched run (in one process, and in one worker
-process per usable CPU: `lqrl.train.lockstep`), each beside the same measurement of the
-`--baseline` git revision (default: lqrl 0.4.0, before the rollout was cut and populations
-existed), run by this script in a subprocess on a copy of that revision, in the same command.
-The baseline trains P seeds as P runs, so its P-seed wall is P times its one-seed wall. One
-intra-op thread per process throughout (these tensors are tiny; more only add contention). Prints
-Markdown tables.
+seed's whole run and of a population of `--population` seeds in one batched run (in one
+process, and in one worker process per usable CPU: `lqrl.train.lockstep`), each beside the
+same measurement of the `--baseline` git revision (default: lqrl 0.4.0, before the rollout was
+cut and populations existed), run by this script in a subprocess on a copy of that revision,
+in the same command. The baseline trains P seeds as P runs, so its P-seed wall is P times its
+one-seed wall (the better of two). This tree's three walls are timed in `--rounds` rounds, one
+after the other in each, after an untimed one-episode run; the table gives their medians and
+the population's wall over one seed's within each round, since this machine's speed drifts
+from minute to minute (its cores are a shared host's). One intra-op thread per process
+throughout (these tensors are tiny; more only add contention). Prints Markdown tables.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -151,32 +154,77 @@ def _population(cfg, population: int, workers: int) -> tuple[float, float]:
     return time.perf_counter() - start, float(result.members[0].log["J"].iloc[-1])
 
 
-def _speed(config: str | None, overrides: list[str], population: int, revision: str) -> None:
+def _round(cfg, population: int, workers: int) -> dict[str, float]:
+    """One seed's run, then the population in one process and in `workers`, back to back:
+    walls [s] and the last J of seed 0 in each."""
+    from lqrl.train import train
+
+    start = time.perf_counter()
+    single = train(cfg, progress=False)
+    one = time.perf_counter() - start
+    many_one, J_one = _population(cfg, population, 1)
+    many, J_many = _population(cfg, population, workers)
+    J = float(single.log["J"].iloc[-1])
+    return {
+        "one": one,
+        "one_process": many_one,
+        "workers": many,
+        "J": J,
+        "same": J_one == J_many == J,
+    }
+
+
+def _speed(
+    config: str | None, overrides: list[str], population: int, revision: str, rounds: int
+) -> None:
+    from lqrl.config import apply_overrides
+    from lqrl.train import train
     from lqrl.train.trainer import resolve_workers
 
     print()
     old = _baseline(revision, config, overrides)
-    new = _measure(config, overrides)
     cfg = _autograd_config(config, overrides)
+    step = _per_step(cfg)
     workers = resolve_workers(None, population)
-    one, one_J = _population(cfg, population, 1)
-    many, many_J = _population(cfg, population, workers)
+    train(apply_overrides(cfg, ["train.episodes=1"]), progress=False)
+    timed = [_round(cfg, population, workers) for _ in range(rounds)]
+
+    def median(values: list[float]) -> float:
+        return statistics.median(values)
+
+    walls = {key: median([r[key] for r in timed]) for key in ("one", "one_process", "workers")}
     rows = [
-        ("per step, forward + backward [ms]", old["per_step_s"] * 1e3, new["per_step_s"] * 1e3),
-        ("one seed, whole run [s]", old["one_seed_s"], new["one_seed_s"]),
-        (f"{population} seeds, one process [s]", population * old["one_seed_s"], one),
-        (f"{population} seeds, {workers} processes [s]", population * old["one_seed_s"], many),
+        ("per step, forward + backward [ms]", old["per_step_s"] * 1e3, step * 1e3),
+        ("one seed, whole run [s]", old["one_seed_s"], walls["one"]),
+        (
+            f"{population} seeds, one process [s]",
+            population * old["one_seed_s"],
+            walls["one_process"],
+        ),
+        (
+            f"{population} seeds, {workers} processes [s]",
+            population * old["one_seed_s"],
+            walls["workers"],
+        ),
     ]
     print(f"| autograd, {cfg.train.episodes} episodes | {revision} | this tree | speed-up |")
     print("|---|---:|---:|---:|")
     for name, before, after in rows:
         print(f"| {name} | {before:.3g} | {after:.3g} | {before / after:.1f}x |")
-    same = one_J == new["J"] and many_J == new["J"]
+    print(f"\n{population} seeds over one seed's wall, round by round ({rounds} rounds):\n")
+    print(f"| round | one seed [s] | one process | ratio | {workers} processes | ratio |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for i, r in enumerate(timed, 1):
+        print(
+            f"| {i} | {r['one']:.2f} | {r['one_process']:.2f} | {r['one_process'] / r['one']:.2f}x "
+            f"| {r['workers']:.2f} | {r['workers'] / r['one']:.2f}x |"
+        )
+    same = all(r["same"] for r in timed)
     print(
-        f"\n{population} seeds in one run: {one / new['one_seed_s']:.2f}x one seed's wall in "
-        f"one process, {many / new['one_seed_s']:.2f}x in {workers} (one per usable CPU); "
-        f"member 0's last J {'equals' if same else 'differs from'} the single run's "
-        f"({new['J']:.10g}) in both; the baseline's last J {old['J']:.10g}."
+        f"\nMedian ratio {median([r['one_process'] / r['one'] for r in timed]):.2f}x in one "
+        f"process, {median([r['workers'] / r['one'] for r in timed]):.2f}x in {workers} (one "
+        f"per usable CPU); member 0's last J {'equals' if same else 'differs from'} the single "
+        f"run's ({timed[0]['J']:.10g}) in every round; the baseline's last J {old['J']:.10g}."
     )
 
 
@@ -188,6 +236,7 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--population", type=int, default=64, help="seeds of the population")
     parser.add_argument("--baseline", default=BASELINE, help="git revision to compare with")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of this tree's walls")
     parser.add_argument("--skip-methods", action="store_true", help="only the speed table")
     parser.add_argument("--skip-speed", action="store_true", help="only the methods table")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -203,7 +252,7 @@ def main() -> None:
         base = load_config(args.config, overrides) if args.config else None
         _methods(base, overrides, args.methods)
     if not args.skip_speed:
-        _speed(args.config, overrides, args.population, args.baseline)
+        _speed(args.config, overrides, args.population, args.baseline, args.rounds)
 
 
 if __name__ == "__main__":
