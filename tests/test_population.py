@@ -348,14 +348,20 @@ def test_the_cli_takes_workers_for_a_population_only(tmp_path, capsys) -> None:
     assert not (tmp_path / "run").exists()
 
 
-def test_an_error_in_the_callers_callback_stops_the_workers_and_is_raised(tmp_path) -> None:
+@pytest.mark.parametrize("workers", [1, 2])
+def test_an_error_in_the_callers_callback_stops_the_run_there_and_is_raised(
+    tmp_path, workers
+) -> None:
+    """In one process as with workers, every member's files are those of the episode the
+    callback failed after, though the next checkpoint was episodes away."""
+
     def fail(episode: int, rows: dict) -> None:
         if episode == 2:
             raise ValueError("the callback's own error")
 
     with pytest.raises(ValueError, match="the callback's own error"):
         train_population(
-            _cfg(), SEEDS, tmp_path / "pop", progress=False, workers=2, on_episode=fail
+            _cfg(), SEEDS, tmp_path / "pop", progress=False, workers=workers, on_episode=fail
         )
     assert not multiprocessing.active_children()
     for seed in SEEDS:

@@ -633,7 +633,15 @@ class _Training:
                 snapshot = None
                 _advance_bar(bar, reported)
                 if on_episode is not None:
-                    on_episode(episode + 1, reported)
+                    try:
+                        on_episode(episode + 1, reported)
+                    except Exception:
+                        # The caller's error ends the run at this episode: every member's files
+                        # there, where workers stopped at their step leave theirs.
+                        for k, member in enumerate(members):
+                            if member.written != member.done:
+                                self.write(k)
+                        raise
         except KeyboardInterrupt:
             stop = StopReason.INTERRUPTED
             # An interrupt inside an update may leave theta half-stepped: back to the last
@@ -917,7 +925,8 @@ def train_population(
     population.csv and population.md beside them. Each member's files are written every
     `checkpoint_every` episodes, when it stops and at the end; Ctrl-C writes every member's
     last complete episode, which `resume=True` continues to the same result. `on_episode` is
-    called after each episode with (episode, {seed: log row}). `workers` processes share the
+    called after each episode with (episode, {seed: log row}); an error it raises stops the
+    run with every member's files at that episode, and is raised. `workers` processes share the
     members (`_Training.run_sharded`; None: one per usable CPU, on the CPU and where the
     platform forks; at most one per member), with the same results as one. Other arguments as
     `train`.
