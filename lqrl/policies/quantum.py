@@ -176,7 +176,7 @@ class _FusedRollout(MemorylessController):
                 u, psi, q, slope_pre, slope = self._closed_form(xs, self.observable, self.s, self.b)
             else:
                 # A row at a time: its planes stay in the cache from one op to the next, where
-                # a population's spill to memory (1.3x on the whole linearisation).
+                # a population's spill to memory (1.1x to 1.3x on the linearisation of 32 rows).
                 rows = [slice(k, k + 1) for k in range(self.rows)]
                 parts = [
                     self._closed_form(xs[k], self.observable[k], self.s[k], self.b[k]) for k in rows
