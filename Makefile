@@ -24,6 +24,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_quantum.py
 	$(BIN)/python benchmarks/bench_train.py
+	$(BIN)/python benchmarks/profile_update.py
 	$(BIN)/python benchmarks/ablate_safety.py
 	$(BIN)/python benchmarks/bench_verify.py
 	$(BIN)/python benchmarks/bench_vector_env.py

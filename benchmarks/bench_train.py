@@ -15,10 +15,11 @@ process, and in one worker process per usable CPU: `lqrl.train.lockstep`), each 
 same measurement of the `--baseline` git revision (default: lqrl 0.4.0, before the rollout was
 cut and populations existed), run by this script in a subprocess on a copy of that revision,
 in the same command. The baseline trains P seeds as P runs, so its P-seed wall is P times its
-one-seed wall (the better of two). This tree's three walls are timed in `--rounds` rounds, one
-after the other in each, after an untimed one-episode run; the table gives their medians and
-the population's wall over one seed's within each round, since this machine's speed drifts
-from minute to minute (its cores are a shared host's). One intra-op thread per process
+one-seed wall (the better of two). This tree's walls, and that of one worker's share of the
+population alone in one process, are timed in `--rounds` rounds, one after the other in each,
+after an untimed one-episode run; the tables give their medians and each round's ratios to
+one seed's wall, since this machine's speed drifts from minute to minute (its cores are a
+shared host's). One intra-op thread per process
 throughout (these tensors are tiny; more only add contention). Prints Markdown tables.
 """
 
@@ -155,8 +156,9 @@ def _population(cfg, population: int, workers: int) -> tuple[float, float]:
 
 
 def _round(cfg, population: int, workers: int) -> dict[str, float]:
-    """One seed's run, then the population in one process and in `workers`, back to back:
-    walls [s] and the last J of seed 0 in each."""
+    """One seed's run, then the population in one process and in `workers`, then one worker's
+    share of it alone in one process, back to back: walls [s] and the last J of seed 0 in
+    each."""
     from lqrl.train import train
 
     start = time.perf_counter()
@@ -164,13 +166,15 @@ def _round(cfg, population: int, workers: int) -> dict[str, float]:
     one = time.perf_counter() - start
     many_one, J_one = _population(cfg, population, 1)
     many, J_many = _population(cfg, population, workers)
+    share, J_share = _population(cfg, -(-population // workers), 1)
     J = float(single.log["J"].iloc[-1])
     return {
         "one": one,
         "one_process": many_one,
         "workers": many,
+        "share": share,
         "J": J,
-        "same": J_one == J_many == J,
+        "same": J_one == J_many == J_share == J,
     }
 
 
@@ -212,13 +216,23 @@ def _speed(
     for name, before, after in rows:
         print(f"| {name} | {before:.3g} | {after:.3g} | {before / after:.1f}x |")
     print(f"\n{population} seeds over one seed's wall, round by round ({rounds} rounds):\n")
-    print(f"| round | one seed [s] | one process | ratio | {workers} processes | ratio |")
-    print("|---|---:|---:|---:|---:|---:|")
+    share = -(-population // workers)
+    print(
+        f"| round | one seed [s] | one process | ratio | {workers} processes | ratio "
+        f"| {share} seeds alone | ratio |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for i, r in enumerate(timed, 1):
         print(
             f"| {i} | {r['one']:.2f} | {r['one_process']:.2f} | {r['one_process'] / r['one']:.2f}x "
-            f"| {r['workers']:.2f} | {r['workers'] / r['one']:.2f}x |"
+            f"| {r['workers']:.2f} | {r['workers'] / r['one']:.2f}x "
+            f"| {r['share']:.2f} | {r['share'] / r['one']:.2f}x |"
         )
+    contention = median([r["workers"] / r["share"] for r in timed])
+    print(
+        f"\nThe {workers} processes side by side take {contention:.2f}x the wall of one "
+        f"worker's share ({share} seeds) alone in one process (median over rounds)."
+    )
     same = all(r["same"] for r in timed)
     print(
         f"\nMedian ratio {median([r['one_process'] / r['one'] for r in timed]):.2f}x in one "

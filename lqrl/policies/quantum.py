@@ -179,7 +179,7 @@ class _FusedRollout(MemorylessController):
                 # a population's spill to memory (1.1x to 1.3x on the linearisation of 32 rows).
                 rows = [slice(k, k + 1) for k in range(self.rows)]
                 parts = [
-                    self._closed_form(xs[k], self.observable[k], self.s[k], self.b[k]) for k in rows
+                    self._closed_form(xs[r], self.observable[r], self.s[r], self.b[r]) for r in rows
                 ]
                 u, psi, q, slope_pre, slope = (torch.cat(p) for p in zip(*parts, strict=True))
         u = _Pullback.apply(self.observable, self.s, self.b, (u, psi, q, slope_pre))
