@@ -115,10 +115,11 @@ def test_training_under_shots_counts_them(tmp_path):
     exact = train(apply_overrides(Config(), short[:3]), tmp_path / "exact", progress=False)
     assert list(exact.log["shots"]) == [0, 0]
     # The log's region term is the exact circuit's under shots too: at the first episode (the
-    # same theta and states) it equals an exact run's, which reads it off J.
+    # same theta and states) it equals an exact run's, which reads it off J: to round-off, the
+    # two sum the same terms by different kernels (a sampled term would differ by ~1/sqrt(100)).
     exact_ps = apply_overrides(Config(), [*short[:3], "train.grad=param-shift"])
     first = train(exact_ps, tmp_path / "ps-exact", progress=False).log["L_region"][0]
-    assert first > 0 and log["L_region"][0] == first
+    assert first > 0 and log["L_region"][0] == pytest.approx(first, rel=1e-12)
     with pytest.raises(InputError, match="autograd cannot differentiate a sampled"):
         train(apply_overrides(Config(), short), tmp_path / "refused", progress=False)
     assert not (tmp_path / "refused").exists()

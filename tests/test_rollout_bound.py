@@ -148,11 +148,10 @@ def test_a_bound_policy_rolls_out_the_same_numbers(kind: str, rows: int | None) 
     fast, fast_grad = run(controller, adjoint=True)
     plain, plain_grad = run(_Recorded(_Unbound(controller)), adjoint=False)
     for name, value in plain.items():
-        if rows is None:
-            assert torch.equal(fast[name], value), name
-        else:
-            # Rows contract with one batched matmul where the plain path uses einsum.
-            torch.testing.assert_close(fast[name], value, rtol=1e-12, atol=1e-12)
+        # The bound policy contracts its fused observable once per theta row, the plain path at
+        # every step (rows: one batched matmul against einsum); the kernels of those shapes may
+        # round differently on another CPU, so the paths agree to round-off, not to the bit.
+        torch.testing.assert_close(fast[name], value, rtol=1e-12, atol=1e-12)
     assert float(torch.cat([g.reshape(-1) for g in fast_grad]).abs().max()) > 1e-3
     for g_fast, g_plain in zip(fast_grad, plain_grad, strict=True):
         # Relative to the gradient's scale: the last layer's R_z angles commute with the Z
