@@ -1,14 +1,16 @@
 """Every saved-agent format in and out: agent.npy (theta alone) and agent.pt (the checkpoint).
 
 - agent.npy: theta as a float64 vector (the paper's agent.npy), in the policy's theta order
-  (`LearnedPolicy.theta_parameters`); read with allow_pickle=False, checked for shape and
-  finiteness.
+  (`LearnedPolicy.theta_parameters`); read through `lqrl.inputs` (a regular file of at most
+  `lqrl.limits.FILE_BYTES`) with allow_pickle=False, checked for shape and finiteness.
 - agent.pt: a dict written by the trainer, format tag `CHECKPOINT_FORMAT`, with the fields of
   `Checkpoint`: the resolved config, theta, the optimiser and generator states, the episode
   reached, the log so far, wall time, circuit evaluations, seed, gradient method, package version
-  and git commit. Read with weights_only=True, so a pickle can never execute, and checked against
-  that one schema, so a damaged field is a one-line refusal naming it; the policy is rebuilt
-  from the config and theta, so it does not depend on the module's attribute names.
+  and git commit. Read through `lqrl.inputs` (a regular file, at most `lqrl.limits.FILE_BYTES`,
+  a zip archive whose members are bounded before torch inflates them, `lqrl.limits.ZIP_MEMBERS`),
+  with weights_only=True, so a pickle can never execute, and checked against that one schema,
+  so a damaged field is a one-line refusal naming it; the policy is rebuilt from the config and
+  theta, so it does not depend on the module's attribute names.
 
 Every file is written whole or not at all (temporary name, then rename), and every damaged or
 foreign file is an `InputError` naming it.
@@ -16,6 +18,7 @@ foreign file is an `InputError` naming it.
 
 from __future__ import annotations
 
+import io
 import pickle
 import warnings
 import zipfile
@@ -41,6 +44,8 @@ from lqrl.config import Config, config_from_dict, format_validation_error
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.files import atomic_path
+from lqrl.inputs import ZipView, read_bytes
+from lqrl.limits import FILE_BYTES, ZIP_MEMBERS
 from lqrl.policies import LearnedPolicy
 
 __all__ = [
@@ -91,18 +96,14 @@ def read_theta(path: str | Path, n_params: int, described: str) -> torch.Tensor:
     """theta [P] from an .npy file (allow_pickle=False), checked for shape and finiteness."""
     path = Path(path)
     expected = f"a float vector of {n_params} parameters ({described})"
-    try:
-        with open(path, "rb") as f:
-            magic = f.read(6)
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such agent file") from None
-    except OSError as err:
-        raise InputError(f"{path}: cannot read agent file ({err.strerror})") from None
+    data = read_bytes(path, "agent file", FILE_BYTES["agent.npy"])
     # np.load would take anything without the .npy (or .npz zip) magic for a pickle.
-    if magic != b"\x93NUMPY" and not magic.startswith(b"PK"):
+    if data[:6] != b"\x93NUMPY" and not data.startswith(b"PK"):
         raise InputError(f"{path}: not a .npy file (no NumPy header); expected {expected}")
+    if data.startswith(b"PK"):
+        raise InputError(f"{path}: holds several arrays (.npz), expected {expected}")
     try:
-        array = np.load(path, allow_pickle=False)
+        array = np.load(io.BytesIO(data), allow_pickle=False)
     except (OSError, ValueError, EOFError) as err:
         # Truncated data, object arrays and damaged headers all end here.
         reason = str(err).splitlines()[0] if str(err) else type(err).__name__
@@ -218,20 +219,26 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     """The checkpoint in an agent.pt written by the trainer, read with weights_only=True and
     checked against `Checkpoint`; anything else is an `InputError` naming the file and field."""
     path = Path(path)
+    label = str(path)
+    data = read_bytes(path, "checkpoint", FILE_BYTES["agent.pt"])
+    members, member_limit, total_limit = ZIP_MEMBERS["agent.pt"]
+    ZipView(
+        data,
+        label,
+        "lqrl checkpoint",
+        max_members=members,
+        member_limit=member_limit,
+        total_limit=total_limit,
+    )
     try:
         with warnings.catch_warnings():
-            # torch warns before refusing a file that is not a zip archive; the refusal is ours.
             warnings.simplefilter("ignore")
-            raw = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such checkpoint") from None
+            raw = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except (
         OSError,
         RuntimeError,
         EOFError,
         ValueError,
-        # A non-zip file goes to the legacy unpickler, which fails in whatever way its bytes
-        # happen to lead it: an unknown opcode, a missing memo key, a bad index.
         KeyError,
         IndexError,
         TypeError,

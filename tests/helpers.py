@@ -52,3 +52,29 @@ class Gains(MemorylessController):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x[..., 0] * self.k[0] + x[..., 1] * self.k[1]
+
+
+def write_baseline(folder, algo: str = "sac", net_arch=(8, 8)) -> None:
+    """An untrained Stable-Baselines3 agent written as `lqrl baseline` writes its run folder
+    (model.zip, obs_norm.json, baseline.json, config.json; no learning curve): a valid folder to
+    forge hostile copies from in well under a second."""
+    import json
+    from pathlib import Path
+
+    import gymnasium as gym
+    from stable_baselines3 import PPO, SAC, TD3
+
+    from lqrl.baselines.policy import ObsNorm
+    from lqrl.files import write_json
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    env = gym.make("lqrl/ACC-v0", config=Config())
+    cls = {"sac": SAC, "td3": TD3, "ppo": PPO}[algo]
+    extra = {"buffer_size": 10} if algo != "ppo" else {"n_steps": 8, "batch_size": 8}
+    model = cls("MlpPolicy", env, policy_kwargs={"net_arch": list(net_arch)}, seed=0, **extra)
+    model.save(folder / "model.zip")
+    norm = ObsNorm((0.0, 0.0, 20.0), (100.0, 4.0, 25.0), 1e-8, 10.0)
+    norm.write(folder / "obs_norm.json")
+    write_json({"algo": algo, "steps": 0, "seed": 0}, folder / "baseline.json")
+    (folder / "config.json").write_text(json.dumps(Config().model_dump(mode="json")))

@@ -153,7 +153,7 @@ def test_same_seed_same_baseline(sac_run, tmp_path):
     columns = ["env_steps", "return", "rmse_z", "collisions"]
     assert again.curve[columns].equals(result.curve[columns])
     for a, b in zip(
-        again.policy.model.policy.parameters(), result.policy.model.policy.parameters(), strict=True
+        again.policy.network.parameters(), result.policy.network.parameters(), strict=True
     ):
         assert torch.equal(a, b)
 

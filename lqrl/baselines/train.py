@@ -152,7 +152,7 @@ def train_baseline(
     u_min, u_max = plant.u_min, plant.u_max
 
     def current() -> BaselinePolicy:
-        return BaselinePolicy(algo, model, ObsNorm.of(venv if norm else None), u_min, u_max)
+        return BaselinePolicy(algo, model.policy, ObsNorm.of(venv if norm else None), u_min, u_max)
 
     rows: list[dict[str, float]] = []
     clock = {"train": 0.0, "since": time.perf_counter()}

@@ -1,0 +1,203 @@
+"""Hostile inputs and faults, third round: nothing a file names is imported, nothing lqrl did
+not make is deleted, nothing a file or argument asks for is unbounded.
+
+Each test forges the file or runs the command that showed a defect and pins the one-line
+refusal (exit 2), the signal's exit code, or the correct result, with every path the command
+did not create left as it was.
+"""
+
+import hashlib
+import io
+import json
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+import torch
+
+import lqrl.limits
+from lqrl.cli import MAX_MESSAGE, main
+from lqrl.config import Config, apply_overrides
+from lqrl.train import train
+from tests.helpers import write_baseline
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+TINY = ["train.duration=0.5", "train.batch=2"]
+
+
+def _refused(argv: list[str], capsys, *expected: str) -> str:
+    """Run the command; it must exit 2 with one bounded line naming `expected`."""
+    try:
+        code = main(argv)
+    except SystemExit as stop:
+        code = stop.code
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert len(err) <= MAX_MESSAGE + 40, len(err)
+    for text in expected:
+        assert text in err, err
+    return err
+
+
+def _snapshot(folder: Path) -> dict[str, str]:
+    """Every path below `folder` by relative path, with its content's hash (folders: "dir")."""
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        if p.is_file()
+        else "dir"
+        for p in sorted(folder.rglob("*"))
+    }
+
+
+@pytest.fixture(scope="module")
+def baseline(tmp_path_factory) -> Path:
+    """An untrained SAC baseline's run folder, to forge copies of."""
+    folder = tmp_path_factory.mktemp("baseline") / "sac"
+    write_baseline(folder)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def agent(tmp_path_factory) -> Path:
+    """A tiny trained quantum agent (2 episodes)."""
+    out = tmp_path_factory.mktemp("agent") / "run"
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        train(apply_overrides(Config(), ["train.episodes=2", *TINY]), out, progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    return out
+
+
+def _forge(source: Path, target: Path, members: dict, compress: int = zipfile.ZIP_STORED) -> None:
+    """A copy of the run folder `source` at `target` whose model.zip has `members` replaced
+    (name -> bytes, or a function of the original bytes)."""
+    target.mkdir()
+    for item in source.iterdir():
+        if item.name != "model.zip":
+            (target / item.name).write_bytes(item.read_bytes())
+    with (
+        zipfile.ZipFile(source / "model.zip") as src,
+        zipfile.ZipFile(target / "model.zip", "w", compression=compress) as dst,
+    ):
+        for info in src.infolist():
+            payload = src.read(info)
+            change = members.get(info.filename)
+            if change is not None:
+                payload = change(payload) if callable(change) else change
+            dst.writestr(info.filename, payload)
+
+
+def _with_data(**fields):
+    def change(payload: bytes) -> bytes:
+        return json.dumps({**json.loads(payload), **fields}).encode()
+
+    return change
+
+
+# Security -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("env", ["lqrl_hostile_hook:X-v0", "lqrl_hostile_pkg.hook:X-v0"])
+def test_a_model_zip_naming_an_env_module_imports_nothing(
+    env, baseline, tmp_path, monkeypatch, capsys
+):
+    """S1: SB3 hands data["env"] to gym.make, which imports the module it names."""
+    marker = tmp_path / "MARKER"
+    mods = tmp_path / "mods"
+    (mods / "lqrl_hostile_pkg").mkdir(parents=True)
+    code = f"open({str(marker)!r}, 'w').write('ran')\n"
+    (mods / "lqrl_hostile_hook.py").write_text(code)
+    (mods / "lqrl_hostile_pkg" / "__init__.py").write_text("")
+    (mods / "lqrl_hostile_pkg" / "hook.py").write_text(code)
+    monkeypatch.syspath_prepend(str(mods))
+    forged = tmp_path / "forged"
+    _forge(baseline, forged, {"data": _with_data(env=env)})
+    out = tmp_path / "out"
+    for argv in (
+        ["simulate", "--agent", str(forged), "--no-video", "--duration", "1", "--out", str(out)],
+        ["compare", "--agents", str(forged), "--scenarios", "paper", "--out", str(out)],
+        ["verify", "--agent", str(forged)],
+    ):
+        _refused(argv, capsys, "names an environment")
+    assert not marker.exists() and not out.exists()
+    assert "lqrl_hostile_hook" not in sys.modules and "lqrl_hostile_pkg" not in sys.modules
+
+
+def test_a_model_zip_whose_data_inflates_past_its_bound_is_refused_uninflated(
+    baseline, tmp_path, capsys
+):
+    """S2: a data member of a few kB compressed that inflates to megabytes (1 GiB in the
+    report) is refused from the archive's directory."""
+    forged = tmp_path / "forged"
+    bomb = _with_data()  # the same data, padded with whitespace that deflates to nothing
+    _forge(
+        baseline,
+        forged,
+        {"data": lambda p: bomb(p) + b" " * (8 * 2**20)},
+        compress=zipfile.ZIP_DEFLATED,
+    )
+    assert (forged / "model.zip").stat().st_size < 100_000
+    argv = ["simulate", "--agent", str(forged), "--no-video", "--out", str(tmp_path / "o")]
+    _refused(argv, capsys, "the member data inflates to 8,", "more than the 1,048,576")
+
+
+def test_a_model_zip_of_many_members_or_a_huge_policy_is_refused(baseline, tmp_path, capsys):
+    many = tmp_path / "many"
+    _forge(baseline, many, {})
+    with zipfile.ZipFile(many / "model.zip", "a") as archive:
+        for k in range(100):
+            archive.writestr(f"junk{k}", b"")
+    argv = ["simulate", "--agent", str(many), "--no-video", "--out", str(tmp_path / "o")]
+    _refused(argv, capsys, "members, more than the 64")
+    huge = tmp_path / "huge"
+    limit = lqrl.limits.ZIP_MEMBERS["model.zip"][1]
+    _forge(
+        baseline,
+        huge,
+        {"policy.pth": lambda p: p + b"\0" * (limit + 1)},
+        compress=zipfile.ZIP_DEFLATED,
+    )
+    argv = ["simulate", "--agent", str(huge), "--no-video", "--out", str(tmp_path / "o")]
+    _refused(argv, capsys, "the member policy.pth inflates to", f"more than the {limit:,}")
+
+
+def _deflated_checkpoint(agent: Path, path: Path, extra: int) -> None:
+    """agent.pt with a zero tensor of `extra` float64 values in its optimiser state, re-zipped
+    with deflate (the zeros compress to almost nothing)."""
+    raw = torch.load(agent / "agent.pt", weights_only=True)
+    raw["optimizer"]["state"][0]["padding"] = torch.zeros(extra, dtype=torch.float64)
+    buffer = io.BytesIO()
+    torch.save(raw, buffer)
+    with (
+        zipfile.ZipFile(buffer) as src,
+        zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as dst,
+    ):
+        for info in src.infolist():
+            dst.writestr(info.filename, src.read(info))
+
+
+def test_a_deflated_checkpoint_inflating_past_its_bound_is_refused(
+    agent, tmp_path, monkeypatch, capsys
+):
+    """S3: agent.pt re-zipped with deflate, a huge zero tensor in its optimiser state (2 GiB
+    from 9 MB in the report; here 8 MB from a few kB against a bound lowered to 4 MiB, the
+    mechanism the real bound of 512 MiB uses)."""
+    forged = tmp_path / "forged"
+    forged.mkdir()
+    for name in ("config.json", "agent.npy", "training_log.csv", "lqrl-run.json"):
+        (forged / name).write_bytes((agent / name).read_bytes())
+    _deflated_checkpoint(agent, forged / "agent.pt", 2**20)
+    assert (forged / "agent.pt").stat().st_size < 200_000
+    monkeypatch.setitem(lqrl.limits.ZIP_MEMBERS, "agent.pt", (4096, 4 * 2**20, 4 * 2**20))
+    out = tmp_path / "out"
+    for argv in (
+        ["simulate", "--agent", str(forged), "--no-video", "--duration", "1", "--out", str(out)],
+        ["train", "--out", str(forged), "--resume", "--episodes", "3"],
+    ):
+        _refused(argv, capsys, "the member", "inflates to 8,388,", "more than the 4,194,304")
+    assert lqrl.limits.FILE_BYTES["agent.pt"] <= 2**29
