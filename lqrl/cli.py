@@ -283,6 +283,9 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     from lqrl.results import ANALYZE, check_candidate, measure, text_view, write_plots
     from lqrl.sim import log_trajectory, read_log
 
+    path = _plots_path(args.log)
+    if args.plots and (path.exists() or path.is_symlink()) and not args.overwrite:
+        raise InputError(f"{path}: exists; pass --overwrite to replace it with the log's plots")
     # The config the log was simulated with: --config, else the config.json `simulate` wrote
     # beside it, else the embedded default.
     traj = log_trajectory(read_log(args.log))
@@ -293,7 +296,6 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     check_candidate(traj, experiment.candidate, source=args.log)
     values = measure(traj, ANALYZE, experiment.judges)
     if args.plots:
-        path = _plots_path(args.log)
         try:
             write_plots(traj, path)
         except OSError as err:
@@ -828,6 +830,9 @@ def build_parser() -> argparse.ArgumentParser:
     ana.add_argument("log", metavar="LOG.csv", help="a log written by `lqrl simulate`")
     ana.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     ana.add_argument("--plots", action="store_true", help="write the Fig. 4 plots beside the log")
+    ana.add_argument(
+        "--overwrite", action="store_true", help="with --plots: replace a plots file there"
+    )
     ana.add_argument(
         "--config", help="the run's config (default: config.json beside the log, if any)"
     )

@@ -1,21 +1,29 @@
-"""Writing outputs whole or not at all, and run folders that protect what they hold.
+"""Writing outputs whole or not at all, and run folders that own only what they made.
 
 Files: every output is written under a temporary name beside its target and renamed onto it
 (`atomic_path`); files that belong together are renamed together after all of them are complete
-(`write_together`). Temporary names start with `.lqrl-`, so a folder's leftovers from a killed
-process are recognisable and removed by the next command that opens it.
+(`write_together`). Temporary names are `.lqrl-<12 hex digits>.tmp[.suffix]` (`TEMP_NAME`), so a
+folder's leftovers from a killed process are recognisable and removed by the next command that
+opens it as a run folder.
 
 Run folders (`open_run`): the folder `--out` names holds one run of one kind (train, simulate,
-population, compare, policy-map, demo), recorded in its manifest `lqrl-run.json`. A command
+population, compare, policy-map, demo, ...), recorded in its manifest `lqrl-run.json`, whose
+entries must be files that kind writes (`KNOWN_FILES`, a population's `seed-K` members, a
+demo's runs, a sweep's trials). A command
 
-- refuses a folder that holds another kind of run, or files lqrl did not write;
+- refuses a folder that holds another kind of run, files lqrl did not write, or a manifest
+  naming anything its kind does not write, before it touches anything in it;
 - refuses a folder that already holds a run of its kind unless asked to replace it
-  (`--overwrite`) or, for training, to continue it (`--resume`);
-- holds an exclusive lock on the folder while it writes, so a second command on the same folder
-  at the same time is refused instead of mixing the two;
-- replaces a run only once the new one is complete (`RunFolder.staged`): a failure or Ctrl-C
-  before that leaves the previous run as it was, and a new folder that never received a complete
-  result is removed again.
+  (`--overwrite`) or, for training, to continue it (`--resume`); a run it would replace must be
+  lqrl's through and through (a member folder holding a user's file is refused up front);
+- holds an exclusive lock on the folder while it writes, and on the run folder that lists it
+  as an entry (a population's member is locked with its population), so a second command on
+  the same folder at the same time is refused instead of mixing the two; only under the lock,
+  and only once the folder is known to be lqrl's, are a killed process's leftovers removed;
+- replaces a run only once the new one is complete (`RunFolder.staged`): a failure, Ctrl-C or
+  SIGTERM before that leaves the previous run as it was; of a folder it created, it removes
+  again only what it wrote there and the folders it created while they are empty, so a file
+  someone else put there meanwhile, or another run beside it, stays.
 """
 
 from __future__ import annotations
@@ -24,29 +32,40 @@ import contextlib
 import fcntl
 import json
 import os
+import re
 import shutil
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from lqrl.errors import InputError
+from pydantic import BaseModel, ConfigDict, Field, StrictStr
+
+from lqrl.errors import InputError, shorten
+from lqrl.inputs import read_json
+from lqrl.limits import FILE_BYTES
 
 __all__ = [
     "KNOWN_FILES",
     "MANIFEST",
+    "TEMP_NAME",
     "TEMP_PREFIX",
+    "Manifest",
     "RunFolder",
     "Stage",
     "atomic_path",
     "check_outside",
     "open_run",
+    "read_manifest",
     "write_json",
     "write_together",
 ]
 
 TEMP_PREFIX = ".lqrl-"
 """The start of every temporary name lqrl writes."""
+
+TEMP_NAME = re.compile(r"\.lqrl-[0-9a-f]{12}\.tmp(\.[A-Za-z0-9]+)?")
+"""Every temporary name lqrl writes (`_temporary`), and nothing else."""
 
 MANIFEST = "lqrl-run.json"
 """The file in a run folder that says what it holds: {"kind": ..., "entries": [...]}."""
@@ -91,6 +110,59 @@ KNOWN_FILES = {
     ),
 }
 """What each kind of run writes; how a folder written before manifests existed is recognised."""
+
+SUBRUNS = {
+    "demo": {"paper": "train", "default": "train", "mlp": "train"}
+    | {"sim-paper": "simulate", "sim-default": "simulate"},
+    "sweep": {"trials": "trials"},
+}
+"""The entries of a kind that are folders, and the kind of run each holds; a population's
+`seed-K` entries are training runs, a sweep's trials folder holds populations by key."""
+
+MEMBER = re.compile(r"seed-(0|[1-9][0-9]*)")
+"""A population's member folder."""
+
+TRIAL = re.compile(r"[0-9a-f]{12}")
+"""A sweep's trial folder (the hash of its config and seeds)."""
+
+MAX_ENTRIES = 70_000
+"""The most entries a manifest may name (a population of `lqrl.limits.MAX_SEEDS` members)."""
+
+
+def _entry_kind(kind: str, name: str) -> str | None:
+    """The kind of run the entry `name` of a `kind` run holds when it is a folder (None: a
+    file)."""
+    if kind == "population" and MEMBER.fullmatch(name):
+        return "train"
+    return SUBRUNS.get(kind, {}).get(name)
+
+
+def _writes(kind: str, name: str) -> bool:
+    """Whether a run of `kind` writes an entry named `name`."""
+    return name in KNOWN_FILES[kind] or _entry_kind(kind, name) is not None
+
+
+class Manifest(BaseModel):
+    """lqrl-run.json: the kind of run a folder holds and the entries it wrote."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind: Literal[tuple(KNOWN_FILES)]  # type: ignore[valid-type]
+    entries: list[StrictStr] = Field(max_length=MAX_ENTRIES)
+
+
+def read_manifest(folder: Path) -> Manifest:
+    """The manifest of the run folder `folder`, read and validated (`lqrl.inputs`), every
+    entry one its kind writes; anything else is an `InputError` naming the file."""
+    path = folder / MANIFEST
+    manifest = read_json(path, "run manifest", FILE_BYTES["json"], Manifest)
+    foreign = [e for e in manifest.entries if not _writes(manifest.kind, e)]
+    if foreign:
+        raise InputError(
+            f"{path}: names {', '.join(map(repr, foreign[:3]))}, which a {manifest.kind} run "
+            "never writes (a damaged or foreign manifest)"
+        )
+    return manifest
 
 
 def _temporary(folder: Path, suffix: str = "") -> Path:
@@ -160,8 +232,7 @@ def check_outside(out: str | Path, inputs: Iterable[str | Path | None]) -> None:
 
 class RunFolder:
     """An open run folder (`open_run`): its path, the kind of run written into it, what it held
-    when opened (`found`: a kind, "other" for files lqrl did not write, or None when empty) and
-    the entries of that earlier run."""
+    when opened (`found`: a kind, or None when empty) and the entries of that earlier run."""
 
     def __init__(self, path: Path, kind: str, found: str | None, entries: list[str]) -> None:
         self.path = path
@@ -174,8 +245,28 @@ class RunFolder:
         """Record `entries` as the folder's run (the manifest), marking the run complete enough
         to keep."""
         names = sorted(set(entries) | set(self.previous if self.found == self.kind else ()))
+        names = [name for name in names if name != MANIFEST]
         write_json({"kind": self.kind, "entries": names}, self.path / MANIFEST)
         self.committed = True
+
+    def replaceable(self, names: Iterable[str] | None = None) -> None:
+        """Refuse (`InputError`) to replace the earlier run (or its entries `names`) where one of
+        its folders holds anything lqrl did not write there: replacing it would delete that."""
+        for name in self.previous if names is None else names:
+            foreign = _foreign(self.path / name, _entry_kind(self.kind, name))
+            if foreign is not None:
+                raise InputError(
+                    f"--out {shorten(str(self.path))}: {shorten(str(foreign))} is not a file the "
+                    f"earlier {self.kind} run wrote; move it away to replace the run, or choose "
+                    "another --out"
+                )
+
+    def remove(self, names: Iterable[str]) -> None:
+        """Remove the entries `names` of the earlier run, once each is checked to be lqrl's."""
+        names = list(names)
+        self.replaceable(names)
+        for name in names:
+            _remove(self.path / name)
 
     @contextlib.contextmanager
     def staged(self) -> Iterator[Stage]:
@@ -189,8 +280,7 @@ class RunFolder:
             if stage.discarded:
                 return
             fresh = sorted(p.name for p in stage.path.iterdir())
-            for name in self.previous:
-                _remove(self.path / name)
+            self.remove(name for name in self.previous if name != MANIFEST)
             for name in fresh:
                 os.replace(stage.path / name, self.path / name)
             self.previous = []
@@ -220,22 +310,54 @@ def _remove(path: Path) -> None:
         path.unlink(missing_ok=True)
 
 
+def _foreign(path: Path, kind: str | None) -> Path | None:
+    """The first path at or below the entry `path` that lqrl did not write there, or None:
+    an entry that is a file (`kind` None) must be one, an entry that is a folder must hold a
+    run of `kind` (`trials`: populations by key) and nothing but its entries and leftovers."""
+    if not path.exists() and not path.is_symlink():
+        return None
+    is_folder = path.is_dir() and not path.is_symlink()
+    if kind is None or not is_folder:
+        return path if is_folder or kind is not None else None
+    children = [p for p in path.iterdir() if not TEMP_NAME.fullmatch(p.name)]
+    if kind == "trials":
+        for child in children:
+            if not TRIAL.fullmatch(child.name):
+                return child
+            inner = _foreign(child, "population")
+            if inner is not None:
+                return inner
+        return None
+    try:
+        found, entries = _what_it_holds(path)
+    except InputError:
+        return path / MANIFEST
+    if found is None:
+        return None
+    if found != kind:
+        return path
+    for child in children:
+        if child.name == MANIFEST:
+            continue
+        if child.name not in entries:
+            return child
+        inner = _foreign(child, _entry_kind(kind, child.name))
+        if inner is not None:
+            return inner
+    return None
+
+
 def _what_it_holds(folder: Path) -> tuple[str | None, list[str]]:
-    """(kind, entries) of the run in `folder`: from its manifest, else recognised by the files
-    a run of that kind writes; ("other", []) for files lqrl did not write, (None, []) if empty."""
-    names = {p.name for p in folder.iterdir() if not p.name.startswith(TEMP_PREFIX)}
+    """(kind, entries) of the run in `folder`: from its manifest (`read_manifest`), else
+    recognised by the files a run of that kind writes; ("other", []) for files lqrl did not
+    write, (None, []) if empty but for leftovers. A damaged or forged manifest is an
+    `InputError`."""
+    names = {p.name for p in folder.iterdir() if not TEMP_NAME.fullmatch(p.name)}
     if not names:
         return None, []
-    manifest = folder / MANIFEST
-    if manifest.is_file():
-        try:
-            recorded = json.loads(manifest.read_text(encoding="utf-8"))
-            kind, entries = recorded["kind"], recorded["entries"]
-        except (OSError, ValueError, KeyError, TypeError):
-            return "other", []
-        if kind in KNOWN_FILES and isinstance(entries, list):
-            return kind, [str(e) for e in entries if str(e) in names] + [MANIFEST]
-        return "other", []
+    if MANIFEST in names:
+        manifest = read_manifest(folder)
+        return manifest.kind, [e for e in manifest.entries if e in names] + [MANIFEST]
     demo = folder / "default" / "agent.pt"
     for kind, signature in (("demo", demo), ("train", folder / "agent.pt")):
         if signature.exists():
@@ -244,6 +366,55 @@ def _what_it_holds(folder: Path) -> tuple[str | None, list[str]]:
         if first in names:
             return kind, [name for name in KNOWN_FILES[kind] if name in names]
     return "other", []
+
+
+def _owner(out: Path) -> Path | None:
+    """The run folder that lists `out` as one of its entries (a population of its member), if
+    any."""
+    parent = out.parent
+    if not (parent / MANIFEST).is_file():
+        return None
+    try:
+        manifest = read_manifest(parent)
+    except InputError:
+        return None
+    return parent if out.name in manifest.entries else None
+
+
+def _lock(folder: Path, label: str, message: str) -> int:
+    try:
+        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError as err:
+        raise InputError(f"{label}: cannot open the folder ({err.strerror or err})") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise InputError(f"{label}: {message}") from None
+    return fd
+
+
+def _check_path(out: Path, label: str) -> None:
+    for path in (out, *out.parents):
+        if path.is_symlink() and not path.exists():
+            raise InputError(
+                f"{label}: {shorten(str(path))} is a symbolic link to "
+                f"{shorten(os.readlink(path))}, which does not exist; give a folder"
+            )
+        if path.exists() and not path.is_dir():
+            where = "" if path == out else f" ({shorten(str(path))})"
+            raise InputError(f"{label}: a file stands where the run's folder would be{where}")
+
+
+def _clear(out: Path, kind: str) -> None:
+    """Remove what a run of `kind` wrote into the folder `out`, which it created: its files,
+    its members and leftovers, each only where it is lqrl's; anything else stays."""
+    for child in out.iterdir():
+        if TEMP_NAME.fullmatch(child.name):
+            _remove(child)
+        elif child.name == MANIFEST or _writes(kind, child.name):
+            if _foreign(child, _entry_kind(kind, child.name)) is None:
+                _remove(child)
 
 
 @contextlib.contextmanager
@@ -255,39 +426,61 @@ def open_run(
 
     `overwrite`: a run of the same kind may be replaced (through `RunFolder.staged`, once the
     new one is complete); `resume`: the folder must hold a run of this kind, to be continued.
-    On failure, a folder this call created is removed again unless a run was committed in it.
+    On failure, of a folder this call created it removes what the run wrote and the folders it
+    created while empty, unless a run was committed in it.
     """
     out = Path(out)
-    label = f"--out {out}"
-    if any(p.exists() and not p.is_dir() for p in (out, *out.parents)):
-        raise InputError(f"{label}: a file stands where the run's folder would be")
+    label = f"--out {shorten(str(out))}"
+    _check_path(out, label)
     created = [p for p in (out, *out.parents) if not p.exists()]
     try:
         out.mkdir(parents=True, exist_ok=True)
-        fd = os.open(out, os.O_RDONLY | os.O_DIRECTORY)
     except OSError as err:
         raise InputError(f"{label}: cannot create the folder ({err.strerror or err})") from None
     run: RunFolder | None = None
+    locks: list[int] = []
     try:
+        busy = (
+            "another lqrl command is writing this folder now; wait for it or choose another --out"
+        )
+        locks.append(_lock(out, label, busy))
+        owner = _owner(out)
+        if owner is not None:
+            locks.append(
+                _lock(
+                    owner,
+                    label,
+                    f"belongs to the run in {shorten(str(owner))}, which another lqrl command "
+                    "is writing now; wait for it",
+                )
+            )
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise InputError(f"{label}: cannot write (permission denied)")
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise InputError(
-                f"{label}: another lqrl command is writing this folder now; wait for it or "
-                "choose another --out"
-            ) from None
-        # Under the lock no live writer owns these: they are a killed process's leftovers.
-        for stale in out.glob(f"{TEMP_PREFIX}*"):
-            _remove(stale)
-        found, entries = _what_it_holds(out)
+            found, entries = _what_it_holds(out)
+        except InputError as err:
+            raise InputError(f"{label}: {err}; choose another --out") from None
         _check(label, kind, found, overwrite=overwrite, resume=resume)
         run = RunFolder(out, kind, found, entries)
+        if found == kind and overwrite:
+            run.replaceable()
+        # Under the lock, in a folder known to be lqrl's, no live writer owns these: they are a
+        # killed process's leftovers.
+        for stale in out.iterdir():
+            if TEMP_NAME.fullmatch(stale.name):
+                _remove(stale)
         yield run
     finally:
-        os.close(fd)
+        for fd in locks:
+            os.close(fd)
         if created and (run is None or not run.committed):
-            # The outermost folder this call made holds nothing but what it made.
-            shutil.rmtree(created[-1], ignore_errors=True)
+            with contextlib.suppress(OSError):
+                _clear(out, kind)
+            for folder in created:  # innermost first; one that holds anything stays
+                try:
+                    folder.rmdir()
+                except OSError:
+                    break
 
 
 def _check(label: str, kind: str, found: str | None, *, overwrite: bool, resume: bool) -> None:

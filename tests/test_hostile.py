@@ -201,3 +201,120 @@ def test_a_deflated_checkpoint_inflating_past_its_bound_is_refused(
     ):
         _refused(argv, capsys, "the member", "inflates to 8,388,", "more than the 4,194,304")
     assert lqrl.limits.FILE_BYTES["agent.pt"] <= 2**29
+
+
+# Data loss ------------------------------------------------------------------------------
+
+
+def _meanwhile(new: Path):
+    """What another command and a user write into `new` while an lqrl command runs there;
+    then the command is interrupted."""
+
+    def interrupted(*args, **kwargs):
+        assert main(["simulate", "--controller", "zero", "--duration", "1", "--no-video",
+                     "--out", str(new / "other-run")]) == 0  # fmt: skip
+        (new / "notes.txt").write_text("mine")
+        raise KeyboardInterrupt
+
+    return interrupted
+
+
+@pytest.mark.parametrize("command", ["compare", "demo"])
+def test_ctrl_c_removes_only_what_the_command_made(command, tmp_path, monkeypatch, capsys):
+    """D1: Ctrl-C in `compare --out NEW/cmp` (or demo) deleted all of NEW, the outermost folder
+    it had created, with another run and a user's file written there meanwhile."""
+    import lqrl.compare
+    import lqrl.demo
+
+    new = tmp_path / "NEW"
+    if command == "compare":
+        monkeypatch.setattr(lqrl.compare, "compare", _meanwhile(new))
+        argv = ["compare", "--scenarios", "paper", "--out", str(new / "cmp")]
+    else:
+        monkeypatch.setattr(lqrl.demo, "circuit_report", _meanwhile(new))
+        argv = ["demo", "--episodes", "1", "--no-video", "--out", str(new / "cmp")]
+    assert main(argv) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert (new / "notes.txt").read_text() == "mine"
+    assert (new / "other-run" / "simulation_log.csv").is_file()
+    assert sorted(p.name for p in new.iterdir()) == ["notes.txt", "other-run"]
+
+
+def test_a_refused_folder_keeps_its_lqrl_named_entries(tmp_path, capsys):
+    """D2: a folder of user files was refused only after the sweep of `.lqrl-*` leftovers had
+    deleted such entries of the user's."""
+    folder = tmp_path / "mine"
+    (folder / ".lqrl-cache").mkdir(parents=True)
+    (folder / ".lqrl-cache" / "a").write_text("a")
+    (folder / ".lqrl-0123456789ab.tmp").write_text("b")
+    (folder / "thesis.tex").write_text("c")
+    before = _snapshot(folder)
+    argv = ["simulate", "--controller", "zero", "--no-video", "--overwrite", "--out", str(folder)]
+    _refused(argv, capsys, "holds files lqrl did not write")
+    assert _snapshot(folder) == before
+    (folder / "thesis.tex").unlink()  # only lqrl-like names: still not lqrl's
+    before = _snapshot(folder)
+    _refused(argv, capsys, "holds files lqrl did not write")
+    assert _snapshot(folder) == before
+
+
+def test_a_forged_manifest_deletes_nothing(agent, tmp_path, capsys):
+    """D3: a manifest whose entries named thesis.tex and data made `train --overwrite` delete
+    them."""
+    run = tmp_path / "run"
+    run.mkdir()
+    for item in agent.iterdir():
+        (run / item.name).write_bytes(item.read_bytes())
+    (run / "thesis.tex").write_text("chapter 1")
+    (run / "data").mkdir()
+    (run / "data" / "measurements.csv").write_text("1,2\n")
+    manifest = json.loads((run / "lqrl-run.json").read_text())
+    manifest["entries"] += ["data", "thesis.tex"]
+    (run / "lqrl-run.json").write_text(json.dumps(manifest))
+    before = _snapshot(run)
+    argv = ["train", "--episodes", "1", "--set", TINY[0], "--set", TINY[1]]
+    _refused([*argv, "--overwrite", "--out", str(run)], capsys, "'data', 'thesis.tex'", "never")
+    _refused([*argv, "--resume", "--out", str(run)], capsys, "'data', 'thesis.tex'")
+    assert _snapshot(run) == before
+
+
+def test_a_members_folder_is_locked_with_its_population(tmp_path, capsys):
+    """D4: `train --overwrite --out P/seed-0` ran while the population P trained, the last
+    writer winning."""
+    from lqrl.files import open_run
+
+    population = tmp_path / "P"
+    argv = ["train", "--episodes", "1", "--set", TINY[0], "--set", TINY[1]]
+    assert main([*argv, "--seeds", "0:2", "--workers", "1", "--out", str(population)]) == 0
+    capsys.readouterr()
+    before = _snapshot(population)
+    with open_run(population, "population", resume=True):  # the population, training
+        _refused(
+            [*argv, "--overwrite", "--out", str(population / "seed-0")],
+            capsys,
+            "belongs to the run in",
+            "another lqrl command is writing now",
+        )
+    with open_run(population / "seed-0", "train", resume=True):  # the member, training
+        _refused(
+            [*argv, "--seeds", "0:2", "--resume", "--episodes", "2", "--out", str(population)],
+            capsys,
+            "another lqrl command is writing this folder now",
+        )
+    assert _snapshot(population) == before
+
+
+def test_analyze_plots_replace_a_file_only_when_asked(tmp_path, capsys):
+    """D5: `analyze FILE.csv --plots` replaced a user's FILE_plots.png beside it."""
+    sim = tmp_path / "sim"
+    assert main(["simulate", "--controller", "lqr", "--duration", "1", "--no-video",
+                 "--out", str(sim)]) == 0  # fmt: skip
+    log = tmp_path / "FILE.csv"
+    log.write_bytes((sim / "simulation_log.csv").read_bytes())
+    mine = tmp_path / "FILE_plots.png"
+    mine.write_bytes(b"my figure")
+    capsys.readouterr()
+    _refused(["analyze", str(log), "--plots"], capsys, "FILE_plots.png", "--overwrite")
+    assert mine.read_bytes() == b"my figure"
+    assert main(["analyze", str(log), "--plots", "--overwrite"]) == 0
+    assert mine.read_bytes()[:4] == b"\x89PNG"

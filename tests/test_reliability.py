@@ -222,7 +222,7 @@ def test_sigkill_during_a_checkpoint_write_then_resume_is_the_uninterrupted_run(
             calls.append(1)
             if len(calls) == 3:
                 for name, write in writers.items():
-                    write(folder / (lqrl.files.TEMP_PREFIX + name + ".tmp"))
+                    write(lqrl.files._temporary(folder, os.path.splitext(name)[1]))
                 os.kill(os.getpid(), signal.SIGKILL)
             return real(folder, writers)
 
