@@ -1,24 +1,28 @@
 """The `lqrl` command line: one subcommand per job, each a thin layer over the Python API.
 
 `main` is the one error boundary: bad input anywhere (arguments, config, CSV, checkpoints, a
-path that cannot be read or written) ends in one line of at most `MAX_MESSAGE` characters on
-stderr and exit code 2, with nothing half-written; Ctrl-C stops the whole command with exit code
-130, leaving the previous complete result in place; anything else is a bug and keeps its
-traceback.
+path that cannot be read or written) and faults outside lqrl (a worker killed, a Ray cluster
+that cannot be started or joined) end in one line of at most `MAX_MESSAGE` characters on stderr
+and exit code 2, with nothing half-written (`lqrl.errors.user_message`); Ctrl-C stops the whole
+command with exit code 130 and SIGTERM with 143, leaving the previous complete result in place;
+anything else is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import re
+import signal
 import sys
-from collections.abc import Callable, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from lqrl import __version__
-from lqrl.errors import InputError, shorten
+from lqrl.errors import InputError, raise_terminated, shorten, user_message
 from lqrl.files import atomic_path, check_outside
 
 if TYPE_CHECKING:
@@ -1051,20 +1055,41 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
     prefix = f"lqrl {args.command}"
+    with _sigterm() as terminated:
+        try:
+            code = func(args)
+        except KeyboardInterrupt:
+            how = "terminated" if terminated.is_set() else "interrupted"
+            print(f"{prefix}: {how}; earlier results are as they were", file=sys.stderr)
+            code = 130
+        except Exception as err:
+            message = user_message(err)
+            if message is None:
+                raise
+            return _refuse(prefix, message)
+        # A command that handled the interrupt itself (training keeps its checkpoint) returns
+        # 130 too.
+        return 143 if code == 130 and terminated.is_set() else code
+
+
+@contextlib.contextmanager
+def _sigterm() -> Iterator[threading.Event]:
+    """SIGTERM as Ctrl-C while the command runs (`lqrl.errors.Terminated`, the interrupt
+    paths), noted in the event yielded; the handler before is put back after."""
+    noted = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield noted
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        noted.set()
+        raise_terminated(signum, frame)
+
+    previous = signal.signal(signal.SIGTERM, handler)
     try:
-        return func(args)
-    except InputError as err:
-        return _refuse(prefix, str(err))
-    except OSError as err:
-        # A path the user gave that the system will not read or write (too long, no
-        # permission, a full disk): input, not a bug.
-        where = f"{err.filename}: " if err.filename else ""
-        return _refuse(prefix, f"{where}{err.strerror or err}")
-    except MemoryError:
-        return _refuse(prefix, "out of memory; use fewer episodes or steps")
-    except KeyboardInterrupt:
-        print(f"{prefix}: interrupted; earlier results are as they were", file=sys.stderr)
-        return 130
+        yield noted
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _refuse(prefix: str, message: str) -> int:

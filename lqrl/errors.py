@@ -1,7 +1,20 @@
-"""The one exception type for bad user input (config, CLI arguments, CSV files, checkpoints),
-and the bound on how much of an input a message may echo."""
+"""What ends a command in one line instead of a traceback: bad user input (`InputError`), a
+fault outside lqrl (`Fault`: a worker killed, a cluster that cannot be reached) and SIGTERM
+(`Terminated`); `user_message` says which errors those are and gives their line, wherever they
+are caught (the CLI, a worker process, a Ray task); `shorten` bounds how much of an input a
+message may echo."""
 
-__all__ = ["InputError", "shorten"]
+import signal
+
+__all__ = [
+    "Fault",
+    "InputError",
+    "Terminated",
+    "raise_terminated",
+    "shorten",
+    "signal_name",
+    "user_message",
+]
 
 
 class InputError(ValueError):
@@ -9,6 +22,49 @@ class InputError(ValueError):
 
     The CLI turns it into one line on stderr and exit code 2, never a traceback.
     """
+
+
+class Fault(Exception):
+    """A fault outside the input and outside lqrl's code: a worker process that died, a Ray
+    cluster that cannot be started or joined. One line on stderr and exit code 2; the files
+    are as the interrupt paths leave them (each member at its last checkpoint)."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C's KeyboardInterrupt would be, so that it takes the same
+    paths (the last complete result kept, a stage removed); the CLI exits 143 on it."""
+
+    def __init__(self) -> None:
+        super().__init__("terminated (SIGTERM)")
+
+
+def raise_terminated(signum: int, frame: object) -> None:
+    """A SIGTERM handler: raise `Terminated`."""
+    raise Terminated
+
+
+def user_message(err: BaseException) -> str | None:
+    """The one line of an error a user can act on -- bad input, a fault, a path the system will
+    not read or write, memory running out -- or None for anything else (a bug, which keeps
+    its traceback)."""
+    if isinstance(err, InputError | Fault):
+        return str(err)
+    if isinstance(err, OSError):
+        where = f"{err.filename}: " if err.filename else ""
+        return f"{where}{err.strerror or err}"
+    if isinstance(err, MemoryError):
+        return "out of memory"
+    return None
+
+
+def signal_name(code: int | None) -> str:
+    """How a process ended, from its exit code (negative: the signal that killed it)."""
+    if code is not None and code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
 
 
 def shorten(text: str, limit: int = 80) -> str:

@@ -318,3 +318,137 @@ def test_analyze_plots_replace_a_file_only_when_asked(tmp_path, capsys):
     assert mine.read_bytes() == b"my figure"
     assert main(["analyze", str(log), "--plots", "--overwrite"]) == 0
     assert mine.read_bytes()[:4] == b"\x89PNG"
+
+
+# Wrong results --------------------------------------------------------------------------
+
+
+def _theta(folder: Path) -> torch.Tensor:
+    return torch.load(folder / "agent.pt", weights_only=True)["theta"]
+
+
+def _single(seed: int, episodes: int) -> torch.Tensor:
+    cfg = apply_overrides(Config(), [*TINY, f"train.seed={seed}", f"train.episodes={episodes}"])
+    return train(cfg, progress=False).policy.theta()
+
+
+def test_a_member_resumed_alone_does_not_freeze_the_others(tmp_path, capsys):
+    """W1: after one member was resumed on its own (a README workflow), `--resume` of the
+    population froze the others as "stopped on a non-finite J", exit 1."""
+    population = tmp_path / "P"
+    argv = ["train", "--set", TINY[0], "--set", TINY[1], "--workers", "1"]
+    assert main([*argv[:5], "--episodes", "3", "--resume", "--out", str(population)]) == 2
+    capsys.readouterr()
+    assert main([*argv, "--episodes", "2", "--seeds", "0:2", "--out", str(population)]) == 0
+    member = ["train", "--episodes", "3", "--resume", "--out", str(population / "seed-0")]
+    assert main(member) == 0
+    resume = [*argv, "--episodes", "3", "--seeds", "0:2", "--resume", "--out", str(population)]
+    assert main(resume) == 0, capsys.readouterr().err
+    summary = json.loads(
+        json.dumps(__import__("pandas").read_csv(population / "population.csv").to_dict("list"))
+    )
+    assert summary["episodes"] == [3, 3] and summary["stop"] == ["completed", "completed"]
+    for seed in (0, 1):
+        assert torch.equal(_theta(population / f"seed-{seed}"), _single(seed, 3))
+
+
+def test_a_killed_worker_is_one_line_and_resume_catches_its_members_up(
+    tmp_path, monkeypatch, capsys
+):
+    """C5: `kill -9` of one worker was a RuntimeError traceback; W1: with checkpoint-every > 1
+    its members were then frozen behind the others on --resume."""
+    import os
+    import signal
+
+    import lqrl.train.trainer as trainer_module
+
+    marker, real, calls = tmp_path / "killed", trainer_module.row_gradients, []
+
+    def dying(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:  # the third update of the first worker to get there
+            try:
+                os.close(os.open(marker, os.O_CREAT | os.O_EXCL))
+            except FileExistsError:
+                pass
+            else:
+                os.kill(os.getpid(), signal.SIGKILL)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(trainer_module, "row_gradients", dying)
+    population = tmp_path / "P"
+    argv = ["train", "--set", TINY[0], "--set", TINY[1], "--episodes", "4", "--seeds", "0:2"]
+    argv += ["--workers", "2", "--out", str(population)]
+    _refused([*argv, "--checkpoint-every", "2"], capsys, "died (killed by SIGKILL)", "--resume")
+    monkeypatch.setattr(trainer_module, "row_gradients", real)
+    episodes = sorted(
+        torch.load(population / f"seed-{s}" / "agent.pt", weights_only=True)["episode"]
+        for s in (0, 1)
+    )
+    assert episodes[0] == 2 and episodes[1] >= 2  # the killed one at its last checkpoint
+    assert main([*argv, "--resume"]) == 0, capsys.readouterr().err
+    for seed in (0, 1):
+        assert torch.equal(_theta(population / f"seed-{seed}"), _single(seed, 4))
+
+
+# Hangs and unbounded resources ----------------------------------------------------------
+
+
+def test_a_population_past_memory_is_refused_before_its_members_are_built(
+    tmp_path, monkeypatch, capsys
+):
+    """H6: `train --seeds 0:65536` built every member (32 s, 1.7 GB) before refusing."""
+    from lqrl.experiment import Experiment
+
+    def no_policy(*args, **kwargs):
+        raise AssertionError("a member was built")
+
+    monkeypatch.setattr(Experiment, "policy", no_policy)
+    argv = ["train", "--seeds", "0:65536", "--out", str(tmp_path / "P")]
+    _refused(argv, capsys, "a rollout of 2,097,152 episodes", "GiB")
+    assert not (tmp_path / "P").exists()
+
+
+# Tracebacks -----------------------------------------------------------------------------
+
+
+def test_a_worker_that_cannot_write_is_one_line(tmp_path, monkeypatch, capsys):
+    """C4: a population into an --out it may not write: the worker's PermissionError
+    traceback (as root, whom permissions do not stop, the refusal is forced)."""
+    real = Path.mkdir
+
+    def refused(self, *args, **kwargs):
+        if self.name.startswith("seed-"):
+            raise PermissionError(13, "Permission denied", str(self))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "mkdir", refused)
+    population = tmp_path / "P"
+    argv = ["train", "--episodes", "1", "--set", TINY[0], "--set", TINY[1], "--seeds", "0:2"]
+    _refused([*argv, "--workers", "2", "--out", str(population)], capsys, "Permission denied")
+
+
+# Experience -----------------------------------------------------------------------------
+
+
+def test_sigterm_is_143_in_one_line_and_leaves_no_stage(tmp_path):
+    """U3: SIGTERM exited 143 silently and left a `.lqrl-*.tmp` stage behind."""
+    import signal
+    import subprocess
+    import time
+
+    out = tmp_path / "sim"
+    argv = ["simulate", "--controller", "lqr", "--duration", "1", "--fps", "5", "--out", str(out)]
+    # The video is slow enough to be under way when the signal comes.
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lqrl", *argv], stderr=subprocess.PIPE, text=True
+    )
+    deadline = time.monotonic() + 60
+    while not any(p.name.startswith(".lqrl-") for p in out.glob(".lqrl-*/*")):
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert err.count("\n") == 1 and "terminated; earlier results are as they were" in err, err
+    assert not out.exists()

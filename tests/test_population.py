@@ -18,7 +18,7 @@ import torch
 from lqrl.agents import load_agent, load_checkpoint
 from lqrl.cli import main
 from lqrl.config import Config, apply_overrides
-from lqrl.errors import InputError
+from lqrl.errors import Fault, InputError
 from lqrl.train import StopReason, parse_seeds, train, train_population
 from lqrl.train import trainer as trainer_module
 from lqrl.train.lockstep import run_in_lockstep, usable_cpus
@@ -283,7 +283,7 @@ def _bad_input() -> None:
     [
         (_bad_input, InputError, r"^a bad thing, in one line$"),
         (_boom, RuntimeError, "(?s)the worker training seeds 2:.*ValueError: boom"),
-        (lambda: os._exit(3), RuntimeError, r"seeds 2 died \(exit code 3\)"),
+        (lambda: os._exit(3), Fault, r"seeds 2 died \(exit code 3\); every member keeps"),
     ],
 )
 def test_a_failing_worker_stops_the_others_and_its_error_is_raised(

@@ -12,9 +12,15 @@ one process running them all would:
   by `on_step`, stops every running task at its next step, where `step` raises
   KeyboardInterrupt in the task for the task's own handling (the trainer writes its members'
   last complete episode and returns), and the caller gets every task's result.
-- A task that raises stops the others the same way, and its error is raised in the caller (an
-  `InputError` as itself, anything else as a RuntimeError carrying the worker's traceback); a
-  worker that dies does the same. A worker whose caller has died stops at its next step.
+- A task that raises stops the others the same way, and its error is raised in the caller: an
+  error a user can act on (`lqrl.errors.user_message`: bad input, a path that cannot be
+  written, memory) as an `InputError` of its one line, anything else as a RuntimeError carrying
+  the worker's traceback; a worker that dies (killed, out of memory) does the same, as a
+  `lqrl.errors.Fault` naming how it ended. A worker whose caller has died stops at its next
+  step.
+- SIGTERM reaches the caller as Ctrl-C does where a SIGTERM handler is installed (the CLI's):
+  the workers ignore it and stop at their next step, and the caller's handler is called once
+  they have.
 
 A worker computes on one intra-op thread (`_work`).
 
@@ -38,7 +44,7 @@ from typing import Any
 
 import torch
 
-from lqrl.errors import InputError
+from lqrl.errors import Fault, InputError, signal_name, user_message
 
 __all__ = ["Step", "can_fork", "run_in_lockstep", "usable_cpus"]
 
@@ -91,7 +97,7 @@ def run_in_lockstep(
         if worker.error is not None:
             raise worker.error
     if any(worker.interrupted for worker in workers):
-        raise KeyboardInterrupt
+        interrupted.reraise()
     return [worker.result for worker in workers]
 
 
@@ -118,8 +124,9 @@ class _Worker:
         except (EOFError, OSError):
             self.process.join()
             self.running = False
-            self.error = RuntimeError(
-                f"the worker training {self.name} died (exit code {self.process.exitcode})"
+            self.error = Fault(
+                f"the worker training {self.name} died ({signal_name(self.process.exitcode)}); "
+                "every member keeps its last checkpoint: continue with --resume"
             )
             return
         kind, *rest = message
@@ -156,14 +163,14 @@ class _Worker:
 def _advance(
     workers: list[_Worker],
     on_step: Callable[[Hashable, list[Any]], None],
-    interrupted: threading.Event,
+    interrupted: _Interrupts,
 ) -> None:
     """Step the workers together until every one has ended or one has failed."""
     while True:
         pending = [w for w in workers if w.running and not w.waiting]
         while pending:
             if interrupted.is_set():
-                raise KeyboardInterrupt
+                interrupted.reraise()
             ready = wait([w.conn for w in pending], timeout=0.2)
             for worker in pending:
                 if worker.conn in ready:
@@ -182,19 +189,46 @@ def _advance(
             worker.reply(_GO)
 
 
+class _Interrupts:
+    """Ctrl-C and SIGTERM while the workers run, kept as an event (`is_set`) so that neither
+    lands inside a read from a worker's pipe; `reraise` raises what the signal's handler
+    raises (KeyboardInterrupt for Ctrl-C)."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signum: int | None = None
+        self.handlers: dict[int, Any] = {}
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def note(self, signum: int, frame: Any) -> None:
+        self.signum = self.signum or signum
+        self.event.set()
+
+    def reraise(self) -> None:
+        handler = self.handlers.get(self.signum or signal.SIGINT)
+        if self.signum == signal.SIGTERM and callable(handler):
+            handler(signal.SIGTERM, None)
+        raise KeyboardInterrupt
+
+
 @contextmanager
-def _interrupts() -> Iterator[threading.Event]:
-    """Ctrl-C as an event while the block runs (in the main thread; elsewhere none arrives),
-    so that it never lands inside a read from a worker's pipe."""
-    event = threading.Event()
+def _interrupts() -> Iterator[_Interrupts]:
+    """Ctrl-C, and SIGTERM where a Python handler takes it, as an event while the block runs
+    (in the main thread; elsewhere none arrives)."""
+    state = _Interrupts()
     if threading.current_thread() is not threading.main_thread():
-        yield event
+        yield state
         return
-    previous = signal.signal(signal.SIGINT, lambda *_: event.set())
+    state.handlers[signal.SIGINT] = signal.signal(signal.SIGINT, state.note)
+    if callable(signal.getsignal(signal.SIGTERM)):
+        state.handlers[signal.SIGTERM] = signal.signal(signal.SIGTERM, state.note)
     try:
-        yield event
+        yield state
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for signum, handler in state.handlers.items():
+            signal.signal(signum, handler)
 
 
 def _work(conn: Connection, task: Callable[[Step], Any], ours: list[Connection]) -> None:
@@ -204,6 +238,7 @@ def _work(conn: Connection, task: Callable[[Step], Any], ours: list[Connection])
     for end in ours:
         end.close()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # OpenMP's threads do not survive a fork: a parallel region would wait for them forever
     # (torch's DataLoader workers do the same). One thread is also the CLI's setting.
     torch.set_num_threads(1)
@@ -221,10 +256,12 @@ def _work(conn: Connection, task: Callable[[Step], Any], ours: list[Connection])
         message: tuple[Any, ...] = ("done", task(step))
     except KeyboardInterrupt:
         message = ("interrupted",)
-    except InputError as err:
-        message = ("error", True, str(err))
-    except BaseException:
-        message = ("error", False, traceback.format_exc())
+    except BaseException as err:
+        text = user_message(err)
+        if text is None:
+            message = ("error", False, traceback.format_exc())
+        else:
+            message = ("error", True, text)
     try:
         conn.send(message)
     except OSError:

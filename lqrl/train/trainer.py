@@ -32,17 +32,18 @@ import copy
 import math
 import subprocess
 import time
-from collections.abc import Callable, Hashable, Iterator, Sequence
+from collections.abc import Callable, Hashable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from functools import partial
 from itertools import pairwise
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import pandas as pd
 import torch
+from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 from tqdm import tqdm
 
@@ -58,10 +59,11 @@ from lqrl.agents import (
 )
 from lqrl.config import Config, GradMethod, update_config
 from lqrl.envs import rollout
-from lqrl.errors import InputError
+from lqrl.errors import InputError, shorten
 from lqrl.experiment import Experiment
 from lqrl.files import KNOWN_FILES, RunFolder, open_run, write_together
-from lqrl.limits import MAX_SEEDS, check_rollout
+from lqrl.inputs import read_csv, validate
+from lqrl.limits import FILE_BYTES, MAX_SEEDS, check_rollout
 from lqrl.policies import LearnedPolicy, QuantumPolicy, RowBatched
 from lqrl.quantum import DiffMethod
 from lqrl.quantum.shots import Shots
@@ -76,9 +78,11 @@ __all__ = [
     "PopulationResult",
     "StopReason",
     "TrainResult",
+    "check_population",
     "evaluate_policy",
     "member_folder",
     "parse_seeds",
+    "read_summary",
     "resolve_workers",
     "train",
     "train_population",
@@ -146,17 +150,23 @@ def parse_seeds(text: str) -> list[int]:
     try:
         if ":" in text:
             low, high = (int(part) for part in text.split(":"))
-            seeds = list(range(low, high)) if high - low <= MAX_SEEDS else []
-            if high - low > MAX_SEEDS:
-                raise InputError(f"--seeds {text}: at most {MAX_SEEDS} seeds")
+            count = high - low
         else:
-            seeds = [int(part) for part in text.split(",")]
+            parts = text.split(",")
+            count = len(parts)
+            if count <= MAX_SEEDS:
+                seeds = [int(part) for part in parts]
     except ValueError:
-        raise InputError(f"--seeds: expected {allowed}, got {text!r}") from None
+        raise InputError(f"--seeds: expected {allowed}, got {shorten(text)!r}") from None
+    if count > MAX_SEEDS:
+        raise InputError(
+            f"--seeds {shorten(text)}: {count:,} seeds, more than the {MAX_SEEDS:,} a "
+            "population may have"
+        )
+    if ":" in text:
+        seeds = list(range(low, high))
     if not seeds:
         raise InputError(f"--seeds {text}: no seeds (A:B needs B > A)")
-    if len(seeds) > MAX_SEEDS:
-        raise InputError(f"--seeds: at most {MAX_SEEDS} seeds, got {len(seeds)}")
     if min(seeds) < 0 or max(seeds) > 2**63 - 1:
         raise InputError(f"--seeds {text}: seeds lie in [0, 2^63 - 1]")
     if len(set(seeds)) != len(seeds):
@@ -283,6 +293,25 @@ def _refuse(cfg: Config, population: bool) -> None:
         )
 
 
+def check_population(cfg: Config, members: int, experiment: Experiment | None = None) -> None:
+    """Refuse (`InputError`, `lqrl.limits.check_rollout`) a population of `members` whose
+    update's rollout (every member's batch, with fd's perturbed rows) would not fit in memory,
+    before anything of it is built; `experiment` is `cfg`'s where built already."""
+    tc = cfg.train
+    experiment = experiment or Experiment(cfg)
+    rows = 1
+    if tc.grad == GradMethod.FD:
+        if tc.fd_mode == "central":
+            template = experiment.policy(
+                DiffMethod.AUTOGRAD, DTYPES[tc.dtype], torch.Generator().manual_seed(0)
+            )
+            rows += 2 * template.n_params
+        else:
+            rows += 2 * tc.spsa_samples
+    grad = tc.grad != GradMethod.FD
+    check_rollout(tc.batch * rows * members, experiment.training.steps, grad=grad)
+
+
 class _Training:
     """A run's state: the members, their parameter rows theta [P, n] and one optimiser over
     them (element-wise, so each row steps as its own optimiser would), the shared experiment."""
@@ -303,6 +332,8 @@ class _Training:
             None if tc.region is None else self.experiment.condition(tc.region.a_max, "continuous")
         )
         circuit = DiffMethod(tc.grad.value) if tc.grad != GradMethod.FD else DiffMethod.AUTOGRAD
+        # Sized before any member is built: 65,536 members take a minute to build.
+        check_population(cfg, 1 if seeds is None else len(seeds), self.experiment)
         self.members: list[_Member] = []
         thetas = []
         for seed in [tc.seed] if seeds is None else seeds:
@@ -317,12 +348,6 @@ class _Training:
         if cfg.execution.shots is not None and isinstance(self.policy, QuantumPolicy):
             # Drawn per update (`reseed_shots`); a policy loaded later is the exact circuit's.
             self.shots = self.policy.vqc.shots = Shots(cfg.execution.shots)
-        rows = 1
-        if tc.grad == GradMethod.FD:
-            rows += 2 * (self.policy.n_params if tc.fd_mode == "central" else tc.spsa_samples)
-        check_rollout(
-            tc.batch * rows * len(self.members), self.episodes.steps, grad=tc.grad != GradMethod.FD
-        )
         # A batch that does not tile the recordings surfaces here, before anything is written;
         # a throwaway generator keeps the run's draws.
         try:
@@ -367,8 +392,8 @@ class _Training:
         return {"state": state, "param_groups": [group]}
 
     def load_member_optimizers(self, states: list[dict[str, Any]], path: Path) -> None:
-        """The flat state from each member's single-run state dict (members behind the others
-        keep theirs, frozen, `run`)."""
+        """The flat state from each member's single-run state dict (members ahead of the
+        others keep theirs, frozen until the others reach them, `run`)."""
         live = [(k, st) for k, st in enumerate(states) if st.get("state")]
         if not live:
             return
@@ -381,8 +406,10 @@ class _Training:
                     parts = [st["state"][j][key].reshape(-1) for j in sorted(st["state"])]
                     rows[k] = torch.cat(parts).to(rows)
                 flat[key] = rows
-            steps = [st["state"][0]["step"] for k, st in live if self.members[k].done == self.start]
-            flat["step"] = (steps or [live[0][1]["state"][0]["step"]])[0].clone()
+            # One step count for all rows: that of the members the run continues with (those
+            # ahead take it up when the others reach them).
+            saved = live[0][1]["state"][0]["step"]
+            flat["step"] = torch.tensor(float(self.start), dtype=saved.dtype)
             group = {**states[live[0][0]]["param_groups"][0], "params": [0]}
             self.optimizer.load_state_dict({"state": {0: flat}, "param_groups": [group]})
         except (ValueError, KeyError, TypeError, RuntimeError, IndexError) as err:
@@ -390,10 +417,11 @@ class _Training:
 
     # -- resume
 
-    def resume(self, paths: Sequence[Path]) -> None:
+    def resume(self, paths: Sequence[Path], stopped: Mapping[int, int] | None = None) -> None:
         """Continue from each member's checkpoint (`paths` in member order): the same config
-        (train.episodes may grow). Members behind the others (stopped on a non-finite value)
-        stay where they stopped."""
+        (train.episodes may grow). A member that `stopped` (seed -> episode: the population's
+        summary) records as stopped on a non-finite value at the episode its checkpoint holds
+        stays there; members behind the others catch up."""
         states = []
         thetas = self.theta.detach().clone()
         for k, (member, path) in enumerate(zip(self.members, paths, strict=True)):
@@ -420,14 +448,18 @@ class _Training:
             states.append(saved.optimizer)
         with torch.no_grad():
             self.theta.copy_(thetas)
-        self.start = max(m.done for m in self.members)
         for member in self.members:
-            if member.done < self.start:
+            if (stopped or {}).get(member.seed) == member.done:
                 member.stop = StopReason.NOT_FINITE
                 member.note = (
                     f"seed {member.seed} stopped at episode {member.done} (not finite) and "
                     "stays there"
                 )
+        # Members behind the others (one resumed on its own, a shard killed between
+        # checkpoints) train alone until they catch up: each member's numbers are its own, so
+        # this is the run they would have had.
+        going = [m.done for m in self.members if m.stop is None]
+        self.start = min(going) if going else max(m.done for m in self.members)
         self.load_member_optimizers(states, paths[0])
 
     # -- one update's inputs
@@ -541,9 +573,15 @@ class _Training:
         snapshot: dict[str, Any] | None = None
         try:
             for episode in range(self.start, tc.episodes):
-                active = [k for k, m in enumerate(members) if m.stop is None]
-                if not active:
+                if all(m.stop is not None for m in members):
                     break
+                # Members ahead of this episode (resumed further) wait for the others.
+                active = [k for k, m in enumerate(members) if m.stop is None and m.done == episode]
+                if not active:
+                    _advance_bar(bar, {})
+                    if on_episode is not None:
+                        on_episode(episode + 1, {})
+                    continue
                 live = [members[k] for k in active]
                 snapshot = {
                     "episode": episode,
@@ -590,6 +628,11 @@ class _Training:
                 full = torch.zeros_like(self.theta)
                 full[index] = torch.where(finite[:, None], grad, torch.zeros_like(grad))
                 self.theta.grad = full
+                # Every row stepping now is at this episode: its own run's step count (a member
+                # that caught up in another shard left this one's count behind).
+                step = self.optimizer.state.get(self.theta, {}).get("step")
+                if isinstance(step, Tensor):
+                    step.fill_(float(episode))
                 self.optimizer.step()
                 frozen = torch.ones(len(members), dtype=torch.bool, device=self.theta.device)
                 frozen[index[finite]] = False
@@ -975,7 +1018,7 @@ def train_population(
                     f"--out {out}: --resume continues the population's own seeds "
                     f"({_seed_list(held)}); --seeds asked for {_seed_list(entries)}"
                 )
-            session.resume([run.path / e / "agent.pt" for e in entries])
+            session.resume([run.path / e / "agent.pt" for e in entries], _stopped(run.path))
             if session.start == cfg.train.episodes:
                 result = finish(StopReason.COMPLETED, None)
                 note = f"the population is complete ({session.start} episodes); nothing to resume"
@@ -1001,6 +1044,17 @@ def train_population(
                 run.commit([*entries, *KNOWN_FILES["population"]])
 
         return finish(run_members(commit), run.path)
+
+
+def _stopped(folder: Path) -> dict[int, int]:
+    """seed -> episode of the members a population's summary records as stopped on a
+    non-finite value (none where the summary is missing or damaged: it is written again)."""
+    try:
+        summary = read_summary(folder / "population.csv")
+    except InputError:
+        return {}
+    rows = summary[summary["stop"] == StopReason.NOT_FINITE.value]
+    return dict(zip(rows["seed"].tolist(), rows["episodes"].tolist(), strict=True))
 
 
 def resolve_workers(workers: int | None, members: int, device: str = "cpu") -> int:
@@ -1073,6 +1127,37 @@ def summary_markdown(summary: pd.DataFrame) -> str:
         cells = [f"{v:.4g}" if isinstance(v, float) else str(v) for v in row]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+class _SummaryRow(BaseModel):
+    """One row of population.csv as `write_summary` writes it."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    seed: int = Field(ge=0, le=2**63 - 1)
+    episodes: int = Field(ge=0, le=10**9)
+    stop: Literal["completed", "interrupted", "not finite", "already done"]
+    J: float
+    rmse_z: float
+    return_: float = Field(alias="return")
+    collisions: int = Field(ge=0)
+    lqr_return: float
+
+
+def read_summary(path: Path) -> pd.DataFrame:
+    """population.csv, read through `lqrl.inputs` and validated row by row (`SUMMARY_COLUMNS`,
+    their types and ranges); a damaged file is an `InputError` naming it, row and field."""
+    frame = read_csv(path, "population summary", FILE_BYTES["csv"])
+    if tuple(frame.columns) != SUMMARY_COLUMNS:
+        raise InputError(
+            f"{path}: damaged population summary (columns {shorten(', '.join(frame.columns))}; "
+            f"expected {', '.join(SUMMARY_COLUMNS)})"
+        )
+    rows = [
+        validate(_SummaryRow, row, f"{path}: row {i + 1}").model_dump(by_alias=True)
+        for i, row in enumerate(frame.to_dict("records"))
+    ]
+    return pd.DataFrame(rows, columns=list(SUMMARY_COLUMNS))
 
 
 def write_summary(summary: pd.DataFrame, folder: Path) -> None:
