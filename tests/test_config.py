@@ -70,7 +70,7 @@ def test_bad_overrides_are_one_line(override: str, expected: str) -> None:
 
 
 def test_bad_files(tmp_path) -> None:
-    with pytest.raises(InputError, match="cannot read config"):
+    with pytest.raises(InputError, match=r"missing\.json: no such config"):
         load_config(tmp_path / "missing.json")
     broken = tmp_path / "broken.json"
     broken.write_text('{"plant": {"dt": 0.05,}\n}')

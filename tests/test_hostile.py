@@ -391,6 +391,28 @@ def test_a_killed_worker_is_one_line_and_resume_catches_its_members_up(
         assert torch.equal(_theta(population / f"seed-{seed}"), _single(seed, 4))
 
 
+@pytest.mark.parametrize(
+    "text",
+    [
+        '{"plant": {"dt": 0.05, "dt": 0.1}}',
+        '{"plant": {"dt": 0.05}, "plant": {"h": 2.0}}',
+    ],
+)
+def test_a_config_repeating_a_key_is_refused(text, tmp_path, capsys):
+    """W3: repeated keys in configs and their sections were accepted, the last winning."""
+    path = tmp_path / "cfg.json"
+    path.write_text(text)
+    _refused(["controllers", "--config", str(path)], capsys, "is given twice", "cfg.json")
+
+
+def test_a_set_value_repeating_a_key_or_nested_too_deep_is_refused(capsys):
+    """W3 and C1: the same in `--set` JSON values (and 100,000 brackets: RecursionError)."""
+    value = '{"dt": 0.05, "dt": 0.1}'
+    _refused(["controllers", "--set", f"plant={value}"], capsys, '"dt" is given twice')
+    deep = "[" * 100_000 + "]" * 100_000
+    _refused(["controllers", "--set", f"plant.dt={deep}"], capsys, "--set plant.dt: JSON nested")
+
+
 # Hangs and unbounded resources ----------------------------------------------------------
 
 

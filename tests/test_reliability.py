@@ -323,7 +323,7 @@ def test_a_raw_pickle_is_refused_without_a_warning(tmp_path):
     [
         (b"\xff\xfe\x00\x01binary", "not UTF-8 text"),
         (b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
-        (b" " * 1_000_001, "a config is at most 1,000,000 bytes"),
+        (b" " * 1_000_001, "more than the 1,000,000 a config may have"),
         (b'{"train": {"episodes": true}}', "train.episodes: Input should be a valid integer"),
         (b'{"train": {"episodes": "1"}}', "train.episodes: Input should be a valid integer"),
         (b'{"plant": {"dt": "0.1"}}', "plant.dt: Input should be a valid number"),

@@ -7,7 +7,6 @@ validation); all raise `InputError` with one line (`lqrl.config.validation`).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -16,11 +15,13 @@ from lqrl.config.overrides import apply_overrides
 from lqrl.config.schema import Config
 from lqrl.config.validation import validated
 from lqrl.errors import InputError, shorten
+from lqrl.inputs import parse_json, read_text
+from lqrl.limits import FILE_BYTES
 
 __all__ = ["MAX_CONFIG_BYTES", "config_from_dict", "load_config", "update_config", "upgrade"]
 
-MAX_CONFIG_BYTES = 1_000_000
-"""The largest config file read [bytes]; the embedded default is under 2 kB of JSON."""
+MAX_CONFIG_BYTES = FILE_BYTES["config"]
+"""The largest config file read [bytes]; the embedded default is under 3 kB of JSON."""
 
 
 def config_from_dict(data: Mapping[str, Any]) -> Config:
@@ -110,20 +111,7 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
     if path is not None:
         path = Path(path)
         name = shorten(str(path))
-        try:
-            if path.stat().st_size > MAX_CONFIG_BYTES:
-                raise InputError(f"{name}: a config is at most {MAX_CONFIG_BYTES:,} bytes of JSON")
-            text = path.read_bytes().decode("utf-8")
-        except OSError as err:
-            raise InputError(f"{name}: cannot read config ({err.strerror})") from None
-        except UnicodeDecodeError:
-            raise InputError(f"{name}: not a config (not UTF-8 text; a config is JSON)") from None
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise InputError(f"{name}: invalid JSON at line {err.lineno}: {err.msg}") from None
-        except RecursionError:
-            raise InputError(f"{name}: JSON nested too deeply for a config") from None
+        data = parse_json(read_text(path, "config", MAX_CONFIG_BYTES), name)
         if not isinstance(data, dict):
             raise InputError(f"{name}: a config is a JSON object, got {type(data).__name__}")
         data = dict(upgrade(data))

@@ -1,19 +1,21 @@
 """The `--set section.field=value` language of the command line.
 
-A value is parsed as JSON (numbers, booleans, null, lists, quoted strings) and taken as a plain
-string when it is not JSON, so `--set scenario.name=hard-brake` needs no quotes. Library code
+A value is parsed as JSON (numbers, booleans, null, lists, objects, quoted strings) and taken as
+a plain string when it is not JSON, so `--set scenario.name=hard-brake` needs no quotes; JSON
+that repeats a key or nests too deeply is refused (`lqrl.inputs.parse_json`), never taken as
+text. Library code
 never speaks this language: it changes configs with `lqrl.config.update_config`.
 """
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable
 from typing import Any
 
 from lqrl.config.schema import Config
 from lqrl.config.validation import validated
-from lqrl.errors import InputError
+from lqrl.errors import InputError, shorten
+from lqrl.inputs import NOT_JSON, parse_json_value
 
 __all__ = ["apply_overrides"]
 
@@ -22,11 +24,8 @@ def _parse(item: str) -> tuple[list[str], Any]:
     key, sep, raw = item.partition("=")
     if not sep or not key:
         raise InputError(f"--set {item!r}: expected section.field=value")
-    try:
-        value = json.loads(raw)
-    except json.JSONDecodeError:
-        value = raw
-    return key.split("."), value
+    value = parse_json_value(raw, f"--set {shorten(key)}")
+    return key.split("."), raw if value is NOT_JSON else value
 
 
 def apply_overrides(config: Config, overrides: Iterable[str]) -> Config:
