@@ -449,7 +449,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     def report(line: str) -> None:
         print(f"lqrl sweep: {line}", file=sys.stderr)
 
-    result = run_sweep(args.spec, args.out, address=args.address, report=report)
+    result = run_sweep(
+        args.spec, args.out, address=args.address, overwrite=args.overwrite, report=report
+    )
     print(markdown(result.spec, result.ranked), end="")
     print(f"ran {result.ran} trial(s), skipped {result.skipped} finished")
     return 0
@@ -936,6 +938,11 @@ def build_parser() -> argparse.ArgumentParser:
         "with this machine's CPUs, on loopback)",
     )
     sw.add_argument("--out", help="sweep folder (default: runs/sweeps/NAME); reruns skip finished")
+    sw.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the sweep of another spec --out holds (the trials both share are kept)",
+    )
     sw.set_defaults(func=_cmd_sweep)
 
     ver = sub.add_parser(

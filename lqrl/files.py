@@ -57,6 +57,7 @@ __all__ = [
     "check_outside",
     "open_run",
     "read_manifest",
+    "remove_run",
     "write_json",
     "write_together",
 ]
@@ -419,13 +420,20 @@ def _clear(out: Path, kind: str) -> None:
 
 @contextlib.contextmanager
 def open_run(
-    out: str | Path, kind: str, *, overwrite: bool = False, resume: bool = False
+    out: str | Path,
+    kind: str,
+    *,
+    overwrite: bool = False,
+    resume: bool = False,
+    extend: bool = False,
 ) -> Iterator[RunFolder]:
     """Open the run folder `out` for a run of `kind`, creating it when missing, locked against
     other lqrl commands until the block ends (see the module docstring for what is refused).
 
     `overwrite`: a run of the same kind may be replaced (through `RunFolder.staged`, once the
-    new one is complete); `resume`: the folder must hold a run of this kind, to be continued.
+    new one is complete); `resume`: the folder must hold a run of this kind, to be continued;
+    `extend`: the folder may be empty or hold a run of this kind, which the run continues in
+    place (a sweep, which decides itself what `overwrite` means to it).
     On failure, of a folder this call created it removes what the run wrote and the folders it
     created while empty, unless a run was committed in it.
     """
@@ -460,9 +468,9 @@ def open_run(
             found, entries = _what_it_holds(out)
         except InputError as err:
             raise InputError(f"{label}: {err}; choose another --out") from None
-        _check(label, kind, found, overwrite=overwrite, resume=resume)
+        _check(label, kind, found, overwrite=overwrite or extend, resume=resume)
         run = RunFolder(out, kind, found, entries)
-        if found == kind and overwrite:
+        if found == kind and overwrite and not extend:
             run.replaceable()
         # Under the lock, in a folder known to be lqrl's, no live writer owns these: they are a
         # killed process's leftovers.
@@ -481,6 +489,18 @@ def open_run(
                     folder.rmdir()
                 except OSError:
                     break
+
+
+def remove_run(folder: Path, kind: str) -> None:
+    """Remove the run folder `folder` of `kind` whole, once checked to hold nothing lqrl did not
+    write there (else an `InputError` naming what it holds)."""
+    foreign = _foreign(folder, kind)
+    if foreign is not None:
+        raise InputError(
+            f"{shorten(str(folder))}: holds {shorten(str(foreign))}, which lqrl did not write; "
+            "move it away to remove the run"
+        )
+    _remove(folder)
 
 
 def _check(label: str, kind: str, found: str | None, *, overwrite: bool, resume: bool) -> None:

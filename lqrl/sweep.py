@@ -6,15 +6,22 @@ of the listed values) or a `random` search (`samples` draws from uniform, log-un
 distributions, seeded) -- and the `seeds` of every trial's population. Each trial is one
 population run (`lqrl.train.train_population`): every seed of one configuration, batched.
 
-Every trial is built and validated before Ray starts, so an unknown field, an empty grid or a
-value out of range is one line and exit code 2 with nothing started. Trials run as Ray tasks
-(one CPU each) on a local Ray started with this machine's CPUs on the loopback interface, or on
-the cluster `address` names (its nodes need lqrl installed and --out on storage they all see).
-A trial's folder is named by a hash of its resolved config and seeds: a finished trial is
-skipped on rerun, an interrupted one resumed; Ctrl-C cancels the running tasks, which keep their
-last checkpoints. The results: sweep.csv (one row per trial and seed), sweep.md (per
-configuration the interquartile mean of each figure with its 95% bootstrap interval, ranked by
-`metric`) and sweep.png.
+The spec is read through `lqrl.inputs` (bounded, no repeated keys) and validated; the trials
+are counted (at most `lqrl.limits.MAX_TRIALS`) before any is built, then every trial is built,
+validated and sized (its population's rollout must fit in memory) before Ray starts, so an
+unknown field, an empty grid, a value out of range or a trial too large is one line and exit
+code 2 with nothing started. `train.seed` is not swept: every trial trains each of `seeds`.
+Trials run as Ray tasks (one CPU each) on a local Ray started with this machine's CPUs on the
+loopback interface (whatever RAY_ADDRESS says), or on the cluster `address` names (its nodes
+need lqrl installed and --out on storage they all see). A trial's folder is named by a hash of
+its resolved config and seeds: a finished trial is skipped on rerun, an interrupted one resumed;
+a folder holding another spec's sweep is replaced only with `overwrite`, reusing the trials
+the two share. Ctrl-C or SIGTERM cancels the running tasks, which keep their last checkpoints;
+a Ray that cannot be started or joined, or a task's error, is one line; a local Ray's processes
+are gone when the sweep ends, however it ends (`_RayWatch`, SIGKILL included). The results:
+sweep.csv (one row per trial and seed), sweep.md (per configuration the interquartile mean of
+each figure with its 95% bootstrap interval, ranked by `metric`), sweep.png and sweep.json (the
+spec).
 """
 
 from __future__ import annotations
@@ -25,6 +32,8 @@ import json
 import math
 import os
 import re
+import subprocess
+import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,18 +44,19 @@ import pandas as pd
 from pydantic import (
     BaseModel,
     ConfigDict,
+    Discriminator,
     Field,
-    StrictFloat,
     StrictInt,
     StrictStr,
-    ValidationError,
+    Tag,
     model_validator,
 )
 
 from lqrl.config import Config, load_config, update_config
-from lqrl.config.validation import format_validation_error
-from lqrl.errors import InputError, shorten
-from lqrl.files import KNOWN_FILES, open_run, write_together
+from lqrl.errors import Fault, InputError, shorten, user_message
+from lqrl.files import KNOWN_FILES, TRIAL, RunFolder, open_run, remove_run, write_together
+from lqrl.inputs import read_json
+from lqrl.limits import FILE_BYTES, MAX_TRIALS
 from lqrl.results.statistics import interval_text, iqm_columns
 
 __all__ = [
@@ -67,36 +77,74 @@ LOWER_IS_BETTER = {"rmse_z": True, "return": False, "collisions": True, "J": Fal
 TRIALS = "trials"
 """The folder of a sweep's trials, each a population folder."""
 
+SEED = "train.seed"
+"""The field a sweep never varies: each member of a trial's population has its own."""
+
+FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 class Uniform(_Strict):
-    """A float drawn uniformly from [low, high]."""
+    """A float drawn uniformly from [low, high] (low < high)."""
 
-    uniform: tuple[StrictFloat, StrictFloat]
+    uniform: tuple[FiniteFloat, FiniteFloat]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Uniform:
+        if not self.uniform[0] < self.uniform[1]:
+            raise ValueError(f"uniform: expected [low, high] with low < high, got {self.uniform}")
+        return self
 
 
 class LogUniform(_Strict):
-    """A float whose logarithm is uniform over [log low, log high] (low > 0)."""
+    """A float whose logarithm is uniform over [log low, log high] (0 < low < high)."""
 
-    log_uniform: tuple[Annotated[StrictFloat, Field(gt=0)], Annotated[StrictFloat, Field(gt=0)]]
+    log_uniform: tuple[FiniteFloat, FiniteFloat]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> LogUniform:
+        low, high = self.log_uniform
+        if not 0 < low < high:
+            raise ValueError(
+                f"log_uniform: expected [low, high] with 0 < low < high, got {self.log_uniform}"
+            )
+        return self
 
 
 class Choice(_Strict):
     """One of the listed values, each as likely."""
 
-    choice: list[Any] = Field(min_length=1)
+    choice: list[Any] = Field(min_length=1, max_length=MAX_TRIALS)
 
 
-Distribution = Uniform | LogUniform | Choice
+KINDS = ("uniform", "log_uniform", "choice")
+
+
+def _kind(value: Any) -> str | None:
+    if isinstance(value, dict):
+        return next((kind for kind in KINDS if kind in value), None)
+    return None
+
+
+Distribution = Annotated[
+    Annotated[Uniform, Tag("uniform")]
+    | Annotated[LogUniform, Tag("log_uniform")]
+    | Annotated[Choice, Tag("choice")],
+    Discriminator(
+        _kind,
+        custom_error_type="distribution",
+        custom_error_message=f"expected one of {{{', '.join(KINDS)}: ...}}",
+    ),
+]
 
 
 class RandomSearch(_Strict):
     """`samples` configurations, each field drawn from its distribution (seeded)."""
 
-    samples: StrictInt = Field(ge=1, le=10_000)
+    samples: StrictInt = Field(ge=1, le=MAX_TRIALS)
     seed: StrictInt = Field(0, ge=0, le=2**63 - 1)
     space: dict[str, Distribution] = Field(min_length=1)
 
@@ -108,7 +156,7 @@ class SweepSpec(_Strict):
     description: StrictStr = ""
     config: StrictStr | None = None
     set: list[StrictStr] = Field(default_factory=list)
-    grid: dict[str, list[Any]] | None = None
+    grid: dict[str, list[Any]] | None = Field(None, max_length=64)
     random: RandomSearch | None = None
     seeds: StrictStr = "0:8"
     metric: Literal["rmse_z", "return", "collisions", "J"] = "rmse_z"
@@ -118,9 +166,26 @@ class SweepSpec(_Strict):
     def _one_search(self) -> SweepSpec:
         if (self.grid is None) == (self.random is None):
             raise ValueError("give a grid or a random search, one of them")
+        fields = list(self.grid) if self.grid is not None else list(self.random.space)  # type: ignore[union-attr]
+        if self.grid is not None and not self.grid:
+            raise ValueError("grid: no fields to vary (a grid names at least one field)")
         for name, values in (self.grid or {}).items():
             if not values:
                 raise ValueError(f"grid.{name}: an empty list of values")
+        seeded = [n for n in fields if n == SEED] + [i for i in self.set if i.startswith(SEED)]
+        if seeded:
+            raise ValueError(
+                f"{seeded[0]}: a sweep does not vary {SEED}; every trial trains each of its "
+                "`seeds` (give them there)"
+            )
+        if self.grid is not None:
+            count = math.prod(len(values) for values in self.grid.values())
+            if count > MAX_TRIALS:
+                shape = " x ".join(str(len(values)) for values in self.grid.values())
+                raise ValueError(
+                    f"grid: {shape} = {count:,} trials, more than the {MAX_TRIALS:,} a sweep "
+                    "may have"
+                )
         return self
 
 
@@ -156,22 +221,11 @@ def _text(value: Any) -> str:
 
 
 def load_spec(path: str | Path) -> tuple[SweepSpec, Path]:
-    """The spec at `path` and the folder its relative paths are taken from; bad JSON or a bad
-    field is an `InputError` of one line."""
+    """The spec at `path` (`lqrl.inputs`: a regular file, bounded, no repeated keys, validated)
+    and the folder its relative paths are taken from; anything wrong is an `InputError` of
+    one line."""
     path = Path(path)
-    label = shorten(str(path))
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{label}: no such sweep spec") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise InputError(f"{label}: cannot read ({err})") from None
-    except json.JSONDecodeError as err:
-        raise InputError(f"{label}: not JSON ({err.msg}, line {err.lineno})") from None
-    try:
-        return SweepSpec.model_validate(data), path.parent
-    except ValidationError as err:
-        raise InputError(f"{label}: {format_validation_error(err)}") from None
+    return read_json(path, "sweep spec", FILE_BYTES["json"], SweepSpec), path.parent
 
 
 def _nested(values: Mapping[str, Any]) -> dict[str, Any]:
@@ -198,9 +252,11 @@ def _draw(distribution: Distribution, rng: np.random.Generator) -> Any:
 
 
 def plan(spec: SweepSpec, root: Path, label: str = "sweep") -> list[Trial]:
-    """Every trial of the spec, each config validated (an `InputError` names the trial's
-    field and what is allowed); `root` resolves the spec's relative `config`."""
+    """Every trial of the spec, each config validated and its population sized (an
+    `InputError` names the trial's field and what is allowed, or the memory its rollout would
+    need); `root` resolves the spec's relative `config`."""
     from lqrl.train import parse_seeds
+    from lqrl.train.trainer import check_population
 
     base_path = None if spec.config is None else root / spec.config
     base = load_config(base_path, spec.set)
@@ -226,6 +282,10 @@ def plan(spec: SweepSpec, root: Path, label: str = "sweep") -> list[Trial]:
         key = hashlib.sha256(digest.encode()).hexdigest()[:12]
         if key in keys:
             raise InputError(f"{label}: trial {shown} repeats another trial's config")
+        try:
+            check_population(cfg, len(seeds))
+        except InputError as err:
+            raise InputError(f"{label}: trial {shown}: {err}") from None
         keys.add(key)
         trials.append(Trial(values, cfg, seeds, key))
     return trials
@@ -233,14 +293,17 @@ def plan(spec: SweepSpec, root: Path, label: str = "sweep") -> list[Trial]:
 
 def finished(folder: Path, trial: Trial) -> bool:
     """Whether `folder` holds the trial's complete population: its summary written, every
-    member at train.episodes or stopped where its J or gradient was not finite."""
-    summary = folder / "population.csv"
-    if not summary.is_file():
+    member at train.episodes or stopped where its J or gradient was not finite. A damaged
+    summary is an `InputError` naming it (`lqrl.train.trainer.read_summary`)."""
+    from lqrl.train.trainer import read_summary
+
+    path = folder / "population.csv"
+    if not path.exists():
         return False
     try:
-        table = pd.read_csv(summary)
-    except (OSError, ValueError):
-        return False
+        table = read_summary(path)
+    except InputError as err:
+        raise InputError(f"{err}; remove the trial's folder {folder} to train it again") from None
     done = (table["episodes"] == trial.config.train.episodes) | (table["stop"] == "not finite")
     return sorted(table["seed"].tolist()) == sorted(trial.seeds) and bool(done.all())
 
@@ -265,53 +328,180 @@ LOOPBACK = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 """Ray's switch for a single-node Ray whose servers listen on 127.0.0.1 only: set to 0 for the
 local Ray (read by Ray's processes from the environment, by this one from its constants)."""
 
+ADDRESS = re.compile(r"auto|ray://([^\s:/]+):(\d{1,5})")
+"""`--address`: auto, or ray://HOST:PORT (PORT in 1..65535)."""
 
 _BEFORE: dict[str, Any] = {}
-"""This process's Ray switch before a local sweep set it (`_stop_ray` puts it back)."""
+"""This process's Ray settings before a local sweep changed them (`_stop_ray` puts them back)
+and the local Ray's watch."""
+
+_WATCH = r"""
+import os, select, sys
+import psutil
+driver, me, seen = psutil.Process(int(sys.argv[1])), os.getpid(), {}
+while True:
+    try:
+        for child in driver.children(recursive=True):
+            if child.pid != me:
+                seen.setdefault(child.pid, child)
+    except psutil.Error:
+        pass
+    ready, _, _ = select.select([sys.stdin], [], [], 0.25)
+    if ready and not os.read(sys.stdin.fileno(), 1):
+        break
+for process in list(seen.values()):
+    try:
+        family = [process, *process.children(recursive=True)]
+    except psutil.Error:
+        family = [process]
+    for member in family:
+        try:
+            if member.is_running():
+                member.kill()
+        except psutil.Error:
+            pass
+"""
+"""The local Ray's watch, a process of its own: it notes every process below the sweep's
+while the sweep runs and, once the sweep's end closes its stdin (SIGKILL included), kills
+those still running (Ray's agents otherwise linger a minute after their raylet)."""
+
+
+class _RayWatch:
+    """Starts `_WATCH` on this process; `stop` (or this process's death) ends it."""
+
+    def __init__(self) -> None:
+        self.process = subprocess.Popen(
+            [sys.executable, "-c", _WATCH, str(os.getpid())],
+            stdin=subprocess.PIPE,
+            start_new_session=True,  # a Ctrl-C to the terminal's group leaves it to clean up
+        )
+
+    def stop(self) -> None:
+        """Let the watch kill what outlived the local Ray's shutdown, and wait for it."""
+        assert self.process.stdin is not None
+        self.process.stdin.close()
+        try:
+            self.process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+
+
+def check_address(address: str | None) -> None:
+    """Refuse (`InputError`) an --address that is neither auto nor ray://HOST:PORT."""
+    if address is None:
+        return
+    match = ADDRESS.fullmatch(address)
+    port = match.group(2) if match is not None else None
+    if match is None or (port is not None and not 1 <= int(port) <= 65535):
+        raise InputError(
+            f"--address: expected auto or ray://HOST:PORT with PORT in 1..65535, got "
+            f"{shorten(address)!r}"
+        )
 
 
 def _start_ray(address: str | None) -> Any:
-    """Ray, started locally with this machine's CPUs on loopback (None) or joined to the
-    cluster at `address`."""
-    if address is None:
-        _BEFORE["environ"] = os.environ.get(LOOPBACK)
-        os.environ[LOOPBACK] = "0"
-    import ray
-    from ray._private import ray_constants
+    """Ray, started locally with this machine's CPUs on loopback (None; RAY_ADDRESS ignored),
+    watched so that its processes end with this one, or joined to the cluster at `address`.
+    A Ray that cannot be started or joined is a `Fault` of one line."""
+    import signal
+    import warnings
 
+    term = signal.getsignal(signal.SIGTERM)
     if address is None:
-        # Otherwise Ray resolves 127.0.0.1 to this host's outward address and listens on all
-        # interfaces: a sweep on one machine has nothing to serve to others.
-        _BEFORE["constant"] = ray_constants.ENABLE_RAY_CLUSTER
-        ray_constants.ENABLE_RAY_CLUSTER = False
-        ray.init(
-            num_cpus=os.cpu_count() or 1,
-            include_dashboard=False,
-            log_to_driver=False,
-            configure_logging=False,
-        )
-    else:
-        try:
-            ray.init(address=address, log_to_driver=False, configure_logging=False)
-        except (ConnectionError, RuntimeError, ValueError) as err:
-            raise InputError(f"--address {address}: cannot join the Ray cluster ({err})") from None
+        _BEFORE["environ"] = {name: os.environ.get(name) for name in (LOOPBACK, "RAY_ADDRESS")}
+        os.environ[LOOPBACK] = "0"
+        # A local sweep is local: RAY_ADDRESS would make ray.init join (or dial) a cluster.
+        os.environ.pop("RAY_ADDRESS", None)
+    try:
+        import ray
+        from ray._private import ray_constants
+
+        if address is None:
+            # Otherwise Ray resolves 127.0.0.1 to this host's outward address and listens on
+            # all interfaces: a sweep on one machine has nothing to serve to others.
+            _BEFORE["constant"] = ray_constants.ENABLE_RAY_CLUSTER
+            ray_constants.ENABLE_RAY_CLUSTER = False
+            _BEFORE["watch"] = _RayWatch()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # Ray's warnings are several lines; ours is one
+            if address is None:
+                ray.init(
+                    address="local",
+                    num_cpus=os.cpu_count() or 1,
+                    include_dashboard=False,
+                    log_to_driver=False,
+                    configure_logging=False,
+                )
+            else:
+                ray.init(address=address, log_to_driver=False, configure_logging=False)
+    except Exception as err:  # Ray raises whatever its start-up meets
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        if address is None:
+            _restore()
+            raise Fault(f"cannot start a local Ray ({shorten(reason, 160)})") from None
+        raise Fault(
+            f"--address {address}: cannot join the Ray cluster ({shorten(reason, 160)})"
+        ) from None
+    finally:
+        # Ray's core worker installs a SIGTERM handler that dumps its stacks and aborts: the
+        # command's own (SIGTERM as an interrupt) comes first.
+        signal.signal(signal.SIGTERM, term)
     return ray
 
 
-def _stop_ray(ray: Any, address: str | None) -> None:
-    """Shut a local Ray down and put the process's Ray switch back; a joined cluster stays."""
-    if address is not None:
-        return
-    ray.shutdown()
-    from ray._private import ray_constants
-
+def _restore() -> None:
+    """Put back what a local sweep changed in this process, and end the watch."""
     if "constant" in _BEFORE:
+        from ray._private import ray_constants
+
         ray_constants.ENABLE_RAY_CLUSTER = _BEFORE.pop("constant")
-    previous = _BEFORE.pop("environ", None)
-    if previous is None:
-        os.environ.pop(LOOPBACK, None)
-    else:
-        os.environ[LOOPBACK] = previous
+    for name, value in _BEFORE.pop("environ", {}).items():
+        if value is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = value
+    watch = _BEFORE.pop("watch", None)
+    if watch is not None:
+        watch.stop()
+
+
+def _stop_ray(ray: Any, address: str | None) -> None:
+    """Shut a local Ray down (its processes gone) and put the process's settings back; a
+    joined cluster stays."""
+    if address is not None:
+        ray.shutdown()  # this driver's connection, not the cluster
+        return
+    try:
+        ray.shutdown()
+    finally:
+        _restore()
+
+
+def _trial_error(ray: Any, err: Exception, trial: Trial) -> Exception:
+    """A trial's failure as one line (`lqrl.errors.user_message`: bad input, a path that
+    cannot be written, memory; `Fault`: its worker died), or a bug with its traceback."""
+    where = f"trial {trial.key} ({shorten(trial.label, 120)})"
+    cause = getattr(err, "cause", None)
+    message = user_message(cause) if isinstance(cause, BaseException) else None
+    if message is not None:
+        return InputError(f"{where}: {message}")
+    if isinstance(err, ray.exceptions.RayTaskError):
+        return RuntimeError(f"{where} failed:\n{err}")
+    reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+    return Fault(f"{where}: its Ray worker died ({shorten(reason, 160)}); rerun to resume it")
+
+
+def _earlier_spec(folder: Path) -> SweepSpec | None:
+    """The spec of the sweep `folder` holds (its sweep.json), if any; a damaged one is an
+    `InputError`."""
+    path = folder / "sweep.json"
+    if not path.exists():
+        return None
+    return read_json(path, "sweep's spec (sweep.json)", FILE_BYTES["json"], SweepSpec)
+
+
+def _document(spec: SweepSpec) -> str:
+    return spec.model_dump_json(indent=2) + "\n"
 
 
 def run_sweep(
@@ -319,71 +509,103 @@ def run_sweep(
     out: str | Path | None = None,
     *,
     address: str | None = None,
+    overwrite: bool = False,
     report: Callable[[str], None] | None = None,
 ) -> SweepResult:
     """Run the sweep of the spec at `spec_path` into `out` (default runs/sweeps/NAME): the
     trials not finished there, on Ray, then the tables and plot (module docstring).
     `address` joins an existing Ray cluster ("auto" or "ray://HOST:PORT"); None starts a
-    local one and shuts it down at the end. `report` receives one line per trial event."""
-    if address is not None and not re.fullmatch(r"auto|ray://[^\s:/]+:\d{1,5}", address):
-        raise InputError(f"--address: expected auto or ray://HOST:PORT, got {address!r}")
+    local one and shuts it down at the end. A folder holding the sweep of another spec is
+    refused unless `overwrite`: then the trials the two share are kept and the others removed
+    once this sweep is complete. `report` receives one line per trial event."""
+    check_address(address)
     spec, root = load_spec(spec_path)
     label = shorten(str(spec_path))
     trials = plan(spec, root, label)
     out = Path(out) if out is not None else Path("runs/sweeps") / spec.name
     say = report or (lambda line: None)
-    with open_run(out, "sweep", overwrite=True) as run:
+    with open_run(out, "sweep", overwrite=overwrite, extend=True) as run:
+        earlier = _earlier_spec(run.path) if run.found == "sweep" else None
+        replacing = earlier is not None and earlier != spec
+        if replacing and not overwrite:
+            raise InputError(
+                f"--out {shorten(str(out))}: holds the sweep of another spec ({earlier.name}); "  # type: ignore[union-attr]
+                "pass --overwrite to replace it (the trials the two share are kept), or choose "
+                "another --out"
+            )
         folders = {t.key: run.path / TRIALS / t.key for t in trials}
         todo = [t for t in trials if not finished(folders[t.key], t)]
         skipped = len(trials) - len(todo)
         for trial in trials:
             if trial not in todo:
                 say(f"skip {trial.key} ({trial.label}): finished")
-        (run.path / TRIALS).mkdir(exist_ok=True)
-        # Committed before any trial runs, so an interrupted first run keeps what it trained.
-        run.commit([TRIALS])
-        if todo:
-            ray = _start_ray(address)
-            try:
-                task = ray.remote(num_cpus=1, max_retries=0)(_train_trial)
-                pending = {
-                    task.remote(
-                        t.config.model_dump(mode="json"),
-                        t.seeds,
-                        str(folders[t.key]),
-                        spec.checkpoint_every,
-                    ): t
-                    for t in todo
-                }
-                try:
-                    while pending:
-                        done, _ = ray.wait(list(pending), num_returns=1)
-                        trial = pending.pop(done[0])
-                        try:
-                            ray.get(done[0])
-                        except ray.exceptions.RayTaskError as err:
-                            cause = err.cause if isinstance(err.cause, InputError) else err
-                            raise InputError(
-                                f"trial {trial.key} ({trial.label}): {cause}"
-                            ) from None
-                        say(f"done {trial.key} ({trial.label})")
-                except KeyboardInterrupt:
-                    for ref in pending:
-                        ray.cancel(ref)
-                    raise
-            finally:
+        ray = _start_ray(address) if todo else None
+        try:
+            (run.path / TRIALS).mkdir(exist_ok=True)
+            # Committed before any trial runs, so an interrupted first run keeps what it
+            # trained; the spec with it, unless it replaces another's (then at the end).
+            if not replacing:
+                write_together(run.path, {"sweep.json": _writer(_document(spec))})
+            run.commit([TRIALS, *([] if replacing else ["sweep.json"])])
+            if ray is not None:
+                _run_trials(ray, todo, folders, spec.checkpoint_every, say)
+        finally:
+            if ray is not None:
                 _stop_ray(ray, address)
         members = _members(trials, folders)
         ranked = rank(members, trials, spec.metric)
         _write(run.path, spec, members, ranked)
+        if replacing:
+            _drop_other_trials(run, set(folders))
         run.commit(KNOWN_FILES["sweep"])
     return SweepResult(spec, trials, len(todo), skipped, members, ranked)
 
 
+def _writer(text: str) -> Callable[[Path], None]:
+    return lambda path: path.write_text(text, encoding="utf-8")
+
+
+def _run_trials(
+    ray: Any,
+    todo: Sequence[Trial],
+    folders: Mapping[str, Path],
+    every: int,
+    say: Callable[[str], None],
+) -> None:
+    """The trials `todo` as Ray tasks until all are done; Ctrl-C or SIGTERM cancels them."""
+    task = ray.remote(num_cpus=1, max_retries=0)(_train_trial)
+    pending = {
+        task.remote(t.config.model_dump(mode="json"), t.seeds, str(folders[t.key]), every): t
+        for t in todo
+    }
+    try:
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            trial = pending.pop(done[0])
+            try:
+                ray.get(done[0])
+            except Exception as err:  # a task's error, or its worker's death
+                raise _trial_error(ray, err, trial) from None
+            say(f"done {trial.key} ({trial.label})")
+    finally:
+        for ref in pending:
+            ray.cancel(ref)
+
+
+def _drop_other_trials(run: RunFolder, keep: set[str]) -> None:
+    """Remove the trials of an earlier sweep that this one does not share (each checked to
+    hold nothing but its population)."""
+    for folder in sorted((run.path / TRIALS).iterdir()):
+        if TRIAL.fullmatch(folder.name) and folder.name not in keep:
+            remove_run(folder, "population")
+
+
 def _members(trials: Sequence[Trial], folders: Mapping[str, Path]) -> pd.DataFrame:
+    from lqrl.train.trainer import read_summary
+
     frames = []
     for trial in trials:
-        table = pd.read_csv(folders[trial.key] / "population.csv")
+        table = read_summary(folders[trial.key] / "population.csv")
         table.insert(0, "trial", trial.key)
         for i, (name, value) in enumerate(trial.values.items()):
             table.insert(1 + i, name, value if not isinstance(value, list) else json.dumps(value))
@@ -462,15 +684,14 @@ def _write(folder: Path, spec: SweepSpec, members: pd.DataFrame, ranked: pd.Data
     csv = members.to_csv(index=False)
     md = markdown(spec, ranked)
     fig = figure(spec, ranked)
-    document = spec.model_dump_json(indent=2) + "\n"
     try:
         write_together(
             folder,
             {
-                "sweep.csv": lambda path: path.write_text(csv, encoding="utf-8"),
-                "sweep.md": lambda path: path.write_text(md, encoding="utf-8"),
+                "sweep.csv": _writer(csv),
+                "sweep.md": _writer(md),
                 "sweep.png": lambda path: fig.savefig(path, dpi=100, format="png"),
-                "sweep.json": lambda path: path.write_text(document, encoding="utf-8"),
+                "sweep.json": _writer(_document(spec)),
             },
         )
     finally:

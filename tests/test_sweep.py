@@ -3,6 +3,11 @@ trials, and specs refused before Ray starts."""
 
 import json
 import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -141,7 +146,203 @@ def test_a_bad_spec_is_one_line_exit_2_before_ray_starts(
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("address", ["localhost", "ray://host", "http://h:1"])
+@pytest.mark.parametrize("address", ["localhost", "ray://host", "http://h:1", "ray://h:99999"])
 def test_a_bad_address_is_refused(tmp_path, capsys, address) -> None:
     assert main(["sweep", _spec(tmp_path), "--address", address]) == 2
     assert "--address: expected auto or ray://HOST:PORT" in capsys.readouterr().err
+
+
+def _search(distribution: dict) -> dict:
+    return {"grid": None, "random": {"samples": 1, "space": {"train.lr": distribution}}}
+
+
+def _no_ray(monkeypatch) -> None:
+    def no_ray(address):
+        raise AssertionError("Ray started")
+
+    monkeypatch.setattr(sweep_module, "_start_ray", no_ray)
+
+
+def _one_line(capsys, code: int, *expected: str) -> str:
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    for text in expected:
+        assert text in err, err
+    return err
+
+
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        # W2: train.seed is each member's own; a grid over it trained the same agents twice.
+        ({"grid": {"train.seed": [1, 2]}}, "train.seed: a sweep does not vary train.seed"),
+        (
+            {"grid": None, "random": {"samples": 2, "space": {"train.seed": {"choice": [1, 2]}}}},
+            "train.seed: a sweep does not vary",
+        ),
+        ({"set": [*TINY, "train.seed=3"]}, "a sweep does not vary train.seed"),
+        # C2: the error formatter's KeyError, and numpy's on low > high.
+        (
+            {
+                "grid": None,
+                "random": {"samples": 1, "space": {"train.lr": {"log_uniform": [0, 0.3]}}},
+            },
+            "0 < low < high",
+        ),
+        (
+            {
+                "grid": None,
+                "random": {"samples": 1, "space": {"train.lr": {"uniform": [0.3, 0.1]}}},
+            },
+            "low < high",
+        ),
+        (
+            {"grid": None, "random": {"samples": 1, "space": {"train.lr": {"normal": [0, 1]}}}},
+            "expected one of {uniform, log_uniform, choice",
+        ),
+        # U9: an empty grid ran one unnamed trial, exit 0.
+        ({"grid": {}}, "grid: no fields to vary"),
+        # H3: 8 fields x 10 values were built in memory, 10^8 trials.
+        (
+            {
+                "grid": {f"reward.w_{k}": [0.1 * i for i in range(10)] for k in "zvua"}
+                | {f"plant.{k}": [1.0 + i for i in range(10)] for k in ("d0", "h", "u_max")}
+                | {"train.lr": [0.01 * (i + 1) for i in range(10)]}
+            },
+            "10 x 10 x 10 x 10 x 10 x 10 x 10 x 10 = 100,000,000 trials, more than the 10,000",
+        ),
+        # H6 and U9: a trial whose population cannot fit in memory, refused before Ray.
+        ({"set": [*TINY, "train.batch=65536", "train.duration=600"], "seeds": "0:64"}, "GiB"),
+    ],
+)
+def test_a_spec_that_cannot_run_as_asked_is_one_line_before_ray(
+    tmp_path, capsys, monkeypatch, fields, message
+) -> None:
+    _no_ray(monkeypatch)
+    out = tmp_path / "out"
+    _one_line(capsys, main(["sweep", _spec(tmp_path, **fields), "--out", str(out)]), message)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "[" * 100_000 + "]" * 100_000,  # C1: RecursionError
+        '{"name": "a", "name": "b", "grid": {"train.lr": [0.1]}}',  # W3: the last one won
+        '{"name": "a", "grid": {"train.lr": [0.1], "train.lr": [0.2]}}',
+    ],
+)
+def test_a_deep_or_repeating_spec_is_one_line(tmp_path, capsys, monkeypatch, text) -> None:
+    _no_ray(monkeypatch)
+    path = tmp_path / "spec.json"
+    path.write_text(text)
+    code = main(["sweep", str(path), "--out", str(tmp_path / "out")])
+    _one_line(capsys, code, "spec.json: ")
+    assert not (tmp_path / "out").exists()
+
+
+def _finished_sweep(tmp_path, spec: str) -> tuple[list, object]:
+    """A sweep folder whose trials are all trained (here, without Ray) and its reports."""
+    out = tmp_path / "sweep"
+    trials = plan(*load_spec(spec))
+    for trial in trials:
+        train_population(trial.config, trial.seeds, out / "trials" / trial.key, progress=False)
+    (out / "lqrl-run.json").write_text(json.dumps({"kind": "sweep", "entries": ["trials"]}))
+    run_sweep(spec, out)  # nothing to train: reports only
+    return trials, out
+
+
+def test_a_damaged_trial_summary_is_one_line_on_rerun(tmp_path, capsys, monkeypatch) -> None:
+    """C3: a sweep whose trials/*/population.csv is damaged, rerun."""
+    _no_ray(monkeypatch)
+    spec = _spec(tmp_path, grid={"train.lr": [0.05]}, seeds="0:1")
+    (trial,), out = _finished_sweep(tmp_path, spec)
+    summary = out / "trials" / trial.key / "population.csv"
+    for damage in ("seed,episodes\n0,1\n", summary.read_text().replace("completed", "???")):
+        summary.write_text(damage)
+        _one_line(capsys, main(["sweep", spec, "--out", str(out)]), "population.csv", "remove")
+
+
+def test_another_specs_sweep_is_replaced_only_when_asked(tmp_path, capsys, monkeypatch) -> None:
+    """U8: a sweep into a folder holding another spec's sweep replaced its reports."""
+    _no_ray(monkeypatch)
+    first = _spec(tmp_path, grid={"train.lr": [0.05, 0.1]}, seeds="0:1")
+    trials, out = _finished_sweep(tmp_path, first)
+    before = (out / "sweep.csv").read_bytes()
+    second = tmp_path / "second.json"
+    second.write_text(json.dumps({**json.loads(Path(first).read_text()), "name": "other",
+                                  "grid": {"train.lr": [0.05]}}))  # fmt: skip
+    code = main(["sweep", str(second), "--out", str(out)])
+    _one_line(capsys, code, "holds the sweep of another spec (tiny)", "--overwrite")
+    assert (out / "sweep.csv").read_bytes() == before
+    assert main(["sweep", str(second), "--out", str(out), "--overwrite"]) == 0
+    kept = [t.key for t in trials if t.values["train.lr"] == 0.05]
+    assert sorted(p.name for p in (out / "trials").iterdir()) == kept
+    assert set(pd.read_csv(out / "sweep.csv")["trial"]) == set(kept)
+    assert json.loads((out / "sweep.json").read_text())["name"] == "other"
+
+
+def test_a_cluster_that_is_not_there_is_one_line_and_leaves_nothing(tmp_path, capsys) -> None:
+    """U7: --address auto with no cluster left a committed empty sweep folder; U1: the
+    documented ray://HOST:PORT form failed for want of Ray's client."""
+    pytest.importorskip("ray")
+    import ray.util.client.worker as client
+
+    out = tmp_path / "out"
+    code = main(["sweep", _spec(tmp_path), "--address", "auto", "--out", str(out)])
+    _one_line(capsys, code, "--address auto: cannot join the Ray cluster")
+    assert not out.exists()
+    # An unreachable head: the client is there and says so (in 3 tries of a second each).
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(client, "INITIAL_TIMEOUT_SEC", 1)
+        patch.setattr(client, "MAX_TIMEOUT_SEC", 1)
+        code = main(["sweep", _spec(tmp_path), "--address", "ray://127.0.0.1:1", "--out", str(out)])
+    _one_line(capsys, code, "--address ray://127.0.0.1:1: cannot join", "connection timeout")
+    assert not out.exists()
+
+
+def _gone(family, within: float) -> list:
+    """Those of the processes `family` still running after `within` seconds."""
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        alive = [p for p in family if p.is_running() and p.status() != "zombie"]
+        if not alive:
+            return []
+        time.sleep(0.2)
+    return [p.name() for p in family if p.is_running() and p.status() != "zombie"]
+
+
+def test_sigterm_and_sigkill_end_a_sweep_and_every_ray_process(tmp_path) -> None:
+    """U3: SIGTERM to a sweep exited 1 (134 here) with Ray's C++ stack dumps; U10: after a
+    SIGKILL Ray's agents listened on for a minute or two; C12 and U1: RAY_ADDRESS made a local
+    sweep dial a cluster."""
+    psutil = pytest.importorskip("psutil")
+    pytest.importorskip("ray")
+    spec = _spec(tmp_path, grid={"train.lr": [0.05]}, set=[*TINY[1:], "train.episodes=100000"])
+    out = tmp_path / "sweep"
+    env = {**os.environ, "RAY_ADDRESS": "ray://127.0.0.1:1"}
+
+    def started():
+        command = [sys.executable, "-m", "lqrl", "sweep", spec, "--out", str(out)]
+        proc = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        deadline = time.monotonic() + 120
+        while not list(out.glob("trials/*/seed-1/agent.pt")):  # the trial's task runs
+            assert proc.poll() is None, proc.communicate()[1].decode()
+            assert time.monotonic() < deadline, "the trial never started"
+            time.sleep(0.2)
+        return proc, psutil.Process(proc.pid).children(recursive=True)
+
+    proc, family = started()
+    assert any("raylet" in p.name() for p in family)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    err = err.decode()
+    assert proc.returncode == 143, err
+    assert err.count("\n") == 1 and "terminated; earlier results are as they were" in err, err
+    assert not _gone(family, within=10)
+    proc, family = started()
+    proc.kill()
+    proc.wait()
+    assert not _gone(family, within=10)
+    assert json.loads((out / "lqrl-run.json").read_text())["kind"] == "sweep"
