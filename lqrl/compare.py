@@ -98,17 +98,34 @@ def classical_contenders(experiment: Experiment) -> list[Contender]:
 
 def _expand_populations(paths: Iterable[str | Path]) -> list[str | Path]:
     """Each population folder (`lqrl train --seeds`) as its members' run folders, in seed
-    order, so that its members form one seed group."""
+    order, so that its members form one seed group: the `seed-K` entries its manifest names
+    (`lqrl.files.read_manifest`; anything else in the folder is not a member). The same run
+    given twice (itself or through its population) is refused before anything runs."""
+    from lqrl.files import MANIFEST, MEMBER, read_manifest
+
     out: list[str | Path] = []
     for given in paths:
         path = Path(given)
         if path.is_dir() and (path / "population.csv").is_file():
-            members = [m for m in path.glob("seed-*") if (m / "agent.pt").is_file()]
+            try:
+                entries = read_manifest(path).entries if (path / MANIFEST).exists() else []
+            except InputError as err:
+                raise InputError(f"--agents {given}: {err}") from None
+            members = [path / e for e in entries if MEMBER.fullmatch(e)]
+            members = [m for m in members if (m / "agent.pt").is_file()]
             if not members:
                 raise InputError(f"--agents {given}: a population folder without members")
             out += sorted(members, key=lambda m: int(m.name.removeprefix("seed-")))
         else:
             out.append(given)
+    seen: dict[Path, str | Path] = {}
+    for given in out:
+        run = Path(given).parent if Path(given).is_file() else Path(given)
+        if run.resolve() in seen:
+            raise InputError(
+                f"--agents: {given} is given twice (as {seen[run.resolve()]}); each agent once"
+            )
+        seen[run.resolve()] = given
     return out
 
 
@@ -126,7 +143,7 @@ def load_contenders(paths: Iterable[str | Path]) -> list[Contender]:
         if not path.exists():
             raise InputError(f"--agents {given}: no such run directory or agent.pt")
         run = path if path.is_dir() else path.parent
-        if (run / "baseline.json").is_file() and path.suffix != ".pt":
+        if (run / "baseline.json").exists() and path.suffix != ".pt":
             from lqrl.baselines import load_baseline
 
             baseline, meta, cfg = load_baseline(path)

@@ -69,7 +69,7 @@ def _kind(mode: int) -> str:
     ):
         if test(mode):
             return name
-    return "not a regular file"
+    return "a special file"
 
 
 def read_bytes(path: str | Path, what: str, limit: int) -> bytes:
@@ -87,7 +87,7 @@ def read_bytes(path: str | Path, what: str, limit: int) -> bytes:
     try:
         info = os.fstat(fd)
         if not stat.S_ISREG(info.st_mode):
-            raise InputError(f"{label}: {_kind(info.st_mode)}; a {what} is a regular file")
+            raise InputError(f"{label}: is {_kind(info.st_mode)}, not a regular file ({what})")
         if info.st_size > limit:
             raise InputError(_too_large(label, what, info.st_size, limit))
         chunks, size = [], 0

@@ -413,7 +413,141 @@ def test_a_set_value_repeating_a_key_or_nested_too_deep_is_refused(capsys):
     _refused(["controllers", "--set", f"plant.dt={deep}"], capsys, "--set plant.dt: JSON nested")
 
 
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        # W4: one value broadcast over three observations (RMSE 47.65 m instead of 59.25 m).
+        ({"mean": [0.0], "var": [1.0]}, "mean: List should have at least 3 items"),
+        ({"enabled": "false"}, "enabled: Input should be a valid boolean"),
+        # C6: tracebacks in simulate and verify.
+        ({"mean": [0.0, 0.0, 0.0, 0.0]}, "mean: List should have at most 3 items"),
+        ({"var": [1.0, -1.0, 1.0]}, "var.1: Input should be greater than or equal to 0"),
+        ({"mean": [0.0, float("nan"), 0.0]}, "mean.1: Input should be a finite number"),
+        ({"epsilon": -1e-8}, "epsilon: Input should be greater than or equal to 0"),
+        ({"var": [0.0, 0.0, 0.0], "epsilon": 0.0}, "var + epsilon must be > 0"),
+        ({"clip_obs": 0.0}, "clip_obs: Input should be greater than 0"),
+        ({"scale": 2.0}, "scale: unknown field"),
+    ],
+)
+def test_a_bad_obs_norm_is_one_line(change, message, baseline, tmp_path, capsys):
+    forged = tmp_path / "forged"
+    _forge(baseline, forged, {})
+    norm = json.loads((forged / "obs_norm.json").read_text())
+    (forged / "obs_norm.json").write_text(json.dumps({**norm, **change}))
+    out = tmp_path / "out"
+    for argv in (
+        ["simulate", "--agent", str(forged), "--no-video", "--duration", "1", "--out", str(out)],
+        ["verify", "--agent", str(forged)],
+    ):
+        _refused(argv, capsys, "obs_norm.json: ", message)
+
+
+def test_nan_weights_in_a_model_zip_are_one_line(baseline, tmp_path, capsys):
+    """C6: NaN weights in model.zip."""
+
+    def poison(payload: bytes) -> bytes:
+        state = torch.load(io.BytesIO(payload), weights_only=True)
+        next(iter(state.values())).fill_(float("nan"))
+        buffer = io.BytesIO()
+        torch.save(state, buffer)
+        return buffer.getvalue()
+
+    forged = tmp_path / "forged"
+    _forge(baseline, forged, {"policy.pth": poison})
+    for argv in (
+        ["simulate", "--agent", str(forged), "--no-video", "--out", str(tmp_path / "o")],
+        ["verify", "--agent", str(forged)],
+    ):
+        _refused(argv, capsys, "policy.pth: ", "holds NaN, Inf or non-float weights")
+
+
+def test_a_pickle_in_policy_pth_is_one_line_without_a_warning(baseline, tmp_path, capfd):
+    """U5: a pickle in policy.pth printed torch's multi-line warning first."""
+    import pickle
+
+    forged = tmp_path / "forged"
+    _forge(baseline, forged, {"policy.pth": pickle.dumps({"a": 1})})
+    code = main(["simulate", "--agent", str(forged), "--no-video", "--out", str(tmp_path / "o")])
+    err = capfd.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "policy.pth: not a readable" in err, err
+
+
 # Hangs and unbounded resources ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("arch", [[20000, 20000], [8000, 8000], {"pi": [64], "qf": [9000, 9000]}])
+def test_huge_networks_in_a_model_zip_are_refused_before_they_are_built(
+    arch, baseline, tmp_path, capsys
+):
+    """H1: net_arch [20000, 20000] in a 110 KB model.zip ran past 300 s; [8000, 8000] took 70 s
+    and 1.6 GB before a size mismatch."""
+    forged = tmp_path / "forged"
+    _forge(baseline, forged, {"data": _with_data(policy_kwargs={"net_arch": arch})})
+    argv = ["simulate", "--agent", str(forged), "--no-video", "--out", str(tmp_path / "o")]
+    _refused(argv, capsys, "policy_kwargs.net_arch", "more than the 4,194,304 a baseline")
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"net_arch": [64, 64], "activation_fn": "x"}, "activation_fn: unknown field"),
+        ({"net_arch": [64, 0]}, "net_arch"),
+        ({"net_arch": [16, 16]}, "policy.pth does not fit policy_kwargs"),
+    ],
+)
+def test_a_model_zip_policy_kwargs_is_validated(kwargs, message, baseline, tmp_path, capsys):
+    forged = tmp_path / "forged"
+    _forge(baseline, forged, {"data": _with_data(policy_kwargs=kwargs)})
+    argv = ["simulate", "--agent", str(forged), "--no-video", "--out", str(tmp_path / "o")]
+    _refused(argv, capsys, message)
+
+
+def test_pipes_and_devices_are_refused_unread(agent, baseline, tmp_path):
+    """H4: a FIFO or /dev/zero as model.zip, agent.pt, a scenario CSV or obs_norm.json blocked
+    forever or read until memory ran out. In a child process, so that a regression fails on
+    its timeout instead of hanging the suite."""
+    import os
+    import subprocess
+
+    cases = []
+    for k, special in enumerate((os.mkfifo, lambda p: p.symlink_to("/dev/zero"))):
+        run = tmp_path / f"run{k}"
+        run.mkdir()
+        for item in agent.iterdir():
+            if item.name != "agent.pt":
+                (run / item.name).write_bytes(item.read_bytes())
+        special(run / "agent.pt")
+        cases.append(["simulate", "--agent", str(run), "--no-video", "--out", str(tmp_path / "o")])
+    for target in ("model.zip", "obs_norm.json", "baseline.json"):
+        run = tmp_path / f"bl-{target.replace('.', '-')}"
+        run.mkdir()
+        for item in baseline.iterdir():
+            if item.name != target:
+                (run / item.name).write_bytes(item.read_bytes())
+        (run / target).symlink_to("/dev/zero")
+        cases.append(["simulate", "--agent", str(run), "--no-video", "--out", str(tmp_path / "o")])
+    os.mkfifo(tmp_path / "lead.csv")
+    cases.append(["controllers", "--scenario", str(tmp_path / "lead.csv")])
+    cases.append(["controllers", "--config", "/dev/zero"])
+    os.mkfifo(tmp_path / "spec.json")
+    cases.append(["sweep", str(tmp_path / "spec.json"), "--out", str(tmp_path / "s")])
+    script = (
+        "import sys, json\nfrom lqrl.cli import main\n"
+        "for argv in json.loads(sys.argv[1]):\n"
+        "    print(main(argv), flush=True)\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script, json.dumps(cases)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.stdout.split() == ["2"] * len(cases), done.stderr
+    lines = done.stderr.splitlines()
+    assert len(lines) == len(cases) and not any("Traceback" in line for line in lines)
+    for line in lines:
+        assert "named pipe (FIFO)" in line or "character device" in line, line
+    assert not (tmp_path / "o").exists() and not (tmp_path / "s").exists()
 
 
 def test_a_population_past_memory_is_refused_before_its_members_are_built(
@@ -434,6 +568,48 @@ def test_a_population_past_memory_is_refused_before_its_members_are_built(
 # Tracebacks -----------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("target", ["baseline.json", "config.json", "obs_norm.json", "data"])
+def test_deeply_nested_baseline_files_are_one_line(target, baseline, tmp_path, capsys):
+    """C1: 100,000 nested brackets in baseline.json, a baseline's config.json, obs_norm.json or
+    model.zip's data: RecursionError."""
+    deep = b"[" * 100_000 + b"]" * 100_000
+    forged = tmp_path / "forged"
+    _forge(baseline, forged, {"data": deep} if target == "data" else {})
+    if target != "data":
+        (forged / target).write_bytes(deep)
+    argv = ["simulate", "--agent", str(forged), "--no-video", "--out", str(tmp_path / "o")]
+    _refused(argv, capsys, "JSON nested too deeply")
+
+
+def test_the_same_agent_twice_is_refused_before_any_rollout(agent, tmp_path, monkeypatch, capsys):
+    """C9: `compare --agents A A` failed on duplicate labels after all the rollouts."""
+    import lqrl.compare
+
+    def no_rollout(*args, **kwargs):
+        raise AssertionError("compared")
+
+    monkeypatch.setattr(lqrl.compare, "compare", no_rollout)
+    out = tmp_path / "cmp"
+    argv = ["compare", "--scenarios", "paper", "--out", str(out), "--agents", str(agent)]
+    _refused([*argv, str(agent / "agent.pt")], capsys, "is given twice")
+    assert not out.exists()
+
+
+def test_a_population_folder_with_a_foreign_member_name_compares_its_members(tmp_path, capsys):
+    """C10: a population folder holding `seed-abc/`."""
+    population = tmp_path / "P"
+    argv = ["train", "--episodes", "1", "--set", TINY[0], "--set", TINY[1], "--workers", "1"]
+    assert main([*argv, "--seeds", "0:2", "--out", str(population)]) == 0
+    (population / "seed-abc").mkdir()
+    (population / "seed-abc" / "agent.pt").write_bytes(b"not mine")
+    out = tmp_path / "cmp"
+    argv = ["compare", "--scenarios", "paper", "--shield", "off", "--out", str(out)]
+    assert main([*argv, "--agents", str(population)]) == 0
+    table = (out / "comparison.csv").read_text()
+    assert table.count("LQRL quantum") == 2 and "seed-abc" not in table
+    capsys.readouterr()
+
+
 def test_a_worker_that_cannot_write_is_one_line(tmp_path, monkeypatch, capsys):
     """C4: a population into an --out it may not write: the worker's PermissionError
     traceback (as root, whom permissions do not stop, the refusal is forced)."""
@@ -451,6 +627,24 @@ def test_a_worker_that_cannot_write_is_one_line(tmp_path, monkeypatch, capsys):
 
 
 # Experience -----------------------------------------------------------------------------
+
+
+def test_baseline_checks_its_folder_before_training(tmp_path, monkeypatch, capsys):
+    """U2: `baseline --out` onto a folder holding a run (or a file) trained first (a 200k-step
+    SAC: 5 minutes) and refused after."""
+    import lqrl.baselines.train as baseline_train
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("trained")
+
+    monkeypatch.setattr(baseline_train, "_train", no_training)
+    sim = tmp_path / "sim"
+    assert main(["simulate", "--controller", "zero", "--duration", "1", "--no-video",
+                 "--out", str(sim)]) == 0  # fmt: skip
+    capsys.readouterr()
+    _refused(["baseline", "--algo", "sac", "--out", str(sim)], capsys, "holds a simulate run")
+    (tmp_path / "file").write_text("x")
+    _refused(["baseline", "--algo", "sac", "--out", str(tmp_path / "file")], capsys, "a file")
 
 
 def test_sigterm_is_143_in_one_line_and_leaves_no_stage(tmp_path):

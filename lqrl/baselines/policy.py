@@ -50,8 +50,8 @@ class _ObsNormFile(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    mean: tuple[_Finite, _Finite, _Finite]
-    var: tuple[_Variance, _Variance, _Variance]
+    mean: Annotated[list[_Finite], Field(min_length=3, max_length=3)]
+    var: Annotated[list[_Variance], Field(min_length=3, max_length=3)]
     epsilon: Annotated[float, Field(strict=True, ge=0.0, allow_inf_nan=False)]
     clip_obs: Annotated[float, Field(strict=True, gt=0.0)]
     enabled: StrictBool = True
@@ -95,7 +95,7 @@ class ObsNorm:
         """obs_norm.json, read and validated (`lqrl.inputs`): three finite means, variances
         >= 0, epsilon >= 0, clip_obs > 0, enabled a boolean."""
         raw = read_json(path, "obs_norm.json", FILE_BYTES["json"], _ObsNormFile)
-        return cls(raw.mean, raw.var, raw.epsilon, raw.clip_obs, raw.enabled)
+        return cls(tuple(raw.mean), tuple(raw.var), raw.epsilon, raw.clip_obs, raw.enabled)
 
     def apply(self, obs: Tensor) -> Tensor:
         """Normalised float32 observations from float32 ones [B, 3], as VecNormalize does

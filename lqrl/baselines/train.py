@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -34,13 +35,14 @@ import torch
 from tqdm import tqdm
 
 from lqrl import __version__
-from lqrl.baselines.policy import ALGOS, BaselinePolicy, ObsNorm
+from lqrl.baselines.policy import ALGOS, BaselinePolicy, ObsNorm, PolicyKwargs, check_networks
 from lqrl.baselines.vec_env import SB3VecEnv
 from lqrl.config import Config, update_config
 from lqrl.envs import ACCVectorEnv, Controller, rollout
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.files import atomic_path, open_run, write_json
+from lqrl.inputs import validate
 from lqrl.results import measure
 
 __all__ = ["CURVE_COLUMNS", "BaselineResult", "Evaluator", "settings", "train_baseline"]
@@ -116,32 +118,23 @@ def _model(algo: str, venv: Any, spec: dict[str, Any], seed: int) -> Any:
     return cls("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **kwargs)
 
 
-def train_baseline(
-    cfg: Config,
+def _train(
     algo: str,
     steps: int,
-    out: str | Path | None = None,
-    *,
-    seed: int = 0,
-    n_envs: int | None = None,
-    eval_every: int | None = None,
-    overwrite: bool = False,
-    progress: bool | None = None,
-    on_eval: Callable[[dict[str, float]], None] | None = None,
-    changes: dict[str, Any] | None = None,
-) -> BaselineResult:
-    """Train `algo` for `steps` env steps (module docstring); write the run folder `out` if
-    given. `eval_every`: env steps between evaluations (default: a twentieth of `steps`);
-    `changes`: settings that replace the shipped ones (`settings`)."""
+    cfg: Config,
+    experiment: Experiment,
+    spec: dict[str, Any],
+    seed: int,
+    eval_every: int | None,
+    progress: bool | None,
+    on_eval: Callable[[dict[str, float]], None] | None,
+) -> tuple[BaselinePolicy, pd.DataFrame, dict[str, Any], Any]:
+    """The training of `train_baseline`: (policy, learning curve, baseline.json, SB3 model)."""
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecNormalize
 
-    spec = settings(algo, n_envs, changes)
     k = int(spec["n_envs"])
-    if steps < k:
-        raise InputError(f"--steps {steps}: at least one step of the {k} environments")
     every = max(eval_every or steps // 20, k)
-    experiment = Experiment(cfg)
     plant = experiment.plant_with(shield=False)
     venv: Any = SB3VecEnv(ACCVectorEnv(plant, experiment.training, k))
     norm = spec.get("normalize")
@@ -198,13 +191,46 @@ def train_baseline(
         "settings": spec,
         "version": __version__,
     }
-    policy = current()
-    if out is not None:
-        with open_run(out, "baseline", overwrite=overwrite) as run, run.staged() as stage:
-            model.save(stage.path / "model.zip")
-            policy.obs_norm.write(stage.path / "obs_norm.json")
-            with atomic_path(stage.path / "learning_curve.csv") as tmp:
-                curve.to_csv(tmp, index=False)
-            write_json(meta, stage.path / "baseline.json")
-            write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
+    return current(), curve, meta, model
+
+
+def train_baseline(
+    cfg: Config,
+    algo: str,
+    steps: int,
+    out: str | Path | None = None,
+    *,
+    seed: int = 0,
+    n_envs: int | None = None,
+    eval_every: int | None = None,
+    overwrite: bool = False,
+    progress: bool | None = None,
+    on_eval: Callable[[dict[str, float]], None] | None = None,
+    changes: dict[str, Any] | None = None,
+) -> BaselineResult:
+    """Train `algo` for `steps` env steps (module docstring); write the run folder `out` if
+    given. `eval_every`: env steps between evaluations (default: a twentieth of `steps`);
+    `changes`: settings that replace the shipped ones (`settings`). The networks are sized
+    (`lqrl.baselines.policy.check_networks`) and the run folder opened before training."""
+    spec = settings(algo, n_envs, changes)
+    k = int(spec["n_envs"])
+    if steps < k:
+        raise InputError(f"--steps {steps}: at least one step of the {k} environments")
+    kwargs = validate(PolicyKwargs, spec.get("policy_kwargs", {}), f"{algo} settings")
+    check_networks(algo, kwargs, f"{algo} settings")
+    experiment = Experiment(cfg)
+    # The run folder is checked (and locked) before anything is trained.
+    folder = nullcontext() if out is None else open_run(out, "baseline", overwrite=overwrite)
+    with folder as run:
+        policy, curve, meta, model = _train(
+            algo, steps, cfg, experiment, spec, seed, eval_every, progress, on_eval
+        )
+        if run is not None:
+            with run.staged() as stage:
+                model.save(stage.path / "model.zip")
+                policy.obs_norm.write(stage.path / "obs_norm.json")
+                with atomic_path(stage.path / "learning_curve.csv") as tmp:
+                    curve.to_csv(tmp, index=False)
+                write_json(meta, stage.path / "baseline.json")
+                write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
     return BaselineResult(policy, curve, meta)

@@ -56,7 +56,8 @@ from torch import Tensor
 from lqrl.config import ScenarioConfig
 from lqrl.envs.dynamics import ErrorDynamics
 from lqrl.errors import InputError, shorten
-from lqrl.limits import check_rollout, check_steps
+from lqrl.inputs import read_csv
+from lqrl.limits import FILE_BYTES, check_rollout, check_steps
 
 __all__ = [
     "SCENARIOS",
@@ -297,12 +298,7 @@ def load_recordings(path: str | Path, profile: str | None = None) -> list[Record
     number or is NaN, a non-increasing t within a profile, a negative speed, fewer than two rows.
     """
     path = Path(path)
-    try:
-        frame = pd.read_csv(path, dtype=str, keep_default_na=False)
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such lead-profile CSV") from None
-    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
-        raise InputError(f"{path}: cannot read as CSV ({shorten(str(err))})") from None
+    frame = read_csv(path, "lead-profile CSV", FILE_BYTES["csv"])
     frame.columns = [str(c).strip() for c in frame.columns]
     if frame.empty:
         raise InputError(f"{path}: holds no rows (a profile needs at least 2)")

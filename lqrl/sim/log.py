@@ -31,6 +31,8 @@ import torch
 from lqrl.envs import ErrorDynamics, Trajectory
 from lqrl.errors import InputError, shorten
 from lqrl.files import atomic_path
+from lqrl.inputs import read_csv
+from lqrl.limits import FILE_BYTES
 
 __all__ = [
     "FLAG_COLUMNS",
@@ -169,14 +171,7 @@ def time_step(log: pd.DataFrame) -> float:
 def read_log(path: str | Path) -> pd.DataFrame:
     """Read and validate a log CSV (see `check_log` for what is refused)."""
     path = Path(path)
-    try:
-        frame = pd.read_csv(path, dtype=str, keep_default_na=False)
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such log file") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a folder, expected a log CSV") from None
-    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
-        raise InputError(f"{path}: cannot read as CSV ({shorten(str(err))})") from None
+    frame = read_csv(path, "log file", FILE_BYTES["csv"])
     frame.columns = [str(c).strip() for c in frame.columns]
     return check_log(frame, str(path))
 
