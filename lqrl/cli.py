@@ -27,6 +27,9 @@ from lqrl.files import atomic_path, check_outside
 
 if TYPE_CHECKING:
     from lqrl.config import Config
+    from lqrl.envs import Controller
+    from lqrl.experiment import Experiment
+    from lqrl.results import Verified
     from lqrl.verify import Box
 
 MAX_MESSAGE = 300
@@ -79,6 +82,9 @@ def _workers(text: str) -> int | None:
     """--workers: "auto" (None: one per usable CPU) or an integer >= 1."""
     return None if text == "auto" else _bounded(int, 1)(text)  # type: ignore[return-value]
 
+
+MAX_LEAD_ACCELERATION = 100.0
+"""The largest --a-l-max [m/s^2] (10 g; a car brakes at about 1 g)."""
 
 # What `lqrl qasm` writes grows as qubits x layers; these keep it to a few thousand lines.
 MAX_QUBITS, MAX_LAYERS = 64, 1024
@@ -354,16 +360,22 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
-def _range(text: str) -> tuple[float, float]:
-    """'LO:HI' -> (LO, HI), LO < HI, both finite."""
-    low, sep, high = text.partition(":")
-    try:
-        bounds = (float(low), float(high))
-    except ValueError:
-        bounds = (math.nan, math.nan)
-    if not sep or not all(math.isfinite(b) for b in bounds) or bounds[0] >= bounds[1]:
-        raise argparse.ArgumentTypeError(f"expected LO:HI with LO < HI, got {text!r}")
-    return bounds
+def _range(limit: float, unit: str) -> Callable[[str], tuple[float, float]]:
+    """An argparse type: 'LO:HI' -> (LO, HI), LO < HI, both within +-`limit` [`unit`]."""
+
+    def parse(text: str) -> tuple[float, float]:
+        low, sep, high = text.partition(":")
+        try:
+            bounds = (float(low), float(high))
+        except ValueError:
+            bounds = (math.nan, math.nan)
+        if not sep or not all(abs(b) <= limit for b in bounds) or bounds[0] >= bounds[1]:
+            raise argparse.ArgumentTypeError(
+                f"expected LO:HI with LO < HI, both within +-{limit:g} {unit}, got {text!r}"
+            )
+        return bounds
+
+    return parse
 
 
 def _speeds(text: str) -> list[float]:
@@ -406,16 +418,16 @@ def _cmd_policy_map(args: argparse.Namespace) -> int:
     if controller is None:
         controller = experiment.controller(args.controller)
     plant = experiment.plant
-    frame = policy_map(
-        controller,
-        experiment.controller("lqr"),
-        experiment.judges.certified,
-        (plant.u_min, plant.u_max),
-        args.v_e,
-        map_grid(args.z, args.v_r),
-        dtype,
-    )
     with open_run(args.out, "policy-map", overwrite=args.overwrite) as run, run.staged() as stage:
+        frame = policy_map(
+            controller,
+            experiment.controller("lqr"),
+            experiment.judges.certified,
+            (plant.u_min, plant.u_max),
+            args.v_e,
+            map_grid(args.z, args.v_r),
+            dtype,
+        )
         plot_policy_map(frame, stage.path / "policy_map.png", (label, "LQR"))
         with atomic_path(stage.path / "policy_map.csv") as tmp:
             frame.to_csv(tmp, index=False)
@@ -463,6 +475,7 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     from lqrl.config import apply_overrides, load_config
     from lqrl.files import open_run, write_json
     from lqrl.robustness import (
+        check_size,
         doubling,
         parse_noise_sweep,
         parse_shots,
@@ -475,6 +488,7 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     sweeps += [parse_noise_sweep(args.noise_sweep, args.points)] if args.noise_sweep else []
     if not sweeps:
         raise InputError("robustness: give --shots, --noise-sweep or both")
+    check_size(sweeps, args.seeds)
     check_outside(args.out, [args.config, args.agent])
     if not Path(args.agent).exists():
         raise InputError(f"--agent {args.agent}: no such run directory or agent.pt")
@@ -507,13 +521,11 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
 def _cmd_verify(args: argparse.Namespace) -> int:
     import json
 
-    import numpy as np
-
     from lqrl.agents import check_same_plant
     from lqrl.config import apply_overrides, load_config
     from lqrl.experiment import Experiment
     from lqrl.files import open_run, write_json
-    from lqrl.results import Verified, certificate_table, condition_map, plot_certificates
+    from lqrl.results import Verified, certificate_table
     from lqrl.verify import DEFAULT_BOX
     from lqrl.verify.region import DEFAULT_DEPTH
 
@@ -543,48 +555,75 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     if args.controller != "lqr":
         contenders.append(("LQR", experiment.controller("lqr")))
     settings = dict(shield=args.shield, a_max=args.a_l_max, box=box, core=args.core, depth=depth)
-    rows = [
-        Verified(label, experiment.certify(controller, **settings))
-        for label, controller in contenders
-    ]
-    report = {
-        "box": box.text(),
-        "shield": args.shield,
-        "rows": [
-            {"controller": row.label, **{k: c.as_dict() for k, c in row.certificates.items()}}
-            for row in rows
-        ],
-    }
-    sys.stdout.write(json.dumps(report, indent=2) + "\n" if args.json else certificate_table(rows))
-    if out is None:
-        return 0
-    with open_run(out, "verify", overwrite=args.overwrite) as run, run.staged() as stage:
-        write_json(report, stage.path / "certificate.json")
-        write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
-        if args.plot:
-            # A window around the largest set drawn, so an ellipse a few metres wide is not a
-            # sliver of a 60 m box.
-            reach = max(
-                max(c.extent_z, c.extent_v_r / 2) for r in rows for c in r.certificates.values()
-            )
-            z = np.linspace(max(box.z[0], -3 * reach), min(box.z[1], 3 * reach), 241)
-            v_r = np.linspace(max(box.v_r[0], -6 * reach), min(box.v_r[1], 6 * reach), 161)
-            speeds = np.linspace(*box.v_e, 3).tolist()
-            condition = experiment.condition(args.a_l_max, "continuous")
-            panels = [
-                (
-                    row.label,
-                    condition_map(
-                        experiment.closed_loop(controller, args.shield), condition, speeds, z, v_r
-                    ),
-                    row.certificates["continuous"],
-                )
-                for row, (_, controller) in zip(rows, contenders, strict=True)
-            ]
-            plot_certificates(panels, stage.path / "certificate.png")
+    # The folder is checked (and locked) before anything is certified.
+    folder = (
+        contextlib.nullcontext()
+        if out is None
+        else open_run(out, "verify", overwrite=args.overwrite)
+    )
+    with folder as run:
+        rows = [
+            Verified(label, experiment.certify(controller, **settings))
+            for label, controller in contenders
+        ]
+        report = {
+            "box": box.text(),
+            "shield": args.shield,
+            "rows": [
+                {"controller": row.label, **{k: c.as_dict() for k, c in row.certificates.items()}}
+                for row in rows
+            ],
+        }
+        text = json.dumps(report, indent=2) + "\n" if args.json else certificate_table(rows)
+        if run is None:
+            sys.stdout.write(text)
+            return 0
+        with run.staged() as stage:
+            write_json(report, stage.path / "certificate.json")
+            write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
+            if args.plot:
+                _certificate_plot(args, experiment, box, rows, contenders, stage.path)
+    sys.stdout.write(text)
     names = ["certificate.json", "config.json"] + (["certificate.png"] if args.plot else [])
     print("wrote " + ", ".join(str(Path(out) / name) for name in names), file=sys.stderr)
     return 0
+
+
+def _certificate_plot(
+    args: argparse.Namespace,
+    experiment: Experiment,
+    box: Box,
+    rows: list[Verified],
+    contenders: list[tuple[str, Controller]],
+    folder: Path,
+) -> None:
+    """certificate.png: each controller's decrease condition around its largest set."""
+    import numpy as np
+
+    from lqrl.results import condition_map, plot_certificates
+
+    # A window around the largest set drawn, so an ellipse a few metres wide is not a sliver of
+    # a 60 m box.
+    reach = max(max(c.extent_z, c.extent_v_r / 2) for r in rows for c in r.certificates.values())
+    z = np.linspace(max(box.z[0], -3 * reach), min(box.z[1], 3 * reach), 241)
+    v_r = np.linspace(max(box.v_r[0], -6 * reach), min(box.v_r[1], 6 * reach), 161)
+    speeds = np.linspace(*box.v_e, 3).tolist()
+    condition = experiment.condition(args.a_l_max, "continuous")
+    panels = [
+        (
+            row.label,
+            condition_map(
+                experiment.closed_loop(controller, args.shield),
+                condition,
+                speeds,
+                z,
+                v_r,
+            ),
+            row.certificates["continuous"],
+        )
+        for row, (_, controller) in zip(rows, contenders, strict=True)
+    ]
+    plot_certificates(panels, folder / "certificate.png")
 
 
 def _cmd_baseline(args: argparse.Namespace) -> int:
@@ -887,10 +926,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--v-e", type=_speeds, default=[10.0, 20.0, 30.0], help="speeds [m/s] (default: 10,20,30)"
     )
     pm.add_argument(
-        "--z", type=_range, default=(-30.0, 30.0), help="z range LO:HI [m] (default: -30:30)"
+        "--z",
+        type=_range(1000.0, "m"),
+        default=(-30.0, 30.0),
+        help="z range LO:HI [m] (default: -30:30)",
     )
     pm.add_argument(
-        "--v-r", type=_range, default=(-10.0, 10.0), help="v_r range LO:HI [m/s] (default: -10:10)"
+        "--v-r",
+        type=_range(100.0, "m/s"),
+        default=(-10.0, 10.0),
+        help="v_r range LO:HI [m/s] (default: -10:10)",
     )
     pm.add_argument(
         "--out", default="runs/policy-map", help="output folder (default: runs/policy-map)"
@@ -955,7 +1000,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ver.add_argument(
         "--a-l-max",
-        type=_bounded(float, 0),
+        type=_bounded(float, 0, MAX_LEAD_ACCELERATION),
         default=0.0,
         metavar="A",
         help="the lead's acceleration bound |a_l| <= A [m/s^2] (default 0)",

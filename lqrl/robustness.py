@@ -22,6 +22,7 @@ from scipy import stats
 from lqrl.compare import Contender, compare
 from lqrl.config import Config, update_config
 from lqrl.errors import InputError
+from lqrl.limits import MAX_ROBUSTNESS_RUNS
 from lqrl.quantum.noise import CHANNELS
 from lqrl.quantum.shots import shot_count
 
@@ -29,6 +30,7 @@ __all__ = [
     "FIGURES",
     "SCENARIOS",
     "Sweep",
+    "check_size",
     "doubling",
     "parse_noise_sweep",
     "parse_shots",
@@ -114,6 +116,25 @@ def _interval(values: Sequence[float]) -> tuple[float, float, float]:
     return mean, mean - half, mean + half
 
 
+def check_size(sweeps: Sequence[Sweep], seeds: int) -> int:
+    """The closed-loop runs of `sweeps` x `seeds` (a setting without shots runs once),
+    counted before any runs; more than `lqrl.limits.MAX_ROBUSTNESS_RUNS` is an `InputError`."""
+    if seeds < 1:
+        raise InputError(f"--seeds: expected at least 1, got {seeds}")
+    runs = sum(
+        seeds if sweep.axis == "shots" and value is not None else 1
+        for sweep in sweeps
+        for value in sweep.values
+    )
+    if runs > MAX_ROBUSTNESS_RUNS:
+        settings = sum(len(sweep.values) for sweep in sweeps)
+        raise InputError(
+            f"robustness: {settings:,} settings x up to {seeds} seeds = {runs:,} closed-loop "
+            f"runs, more than the {MAX_ROBUSTNESS_RUNS:,} one robustness run may have"
+        )
+    return runs
+
+
 def robustness(
     contender: Contender,
     cfg: Config,
@@ -124,8 +145,7 @@ def robustness(
 ) -> pd.DataFrame:
     """One row per (axis, value, scenario, figure): mean, lo, hi over `seeds` seeds (one
     where the setting has no shots); `duration` [s] shortens the scenarios (`compare`)."""
-    if seeds < 1:
-        raise InputError(f"--seeds: expected at least 1, got {seeds}")
+    check_size(sweeps, seeds)
     rows = []
     for sweep in sweeps:
         for value in sweep.values:

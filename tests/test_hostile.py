@@ -550,6 +550,13 @@ def test_pipes_and_devices_are_refused_unread(agent, baseline, tmp_path):
     assert not (tmp_path / "o").exists() and not (tmp_path / "s").exists()
 
 
+def test_a_robustness_run_past_its_bound_is_refused_before_the_agent_loads(tmp_path, capsys):
+    """H5: `robustness --shots` took 2000 settings x 100 seeds (about 80 h)."""
+    shots = ",".join(str(n) for n in range(1, 2001))
+    argv = ["robustness", "--agent", str(tmp_path / "none"), "--shots", shots, "--seeds", "100"]
+    _refused(argv, capsys, "2,000 settings x up to 100 seeds = 200,000", "more than the 1,000")
+
+
 def test_a_population_past_memory_is_refused_before_its_members_are_built(
     tmp_path, monkeypatch, capsys
 ):
@@ -579,6 +586,42 @@ def test_deeply_nested_baseline_files_are_one_line(target, baseline, tmp_path, c
         (forged / target).write_bytes(deep)
     argv = ["simulate", "--agent", str(forged), "--no-video", "--out", str(tmp_path / "o")]
     _refused(argv, capsys, "JSON nested too deeply")
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        # C7: OverflowError.
+        (["verify", "--controller", "lqr", "--a-l-max", "1e155"], "--a-l-max: expected a number"),
+        # U5: blamed a --core never given.
+        (["verify", "--controller", "lqr", "--a-l-max", "90"], "--a-l-max 90: the level left"),
+        (["verify", "--controller", "lqr", "--box", "z=-0.01:0.01,v_r=-0.01:0.01"], "--box z="),
+        # C8.
+        (["policy-map", "--controller", "lqr", "--z=-1e308:1e308"], "within +-1000 m"),
+        # C13: std::bad_alloc after 70 s.
+        (
+            ["simulate", "--controller", "lqr", "--backend", "aer", "--shots", "1000000000"],
+            "more than the 1,000,000 a circuit may have on Aer",
+        ),
+        # U5: "expected A:B" instead of the limit.
+        (["train", "--seeds", "0:100000"], "100,000 seeds, more than the 65,536"),
+        (["train", "--seeds", ",".join(map(str, range(70000)))], "more than the 65,536"),
+        # U5: printed "depolarizing=1".
+        (
+            ["simulate", "--controller", "lqr", "--noise", "depolarizing=1.0000000000000002"],
+            "depolarizing=1.0000000000000002: expected a probability in [0, 1]",
+        ),
+        # U6: the last of repeated keys silently won.
+        (["simulate", "--controller", "lqr", "--noise", "readout=0.1,readout=0"], "given twice"),
+        (["verify", "--controller", "lqr", "--box", "z=-1:1,z=-2:2"], "--box: z: given twice"),
+    ],
+)
+def test_arguments_out_of_bounds_are_one_line_naming_the_limit(
+    argv, message, tmp_path, monkeypatch, capsys
+):
+    monkeypatch.chdir(tmp_path)  # where a command would write its runs/
+    _refused(argv, capsys, message)
+    assert not list(tmp_path.iterdir())
 
 
 def test_the_same_agent_twice_is_refused_before_any_rollout(agent, tmp_path, monkeypatch, capsys):
@@ -645,6 +688,14 @@ def test_baseline_checks_its_folder_before_training(tmp_path, monkeypatch, capsy
     _refused(["baseline", "--algo", "sac", "--out", str(sim)], capsys, "holds a simulate run")
     (tmp_path / "file").write_text("x")
     _refused(["baseline", "--algo", "sac", "--out", str(tmp_path / "file")], capsys, "a file")
+
+
+def test_a_dangling_symlink_out_is_named_as_such(tmp_path, capsys):
+    """U5: a dangling-symlink --out said "File exists"."""
+    link = tmp_path / "out"
+    link.symlink_to(tmp_path / "gone")
+    argv = ["simulate", "--controller", "zero", "--no-video", "--out", str(link)]
+    _refused(argv, capsys, "symbolic link to", "which does not exist")
 
 
 def test_sigterm_is_143_in_one_line_and_leaves_no_stage(tmp_path):

@@ -29,7 +29,7 @@ from pydantic import (
     model_validator,
 )
 
-from lqrl.limits import MAX_SHOTS, check_steps
+from lqrl.limits import MAX_AER_SHOTS, MAX_SHOTS, check_steps
 
 __all__ = [
     "CTHGains",
@@ -513,6 +513,11 @@ class ExecutionConfig(_Section):
     def _aer_samples(self) -> ExecutionConfig:
         if self.backend == "aer" and self.shots is None:
             raise ValueError("backend=aer samples every circuit: set execution.shots too")
+        if self.backend == "aer" and self.shots is not None and self.shots > MAX_AER_SHOTS:
+            raise ValueError(
+                f"backend=aer keeps every shot's outcome: execution.shots {self.shots:,} is "
+                f"more than the {MAX_AER_SHOTS:,} a circuit may have on Aer"
+            )
         return self
 
 

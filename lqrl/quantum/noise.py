@@ -60,7 +60,7 @@ class NoiseModel:
             if not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"noise {item.name}={value!r}: expected a probability in [0, 1]")
             if not 0.0 <= value <= 1.0:
-                raise ValueError(f"noise {item.name}={value:g}: expected a probability in [0, 1]")
+                raise ValueError(f"noise {item.name}={value!r}: expected a probability in [0, 1]")
 
     @classmethod
     def parse(cls, text: str) -> NoiseModel:
@@ -73,6 +73,8 @@ class NoiseModel:
                 raise ValueError(
                     f"noise {part!r}: expected CHANNEL=P with CHANNEL one of {', '.join(CHANNELS)}"
                 )
+            if name in given:
+                raise ValueError(f"noise {name}: given twice; give each channel once")
             try:
                 given[name] = float(value)
             except ValueError:

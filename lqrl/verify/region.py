@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 from lqrl.errors import InputError
-from lqrl.verify.condition import ROUND_OFF, Condition
+from lqrl.verify.condition import DEFAULT_CORE, ROUND_OFF, Condition
 from lqrl.verify.enclosure import ClosedLoop
 
 __all__ = ["DEFAULT_BOX", "Box", "Certificate", "Counterexample", "certify"]
@@ -77,6 +77,8 @@ class Box:
                 raise InputError(
                     f"--box {part!r}: expected AXIS=LO:HI with AXIS one of z, v_r, v_e"
                 )
+            if name.strip() in given:
+                raise InputError(f"--box {name.strip()}: given twice; give each axis once")
             try:
                 given[name.strip()] = (float(lo), float(hi))
             except ValueError:
@@ -192,8 +194,18 @@ def certify(
         keep: counterexamples to report.
     """
     start = time.perf_counter()
-    core = condition.default_core if core is None else core
     rho_box = _largest_level(condition, box)
+    if core is None and not condition.default_core < rho_box:
+        # The default core grows with the disturbance bound: name what was given.
+        grown = condition.default_core > DEFAULT_CORE
+        given = f"--a-l-max {condition.a_max:g}" if grown else f"--box {box.text()}"
+        raise InputError(
+            f"{given}: the level left out around the equilibrium (rho_core = "
+            f"{condition.default_core:.4g}{', grown with --a-l-max' if grown else ''}) reaches "
+            f"past the largest level inside the box ({rho_box:.4g}); give "
+            f"{'a smaller --a-l-max, ' if grown else ''}a larger --box or a --core below it"
+        )
+    core = condition.default_core if core is None else core
     if not 0 < core < rho_box:
         raise InputError(
             f"--core {core:g}: must lie in (0, {rho_box:.4g}), the largest level inside the box"
