@@ -127,6 +127,13 @@ class PolicyKwargs(BaseModel):
     share_features_extractor: StrictBool | None = None
     ortho_init: StrictBool | None = None
 
+    @model_validator(mode="after")
+    def _networks(self) -> PolicyKwargs:
+        arch = self.net_arch
+        if isinstance(arch, dict) and ("pi" not in arch or ("qf" in arch) == ("vf" in arch)):
+            raise ValueError("net_arch: per network, give pi and either qf or vf")
+        return self
+
     def widths(self, network: str) -> list[int]:
         """The hidden widths of "pi", "qf" or "vf"."""
         arch = self.net_arch
@@ -147,7 +154,12 @@ def check_networks(algo: str, kwargs: PolicyKwargs, where: str) -> int:
     """The parameters of `algo`'s networks (actor and critics, with their targets) at
     `kwargs`' widths, counted before any is built; more than `MAX_BASELINE_PARAMETERS` is an
     `InputError` naming the widths and the limit."""
-    pi, critic = kwargs.widths("pi"), kwargs.widths("vf" if algo == "ppo" else "qf")
+    critic_name = "vf" if algo == "ppo" else "qf"
+    if isinstance(kwargs.net_arch, dict) and critic_name not in kwargs.net_arch:
+        raise InputError(
+            f"{where}: policy_kwargs.net_arch: {algo.upper()} needs pi and {critic_name}"
+        )
+    pi, critic = kwargs.widths("pi"), kwargs.widths(critic_name)
     if algo == "ppo":
         count = _dense([3, *pi, 1]) + _dense([3, *critic, 1]) + 1
     else:
@@ -287,7 +299,8 @@ def load_model(algo: str, path: Path) -> Any:
     try:
         policy = _policy_class(algo)(observations, actions, constant, **kwargs.arguments(algo))
         policy.load_state_dict(state, strict=True)
-    except (RuntimeError, ValueError, TypeError) as err:
+    except (RuntimeError, ValueError, TypeError, AssertionError) as err:
+        # SB3 checks its arguments with assert; torch refuses a state dict of other shapes.
         reason = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise InputError(
             f"{label}: policy.pth does not fit policy_kwargs ({reason[:120]})"
