@@ -34,6 +34,7 @@ import os
 import re
 import subprocess
 import sys
+import threading
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -445,7 +446,8 @@ def _start_ray(address: str | None) -> Any:
     finally:
         # Ray's core worker installs a SIGTERM handler that dumps its stacks and aborts: the
         # command's own (SIGTERM as an interrupt) comes first.
-        signal.signal(signal.SIGTERM, term)
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, term)
     return ray
 
 

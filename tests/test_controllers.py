@@ -70,7 +70,7 @@ def test_cli_markdown_table_with_shield_on_a_recorded_profile(capsys) -> None:
     [
         (["controllers", "--set", "reward.w_a=-1"], "reward.w_a"),
         (["controllers", "--scenario", "ngsim:x"], "unknown NGSIM profile 'x'"),
-        (["controllers", "--config", "/nonexistent.json"], "cannot read config"),
+        (["controllers", "--config", "/nonexistent.json"], "/nonexistent.json: no such config"),
     ],
 )
 def test_cli_bad_input_is_exit_2_and_one_line(capsys, argv: list[str], expected: str) -> None:

@@ -502,12 +502,12 @@ def test_a_model_zip_policy_kwargs_is_validated(kwargs, message, baseline, tmp_p
     _refused(argv, capsys, message)
 
 
-def test_pipes_and_devices_are_refused_unread(agent, baseline, tmp_path):
+def test_pipes_and_devices_are_refused_unread(agent, baseline, tmp_path, capsys):
     """H4: a FIFO or /dev/zero as model.zip, agent.pt, a scenario CSV or obs_norm.json blocked
-    forever or read until memory ran out. In a child process, so that a regression fails on
-    its timeout instead of hanging the suite."""
+    forever or read until memory ran out. Under an alarm, so that a regression fails instead of
+    hanging the suite."""
     import os
-    import subprocess
+    import signal
 
     cases = []
     for k, special in enumerate((os.mkfifo, lambda p: p.symlink_to("/dev/zero"))):
@@ -531,22 +531,18 @@ def test_pipes_and_devices_are_refused_unread(agent, baseline, tmp_path):
     cases.append(["controllers", "--config", "/dev/zero"])
     os.mkfifo(tmp_path / "spec.json")
     cases.append(["sweep", str(tmp_path / "spec.json"), "--out", str(tmp_path / "s")])
-    script = (
-        "import sys, json\nfrom lqrl.cli import main\n"
-        "for argv in json.loads(sys.argv[1]):\n"
-        "    print(main(argv), flush=True)\n"
-    )
-    done = subprocess.run(
-        [sys.executable, "-c", script, json.dumps(cases)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert done.stdout.split() == ["2"] * len(cases), done.stderr
-    lines = done.stderr.splitlines()
-    assert len(lines) == len(cases) and not any("Traceback" in line for line in lines)
-    for line in lines:
-        assert "named pipe (FIFO)" in line or "character device" in line, line
+
+    def hung(signum, frame):
+        raise AssertionError("a read of a pipe or device did not return")
+
+    previous = signal.signal(signal.SIGALRM, hung)
+    try:
+        for argv in cases:
+            signal.alarm(30)
+            _refused(argv, capsys, "not a regular file")
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
     assert not (tmp_path / "o").exists() and not (tmp_path / "s").exists()
 
 
@@ -698,24 +694,37 @@ def test_a_dangling_symlink_out_is_named_as_such(tmp_path, capsys):
     _refused(argv, capsys, "symbolic link to", "which does not exist")
 
 
-def test_sigterm_is_143_in_one_line_and_leaves_no_stage(tmp_path):
+def test_sigterm_is_143_in_one_line_and_leaves_no_stage(tmp_path, capsys):
     """U3: SIGTERM exited 143 silently and left a `.lqrl-*.tmp` stage behind."""
+    import os
     import signal
-    import subprocess
+    import threading
     import time
 
     out = tmp_path / "sim"
     argv = ["simulate", "--controller", "lqr", "--duration", "1", "--fps", "5", "--out", str(out)]
-    # The video is slow enough to be under way when the signal comes.
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "lqrl", *argv], stderr=subprocess.PIPE, text=True
-    )
-    deadline = time.monotonic() + 60
-    while not any(p.name.startswith(".lqrl-") for p in out.glob(".lqrl-*/*")):
-        assert proc.poll() is None and time.monotonic() < deadline
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 143, err
+    running = threading.Event()
+    running.set()
+
+    def terminate_in_the_stage() -> None:
+        # The video is slow enough to be under way when the signal comes.
+        deadline = time.monotonic() + 60
+        while running.is_set() and time.monotonic() < deadline:
+            if list(out.glob(".lqrl-*/*")):
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+            time.sleep(0.01)
+
+    previous = signal.signal(signal.SIGTERM, lambda *_: None)  # a late signal ends nothing
+    watcher = threading.Thread(target=terminate_in_the_stage)
+    watcher.start()
+    try:
+        code = main(argv)
+    finally:
+        running.clear()
+        watcher.join()
+        signal.signal(signal.SIGTERM, previous)
+    err = capsys.readouterr().err
+    assert code == 143, err
     assert err.count("\n") == 1 and "terminated; earlier results are as they were" in err, err
     assert not out.exists()

@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -36,29 +37,56 @@ def _spec(tmp_path, **fields) -> str:
     return str(path)
 
 
-def test_a_four_trial_sweep_runs_on_local_ray_and_a_rerun_skips_all(tmp_path, monkeypatch):
+def _terminate_when_training(out: Path, running: threading.Event, family: list, begun: str) -> None:
+    """Send this process SIGTERM once a trial other than `begun` trains under `out` (while
+    `running`), noting the processes below it first."""
+    import psutil
+
+    deadline = time.monotonic() + 120
+    while running.is_set() and time.monotonic() < deadline:
+        started = [p for p in out.glob("trials/*/seed-1/agent.pt") if begun not in str(p)]
+        if started:
+            family += psutil.Process().children(recursive=True)
+            os.kill(os.getpid(), signal.SIGTERM)
+            return
+        time.sleep(0.05)
+
+
+def test_a_four_trial_sweep_runs_on_local_ray_and_a_rerun_skips_all(tmp_path, monkeypatch, capsys):
+    """Four trials on a local Ray, one of them begun before (it is resumed): SIGTERM while
+    they train is exit 143 in one line, with every Ray process gone (U3: exit 134 with Ray's C++
+    stack dumps) and the folder kept; RAY_ADDRESS=auto does not make a local sweep join a
+    cluster (U1); the rerun completes the sweep, a second one skips every trial."""
     ray = pytest.importorskip("ray")
     spec, out = _spec(tmp_path), tmp_path / "sweep"
-    # Ctrl-C while the trials run: the tasks are cancelled, Ray is shut down, the folder kept.
-    real_start = sweep_module._start_ray
-
-    def interrupted_start(address):
-        started = real_start(address)
-
-        def wait(*args, **kwargs):
-            raise KeyboardInterrupt
-
-        monkeypatch.setattr(started, "wait", wait)
-        return started
-
-    monkeypatch.setattr(sweep_module, "_start_ray", interrupted_start)
-    with pytest.raises(KeyboardInterrupt):
-        run_sweep(spec, out)
+    trial = plan(*load_spec(spec))[0]
+    short = apply_overrides(trial.config, ["train.episodes=1"])
+    train_population(short, trial.seeds, out / "trials" / trial.key, progress=False)
+    (out / "lqrl-run.json").write_text(json.dumps({"kind": "sweep", "entries": ["trials"]}))
+    monkeypatch.setenv("RAY_ADDRESS", "auto")
+    # A SIGTERM that came late (after the command) must not end the test run.
+    previous = signal.signal(signal.SIGTERM, lambda *_: None)
+    running, family = threading.Event(), []
+    running.set()
+    watcher = threading.Thread(
+        target=_terminate_when_training, args=(out, running, family, trial.key)
+    )
+    watcher.start()
+    try:
+        code = main(["sweep", spec, "--out", str(out)])
+    finally:
+        running.clear()
+        watcher.join()
+        signal.signal(signal.SIGTERM, previous)
+    err = capsys.readouterr().err
+    assert code == 143 and family, err
+    assert err.splitlines()[-1] == "lqrl sweep: terminated; earlier results are as they were"
+    assert not _gone(family, within=10)
     assert not ray.is_initialized()
     assert json.loads((out / "lqrl-run.json").read_text())["kind"] == "sweep"
-    monkeypatch.undo()
     first = run_sweep(spec, out)
     assert not ray.is_initialized() and sweep_module.LOOPBACK not in os.environ
+    assert os.environ["RAY_ADDRESS"] == "auto"
     assert first.ran + first.skipped == 4 and first.ran >= 1
     members = pd.read_csv(out / "sweep.csv")
     assert len(members) == 8 and set(members["seed"]) == {0, 1}
@@ -68,11 +96,15 @@ def test_a_four_trial_sweep_runs_on_local_ray_and_a_rerun_skips_all(tmp_path, mo
     text = (out / "sweep.md").read_text()
     assert text.count("| train.lr=") == 4 and "IQM" not in text.split("|")[0]
     assert (out / "sweep.png").stat().st_size > 1000
-    # A trial trained by a Ray worker is the population trained here.
-    trial = first.trials[0]
+    # A trial resumed by a Ray worker (twice) is the population trained here in one go.
     here = train_population(trial.config, trial.seeds, progress=False)
     on_ray = pd.read_csv(out / "trials" / trial.key / "population.csv")
     pd.testing.assert_frame_equal(here.summary, on_ray, check_dtype=False)
+    for k, seed in enumerate(trial.seeds):
+        resumed = torch.load(
+            out / "trials" / trial.key / f"seed-{seed}/agent.pt", weights_only=True
+        )
+        assert torch.equal(resumed["theta"], here.members[k].policy.theta())
 
     def no_ray(address):
         raise AssertionError("a rerun of a finished sweep started Ray")
@@ -82,23 +114,6 @@ def test_a_four_trial_sweep_runs_on_local_ray_and_a_rerun_skips_all(tmp_path, mo
     again = run_sweep(spec, out)
     assert (again.ran, again.skipped) == (0, 4)
     assert (out / "sweep.csv").read_bytes() == before
-
-
-def test_an_unfinished_trial_is_resumed(tmp_path, monkeypatch) -> None:
-    pytest.importorskip("ray")
-    spec = _spec(tmp_path, grid={"train.lr": [0.05]})
-    (trial,) = plan(*load_spec(spec))
-    out = tmp_path / "sweep"
-    folder = out / "trials" / trial.key
-    short = apply_overrides(trial.config, ["train.episodes=1"])
-    train_population(short, trial.seeds, folder, progress=False)
-    (out / "lqrl-run.json").write_text(json.dumps({"kind": "sweep", "entries": ["trials"]}))
-    result = run_sweep(spec, out)
-    assert (result.ran, result.skipped) == (1, 0)
-    whole = train_population(trial.config, trial.seeds, progress=False)
-    for k, seed in enumerate(trial.seeds):
-        resumed = torch.load(folder / f"seed-{seed}/agent.pt", weights_only=True)["theta"]
-        assert torch.equal(resumed, whole.members[k].policy.theta())
 
 
 def test_random_search_draws_the_same_trials_from_its_seed(tmp_path) -> None:
@@ -313,36 +328,24 @@ def _gone(family, within: float) -> list:
     return [p.name() for p in family if p.is_running() and p.status() != "zombie"]
 
 
-def test_sigterm_and_sigkill_end_a_sweep_and_every_ray_process(tmp_path) -> None:
-    """U3: SIGTERM to a sweep exited 1 (134 here) with Ray's C++ stack dumps; U10: after a
-    SIGKILL Ray's agents listened on for a minute or two; C12 and U1: RAY_ADDRESS made a local
-    sweep dial a cluster."""
+def test_sigkill_of_a_sweep_leaves_no_ray_process(tmp_path) -> None:
+    """U10: after a SIGKILL Ray's agents listened on loopback for a minute or two; C12 and U1:
+    RAY_ADDRESS (here a cluster that is not there) made a local sweep dial it."""
     psutil = pytest.importorskip("psutil")
     pytest.importorskip("ray")
     spec = _spec(tmp_path, grid={"train.lr": [0.05]}, set=[*TINY[1:], "train.episodes=100000"])
     out = tmp_path / "sweep"
     env = {**os.environ, "RAY_ADDRESS": "ray://127.0.0.1:1"}
-
-    def started():
-        command = [sys.executable, "-m", "lqrl", "sweep", spec, "--out", str(out)]
-        proc = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        deadline = time.monotonic() + 120
-        while not list(out.glob("trials/*/seed-1/agent.pt")):  # the trial's task runs
-            assert proc.poll() is None, proc.communicate()[1].decode()
-            assert time.monotonic() < deadline, "the trial never started"
-            time.sleep(0.2)
-        return proc, psutil.Process(proc.pid).children(recursive=True)
-
-    proc, family = started()
+    command = [sys.executable, "-m", "lqrl", "sweep", spec, "--out", str(out)]
+    proc = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while not list(out.glob("trials/*/seed-1/agent.pt")):  # the trial's task runs
+        assert proc.poll() is None, proc.communicate()[1].decode()
+        assert time.monotonic() < deadline, "the trial never started"
+        time.sleep(0.1)
+    family = psutil.Process(proc.pid).children(recursive=True)
     assert any("raylet" in p.name() for p in family)
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
-    err = err.decode()
-    assert proc.returncode == 143, err
-    assert err.count("\n") == 1 and "terminated; earlier results are as they were" in err, err
-    assert not _gone(family, within=10)
-    proc, family = started()
     proc.kill()
-    proc.wait()
+    proc.communicate()
     assert not _gone(family, within=10)
     assert json.loads((out / "lqrl-run.json").read_text())["kind"] == "sweep"
