@@ -285,9 +285,6 @@ class ZipView:
             )
         self.infos = {info.filename: info for info in infos}
 
-    def names(self) -> list[str]:
-        return list(self.infos)
-
     def read(self, name: str, limit: int | None = None) -> bytes:
         """Member `name` inflated, at most `limit` (default: the member bound) bytes."""
         bound = self.member_limit if limit is None else min(limit, self.member_limit)
@@ -355,6 +352,10 @@ def _fields_at(model: type[BaseModel], loc: tuple[int | str, ...]) -> list[str] 
     return list(candidates[0].model_fields) if len(candidates) == 1 else None
 
 
+def _shown(value: Any) -> str:
+    return shorten(json.dumps(value, default=str))
+
+
 def format_validation_error(err: ValidationError, model: type[BaseModel]) -> str:
     """One line: each failing field's dotted path in `model` and what is allowed, joined by
     '; '."""
@@ -369,10 +370,6 @@ def format_validation_error(err: ValidationError, model: type[BaseModel]) -> str
             continue
         message = item["msg"].removeprefix("Value error, ")
         given = item.get("input")
-        shown = (
-            ""
-            if isinstance(given, dict | Mapping)
-            else f" (got {shorten(json.dumps(given, default=str))})"
-        )
+        shown = "" if isinstance(given, Mapping) else f" (got {_shown(given)})"
         parts.append(f"{path}: {message}{shown}" if path else f"{message}")
     return "; ".join(parts)

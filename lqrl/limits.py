@@ -62,15 +62,15 @@ MAX_BASELINE_PARAMETERS = 2**22
 """The most parameters a baseline's networks (actor, critics and their targets) may have
 together; the shipped [64, 64] SAC has 25,000, a [512, 512] one 1.3 million."""
 
-MiB = 2**20
+_MiB = 2**20
 
 FILE_BYTES = {
     "config": 1_000_000,
     "json": 1_000_000,
-    "csv": 64 * MiB,
-    "agent.npy": 64 * MiB,
-    "agent.pt": 512 * MiB,
-    "model.zip": 256 * MiB,
+    "csv": 64 * _MiB,
+    "agent.npy": 64 * _MiB,
+    "agent.pt": 512 * _MiB,
+    "model.zip": 256 * _MiB,
 }
 """The most bytes read of each kind of file: a config, sweep spec, manifest, obs_norm.json or
 baseline.json ("json", each under 20 kB as lqrl writes them); a lead-profile CSV, log or
@@ -79,14 +79,14 @@ MLP); agent.pt (the largest MLP with its Adam moments in float64, 175 MB, and th
 episodes, about 150 MB); a baseline's model.zip (its networks and optimiser states)."""
 
 ZIP_MEMBERS = {
-    "agent.pt": (4_096, 512 * MiB, 512 * MiB),
-    "model.zip": (64, 64 * MiB, 512 * MiB),
-    "policy.pth": (1_024, 64 * MiB, 64 * MiB),
+    "agent.pt": (4_096, 512 * _MiB, 512 * _MiB),
+    "model.zip": (64, 64 * _MiB, 512 * _MiB),
+    "policy.pth": (1_024, 64 * _MiB, 64 * _MiB),
 }
 """Of each zip archive read (a torch checkpoint is one, as are SB3's model.zip and the
 policy.pth inside it): (most members, most bytes of one member inflated, of all together)."""
 
-MODEL_DATA_BYTES = MiB
+MODEL_DATA_BYTES = _MiB
 """The most bytes of model.zip's "data" member (SB3 writes 11-14 kB)."""
 
 MAX_STEPS = 100_000

@@ -339,32 +339,38 @@ and the local Ray's watch."""
 _WATCH = r"""
 import os, select, sys
 import psutil
-driver, me, seen = psutil.Process(int(sys.argv[1])), os.getpid(), {}
+driver, me, seen, raylets = psutil.Process(int(sys.argv[1])), os.getpid(), {}, set()
 while True:
     try:
         for child in driver.children(recursive=True):
-            if child.pid != me:
-                seen.setdefault(child.pid, child)
+            if child.pid != me and child.pid not in seen:
+                seen[child.pid] = child
+                if child.name() == "raylet":
+                    raylets.add(str(child.pid))
     except psutil.Error:
         pass
     ready, _, _ = select.select([sys.stdin], [], [], 0.25)
     if ready and not os.read(sys.stdin.fileno(), 1):
         break
-for process in list(seen.values()):
+family = list(seen.values())
+for process in psutil.process_iter():
     try:
-        family = [process, *process.children(recursive=True)]
+        if raylets and process.environ().get("RAY_RAYLET_PID") in raylets:
+            family.append(process)
     except psutil.Error:
-        family = [process]
-    for member in family:
-        try:
-            if member.is_running():
-                member.kill()
-        except psutil.Error:
-            pass
+        pass
+for member in family:
+    try:
+        if member.is_running():
+            member.kill()
+    except psutil.Error:
+        pass
 """
 """The local Ray's watch, a process of its own: it notes every process below the sweep's
 while the sweep runs and, once the sweep's end closes its stdin (SIGKILL included), kills
-those still running (Ray's agents otherwise linger a minute after their raylet)."""
+those still running and every process its raylet started (they carry its pid in
+RAY_RAYLET_PID), also those begun after the last look: Ray's agents otherwise linger a minute
+after their raylet."""
 
 
 class _RayWatch:
@@ -435,10 +441,14 @@ def _start_ray(address: str | None) -> Any:
                 )
             else:
                 ray.init(address=address, log_to_driver=False, configure_logging=False)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM while Ray starts: what started, stops
+        if address is None:
+            _stop_local()
+        raise
     except Exception as err:  # Ray raises whatever its start-up meets
         reason = str(err).splitlines()[0] if str(err) else type(err).__name__
         if address is None:
-            _restore()
+            _stop_local()
             raise Fault(f"cannot start a local Ray ({shorten(reason, 160)})") from None
         raise Fault(
             f"--address {address}: cannot join the Ray cluster ({shorten(reason, 160)})"
@@ -449,6 +459,16 @@ def _start_ray(address: str | None) -> Any:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, term)
     return ray
+
+
+def _stop_local() -> None:
+    """A local Ray whose start-up failed or was interrupted: shut down what of it started."""
+    ray = sys.modules.get("ray")
+    try:
+        if ray is not None:
+            ray.shutdown()
+    finally:
+        _restore()
 
 
 def _restore() -> None:
@@ -473,10 +493,7 @@ def _stop_ray(ray: Any, address: str | None) -> None:
     if address is not None:
         ray.shutdown()  # this driver's connection, not the cluster
         return
-    try:
-        ray.shutdown()
-    finally:
-        _restore()
+    _stop_local()
 
 
 def _trial_error(ray: Any, err: Exception, trial: Trial) -> Exception:

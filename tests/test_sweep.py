@@ -338,14 +338,51 @@ def test_sigkill_of_a_sweep_leaves_no_ray_process(tmp_path) -> None:
     env = {**os.environ, "RAY_ADDRESS": "ray://127.0.0.1:1"}
     command = [sys.executable, "-m", "lqrl", "sweep", spec, "--out", str(out)]
     proc = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 120
-    while not list(out.glob("trials/*/seed-1/agent.pt")):  # the trial's task runs
+    deadline, agents = time.monotonic() + 120, {"ray::DashboardAgent", "ray::RuntimeEnvAgent"}
+    while True:  # until Ray's agents, the processes that lingered, are up
         assert proc.poll() is None, proc.communicate()[1].decode()
-        assert time.monotonic() < deadline, "the trial never started"
+        assert time.monotonic() < deadline, "Ray's agents never started"
+        family = psutil.Process(proc.pid).children(recursive=True)
+        names = {p.name() for p in family if p.is_running()}
+        if agents <= names and any("raylet" in name for name in names):
+            break
         time.sleep(0.1)
-    family = psutil.Process(proc.pid).children(recursive=True)
-    assert any("raylet" in p.name() for p in family)
+    (raylet,) = [p for p in family if "raylet" in p.name()]
     proc.kill()
     proc.communicate()
     assert not _gone(family, within=10)
-    assert json.loads((out / "lqrl-run.json").read_text())["kind"] == "sweep"
+    # Nor one the raylet started after the last look (a worker for the trial).
+    started = []
+    for process in psutil.process_iter():
+        try:
+            if process.environ().get("RAY_RAYLET_PID") == str(raylet.pid):
+                started.append(process)
+        except psutil.Error:
+            pass
+    assert not _gone(started, within=10)
+
+
+@pytest.mark.parametrize("failure", [KeyboardInterrupt, RuntimeError])
+def test_ray_failing_or_interrupted_at_start_up_leaves_this_process_as_it_was(
+    tmp_path, monkeypatch, capsys, failure
+) -> None:
+    """Ctrl-C, SIGTERM or an error inside ray.init: what started is shut down, the settings a
+    local sweep changes are put back, the watch is gone and nothing is left in --out."""
+    ray = pytest.importorskip("ray")
+    psutil = pytest.importorskip("psutil")
+
+    def init(*args, **kwargs):
+        raise failure("inside ray.init")
+
+    monkeypatch.setattr(ray, "init", init)
+    monkeypatch.setenv("RAY_ADDRESS", "auto")
+    out = tmp_path / "out"
+    if failure is KeyboardInterrupt:
+        with pytest.raises(KeyboardInterrupt):
+            run_sweep(_spec(tmp_path), out)
+    else:
+        code = main(["sweep", _spec(tmp_path), "--out", str(out)])
+        _one_line(capsys, code, "cannot start a local Ray (inside ray.init)")
+    assert sweep_module.LOOPBACK not in os.environ and os.environ["RAY_ADDRESS"] == "auto"
+    assert not [p for p in psutil.Process().children() if "psutil" in " ".join(p.cmdline())]
+    assert not out.exists()
