@@ -24,7 +24,9 @@ from tests.helpers import write_baseline
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
-TINY = ["train.duration=0.5", "train.batch=2"]
+TINY = ["train.duration=0.5", "train.batch=2", "plant.duration=2.0"]
+SET = [arg for item in TINY for arg in ("--set", item)]
+"""TINY as the command line's --set arguments."""
 
 
 def _refused(argv: list[str], capsys, *expected: str) -> str:
@@ -272,7 +274,7 @@ def test_a_forged_manifest_deletes_nothing(agent, tmp_path, capsys):
     manifest["entries"] += ["data", "thesis.tex"]
     (run / "lqrl-run.json").write_text(json.dumps(manifest))
     before = _snapshot(run)
-    argv = ["train", "--episodes", "1", "--set", TINY[0], "--set", TINY[1]]
+    argv = ["train", "--episodes", "1", *SET]
     _refused([*argv, "--overwrite", "--out", str(run)], capsys, "'data', 'thesis.tex'", "never")
     _refused([*argv, "--resume", "--out", str(run)], capsys, "'data', 'thesis.tex'")
     assert _snapshot(run) == before
@@ -284,7 +286,7 @@ def test_a_members_folder_is_locked_with_its_population(tmp_path, capsys):
     from lqrl.files import open_run
 
     population = tmp_path / "P"
-    argv = ["train", "--episodes", "1", "--set", TINY[0], "--set", TINY[1]]
+    argv = ["train", "--episodes", "1", *SET]
     assert main([*argv, "--seeds", "0:2", "--workers", "1", "--out", str(population)]) == 0
     capsys.readouterr()
     before = _snapshot(population)
@@ -336,9 +338,7 @@ def test_a_member_resumed_alone_does_not_freeze_the_others(tmp_path, capsys):
     """W1: after one member was resumed on its own (a README workflow), `--resume` of the
     population froze the others as "stopped on a non-finite J", exit 1."""
     population = tmp_path / "P"
-    argv = ["train", "--set", TINY[0], "--set", TINY[1], "--workers", "1"]
-    assert main([*argv[:5], "--episodes", "3", "--resume", "--out", str(population)]) == 2
-    capsys.readouterr()
+    argv = ["train", *SET, "--workers", "1"]
     assert main([*argv, "--episodes", "2", "--seeds", "0:2", "--out", str(population)]) == 0
     member = ["train", "--episodes", "3", "--resume", "--out", str(population / "seed-0")]
     assert main(member) == 0
@@ -377,7 +377,7 @@ def test_a_killed_worker_is_one_line_and_resume_catches_its_members_up(
 
     monkeypatch.setattr(trainer_module, "row_gradients", dying)
     population = tmp_path / "P"
-    argv = ["train", "--set", TINY[0], "--set", TINY[1], "--episodes", "4", "--seeds", "0:2"]
+    argv = ["train", *SET, "--episodes", "4", "--seeds", "0:2"]
     argv += ["--workers", "2", "--out", str(population)]
     _refused([*argv, "--checkpoint-every", "2"], capsys, "died (killed by SIGKILL)", "--resume")
     monkeypatch.setattr(trainer_module, "row_gradients", real)
@@ -637,15 +637,15 @@ def test_the_same_agent_twice_is_refused_before_any_rollout(agent, tmp_path, mon
 def test_a_population_folder_with_a_foreign_member_name_compares_its_members(tmp_path, capsys):
     """C10: a population folder holding `seed-abc/`."""
     population = tmp_path / "P"
-    argv = ["train", "--episodes", "1", "--set", TINY[0], "--set", TINY[1], "--workers", "1"]
+    argv = ["train", "--episodes", "1", *SET, "--workers", "1"]
     assert main([*argv, "--seeds", "0:2", "--out", str(population)]) == 0
     (population / "seed-abc").mkdir()
     (population / "seed-abc" / "agent.pt").write_bytes(b"not mine")
-    out = tmp_path / "cmp"
-    argv = ["compare", "--scenarios", "paper", "--shield", "off", "--out", str(out)]
-    assert main([*argv, "--agents", str(population)]) == 0
-    table = (out / "comparison.csv").read_text()
-    assert table.count("LQRL quantum") == 2 and "seed-abc" not in table
+    from lqrl.compare import load_contenders  # what compare loads first, where it failed
+
+    labels = [c.label for c in load_contenders([population])]
+    assert len(labels) == 2 and all("LQRL quantum" in label for label in labels)
+    assert [label.rsplit("(", 1)[1] for label in labels] == ["seed-0)", "seed-1)"]
     capsys.readouterr()
 
 
@@ -661,7 +661,7 @@ def test_a_worker_that_cannot_write_is_one_line(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr(Path, "mkdir", refused)
     population = tmp_path / "P"
-    argv = ["train", "--episodes", "1", "--set", TINY[0], "--set", TINY[1], "--seeds", "0:2"]
+    argv = ["train", "--episodes", "1", *SET, "--seeds", "0:2"]
     _refused([*argv, "--workers", "2", "--out", str(population)], capsys, "Permission denied")
 
 

@@ -305,17 +305,13 @@ def test_a_damaged_checkpoint_is_one_line_everywhere(damage, agent, tmp_path, ca
     assert _snapshot(run) == before and not out.exists()
 
 
-def test_a_raw_pickle_is_refused_without_a_warning(tmp_path):
+def test_a_raw_pickle_is_refused_without_a_warning(tmp_path, capfd):
     bad = tmp_path / "agent.pt"
     bad.write_bytes(b"\x80\x04K\x01.")  # pickle of the integer 1
-    done = subprocess.run(
-        [sys.executable, "-m", "lqrl", "simulate", "--agent", str(bad), "--no-video",
-         "--out", str(tmp_path / "out")],
-        capture_output=True,
-        text=True,
-    )  # fmt: skip
-    assert done.returncode == 2
-    assert done.stderr.count("\n") == 1 and "not a readable lqrl checkpoint" in done.stderr
+    code = main(["simulate", "--agent", str(bad), "--no-video", "--out", str(tmp_path / "out")])
+    err = capfd.readouterr().err  # the file descriptor's, a warning's too
+    assert code == 2
+    assert err.count("\n") == 1 and "not a readable lqrl checkpoint" in err
 
 
 @pytest.mark.parametrize(
