@@ -479,9 +479,8 @@ def open_run(
                 _remove(stale)
         yield run
     finally:
-        for fd in locks:
-            os.close(fd)
-        if created and (run is None or not run.committed):
+        if created and locks and (run is None or not run.committed):
+            # Still under the lock: no other lqrl command writes here meanwhile.
             with contextlib.suppress(OSError):
                 _clear(out, kind)
             for folder in created:  # innermost first; one that holds anything stays
@@ -489,6 +488,8 @@ def open_run(
                     folder.rmdir()
                 except OSError:
                     break
+        for fd in locks:
+            os.close(fd)
 
 
 def remove_run(folder: Path, kind: str) -> None:
