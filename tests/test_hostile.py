@@ -391,6 +391,23 @@ def test_a_killed_worker_is_one_line_and_resume_catches_its_members_up(
         assert torch.equal(_theta(population / f"seed-{seed}"), _single(seed, 4))
 
 
+def test_a_population_stopped_before_its_summary_gets_it_on_resume(tmp_path, capsys):
+    """Interrupted after its last episode but before population.csv (a sweep's trial
+    cancelled there, found by the sweep tests): --resume trained nothing and wrote nothing,
+    and the sweep then failed on the missing summary."""
+    population = tmp_path / "P"
+    argv = ["train", *SET, "--episodes", "1", "--seeds", "0:2", "--workers", "1"]
+    assert main([*argv, "--out", str(population)]) == 0
+    written = (population / "population.csv").read_text()
+    (population / "population.csv").unlink()
+    (population / "population.md").unlink()
+    capsys.readouterr()
+    assert main([*argv, "--resume", "--out", str(population)]) == 0
+    assert "wrote its summary" in capsys.readouterr().err
+    assert (population / "population.csv").read_text() == written
+    assert (population / "population.md").is_file()
+
+
 @pytest.mark.parametrize(
     "text",
     [

@@ -1022,6 +1022,12 @@ def train_population(
             if session.start == cfg.train.episodes:
                 result = finish(StopReason.COMPLETED, None)
                 note = f"the population is complete ({session.start} episodes); nothing to resume"
+                if not _summarised(run.path, result.summary):
+                    # Stopped after its last episode, before its summary was written.
+                    write_summary(result.summary, run.path)
+                    note = (
+                        f"the population is complete ({session.start} episodes); wrote its summary"
+                    )
                 return replace(result, stop=StopReason.ALREADY_DONE, note=note)
         if run.found == "population" and not resume:
             with run.staged() as stage:
@@ -1044,6 +1050,16 @@ def train_population(
                 run.commit([*entries, *KNOWN_FILES["population"]])
 
         return finish(run_members(commit), run.path)
+
+
+def _summarised(folder: Path, summary: pd.DataFrame) -> bool:
+    """Whether `folder` holds a population.csv of these members where they stand."""
+    try:
+        held = read_summary(folder / "population.csv")
+    except InputError:
+        return False
+    columns = ["seed", "episodes", "stop"]
+    return held[columns].equals(summary[columns].reset_index(drop=True))
 
 
 def _stopped(folder: Path) -> dict[int, int]:
