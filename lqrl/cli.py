@@ -14,6 +14,7 @@ import math
 import re
 import sys
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -579,6 +580,65 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_margins(args: argparse.Namespace) -> int:
+    import json
+
+    from lqrl.agents import check_same_plant
+    from lqrl.config import apply_overrides, load_config
+    from lqrl.experiment import Experiment
+    from lqrl.files import open_run, write_json
+    from lqrl.results.margins import margin_curves, margin_rows, margins_table, plot_margins
+
+    out = args.out
+    if out is not None:
+        check_outside(out, [args.config, args.agent])
+    if args.agent is not None:
+        from lqrl.compare import load_contenders
+
+        (agent,) = load_contenders([args.agent])
+        assert agent.trained is not None
+        cfg = (
+            apply_overrides(agent.trained, args.set)
+            if args.config is None
+            else load_config(args.config, args.set)
+        )
+        check_same_plant(f"--agent {args.agent}", agent.trained, cfg, "margins")
+        contenders = [(agent.label, agent.controller)]
+    else:
+        cfg = load_config(args.config, args.set)
+        contenders = []
+    experiment = Experiment(cfg)
+    if args.agent is None:
+        contenders.append((args.controller, experiment.controller(args.controller)))
+    if args.controller != "lqr":
+        contenders.append(("LQR", experiment.controller("lqr")))
+    plant = experiment.plant_with(shield=False)
+    rows = margin_rows(contenders, plant, args.v_e)
+    if not args.no_verify:
+        rows = [
+            replace(row, a_l_max=experiment.verified_a_l_max(controller))
+            for row, (_, controller) in zip(rows, contenders, strict=True)
+        ]
+    report = {
+        "plant": {"actuator": cfg.plant.actuator.model_dump(), "dt": cfg.plant.dt},
+        "v_e": args.v_e,
+        "rows": [row.as_dict() for row in rows],
+    }
+    sys.stdout.write(json.dumps(report, indent=2) + "\n" if args.json else margins_table(rows))
+    if out is None:
+        return 0
+    curves = margin_curves(contenders, plant.dynamics, plant.dt, plant.actuator, args.v_e)
+    with open_run(out, "margins", overwrite=args.overwrite) as run, run.staged() as stage:
+        write_json(report, stage.path / "margins.json")
+        with atomic_path(stage.path / "margins.csv") as tmp:
+            curves.to_csv(tmp, index=False)
+        plot_margins(curves, stage.path / "margins.png", plant.actuator)
+        write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
+    names = ("margins.json", "margins.csv", "margins.png", "config.json")
+    print("wrote " + ", ".join(str(Path(out) / name) for name in names), file=sys.stderr)
+    return 0
+
+
 def _cmd_baseline(args: argparse.Namespace) -> int:
     from lqrl.baselines.train import train_baseline
     from lqrl.config import load_config
@@ -972,6 +1032,34 @@ def build_parser() -> argparse.ArgumentParser:
     ver.add_argument("--config", help="JSON config file (default: the agent's own, else embedded)")
     ver.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     ver.set_defaults(func=_cmd_verify)
+
+    mar = sub.add_parser(
+        "margins",
+        help="delay, lag and gain margins of a closed loop by linear analysis, checked by "
+        "simulation, beside the LQR's",
+    )
+    who = mar.add_mutually_exclusive_group(required=True)
+    who.add_argument("--agent", help="a trained agent: DIR/agent.pt (or DIR)")
+    who.add_argument("--controller", choices=("zero", "pid", "cth", "lqr"))
+    mar.add_argument(
+        "--v-e",
+        type=_bounded(float, 0.5, 100.0),
+        default=20.0,
+        help="the speed of the equilibrium [m/s] (default 20)",
+    )
+    mar.add_argument(
+        "--no-verify",
+        action="store_true",
+        help="skip the largest |a_l| with a verified set (a certificate per bisection step)",
+    )
+    mar.add_argument("--json", action="store_true", help="print the margins as JSON")
+    mar.add_argument(
+        "--out", help="write margins.json, margins.csv, margins.png and config.json here"
+    )
+    mar.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
+    mar.add_argument("--config", help="JSON config file (default: the agent's own, else embedded)")
+    mar.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    mar.set_defaults(func=_cmd_margins)
 
     bl = sub.add_parser(
         "baseline", help="train a Stable-Baselines3 agent (SAC, TD3, PPO) on lqrl/ACC-v0"

@@ -19,9 +19,24 @@ from typing import Literal
 
 import torch
 
-from lqrl.config import Config, InitialCondition, InitRanges, LyapunovConfig, update_config
+from lqrl.config import (
+    Config,
+    InitialCondition,
+    InitRanges,
+    LyapunovConfig,
+    resolved_bounds,
+    update_config,
+)
 from lqrl.config.schema import check_initial_gap
-from lqrl.control import LQR, LinearController, LQRController, PIDController, ZeroController
+from lqrl.control import (
+    LQR,
+    LinearController,
+    LQRController,
+    PIDController,
+    VehicleLQR,
+    VehicleLQRController,
+    ZeroController,
+)
 from lqrl.control.base import MemorylessController
 from lqrl.envs import (
     Controller,
@@ -35,6 +50,7 @@ from lqrl.envs import (
 )
 from lqrl.envs.gym_env import ACCEnv
 from lqrl.envs.vector_env import ACCVectorEnv
+from lqrl.envs.vehicle import Actuator, EgoModel, Ranges, Sensors
 from lqrl.errors import InputError
 from lqrl.lyapunov import Candidate, CertifiedCandidate, Judges, PaperCandidate
 from lqrl.policies import LearnedPolicy, MLPPolicy, QuantumPolicy
@@ -63,11 +79,31 @@ class Experiment:
         plant = config.plant
         self.dynamics = ErrorDynamics(h=plant.h, d0=plant.d0)
         self.reward = Reward(**config.reward.model_dump())
+        self.actuator = Actuator(**plant.actuator.model_dump())
+        """The ego's nominal actuator (`plant.actuator`)."""
+        sensors = plant.sensors
+        self.sensors = Sensors(
+            (sensors.gap, sensors.v_r, sensors.v_e), tuple(sensors.bias), sensors.clip
+        )
+        """The ego's sensors (`plant.sensors`)."""
         self.scenario = Scenario.from_config(config.scenario)
         self.evaluation = Episodes(
-            self.scenario, _initial_states(plant.init, plant.init.ranges), plant.duration, plant.dt
+            self.scenario,
+            _initial_states(plant.init, plant.init.ranges),
+            plant.duration,
+            plant.dt,
+            ego=EgoModel(self.actuator, self.sensors),
         )
-        """The evaluation episodes: `plant.init` (sampled where it has ranges), `plant.duration`."""
+        """The evaluation episodes: `plant.init` (sampled where it has ranges), `plant.duration`,
+        the nominal vehicle with the configured sensors."""
+
+    @cached_property
+    def training_ego(self) -> EgoModel:
+        """What a training episode draws of the ego: the sensors' errors and, with
+        `train.mismatch`, its actuator's parameters (domain randomisation)."""
+        ranges = self.config.train.mismatch
+        drawn = None if ranges is None else Ranges(**ranges.model_dump())
+        return EgoModel(self.actuator, self.sensors, drawn)
 
     @cached_property
     def training(self) -> Episodes | Mixture:
@@ -83,14 +119,15 @@ class Experiment:
         except ValueError as err:
             raise InputError(str(err)) from None
         try:
+            ego = self.training_ego
             if train.mixture is None:
-                return Episodes(self.scenario, init, duration, plant.dt)
+                return Episodes(self.scenario, init, duration, plant.dt, ego=ego)
             parts = []
             for name in train.mixture:
                 changes = {"scenario": {"name": name, "profile": None}}
                 section = update_config(self.config, changes, "train.mixture").scenario
                 parts.append(
-                    Episodes(Scenario.from_config(section), init, duration, plant.dt, True)
+                    Episodes(Scenario.from_config(section), init, duration, plant.dt, True, ego)
                 )
             return Mixture(tuple(parts), tuple(train.mixture.values()))
         except InputError as err:
@@ -101,6 +138,14 @@ class Experiment:
         """The LQR reference for the plant and the reward's weights."""
         return LQR.design(
             self.dynamics, self.config.plant.dt, self.config.reward.w_z, self.config.reward.w_a
+        )
+
+    @cached_property
+    def vehicle_lqr(self) -> VehicleLQR:
+        """The LQR on the nominal actuator's augmented model (lag and delay as states)."""
+        cfg = self.config
+        return VehicleLQR.design(
+            self.dynamics, cfg.plant.dt, cfg.reward.w_z, cfg.reward.w_a, self.actuator
         )
 
     def _candidate(self, section: LyapunovConfig, kind: str | None = None) -> Candidate:
@@ -130,6 +175,7 @@ class Experiment:
             u_max=plant.u_max,
             reward=self.reward,
             candidate=self.candidate,
+            actuator=self.actuator,
         )
 
     @cached_property
@@ -142,6 +188,7 @@ class Experiment:
             lead_decel=section.lead_decel,
             ego_decel=section.ego_decel,
             decrease=section.decrease,
+            bounds=resolved_bounds(self.config.plant, section),
         )
 
     @cached_property
@@ -171,7 +218,10 @@ class Experiment:
         if name == "cth":
             return LinearController(gains.cth.k1, gains.cth.k2)
         if name == "lqr":
-            return LQRController(self.lqr)
+            if self.actuator.ideal:
+                return LQRController(self.lqr)
+            plant = self.config.plant
+            return VehicleLQRController(self.vehicle_lqr, plant.u_min, plant.u_max)
         raise ValueError(f"unknown controller {name!r} (choose from {', '.join(CLASSICAL)})")
 
     def controllers(self) -> dict[str, Controller]:
@@ -304,6 +354,34 @@ class Experiment:
             kind: certify(loop, self.condition(a_max, kind), box, core, depth, max_cells)
             for kind in kinds
         }
+
+    def verified_a_l_max(
+        self, controller: Controller, top: float = 3.0, steps: int = 4
+    ) -> float | None:
+        """The largest |a_l| bound A [m/s^2] (to `top` / 2^steps) for which `controller` has a
+        verified set under both conditions (`certify`), by bisection over [0, top]; None
+        where it has none even at 0, or on a plant with an actuator model (whose certificate
+        is the augmented one) or a controller with memory."""
+        if not self.actuator.ideal or not isinstance(controller, MemorylessController):
+            return None
+
+        def holds(a_max: float) -> bool:
+            try:
+                certificates = self.certify(controller, a_max=a_max)
+            except InputError:
+                # The excluded core grows with a_max^2 and no longer fits the box.
+                return False
+            return all(c.rho > c.core for c in certificates.values())
+
+        if not holds(0.0):
+            return None
+        lo, hi = 0.0, top
+        if holds(hi):
+            return hi
+        for _ in range(steps):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if holds(mid) else (lo, mid)
+        return lo
 
     def env(self, render_mode: str | None = None, training: bool = False) -> ACCEnv:
         """`lqrl/ACC-v0` on the configured plant and the evaluation episodes (with

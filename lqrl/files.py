@@ -71,6 +71,7 @@ KNOWN_FILES = {
     ),
     "policy-map": ("policy_map.png", "policy_map.csv", "config.json"),
     "verify": ("certificate.json", "certificate.png", "config.json"),
+    "margins": ("margins.json", "margins.csv", "margins.png", "config.json"),
     "robustness": ("robustness.csv", "robustness.md", "robustness.png", "config.json"),
     "baseline": (
         "model.zip",

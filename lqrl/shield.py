@@ -11,26 +11,31 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import cast
 
 import torch
 from torch import Tensor
 
-from lqrl.envs import ErrorDynamics, Plant
+from lqrl.config import ShieldBounds
+from lqrl.envs import ErrorDynamics, Plant, PlantState
+from lqrl.envs.vehicle import delay_steps, lag_coefficients
 from lqrl.lyapunov import Candidate
 
-__all__ = ["Barrier", "Shield", "ShieldResult"]
+__all__ = ["REFINEMENTS", "Barrier", "RobustBarrier", "Shield", "ShieldResult", "stopping_sum"]
 
 
 @dataclass(frozen=True)
 class ShieldResult:
     """The shielded control and, per episode, whether all constraints were feasible, whether
-    the shield changed the (limit-clipped) control, and whether it braked beyond u_min."""
+    the shield changed the (limit-clipped) control, and whether it braked beyond u_min; the
+    robust barrier's memory after the step (`bound`; None for the one-step barrier)."""
 
     u: Tensor
     feasible: Tensor
     active: Tensor
     emergency: Tensor
+    bound: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -109,6 +114,150 @@ class Barrier:
         return concave & (least >= 1e-12 * (1.0 + hi[..., 0].abs() + hi[..., 2] ** 2))
 
 
+def stopping_sum(v: Tensor, decel: float, dt: float) -> Tensor:
+    """dt sum_{i >= 0} max(0, v - i dt decel) [m]: the distance the Euler plant covers from
+    speed v [m/s] braking at `decel` [m/s^2] (the gap moves by dt times the speed at the start
+    of each step), exactly: with m = floor(v / (dt decel)), dt (m + 1) (v - dt decel m / 2);
+    0 for v <= 0. It satisfies E(v) = dt v + E(v - dt decel) for v >= 0."""
+    v = torch.clamp(v, min=0.0)
+    m = torch.floor(v / (dt * decel))
+    return dt * (m + 1.0) * (v - 0.5 * dt * decel * m) * (v > 0)
+
+
+@dataclass(frozen=True)
+class RobustBarrier:
+    """The collision barrier for every plant within stated bounds (`lqrl.config.ShieldBounds`):
+    an actuator lag up to `tau` [s], an input delay up to `delay` [s], a brake gain of at least
+    `brake_gain`, a drive gain of at most `drive_gain`, the actuator's reach [a_min, a_max]
+    [m/s^2], and measurement errors of at most `errors` (gap [m], v_r, v_e [m/s]).
+
+    It asks, for a command c now: if the ego commands -`ego_decel` from the next step on, does
+    it stop at least d_min [m] behind a lead braking at up to `lead_decel` from now, for every
+    such plant? The worst case is computed, not sampled:
+
+    - the state: the least gap d - e_d, the highest ego speed v_e + e_ve and the lowest lead
+      speed v_l - e_vr - e_ve the measurement allows;
+    - the commands the actuator may apply in the next N + 1 steps (N = delay / dt, rounded up):
+      at step j any of the commands issued in the last N - j steps (the plant's queue), c, or
+      the emergency command, so at most W_j = max(q_1, ..., q_{N-j}, c); their largest target
+      T_j = min(a_max, drive_gain W_j) for W_j >= 0, max(a_min, brake_gain W_j) below, which
+      falls with j;
+    - the achieved acceleration: at most the shield's memory A (an upper bound it carries from
+      its own commands, `bound`), relaxing towards T_j with the slowest lag: with targets that
+      fall and a >= T, a larger tau keeps a higher, so tau_max is the worst case, and the ego's
+      speed over steps 0..N follows the plant's own recursion from there;
+    - after the N + 1 steps the target is T_inf = max(a_min, -brake_gain ego_decel) for every
+      plant; the lag's remaining excess adds at most tau (a - T_inf) to the speed (the sum of
+      beta alpha^l dt), so the ego covers at most `stopping_sum` from v + tau (a - T_inf) at
+      -T_inf, and the lead at least `stopping_sum` from its speed at lead_decel.
+
+    With the lead assumed to brake at least as hard as the weakest emergency braking
+    (lead_decel >= brake_gain ego_decel, refused otherwise by the config), the worst-case gap
+    is smallest now or at the stop, so "final gap >= d_min" keeps every future gap >= d_min,
+    and the condition is recursive: its worst case one step later, along the emergency
+    command, is the tail of this one (the lag's bound, the queue's window and the stopping
+    sums each shift by one step exactly). The measured state moves the check, not the truth:
+    since the true state is inside the errors' box, a command that passes the worst case
+    keeps the true state safe, and where none passes, braking at -ego_decel keeps it safe by
+    the recursion. It assumes an episode starts at rest in the actuator (a = 0, no earlier
+    command) from a safe state, and no vehicle cutting in (which moves the state by more
+    than any bound)."""
+
+    dynamics: ErrorDynamics
+    dt: float
+    d_min: float
+    ego_decel: float
+    lead_decel: float
+    tau: float
+    delay: float
+    brake_gain: float
+    drive_gain: float
+    a_min: float
+    a_max: float
+    errors: tuple[float, float, float]
+
+    @cached_property
+    def queue(self) -> int:
+        """N, the past commands the worst case reads."""
+        return delay_steps(self.delay, self.dt)
+
+    @cached_property
+    def lag(self) -> tuple[float, float]:
+        """(alpha, beta) of the slowest lag (`lqrl.envs.vehicle.lag_coefficients`)."""
+        alpha, beta = lag_coefficients(torch.tensor([self.tau], dtype=torch.float64), self.dt)
+        return float(alpha[0]), float(beta[0])
+
+    @cached_property
+    def final_target(self) -> float:
+        """T_inf: the weakest acceleration the emergency command achieves [m/s^2] (< 0)."""
+        return max(self.a_min, -self.brake_gain * self.ego_decel)
+
+    def target(self, w: Tensor) -> Tensor:
+        """The largest target the actuator may ask for at command w [m/s^2]."""
+        return torch.where(
+            w >= 0,
+            torch.clamp(self.drive_gain * w, max=self.a_max),
+            torch.clamp(self.brake_gain * w, min=self.a_min),
+        )
+
+    def windows(self, queue: Tensor) -> Tensor:
+        """Q_j = max(q_1, ..., q_{N-j}) [B, N + 1] of the queue [B, L] (q_1 the last command),
+        -inf where the window is empty (j = N)."""
+        n = self.queue
+        past = queue[:, :n]
+        # Running maximum from the oldest command in reach back to the newest: Q_j covers q_1
+        # to q_{N-j}, so Q_j = cummax over q_1.. q_{N-j}.
+        running = torch.cummax(past, dim=1).values if n else past
+        empty = torch.full_like(queue[:, :1], -math.inf)
+        return torch.cat((running.flip(1), empty), dim=1)
+
+    def situation(self, x: Tensor, queue: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """What the worst case needs of a step besides the command: the highest ego speed
+        [B], the least gap plus the lead's least stopping distance less d_min [B] [m], and
+        the queue's windows `windows` [B, N + 1]."""
+        model, dt = self.dynamics, self.dt
+        e_d, e_vr, e_ve = self.errors
+        v_l = torch.clamp(model.lead_speed(x) - e_vr - e_ve, min=0.0)
+        room = model.gap(x) - e_d + stopping_sum(v_l, self.lead_decel, dt) - self.d_min
+        return x[..., 2] + e_ve, room, self.windows(queue)
+
+    def margin(self, situation: tuple[Tensor, Tensor, Tensor], c: Tensor, bound: Tensor) -> Tensor:
+        """The worst-case gap left above d_min at the stop [m] for commands c [..., B] now in a
+        `situation` [B] with the memory `bound` [B] (class docstring); c may carry leading
+        candidate axes."""
+        v0, room, windows = situation
+        dt, tau = self.dt, self.tau
+        alpha, beta = self.lag
+        final = self.final_target
+        v = v0.expand_as(c)
+        targets = [self.target(torch.maximum(windows[:, j], c)) for j in range(self.queue + 1)]
+        a = torch.maximum(bound, targets[0])
+        travel = dt * v
+        for j, t_j in enumerate(targets):
+            if j:
+                travel = travel + dt * v
+            v = torch.clamp(v + dt * (beta * a + (1.0 - beta) * t_j), min=0.0)
+            a = alpha * a + (1.0 - alpha) * t_j
+        if tau > 0:
+            # Stopped and still braking: the speed stays 0 (the lag's excess cannot move it).
+            moving = (v > 0) | (beta * a + (1.0 - beta) * final > 0)
+            v = torch.where(moving, v + tau * torch.clamp(a - final, min=0.0), v)
+        return room - travel - stopping_sum(v, -final, dt)
+
+    def next_bound(self, c: Tensor, queue: Tensor, bound: Tensor) -> Tensor:
+        """The memory after a step with command c: an upper bound on the achieved acceleration,
+        max over the lags of alpha A + (1 - alpha) T_0 (linear in alpha: an end)."""
+        alpha, _ = self.lag
+        top = self.target(torch.maximum(self.windows(queue)[:, 0], c))
+        return torch.maximum(top, alpha * bound + (1.0 - alpha) * top)
+
+
+REFINEMENTS = (16, 4)
+"""The robust shield's search for the largest safe command: `REFINEMENTS[0]` candidates a round
+over `REFINEMENTS[1]` rounds, the bracket narrowing 16-fold each, always kept on the safe side:
+at most (u_max + ego_decel) / 16^4, about 2e-4 m/s^2, more braking than the exact answer."""
+
+
 @dataclass(frozen=True)
 class Shield:
     """Projects u onto {collision barrier} ∩ [-ego_decel, u_max] (and, with `decrease`, the
@@ -139,7 +288,7 @@ class Shield:
     """
 
     plant: Plant
-    barrier: Barrier
+    barrier: Barrier | RobustBarrier
     decrease: bool = False
 
     @classmethod
@@ -150,10 +299,36 @@ class Shield:
         lead_decel: float,
         ego_decel: float,
         decrease: bool = False,
+        bounds: ShieldBounds | None = None,
     ) -> Shield:
-        """The shield for `plant` with a barrier of its model and step."""
-        barrier = Barrier(plant.dynamics, plant.dt, d_min, ego_decel, lead_decel)
+        """The shield for `plant` with a barrier of its model and step: the one-step barrier
+        for the ideal plant's bounds (None or ideal `bounds`), else the robust one."""
+        if bounds is None or bounds.ideal:
+            barrier: Barrier | RobustBarrier = Barrier(
+                plant.dynamics, plant.dt, d_min, ego_decel, lead_decel
+            )
+        else:
+            act = plant.actuator
+            barrier = RobustBarrier(
+                plant.dynamics,
+                plant.dt,
+                d_min,
+                ego_decel,
+                lead_decel,
+                bounds.tau,
+                bounds.delay,
+                bounds.brake_gain,
+                bounds.drive_gain,
+                act.a_min,
+                act.a_max,
+                (bounds.gap, bounds.v_r, bounds.v_e),
+            )
         return cls(plant, barrier, decrease)
+
+    @property
+    def robust(self) -> bool:
+        """Whether the barrier holds for bounded mismatch (`RobustBarrier`)."""
+        return isinstance(self.barrier, RobustBarrier)
 
     @property
     def candidate(self) -> Candidate:
@@ -188,8 +363,26 @@ class Shield:
         feasible = positive | negative | (rhs >= 0)
         return lower, upper, feasible
 
-    def project(self, x: Tensor, u: Tensor, a_l: Tensor) -> ShieldResult:
-        """Shield the control u (already clipped to [u_min, u_max]) at state x, lead accel a_l."""
+    @property
+    def queue(self) -> int:
+        """The past commands the shield reads from the plant state (the robust barrier's N)."""
+        return self.barrier.queue if isinstance(self.barrier, RobustBarrier) else 0
+
+    def start(self, like: Tensor) -> Tensor | None:
+        """The shield's memory at an episode's start: the robust barrier's bound on the
+        achieved acceleration, 0 (the actuator at rest); none for the one-step barrier."""
+        return torch.zeros_like(like) if self.robust else None
+
+    def project(
+        self, x: Tensor, u: Tensor, a_l: Tensor, s: PlantState | None = None
+    ) -> ShieldResult:
+        """Shield the control u (already clipped to [u_min, u_max]) at the measured state x,
+        lead accel a_l; the robust barrier reads the plant state `s` (the commands issued
+        before and its memory)."""
+        if isinstance(self.barrier, RobustBarrier):
+            if s is None or s.queue is None or s.bound is None:
+                raise ValueError("the robust shield needs the plant state (its queue and bound)")
+            return self._robust(self.barrier, x, u, s.queue, s.bound)
         ceiling, feasible = self.barrier.bound(x)
         ceiling = torch.clamp(ceiling, min=-self.ego_decel, max=self.u_max)
         if self.decrease:
@@ -201,4 +394,39 @@ class Shield:
         safe = torch.minimum(u_in, ceiling)
         return ShieldResult(
             u=safe, feasible=feasible, active=safe != u, emergency=safe < self.u_min
+        )
+
+    def _robust(
+        self, barrier: RobustBarrier, x: Tensor, u: Tensor, queue: Tensor, bound: Tensor
+    ) -> ShieldResult:
+        """The largest command <= u that the robust barrier passes (`REFINEMENTS`), else the
+        emergency command; the memory after it."""
+        low = torch.full_like(u, -barrier.ego_decel)
+        situation = barrier.situation(x, queue)
+        ok = barrier.margin(situation, u, bound) >= 0
+        if bool(ok.all()):
+            safe, feasible = u, ok
+        else:
+            feasible = barrier.margin(situation, low, bound) >= 0
+            lo, hi = low, u
+            count, rounds = REFINEMENTS
+            steps = torch.arange(1, count + 1, dtype=u.dtype, device=u.device)[:, None] / count
+            for _ in range(rounds):
+                candidates = lo + (hi - lo) * steps
+                passing = barrier.margin(situation, candidates, bound) >= 0
+                # The last passing candidate (they pass up to some index, the margin being
+                # monotone in c) and the first failing one bracket the answer.
+                index = passing.sum(0) - 1
+                below = torch.where(
+                    index >= 0, candidates.gather(0, index.clamp(min=0)[None])[0], lo
+                )
+                above = candidates.gather(0, (index + 1).clamp(max=count - 1)[None])[0]
+                lo, hi = below, torch.where(index + 1 < count, above, hi)
+            safe = torch.where(ok, u, torch.where(feasible, lo, low))
+        return ShieldResult(
+            u=safe,
+            feasible=feasible,
+            active=safe != u,
+            emergency=safe < self.u_min,
+            bound=barrier.next_bound(safe, queue, bound),
         )

@@ -45,7 +45,8 @@ def test_override_values_parse_as_json_else_string() -> None:
         ("plant.dt=-1", "plant.dt: Input should be greater than 0 (got -1)"),
         (
             "plant.dtt=1",
-            "plant.dtt: unknown field (allowed: dt, h, d0, u_min, u_max, duration, init)",
+            "plant.dtt: unknown field (allowed: dt, h, d0, u_min, u_max, duration, init, "
+            "actuator, sensors)",
         ),
         ("plant.u_max=50", "plant.u_max: Input should be less than or equal to 20"),
         ("lyapunov.candidate=mine", "lyapunov.candidate: Input should be 'paper' or 'certified'"),

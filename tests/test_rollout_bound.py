@@ -81,7 +81,7 @@ class _Recorded(MemorylessController):
 
 
 def _adjoint_taken(traj) -> bool:
-    return type(traj.u.grad_fn).__name__ == "_ClosedLoopBackward"
+    return type(traj.u.grad_fn).__name__ in ("_ClosedLoopBackward", "_VehicleLoopBackward")
 
 
 class _Throttle(MemorylessController):
@@ -255,6 +255,70 @@ def test_the_closed_loops_adjoint_is_autograds_gradient(scenario: str) -> None:
         return traj.detach(), torch.autograd.grad(J, gains)[0]
 
     fast_traj, fast = grads(Gains(gains), adjoint=True)
+    clipped = (fast_traj.u == plant.u_max) | (fast_traj.u == plant.u_min)
+    assert bool(fast_traj.collided.any()) and bool(clipped.any())
+    plain_traj, reference = grads(_Recorded(Gains(gains)), adjoint=False)
+    for name, value in _tensors(plain_traj).items():
+        assert torch.equal(getattr(fast_traj, name), value), name
+    assert float(reference.abs().min()) > 1.0
+    torch.testing.assert_close(fast, reference, rtol=1e-11, atol=0)
+
+
+VEHICLES = {
+    "lag": ["plant.actuator.tau=0.3"],
+    "lag, fractional delay, gains, noise": [
+        "plant.actuator.tau=0.25",
+        "plant.actuator.delay=0.125",
+        "plant.actuator.brake_gain=0.8",
+        "plant.actuator.drive_gain=1.1",
+        "plant.actuator.a_max=3.2",
+        "plant.sensors.gap=0.3",
+        "plant.sensors.v_r=0.2",
+        "plant.sensors.v_e=0.05",
+    ],
+    "randomised": [
+        "train.mismatch.tau=[0,0.5]",
+        "train.mismatch.delay=[0,0.2]",
+        "train.init.z0=[-20, 5]",
+        "train.init.v_r0=[-12, 2]",
+    ],
+}
+
+
+@pytest.mark.parametrize("scenario", ["random", "cut-in", "hard-brake"])
+@pytest.mark.parametrize("vehicle", list(VEHICLES))
+def test_the_vehicles_adjoint_is_autograds_gradient(scenario: str, vehicle: str) -> None:
+    """Through the actuator's delay, lag, gains and reach, with the sensors' errors and each
+    episode's own vehicle: the adjoint of the rollout against autograd through every step,
+    clipped controls, collisions and the achieved acceleration's term (the penalty's V_dot)
+    included."""
+    cfg = apply_overrides(
+        Config(),
+        [
+            f"scenario.name={scenario}",
+            "plant.duration=3.0",
+            "plant.init.ranges.z0=[-25, 5]",
+            "plant.init.ranges.v_r0=[-12, 2]",
+            *VEHICLES[vehicle],
+        ],
+    )
+    experiment = Experiment(cfg)
+    episodes = experiment.training if vehicle == "randomised" else experiment.evaluation
+    x0, lead = episodes.draw(12, torch.Generator().manual_seed(3), torch.float64)
+    if vehicle == "randomised":
+        assert lead.ego is not None and len(set(lead.ego.delay.tolist())) == 12
+    plant = experiment.plant_with(shield=False)
+    gains = torch.tensor([0.9, 1.6], dtype=torch.float64, requires_grad=True)
+
+    def grads(controller, adjoint: bool):
+        traj = rollout(controller, plant, x0, lead)
+        assert _adjoint_taken(traj) == adjoint
+        J = (traj.returns() - traj.penalty.sum(0)).sum() + traj.x_final.sum()
+        J = J + (traj.d_final * traj.v_e[-1]).sum() + (traj.a_e**2).sum()
+        return traj.detach(), torch.autograd.grad(J, gains)[0]
+
+    fast_traj, fast = grads(Gains(gains), adjoint=True)
+    assert type(fast_traj.u.grad_fn).__name__ != "_ClosedLoopBackward"
     clipped = (fast_traj.u == plant.u_max) | (fast_traj.u == plant.u_min)
     assert bool(fast_traj.collided.any()) and bool(clipped.any())
     plain_traj, reference = grads(_Recorded(Gains(gains)), adjoint=False)

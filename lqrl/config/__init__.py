@@ -5,6 +5,7 @@ share (`validation`)."""
 from lqrl.config.loading import config_from_dict, load_config, update_config
 from lqrl.config.overrides import apply_overrides
 from lqrl.config.schema import (
+    ActuatorConfig,
     Config,
     ControllersConfig,
     CTHGains,
@@ -16,6 +17,7 @@ from lqrl.config.schema import (
     InitialCondition,
     InitRanges,
     LyapunovConfig,
+    MismatchRanges,
     NoiseConfig,
     PIDGains,
     PlantConfig,
@@ -24,13 +26,18 @@ from lqrl.config.schema import (
     RegionConfig,
     RewardConfig,
     ScenarioConfig,
+    SensorsConfig,
+    ShieldBounds,
     ShieldConfig,
     StopAndGoConfig,
     TrainConfig,
+    resolved_bounds,
+    sensor_errors,
 )
 from lqrl.config.validation import format_validation_error
 
 __all__ = [
+    "ActuatorConfig",
     "CTHGains",
     "Config",
     "ControllersConfig",
@@ -42,6 +49,7 @@ __all__ = [
     "InitRanges",
     "InitialCondition",
     "LyapunovConfig",
+    "MismatchRanges",
     "NoiseConfig",
     "PIDGains",
     "PlantConfig",
@@ -50,6 +58,8 @@ __all__ = [
     "RegionConfig",
     "RewardConfig",
     "ScenarioConfig",
+    "SensorsConfig",
+    "ShieldBounds",
     "ShieldConfig",
     "StopAndGoConfig",
     "TrainConfig",
@@ -57,5 +67,7 @@ __all__ = [
     "config_from_dict",
     "format_validation_error",
     "load_config",
+    "resolved_bounds",
+    "sensor_errors",
     "update_config",
 ]

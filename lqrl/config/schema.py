@@ -32,6 +32,7 @@ from pydantic import (
 from lqrl.limits import MAX_SHOTS, check_steps
 
 __all__ = [
+    "ActuatorConfig",
     "CTHGains",
     "Config",
     "ControllersConfig",
@@ -43,6 +44,7 @@ __all__ = [
     "InitRanges",
     "InitialCondition",
     "LyapunovConfig",
+    "MismatchRanges",
     "NoiseConfig",
     "PIDGains",
     "PlantConfig",
@@ -51,9 +53,13 @@ __all__ = [
     "RegionConfig",
     "RewardConfig",
     "ScenarioConfig",
+    "SensorsConfig",
+    "ShieldBounds",
     "ShieldConfig",
     "StopAndGoConfig",
     "TrainConfig",
+    "resolved_bounds",
+    "sensor_errors",
 ]
 
 
@@ -118,8 +124,79 @@ class InitialCondition(_Section):
         return self
 
 
+MAX_DELAY = 2.0
+"""The longest input delay a plant, a training range or a shield bound may name [s]."""
+
+
+class ActuatorConfig(_Section):
+    """The ego's powertrain and brakes between the commanded u and the acceleration it achieves
+    (`lqrl.envs.vehicle`): an input delay, a first-order lag tau, drive and brake gains, and the
+    accelerations the actuator can reach. All at their ideal values (0, 0, 1, 1) the plant is
+    the paper's: the commanded u is the acceleration of the same step.
+
+    Typical values: brake-by-wire and powertrain lags of 0.2-0.5 s (Rajamani, Vehicle Dynamics
+    and Control, 2nd ed., sec. 5.4 uses 0.5 s; Ploeg et al., IEEE ITSC 2011, identified 0.1 s on
+    a drive-by-wire Toyota Prius), radar-to-actuator delays of 0.05-0.2 s (Ploeg et al. 2011:
+    0.15 s), and a brake effectiveness that varies by tens of percent with load, pads and road
+    (the shield's `bounds.brake_gain`). `a_min` is a car's full braking on dry asphalt (about
+    1 g), `a_max` a passenger car's strongest acceleration at low speed."""
+
+    tau: StrictFloat = Field(0.0, ge=0.0, le=5.0, description="first-order lag [s]")
+    delay: StrictFloat = Field(0.0, ge=0.0, le=MAX_DELAY, description="input delay [s]")
+    drive_gain: StrictFloat = Field(
+        1.0, gt=0.0, le=5.0, description="achieved / commanded acceleration for u >= 0"
+    )
+    brake_gain: StrictFloat = Field(
+        1.0, gt=0.0, le=5.0, description="achieved / commanded deceleration for u < 0"
+    )
+    a_min: StrictFloat = Field(
+        -10.0, ge=-20.0, lt=0.0, description="the hardest braking the brakes reach [m/s^2]"
+    )
+    a_max: StrictFloat = Field(
+        4.0,
+        gt=0.0,
+        le=20.0,
+        description="the strongest acceleration the powertrain reaches [m/s^2]",
+    )
+
+
+class SensorsConfig(_Section):
+    """The measurement errors of the gap, the relative speed and the ego speed the controller
+    and the shield see (`lqrl.envs.vehicle.Sensors`): per step a Gaussian of standard deviation
+    `gap`, `v_r`, `v_e`, truncated at `clip` of them, plus a constant `bias`. Drawn from each
+    episode's own generator, so a run stays byte-reproducible. A long-range automotive radar
+    resolves range to about 0.1-0.4 m and range rate to about 0.03-0.1 m/s (Continental ARS 408
+    datasheet: +-0.40 m, +-0.1 km/h); wheel-speed odometry the ego speed to a few cm/s."""
+
+    gap: StrictFloat = Field(0.0, ge=0.0, le=10.0, description="noise sigma of the gap d [m]")
+    v_r: StrictFloat = Field(0.0, ge=0.0, le=10.0, description="noise sigma of v_r [m/s]")
+    v_e: StrictFloat = Field(0.0, ge=0.0, le=10.0, description="noise sigma of v_e [m/s]")
+    bias: tuple[
+        Annotated[StrictFloat, Field(ge=-10.0, le=10.0)],
+        Annotated[StrictFloat, Field(ge=-10.0, le=10.0)],
+        Annotated[StrictFloat, Field(ge=-10.0, le=10.0)],
+    ] = Field((0.0, 0.0, 0.0), description="constant errors of (d, v_r, v_e) [m, m/s, m/s]")
+    clip: StrictFloat = Field(
+        3.0, gt=0.0, le=10.0, description="truncation of the noise [standard deviations]"
+    )
+
+
+MAX_DELAY_STEPS = 100
+"""The most plant steps an input delay may span: the command queue a plant carries."""
+
+
+def check_delay_steps(name: str, delay: float, dt: float) -> None:
+    """Refuse a delay [s] longer than `MAX_DELAY_STEPS` steps of dt [s]."""
+    if delay / dt > MAX_DELAY_STEPS:
+        raise ValueError(
+            f"{name} {delay:g} s is {delay / dt:.0f} steps of dt {dt:g} s, more than the "
+            f"{MAX_DELAY_STEPS} a plant's command queue holds"
+        )
+
+
 class PlantConfig(_Section):
-    """The ACC plant (eq. 1-4), Euler-integrated at dt."""
+    """The ACC plant (eq. 1-4), Euler-integrated at dt, with the ego vehicle's actuator and
+    sensors (`actuator`, `sensors`; both ideal: the paper's plant)."""
 
     dt: StrictFloat = Field(0.05, gt=0.0, le=1.0, description="time step [s]")
     h: StrictFloat = Field(1.2, ge=0.0, le=10.0, description="time headway [s]")
@@ -128,6 +205,8 @@ class PlantConfig(_Section):
     u_max: StrictFloat = Field(3.0, gt=0.0, le=20.0, description="acceleration limit [m/s^2]")
     duration: StrictFloat = Field(30.0, gt=0.0, le=3600.0, description="episode length [s]")
     init: InitialCondition = InitialCondition()
+    actuator: ActuatorConfig = ActuatorConfig()
+    sensors: SensorsConfig = SensorsConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> PlantConfig:
@@ -136,6 +215,13 @@ class PlantConfig(_Section):
         z0 = lows.z0[0] if lows else self.init.z0
         v_e0 = lows.v_e0[0] if lows else self.init.v_e0
         check_initial_gap("init", z0, v_e0, self)
+        act = self.actuator
+        check_delay_steps("actuator.delay", act.delay, self.dt)
+        if act.a_max < self.u_max or act.a_min > self.u_min:
+            raise ValueError(
+                f"actuator: reaches [{act.a_min:g}, {act.a_max:g}] m/s^2, less than the comfort "
+                f"range [u_min, u_max] = [{self.u_min:g}, {self.u_max:g}] it is commanded in"
+            )
         return self
 
 
@@ -247,6 +333,33 @@ class ScenarioConfig(_Section):
     cut_in: CutInConfig = CutInConfig()
 
 
+class ShieldBounds(_Section):
+    """The plants the shield's guarantee holds for (`lqrl.shield.RobustBarrier`): every ego
+    whose actuator lag is at most `tau` [s], input delay at most `delay` [s], brake gain at
+    least `brake_gain` and drive gain at most `drive_gain`, and whose measurement errors stay
+    within `gap` [m], `v_r` [m/s] and `v_e` [m/s] (the sensors' truncation times their sigma
+    plus their bias). At their ideal values (0, 0, 1, 1, 0, 0, 0) the barrier is the one-step
+    RSS distance of the ideal plant. A config whose plant lies outside its shield's bounds is
+    refused: the guarantee would not hold for the car it runs on."""
+
+    tau: StrictFloat = Field(0.0, ge=0.0, le=5.0, description="largest actuator lag [s]")
+    delay: StrictFloat = Field(0.0, ge=0.0, le=MAX_DELAY, description="largest input delay [s]")
+    brake_gain: StrictFloat = Field(
+        1.0, gt=0.0, le=1.0, description="weakest brake gain (achieved / commanded)"
+    )
+    drive_gain: StrictFloat = Field(
+        1.0, ge=1.0, le=5.0, description="strongest drive gain (achieved / commanded)"
+    )
+    gap: StrictFloat = Field(0.0, ge=0.0, le=50.0, description="largest gap error [m]")
+    v_r: StrictFloat = Field(0.0, ge=0.0, le=50.0, description="largest v_r error [m/s]")
+    v_e: StrictFloat = Field(0.0, ge=0.0, le=50.0, description="largest v_e error [m/s]")
+
+    @property
+    def ideal(self) -> bool:
+        """Whether these are the ideal plant's bounds (the one-step barrier)."""
+        return self == ShieldBounds()
+
+
 class ShieldConfig(_Section):
     """The safety shield (`lqrl.shield.Shield`); off by default.
 
@@ -258,9 +371,11 @@ class ShieldConfig(_Section):
     asphalt (tyre grip about 0.8-0.9 g) with a margin; `lead_decel` = 9 m/s^2 is the hardest
     a lead can brake there, the worst case the barrier assumes. The barrier is invariant only
     when the lead is assumed to brake at least as hard as the ego can (`lead_decel` >=
-    `ego_decel`). `decrease` adds the Lyapunov decrease condition as a third constraint (it
-    overrides any controller that does not meet it, safe or not). The first shield's behaviour
-    is `ego_decel` = -plant.u_min, `lead_decel` = 5, `decrease` = true.
+    `ego_decel` x `bounds.brake_gain`). `bounds` names the plants the barrier holds for
+    (`ShieldBounds`; None: the configured plant alone). `decrease` adds the Lyapunov decrease
+    condition as a third constraint (it overrides any controller that does not meet it, safe
+    or not). The first shield's behaviour is `ego_decel` = -plant.u_min, `lead_decel` = 5,
+    `decrease` = true.
     """
 
     enabled: StrictBool = False
@@ -272,6 +387,9 @@ class ShieldConfig(_Section):
         8.0, gt=0.0, le=15.0, description="the ego's emergency braking [m/s^2]"
     )
     decrease: StrictBool = False
+    bounds: ShieldBounds | None = Field(
+        None, description="the plants the shield holds for (None: exactly the configured plant)"
+    )
 
 
 class LyapunovConfig(_Section):
@@ -426,6 +544,25 @@ class RegionConfig(_Section):
         return self
 
 
+class MismatchRanges(_Section):
+    """Domain randomisation of training episodes (`lqrl.envs.vehicle.EgoModel`): each episode
+    draws its actuator lag, input delay and drive and brake gains uniformly from these ranges
+    (the plant's sensors stay as configured). None of a field: the plant's own value."""
+
+    tau: _bounded(0.0, 5.0) | None = Field(None, description="actuator lag range [s]")
+    delay: _bounded(0.0, MAX_DELAY) | None = Field(None, description="input delay range [s]")
+    drive_gain: _bounded(0.01, 5.0) | None = Field(None, description="drive gain range")
+    brake_gain: _bounded(0.01, 5.0) | None = Field(None, description="brake gain range")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> MismatchRanges:
+        for name in ("tau", "delay", "drive_gain", "brake_gain"):
+            bounds = getattr(self, name)
+            if bounds is not None:
+                _check_range(name, bounds)
+        return self
+
+
 class TrainConfig(_Section):
     """The training loop (section III-F): J(theta) = mean over episodes of sum_t r_t - sum_t
     L_stab,t (eq. 9-10), its gradient by `grad`, and an optimiser step per episode.
@@ -468,6 +605,9 @@ class TrainConfig(_Section):
     )
     barrier: StrictFloat = Field(
         0.0, ge=0.0, le=1e9, description="weight of the collision-barrier term in J [1/m^2]"
+    )
+    mismatch: MismatchRanges | None = Field(
+        None, description="vehicle parameters drawn per training episode (None: the plant's)"
     )
     region: RegionConfig | None = Field(
         RegionConfig(),
@@ -547,10 +687,86 @@ class Config(_Section):
                 f"lyapunov.shield.ego_decel {shield.ego_decel} must be >= -plant.u_min "
                 f"{-self.plant.u_min} (emergency braking is at least the comfort range's)"
             )
-        if shield.lead_decel < shield.ego_decel:
+        bounds = resolved_bounds(self.plant, shield)
+        weakest = bounds.brake_gain * shield.ego_decel
+        if shield.lead_decel < weakest:
             raise ValueError(
                 f"lyapunov.shield.lead_decel {shield.lead_decel} must be >= "
-                f"lyapunov.shield.ego_decel {shield.ego_decel} (the barrier is only invariant "
-                "when the lead is assumed to brake at least as hard as the ego can)"
+                f"lyapunov.shield.ego_decel {shield.ego_decel} x bounds.brake_gain "
+                f"{bounds.brake_gain:g} = {weakest:g} (the barrier is only invariant when the "
+                "lead is assumed to brake at least as hard as the ego's weakest emergency "
+                "braking)"
+            )
+        if -self.plant.actuator.a_min < weakest:
+            raise ValueError(
+                f"plant.actuator.a_min {self.plant.actuator.a_min} must reach the shield's "
+                f"emergency braking: <= -{weakest:g} m/s^2 (lyapunov.shield.ego_decel x "
+                "bounds.brake_gain)"
+            )
+        if shield.bounds is not None:
+            _check_within_bounds(self.plant, shield.bounds)
+        if shield.decrease and not (bounds.ideal and _ideal(self.plant.actuator)):
+            raise ValueError(
+                "lyapunov.shield.decrease: the Lyapunov clamp sets this step's acceleration, "
+                "which an actuator with lag or delay (or bounds allowing one) no longer does; "
+                "use it with the ideal actuator and ideal bounds"
             )
         return self
+
+
+def _ideal(actuator: ActuatorConfig) -> bool:
+    return (actuator.tau, actuator.delay, actuator.drive_gain, actuator.brake_gain) == (0, 0, 1, 1)
+
+
+def resolved_bounds(plant: PlantConfig, shield: ShieldConfig) -> ShieldBounds:
+    """The shield's `bounds`, or where None the plant's own vehicle as bounds."""
+    if shield.bounds is not None:
+        return shield.bounds
+    act = plant.actuator
+    gap, v_r, v_e = sensor_errors(plant.sensors)
+    return ShieldBounds(
+        tau=act.tau,
+        delay=act.delay,
+        brake_gain=min(act.brake_gain, 1.0),
+        drive_gain=max(act.drive_gain, 1.0),
+        gap=gap,
+        v_r=v_r,
+        v_e=v_e,
+    )
+
+
+def sensor_errors(sensors: SensorsConfig) -> tuple[float, float, float]:
+    """The largest measurement errors of (d, v_r, v_e) a plant's sensors make [m, m/s, m/s]:
+    the truncation times sigma plus the bias."""
+    sigmas = (sensors.gap, sensors.v_r, sensors.v_e)
+    return tuple(  # type: ignore[return-value]
+        sensors.clip * sigma + abs(bias) for sigma, bias in zip(sigmas, sensors.bias, strict=True)
+    )
+
+
+def _check_within_bounds(plant: PlantConfig, bounds: ShieldBounds) -> None:
+    """Refuse a plant outside the plants its shield holds for (`ShieldBounds`)."""
+    act, where = plant.actuator, "lyapunov.shield.bounds"
+    outside = []
+    if act.tau > bounds.tau:
+        outside.append(f"tau {bounds.tau:g} < plant.actuator.tau {act.tau:g}")
+    if act.delay > bounds.delay:
+        outside.append(f"delay {bounds.delay:g} < plant.actuator.delay {act.delay:g}")
+    if act.brake_gain < bounds.brake_gain:
+        outside.append(
+            f"brake_gain {bounds.brake_gain:g} > plant.actuator.brake_gain {act.brake_gain:g}"
+        )
+    if act.drive_gain > bounds.drive_gain:
+        outside.append(
+            f"drive_gain {bounds.drive_gain:g} < plant.actuator.drive_gain {act.drive_gain:g}"
+        )
+    for name, error in zip(("gap", "v_r", "v_e"), sensor_errors(plant.sensors), strict=True):
+        if error > getattr(bounds, name) * (1 + 1e-12):
+            outside.append(
+                f"{name} {getattr(bounds, name):g} < the plant's largest {name} error "
+                f"{error:g} (sensors.clip x sigma + bias)"
+            )
+    if outside:
+        raise ValueError(
+            f"{where}: the shield would not hold for the plant it runs on: {'; '.join(outside)}"
+        )

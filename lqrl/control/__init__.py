@@ -1,8 +1,14 @@
 """The classical references: zero control, PID, the constant-time-headway law and the LQR."""
 
 from lqrl.control.base import MemorylessController
-from lqrl.control.classical import LinearController, LQRController, PIDController, ZeroController
-from lqrl.control.lqr import LQR
+from lqrl.control.classical import (
+    LinearController,
+    LQRController,
+    PIDController,
+    VehicleLQRController,
+    ZeroController,
+)
+from lqrl.control.lqr import LQR, VehicleLQR
 
 __all__ = [
     "LQR",
@@ -10,5 +16,7 @@ __all__ = [
     "LinearController",
     "MemorylessController",
     "PIDController",
+    "VehicleLQR",
+    "VehicleLQRController",
     "ZeroController",
 ]

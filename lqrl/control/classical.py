@@ -1,5 +1,6 @@
 """The classical references every learned policy is judged against: zero control (the floor),
-PID on the spacing error, the constant-time-headway law and the LQR (the optimum).
+PID on the spacing error, the constant-time-headway law and the LQR (the optimum; on a plant
+with actuator lag and delay, the LQR of the augmented model, `VehicleLQRController`).
 
 Each implements the rollout's `Controller` protocol: `initial_memory(x0) -> [B, m]` and
 `step(x, memory) -> (u, memory)`, x [B, 3] = (z, v_r, v_e) (eq. 1), u [B] in m/s^2. Memory is
@@ -12,9 +13,16 @@ import torch
 from torch import Tensor, nn
 
 from lqrl.control.base import MemorylessController
-from lqrl.control.lqr import LQR
+from lqrl.control.lqr import LQR, VehicleLQR
+from lqrl.envs.vehicle import delay_weights, lag_coefficients
 
-__all__ = ["LQRController", "LinearController", "PIDController", "ZeroController"]
+__all__ = [
+    "LQRController",
+    "LinearController",
+    "PIDController",
+    "VehicleLQRController",
+    "ZeroController",
+]
 
 
 class ZeroController(MemorylessController):
@@ -71,3 +79,45 @@ class PIDController(nn.Module):
 
     def extra_repr(self) -> str:
         return f"kp={self.kp:.4g}, ki={self.ki:.4g}, kd={self.kd:.4g}, dt={self.dt:.4g}"
+
+
+class VehicleLQRController(nn.Module):
+    """The LQR on the actuator's augmented model (`lqrl.control.lqr.VehicleLQR`): u = K xi,
+    xi = (z, v_r, a, u_{k-1}, ..., u_{k-L}) [m, m/s, m/s^2, m/s^2, ...].
+
+    The achieved acceleration a is not measured: the controller predicts it from the commands
+    it gave (its memory), through the nominal actuator's delay, gain and lag, as a
+    model-based observer does (exact on the nominal plant while neither the plant's limits
+    [u_min, u_max], which it applies to its own commands, nor a shield changes them). Memory
+    [B, 1 + L] = (predicted a, u_{k-1}, ..., u_{k-L})."""
+
+    def __init__(self, lqr: VehicleLQR, u_min: float, u_max: float) -> None:
+        super().__init__()
+        act, dt = lqr.actuator, lqr.dt
+        self.lqr, self.u_min, self.u_max = lqr, u_min, u_max
+        self.k = torch.as_tensor(lqr.gain[0], dtype=torch.float64)
+        tau = torch.tensor([act.tau], dtype=torch.float64)
+        self.alpha = float(lag_coefficients(tau, dt)[0][0])
+        delay = torch.tensor([act.delay], dtype=torch.float64)
+        self.weights = delay_weights(delay, dt, lqr.queue)[0]
+        self.act = act
+
+    def initial_memory(self, x0: Tensor) -> Tensor:
+        """The actuator at rest: a = 0, no command before."""
+        return x0.new_zeros(x0.shape[0], 1 + self.lqr.queue)
+
+    def step(self, x: Tensor, memory: Tensor) -> tuple[Tensor, Tensor]:
+        k = self.k.to(x)
+        xi = torch.cat((x[..., :2], memory), dim=-1)
+        u = xi @ k
+        history = torch.cat(
+            (torch.clamp(u, self.u_min, self.u_max)[..., None], memory[..., 1:]), -1
+        )
+        w = history @ self.weights.to(x)
+        gained = torch.where(w >= 0, self.act.drive_gain * w, self.act.brake_gain * w)
+        target = torch.clamp(gained, self.act.a_min, self.act.a_max)
+        a_next = self.alpha * memory[..., 0] + (1.0 - self.alpha) * target
+        return u, torch.cat((a_next[..., None], history[..., :-1]), dim=-1)
+
+    def extra_repr(self) -> str:
+        return f"{self.lqr.describe()}, K={[round(float(k), 4) for k in self.k]}"

@@ -5,9 +5,11 @@ an `Episodes` set; `gymnasium.make("lqrl/ACC-v0", config=cfg)` builds both from 
 (`lqrl.experiment.make_env`). Action: Box(-1, 1) of shape (1,), rescaled linearly
 to u in [u_min, u_max] m/s^2. Observation: x = (z, v_r, v_e) [m, m/s, m/s] as float32, clipped to
 finite bounds. Reward: eq. 9 per step. An episode terminates on collision and is truncated at the
-end of the scenario. `info` carries V, V_dot, collided, the gap d, lead speed v_l, time t, applied
-u, a_l and the shield's flags (acted, feasible, braked beyond u_min). `render()` draws the scene
-with `lqrl.envs.render.Renderer`.
+end of the scenario. The observation is what the ego's sensors measure (`lqrl.envs.vehicle`;
+the true state with exact sensors), and the action reaches the car through its actuator.
+`info` carries V, V_dot, collided, the gap d, lead speed v_l, time t, applied u, the achieved
+acceleration a_e, a_l and the shield's flags (acted, feasible, braked beyond u_min).
+`render()` draws the scene with `lqrl.envs.render.Renderer`.
 
 `reset(seed=..., options=...)` is deterministic in the seed; options may give `x0` (a length-3
 sequence, synthetic scenarios only) and, for a multi-profile recorded scenario, `episode` (the
@@ -26,7 +28,15 @@ import torch
 from lqrl.envs.plant import Plant, PlantState
 from lqrl.envs.scenarios import Episodes, LeadProfile
 
-__all__ = ["OBS_HIGH", "OBS_LOW", "ACCEnv", "action_to_u", "draw_episode", "observation"]
+__all__ = [
+    "OBS_HIGH",
+    "OBS_LOW",
+    "ACCEnv",
+    "action_to_u",
+    "draw_episode",
+    "observation",
+    "step_noise",
+]
 
 OBS_HIGH = np.array([1.0e4, 200.0, 200.0], dtype=np.float32)
 OBS_LOW = np.array([-1.0e4, -200.0, 0.0], dtype=np.float32)
@@ -58,10 +68,18 @@ def action_to_u(plant: Plant, action: np.ndarray) -> np.ndarray:
     return plant.u_min + 0.5 * (a + 1.0) * (plant.u_max - plant.u_min)
 
 
-def observation(plant: Plant, state: PlantState) -> np.ndarray:
-    """x = (z, v_r, v_e) [B, 3] as float32, clipped to the observation space."""
-    x = plant.observe(state).numpy().astype(np.float32)
+def observation(plant: Plant, state: PlantState, noise: torch.Tensor | None = None) -> np.ndarray:
+    """x = (z, v_r, v_e) [B, 3] as the sensors measure it (`Plant.measure`, with the errors
+    `noise` [B, 3]), float32, clipped to the observation space."""
+    x = plant.measure(state, noise).numpy().astype(np.float32)
     return np.clip(x, OBS_LOW, OBS_HIGH)
+
+
+def step_noise(lead: LeadProfile, k: int) -> torch.Tensor | None:
+    """The sensors' errors [B, 3] of step k of `lead`'s episodes (None: exact sensors)."""
+    if lead.ego is None or lead.ego.noise is None or k >= lead.steps:
+        return None
+    return lead.ego.noise[k]
 
 
 class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -85,8 +103,8 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
         self._renderer: Any = None
 
     def _observation(self) -> np.ndarray:
-        assert self._state is not None
-        return observation(self.plant, self._state)[0]
+        assert self._state is not None and self._lead is not None
+        return observation(self.plant, self._state, step_noise(self._lead, self._k))[0]
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -94,7 +112,7 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
         super().reset(seed=seed)
         x0, lead = draw_episode(self.episodes, self.np_random, options)
         self._lead, self._k = lead, 0
-        self._state = self.plant.initial(x0)
+        self._state = self.plant.initial(x0, lead.ego)
         self._renderer = None
         self._scene = {
             "x_e": 0.0,
@@ -128,11 +146,13 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
             lead.valid[k],
             None if lead.cut is None else lead.cut[k],
             None if lead.jump is None else lead.jump[k],
+            step_noise(lead, k),
         )
         self._k += 1
         info = {
             **self._info_state(),
             "u": float(log.u[0]),
+            "a_e": float(log.a_e[0]),
             "a_l": float(log.a_l[0]),
             "V": float(log.V[0]),
             "V_dot": float(log.V_dot[0]),

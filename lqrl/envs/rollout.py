@@ -32,8 +32,16 @@ from typing import Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
-from lqrl.envs.plant import Linearisation, Move, Plant, PlantState, StepLog
+from lqrl.envs.plant import (
+    Linearisation,
+    Move,
+    Plant,
+    PlantState,
+    StepLog,
+    VehicleLinearisation,
+)
 from lqrl.envs.scenarios import LeadProfile
+from lqrl.envs.vehicle import ActuatorRows
 from lqrl.limits import check_rollout
 
 __all__ = [
@@ -174,8 +182,9 @@ def rollout(controller: Controller, plant: Plant, x0: Tensor, lead: LeadProfile)
     jump = None if lead.jump is None else lead.jump.to(x0)
     if isinstance(controller, Bindable):
         controller = controller.bound()
+    ego = None if lead.ego is None else lead.ego.to(x0.dtype, x0.device)
+    state = plant.initial(x0, ego)
     at_once = takes_adjoint(controller, plant, x0, a_l, replay, cut, jump)
-    state = plant.initial(x0)
     memory = controller.initial_memory(x0)
     moves: list[Move] = []
     asked: list[Tensor] = []
@@ -184,20 +193,22 @@ def rollout(controller: Controller, plant: Plant, x0: Tensor, lead: LeadProfile)
     speeds = none if replay is None else replay[1:].unbind(0)
     cuts = none if cut is None else cut.unbind(0)
     jumps = none if jump is None else jump.unbind(0)
-    per_step = zip(a_l.unbind(0), speeds, valid.unbind(0), cuts, jumps, strict=True)
+    noises = none if ego is None or ego.noise is None else ego.noise.unbind(0)
+    per_step = zip(a_l.unbind(0), speeds, valid.unbind(0), cuts, jumps, noises, strict=True)
     # The loop holds only the recursion; what each step books (reward, V, penalty) is computed
     # once over [T, B] afterwards, element by element, so the numbers are a per-step booking's.
     with torch.no_grad() if at_once else nullcontext():
-        for a_k, v_k, valid_k, cut_k, jump_k in per_step:
-            x = plant.observe(state)
+        for a_k, v_k, valid_k, cut_k, jump_k, noise_k in per_step:
+            x = plant.measure(state, noise_k)
             u, memory = controller.step(x, memory)
-            move, state = plant.advance(state, x, u, a_k, v_k, valid_k, cut_k, jump_k)
+            move, state = plant.advance(state, x, u, a_k, v_k, valid_k, cut_k, jump_k, noise_k)
             moves.append(move)
             asked.append(u)
     stacked = Move(*(torch.stack(column) for column in zip(*moves, strict=True)))
     if at_once:
         assert isinstance(controller, Pointwise)
-        stacked, state = _differentiated(controller, plant, stacked, torch.stack(asked), state, cut)
+        differentiated = _differentiated if state.rows is None else _differentiated_vehicle
+        stacked, state = differentiated(controller, plant, stacked, torch.stack(asked), state, cut)
     log = plant.book(stacked, valid)
     steps = torch.arange(lead.steps, dtype=torch.float64, device=x0.device) * lead.dt
     return Trajectory(
@@ -247,8 +258,105 @@ def _differentiated(
         u_raw, (*states, moves.u), linear, slope, plant.dynamics.h
     )
     x = plant.dynamics.observe(d[:-1], moves.v_l, v_e[:-1])
-    moves = moves._replace(x=x, d=d[:-1], u=u, u_prev=u_prev[:-1])
+    # The ideal actuator's achieved acceleration is the applied control itself.
+    moves = moves._replace(x=x, d=d[:-1], u=u, u_prev=u_prev[:-1], a_e=u, seen=x)
     return moves, replace(final, d=d[-1], v_e=v_e[-1], u_prev=u_prev[-1])
+
+
+def _differentiated_vehicle(
+    controller: Pointwise,
+    plant: Plant,
+    moves: Move,
+    asked: Tensor,
+    final: PlantState,
+    cut: Tensor | None,
+) -> tuple[Move, PlantState]:
+    """`_differentiated` through the ego vehicle's actuator (`Plant._vehicle_recursion`): the
+    policy is linearised at the states it saw (the sensors' errors are data), and the adjoint
+    carries the achieved acceleration and the command queue as well (`_VehicleLoop`)."""
+    u_raw, slope = controller.linearise(moves.seen)
+    if not u_raw.requires_grad:
+        return moves, final
+    rows = final.rows
+    assert rows is not None
+    states = (
+        torch.cat((moves.d, final.d[None])),
+        torch.cat((moves.x[..., 2], final.v_e[None])),
+        torch.cat((moves.u_prev, final.u_prev[None])),
+    )
+    linear = plant.linearise_vehicle(moves, asked, cut, rows)
+    d, v_e, u_prev, u, a_e = _VehicleLoop.apply(
+        u_raw, (*states, moves.u, moves.a_e), linear, slope, rows, plant.dt, plant.dynamics.h
+    )
+    x = plant.dynamics.observe(d[:-1], moves.v_l, v_e[:-1])
+    seen = x + (moves.seen - moves.x)
+    moves = moves._replace(x=x, d=d[:-1], u=u, u_prev=u_prev[:-1], a_e=a_e, seen=seen)
+    return moves, replace(final, d=d[-1], v_e=v_e[-1], u_prev=u_prev[-1])
+
+
+class _VehicleLoop(torch.autograd.Function):
+    """`_ClosedLoop` through the actuator: the states d, v_e, u_prev [T + 1, B], the applied
+    controls u and the achieved mean accelerations a_e [T, B] as a function of the controls
+    u_raw [T, B] the controller gave. Per counted step, with the queue's history
+    h = (u_k, u_{k-1}, ..., u_{k-L}), the applied command w = W . h, the target T(w) of slope m,
+    a' = alpha a + (1 - alpha) T, a_bar = beta a + (1 - beta) T, v' = max(0, v + dt a_bar) and
+    d' = c (d + dt (v_l - v)), the adjoints run backwards as
+
+        bar_a = dL/da_bar_k + dt mv lam_v,   bar_w = m ((1 - alpha) lam_a + (1 - beta) bar_a),
+        bar_h = W bar_w + (lam_q, 0),        mu = dL/du_k + bar_h_0 + lam_p,
+        lam_a <- alpha lam_a + beta bar_a,   lam_q <- bar_h_{1..L},
+        lam_d <- dL/dd_k + c lam_d + e_d mu,
+        lam_v <- dL/dv_k + mv lam_v - dt c lam_d + e_v mu,   lam_p <- dL/dp_k,
+
+    (mv the moving mask, e = du/ds the policy's slope as in `_ClosedLoop`), and pass through
+    unchanged on steps that do not count; dL/du_raw_k = (du/du_raw) mu."""
+
+    @staticmethod
+    def forward(ctx, u_raw, values, linear, slope, rows, dt, h):  # type: ignore[override]
+        ctx.linear, ctx.slope, ctx.rows, ctx.dt, ctx.h = linear, slope, rows, dt, h
+        return values
+
+    @staticmethod
+    def backward(ctx, g_d, g_v, g_p, g_u, g_a):  # type: ignore[override]
+        linear: VehicleLinearisation = ctx.linear
+        rows: ActuatorRows = ctx.rows
+        dt = ctx.dt
+        zero = torch.zeros_like(g_u)
+        slope_z, slope_vr, slope_ve = ctx.slope.unbind(-1)
+        e_d = torch.where(linear.passes, slope_z, zero)
+        e_v = torch.where(linear.passes, slope_ve - slope_vr - ctx.h * slope_z, zero)
+        alive = linear.alive
+        # Masks as factors: counted steps move the adjoints, the others pass them on.
+        live = alive.to(g_u.dtype)
+        mv = linear.moving.to(g_u.dtype) * live
+        m = linear.slope * live
+        c = linear.share
+        planes = (g_d[:-1], g_v[:-1], g_p[:-1], g_u, g_a, e_d, e_v, live, mv, m, c)
+        per_step = list(zip(*(plane.unbind(0) for plane in planes), strict=True))
+        alpha, beta, weights = rows.alpha, rows.beta, rows.weights
+        keep_a, keep_b = 1.0 - alpha, 1.0 - beta
+        lam_d, lam_v, lam_p = g_d[-1], g_v[-1], g_p[-1]
+        lam_a = torch.zeros_like(lam_d)
+        lam_q = g_u.new_zeros(g_u.shape[1], rows.queue)
+        pad = g_u.new_zeros(g_u.shape[1], 1)
+        totals = []
+        for gd, gv, gp, gu, ga, ed, ev, lv, mv_k, m_k, c_k in reversed(per_step):
+            dead = 1.0 - lv
+            bar_a = lv * ga + dt * mv_k * lam_v
+            bar_w = m_k * (keep_a * lam_a + keep_b * bar_a)
+            bar_h = weights * bar_w[:, None] + torch.cat((lam_q, pad), dim=1)
+            mu = lv * (gu + bar_h[:, 0] + lam_p)
+            totals.append(mu)
+            lam_q = lv[:, None] * bar_h[:, 1:] + dead[:, None] * lam_q
+            lam_a = lv * (alpha * lam_a + beta * bar_a) + dead * lam_a
+            lam_d, lam_v, lam_p = (
+                gd + (lv * c_k + dead) * lam_d + ed * mu,
+                gv + (mv_k + dead) * lam_v - dt * lv * c_k * lam_d + ev * mu,
+                gp + dead * lam_p,
+            )
+        totals.reverse()
+        g_u_raw = torch.where(linear.passes, torch.stack(totals), zero)
+        return g_u_raw, None, None, None, None, None, None
 
 
 class _ClosedLoop(torch.autograd.Function):

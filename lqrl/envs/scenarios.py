@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 
@@ -55,6 +55,7 @@ from torch import Tensor
 
 from lqrl.config import ScenarioConfig
 from lqrl.envs.dynamics import ErrorDynamics
+from lqrl.envs.vehicle import EgoDraw, EgoModel
 from lqrl.errors import InputError, shorten
 from lqrl.limits import check_rollout, check_steps
 
@@ -99,7 +100,10 @@ class LeadProfile:
 
     a_l [T, B] m/s^2; v_l [T + 1, B] m/s to replay (None: integrate a_l from the initial state);
     valid [T, B] marks steps inside each episode's profile; names [B] label the episodes;
-    `cut` and `jump` [T, B] are the cut-in events of `Drawn` (None: no vehicle cuts in).
+    `cut` and `jump` [T, B] are the cut-in events of `Drawn` (None: no vehicle cuts in). `ego`
+    is what the episodes drew of the ego vehicle besides the lead: its actuator and its
+    sensors' errors (`lqrl.envs.vehicle.EgoDraw`; None: the plant's nominal vehicle, exact
+    sensors).
     """
 
     dt: float
@@ -109,6 +113,7 @@ class LeadProfile:
     names: tuple[str, ...]
     cut: Tensor | None = None
     jump: Tensor | None = None
+    ego: EgoDraw | None = None
 
     @property
     def steps(self) -> int:
@@ -137,6 +142,17 @@ class LeadProfile:
                 dim=1,
             )
 
+        if any((p.ego is None) != (profiles[0].ego is None) for p in profiles):
+            raise ValueError("profiles concatenate with a vehicle drawn for all or for none")
+        ego = None
+        if profiles[0].ego is not None:
+            draws = [p.ego for p in profiles if p.ego is not None]
+            ego = EgoDraw(
+                *(torch.cat([getattr(d, name) for d in draws]) for name in _EGO_PARAMETERS),
+                noise=None
+                if draws[0].noise is None
+                else torch.cat([d.noise for d in draws if d.noise is not None], dim=1),
+            )
         return cls(
             dt=profiles[0].dt,
             a_l=torch.cat([p.a_l for p in profiles], dim=1),
@@ -145,6 +161,7 @@ class LeadProfile:
             names=tuple(name for p in profiles for name in p.names),
             cut=events("cut", 1.0),
             jump=events("jump", 0.0),
+            ego=ego,
         )
 
     def select(self, index: int | slice | Tensor) -> LeadProfile:
@@ -158,7 +175,11 @@ class LeadProfile:
             names=tuple(self.names[i] for i in keep.tolist()),
             cut=None if self.cut is None else self.cut[:, keep],
             jump=None if self.jump is None else self.jump[:, keep],
+            ego=None if self.ego is None else self.ego.select(keep),
         )
+
+
+_EGO_PARAMETERS = ("tau", "delay", "drive_gain", "brake_gain")
 
 
 def step_count(duration: float, dt: float) -> int:
@@ -485,11 +506,17 @@ class InitialStates:
         return torch.stack([_uniform(bounds, batch, gen) for bounds in self.ranges], dim=-1)
 
 
+NOMINAL = EgoModel()
+"""The ideal vehicle with exact sensors, drawing nothing."""
+
+
 @dataclass(frozen=True)
 class Episodes:
     """One set of episodes: a scenario, their initial states, their length [s] and the plant's
     step dt [s]. Synthetic scenarios last `duration`; recordings run their full length, or with
     `window` are cut into windows of `duration` from seeded starts (how training mixes them in).
+    `ego` says what each episode draws of the ego vehicle (its sensors' errors, a randomised
+    actuator; `lqrl.envs.vehicle.EgoModel`), after the lead and the initial state.
     """
 
     scenario: Scenario
@@ -497,6 +524,7 @@ class Episodes:
     duration: float
     dt: float
     window: bool = False
+    ego: EgoModel = NOMINAL
 
     def __post_init__(self) -> None:
         recordings = self.scenario.recordings
@@ -539,6 +567,16 @@ class Episodes:
         device = torch.device(device)
         seed = self.scenario.config.seed
         gen = generator if generator is not None else torch.Generator().manual_seed(seed)
+        x0, lead = self._draw_lead(batch, gen, dtype, device)
+        ego = self.ego.draw(lead.batch, lead.steps, gen)
+        if ego is None:
+            return x0, lead
+        return x0, replace(lead, ego=ego.to(dtype, device))
+
+    def _draw_lead(
+        self, batch: int | None, gen: torch.Generator, dtype: torch.dtype, device: torch.device
+    ) -> tuple[Tensor, LeadProfile]:
+        recordings = self.scenario.recordings
         if recordings is not None and self.window:
             return self._windows(batch or 1, gen, dtype, device)
         if recordings is not None:
@@ -633,6 +671,11 @@ class Mixture:
     @property
     def steps(self) -> int:
         return self.parts[0].steps
+
+    @property
+    def ego(self) -> EgoModel:
+        """What the episodes draw of the ego vehicle (the parts draw alike)."""
+        return self.parts[0].ego
 
     def counts(self, batch: int) -> list[int]:
         """Episodes of each part in a batch."""

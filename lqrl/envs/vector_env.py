@@ -29,6 +29,7 @@ from gymnasium.vector.utils import batch_space
 from lqrl.envs.gym_env import OBS_HIGH, OBS_LOW, action_to_u, draw_episode, observation
 from lqrl.envs.plant import Plant, PlantState
 from lqrl.envs.scenarios import Episodes
+from lqrl.envs.vehicle import ActuatorRows
 
 __all__ = ["ACCVectorEnv"]
 
@@ -62,6 +63,7 @@ class ACCVectorEnv(VectorEnv):
             "valid": torch.zeros(steps + 1, k, dtype=torch.bool),
             "cut": torch.ones(steps, k, dtype=F64),
             "jump": torch.zeros(steps, k, dtype=F64),
+            "noise": torch.zeros(steps + 1, k, 3, dtype=F64),
             "length": torch.zeros(k, dtype=torch.long),
         }
 
@@ -95,15 +97,15 @@ class ACCVectorEnv(VectorEnv):
                 buf["cut"][:steps, i] = lead.cut[:, 0]
             if lead.jump is not None:
                 buf["jump"][:steps, i] = lead.jump[:, 0]
+            buf["noise"][:, i] = 0.0
+            if lead.ego is not None and lead.ego.noise is not None:
+                buf["noise"][:steps, i] = lead.ego.noise[:, 0]
             buf["length"][i] = steps
             self._k[i] = 0
-            fresh = self.plant.initial(x0)
+            fresh = self.plant.initial(x0, lead.ego, self.episodes.ego.queue(self.plant.dt))
             if self._state is None:
-                self._state = PlantState(
-                    *(getattr(fresh, f).repeat(self.num_envs) for f in _FIELDS)
-                )
-            for name in _FIELDS:
-                getattr(self._state, name)[i] = getattr(fresh, name)[0]
+                self._state = _repeated(fresh, self.num_envs)
+            _write_row(self._state, i, fresh)
 
     def reset(
         self,
@@ -126,7 +128,13 @@ class ACCVectorEnv(VectorEnv):
                 self._rngs[i], _ = seeding.np_random(s)
         self._load(list(range(self.num_envs)), options)
         assert self._state is not None
-        return observation(self.plant, self._state), {}
+        return observation(self.plant, self._state, self._noise()), {}
+
+    def _noise(self) -> torch.Tensor | None:
+        """The sensors' errors [K, 3] of each sub-environment's current step (None: exact)."""
+        if self.episodes.ego.sensors.exact or self._buffers is None:
+            return None
+        return self._buffers["noise"][self._k, torch.arange(self.num_envs)]
 
     def step(
         self, actions: np.ndarray
@@ -152,11 +160,12 @@ class ACCVectorEnv(VectorEnv):
             buf["valid"][k, rows],
             buf["cut"][k, rows],
             buf["jump"][k, rows],
+            self._noise(),
         )
         self._k = k + 1
         terminated = log.collided.numpy().copy()
         truncated = ((self._k >= buf["length"]) | ~buf["valid"][self._k, rows]).numpy()
-        obs = observation(self.plant, self._state)
+        obs = observation(self.plant, self._state, self._noise())
         reward = log.reward.numpy().copy()
         infos: dict[str, Any] = {}
         done = terminated | truncated
@@ -168,7 +177,7 @@ class ACCVectorEnv(VectorEnv):
                 final_obs[i] = obs[i].copy()
                 final_info[i] = {"collided": bool(terminated[i])}
             self._load(ended)
-            obs = observation(self.plant, self._state)
+            obs = observation(self.plant, self._state, self._noise())
             infos = {
                 "final_obs": final_obs,
                 "_final_obs": done.copy(),
@@ -178,4 +187,39 @@ class ACCVectorEnv(VectorEnv):
         return obs, reward, terminated, truncated, infos
 
 
-_FIELDS = ("d", "v_l", "v_e", "u_prev", "collided")
+_FIELDS = ("d", "v_l", "v_e", "u_prev", "collided", "a", "queue", "bound")
+_ROWS = ("alpha", "beta", "drive_gain", "brake_gain", "weights")
+
+
+def _repeated(fresh: PlantState, k: int) -> PlantState:
+    """A state of K rows shaped like the one-row `fresh` (its values, to be overwritten)."""
+
+    def tile(value: torch.Tensor | None) -> torch.Tensor | None:
+        return None if value is None else value.repeat(k, *([1] * (value.dim() - 1)))
+
+    rows = fresh.rows
+    tiled = None
+    if rows is not None:
+        tiled = ActuatorRows(
+            *(tile(getattr(rows, name)) for name in _ROWS),  # type: ignore[arg-type]
+            a_min=rows.a_min,
+            a_max=rows.a_max,
+        )
+    return PlantState(
+        *(tile(getattr(fresh, name)) for name in _FIELDS[:5]),  # type: ignore[arg-type]
+        a=tile(fresh.a),
+        queue=tile(fresh.queue),
+        rows=tiled,
+        bound=tile(fresh.bound),
+    )
+
+
+def _write_row(state: PlantState, i: int, fresh: PlantState) -> None:
+    """Write the one-row state `fresh` into row i of `state`, in place."""
+    for name in _FIELDS:
+        value = getattr(fresh, name)
+        if value is not None:
+            getattr(state, name)[i] = value[0]
+    if fresh.rows is not None and state.rows is not None:
+        for name in _ROWS:
+            getattr(state.rows, name)[i] = getattr(fresh.rows, name)[0]

@@ -74,12 +74,23 @@ def _last(traj: Trajectory, values: Tensor) -> Tensor:
 
 def _jerk(traj: Trajectory) -> float:
     pairs = traj.alive[1:] & traj.alive[:-1]
-    return _pooled(traj, ((traj.u[1:] - traj.u[:-1]) / traj.dt) ** 2, pairs) ** 0.5
+    return _pooled(traj, ((traj.a_e[1:] - traj.a_e[:-1]) / traj.dt) ** 2, pairs) ** 0.5
+
+
+def _jerk_max(traj: Trajectory) -> float:
+    pairs = traj.alive[1:] & traj.alive[:-1]
+    if not pairs.any():
+        return 0.0
+    return float((((traj.a_e[1:] - traj.a_e[:-1]) / traj.dt).abs() * pairs).max())
+
+
+def _decel_max(traj: Trajectory) -> float:
+    return float(torch.where(traj.alive, -traj.a_e, 0.0).clamp(min=0.0).max())
 
 
 def _shield_peak_decel(traj: Trajectory) -> float:
     acted = traj.alive & traj.shield_active
-    return float(torch.where(acted, -traj.u, 0.0).clamp(min=0.0).max()) if acted.any() else 0.0
+    return float(torch.where(acted, -traj.a_e, 0.0).clamp(min=0.0).max()) if acted.any() else 0.0
 
 
 def _shield_jerk(traj: Trajectory) -> float:
@@ -87,7 +98,7 @@ def _shield_jerk(traj: Trajectory) -> float:
     pairs = traj.alive[1:] & traj.alive[:-1] & (acted[1:] | acted[:-1])
     if not pairs.any():
         return 0.0
-    return float((((traj.u[1:] - traj.u[:-1]) / traj.dt).abs() * pairs).max())
+    return float((((traj.a_e[1:] - traj.a_e[:-1]) / traj.dt).abs() * pairs).max())
 
 
 def _own_decrease(traj: Trajectory, judges: Judges | None) -> float:
@@ -168,7 +179,18 @@ _ALL: tuple[Metric, ...] = (
     Metric(
         "jerk_rms", "jerk RMS [m/s^3]", "jerk RMS", "m/s^3", "{:.3f}", "{:.4g}",
         lambda traj, _: _jerk(traj),
-        "sqrt(mean ((u_k - u_{k-1}) / dt)^2) over consecutive counted steps",
+        "sqrt(mean ((a_k - a_{k-1}) / dt)^2) over consecutive counted steps, a the ego's "
+        "achieved acceleration (the command u for the ideal actuator)",
+    ),
+    Metric(
+        "jerk_max", "jerk max [m/s^3]", "jerk max", "m/s^3", "{:.1f}", "{:.4g}",
+        lambda traj, _: _jerk_max(traj),
+        "the largest |a_k - a_{k-1}| / dt of the achieved acceleration over counted steps",
+    ),
+    Metric(
+        "decel_max", "peak decel [m/s^2]", "peak decel", "m/s^2", "{:.2f}", "{:.3g}",
+        lambda traj, _: _decel_max(traj),
+        "the hardest braking the ego achieved (0 if it never braked)",
     ),
     Metric(
         "shield_share", "shield acts", "shield acts", "", "{:.1%}", "{:.1%}",
@@ -184,12 +206,14 @@ _ALL: tuple[Metric, ...] = (
         "shield_peak_decel", "shield peak decel [m/s^2]", "shield peak decel", "m/s^2", "{:.2f}",
         "{:.3g}",
         lambda traj, _: _shield_peak_decel(traj),
-        "the hardest braking the shield commanded (0 if it never acted)",
+        "the hardest braking achieved on a step where the shield acted (0 if it never did; "
+        "the command itself for the ideal actuator)",
     ),
     Metric(
         "shield_jerk", "shield jerk max [m/s^3]", "shield jerk max", "m/s^3", "{:.1f}", "{:.4g}",
         lambda traj, _: _shield_jerk(traj),
-        "the largest |u_k - u_{k-1}| / dt across a step where the shield acted (0 if never)",
+        "the largest achieved |a_k - a_{k-1}| / dt across a step where the shield acted (0 if "
+        "never; the command's for the ideal actuator)",
     ),
     Metric(
         "lyapunov_decrease_share", "V decrease share", "V decrease share", "", "{:.1%}",

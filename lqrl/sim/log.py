@@ -11,7 +11,9 @@ Columns (SI units), as the paper's appendix C lists them plus the gap, lead spee
 - `d` [m]: the gap, lead's rear to ego's front; `v_l` [m/s]: the lead's speed;
 - `collided`: 1 when the step ended in a collision (d <= 0 after it), else 0;
 - `shield_active`, `shield_emergency` (only when the shield is on): 1 when the shield changed
-  the control, and when it braked beyond the comfort limit u_min (emergency braking).
+  the control, and when it braked beyond the comfort limit u_min (emergency braking);
+- `a_e` [m/s^2] (only for a vehicle with an actuator or sensor model, `lqrl.envs.vehicle`):
+  the ego's mean acceleration over the step; without it, it is u.
 
 The log holds the steps that counted: a collision ends it (its last row has collided = 1) and a
 recorded profile's padding past its end is dropped. On disk it is a CSV with these headers,
@@ -37,6 +39,7 @@ __all__ = [
     "LOG_COLUMNS",
     "LOG_UNITS",
     "SHIELD_COLUMNS",
+    "VEHICLE_COLUMNS",
     "check_log",
     "log_trajectory",
     "read_log",
@@ -50,6 +53,9 @@ LOG_COLUMNS = ("t", "z", "v_r", "v_e", "u", "a_l", "V", "V_dot", "d", "v_l", "co
 
 SHIELD_COLUMNS = ("shield_active", "shield_emergency")
 """The shield's columns."""
+
+VEHICLE_COLUMNS = ("a_e",)
+"""The vehicle's columns (the achieved acceleration)."""
 
 FLAG_COLUMNS = ("collided", *SHIELD_COLUMNS)
 """Boolean columns (0/1 on disk)."""
@@ -68,19 +74,27 @@ LOG_UNITS = {
     "collided": "0/1",
     "shield_active": "0/1",
     "shield_emergency": "0/1",
+    "a_e": "m/s^2",
 }
 """Unit of each column."""
 
 
-def trajectory_log(traj: Trajectory, episode: int = 0, *, shield: bool = False) -> pd.DataFrame:
+def trajectory_log(
+    traj: Trajectory, episode: int = 0, *, shield: bool = False, vehicle: bool = False
+) -> pd.DataFrame:
     """The log of one episode of `traj` (float64 columns, bool flags), counted steps only.
 
-    `shield` adds the `SHIELD_COLUMNS`; pass whether the rollout ran with the shield.
+    `shield` adds the `SHIELD_COLUMNS`, `vehicle` the `VEHICLE_COLUMNS`; pass whether the
+    rollout ran with the shield and with a vehicle model.
     """
     if not 0 <= episode < traj.z.shape[1]:
         raise IndexError(f"episode {episode} out of range for a batch of {traj.z.shape[1]}")
     keep = traj.alive[:, episode].cpu().numpy()
-    columns = (*LOG_COLUMNS, *SHIELD_COLUMNS) if shield else LOG_COLUMNS
+    columns = (
+        *LOG_COLUMNS,
+        *(SHIELD_COLUMNS if shield else ()),
+        *(VEHICLE_COLUMNS if vehicle else ()),
+    )
     data = {}
     for name in columns:
         values = getattr(traj, name)[:, episode].detach().cpu().numpy()[keep]
@@ -143,7 +157,7 @@ def check_log(frame: pd.DataFrame, source: str = "log") -> pd.DataFrame:
     if len(frame) < 2:
         raise InputError(f"{source}: a log needs at least 2 rows (one per step), got {len(frame)}")
     out = frame.copy()
-    for name in (*LOG_COLUMNS, *SHIELD_COLUMNS):
+    for name in (*LOG_COLUMNS, *SHIELD_COLUMNS, *VEHICLE_COLUMNS):
         if name in frame.columns:
             out[name] = _column(frame[name], name, source)
     steps = np.diff(out["t"].to_numpy())
@@ -199,6 +213,7 @@ def log_trajectory(log: pd.DataFrame) -> Trajectory:
 
     dt = time_step(log)
     values = {name: column(name) for name in ("t", "z", "v_r", "v_e", "d", "v_l", "u", "a_l")}
+    values["a_e"] = column("a_e") if "a_e" in log.columns else values["u"]
     nan = torch.full_like(values["z"], float("nan"))
     return Trajectory(
         **values,

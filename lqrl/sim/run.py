@@ -78,7 +78,8 @@ def simulate(
     with open_run(out, "simulate", overwrite=overwrite) as run:
         with torch.no_grad():
             traj = rollout(controller, plant, x0, lead)
-        log = trajectory_log(traj, shield=plant.shield is not None)
+        vehicle = not plant.actuator.ideal or lead.ego is not None
+        log = trajectory_log(traj, shield=plant.shield is not None, vehicle=vehicle)
         logged = log_trajectory(log)
         values = measure(logged, ANALYZE, experiment.judges)
         with run.staged() as stage:
