@@ -214,12 +214,14 @@ class RobustBarrier:
     def situation(self, x: Tensor, queue: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """What the worst case needs of a step besides the command: the highest ego speed
         [B], the least gap plus the lead's least stopping distance less d_min [B] [m], and
-        the queue's windows `windows` [B, N + 1]."""
+        the largest targets of the queue's windows [N + 1, B] (the target is increasing in
+        the command, so T(max(Q_j, c)) = max(T(Q_j), T(c)))."""
         model, dt = self.dynamics, self.dt
         e_d, e_vr, e_ve = self.errors
         v_l = torch.clamp(model.lead_speed(x) - e_vr - e_ve, min=0.0)
         room = model.gap(x) - e_d + stopping_sum(v_l, self.lead_decel, dt) - self.d_min
-        return x[..., 2] + e_ve, room, self.windows(queue)
+        windows = self.target(self.windows(queue).clamp(min=-self.ego_decel)).t()
+        return x[..., 2] + e_ve, room, windows
 
     def margin(self, situation: tuple[Tensor, Tensor, Tensor], c: Tensor, bound: Tensor) -> Tensor:
         """The worst-case gap left above d_min at the stop [m] for commands c [..., B] now in a
@@ -230,7 +232,8 @@ class RobustBarrier:
         alpha, beta = self.lag
         final = self.final_target
         v = v0.expand_as(c)
-        targets = [self.target(torch.maximum(windows[:, j], c)) for j in range(self.queue + 1)]
+        own = self.target(c)
+        targets = [torch.maximum(window, own) for window in windows.unbind(0)]
         a = torch.maximum(bound, targets[0])
         travel = dt * v
         for j, t_j in enumerate(targets):
@@ -252,10 +255,10 @@ class RobustBarrier:
         return torch.maximum(top, alpha * bound + (1.0 - alpha) * top)
 
 
-REFINEMENTS = (16, 4)
+REFINEMENTS = (128, 2)
 """The robust shield's search for the largest safe command: `REFINEMENTS[0]` candidates a round
-over `REFINEMENTS[1]` rounds, the bracket narrowing 16-fold each, always kept on the safe side:
-at most (u_max + ego_decel) / 16^4, about 2e-4 m/s^2, more braking than the exact answer."""
+over `REFINEMENTS[1]` rounds, the bracket narrowing 128-fold each, always kept on the safe side:
+at most (u_max + ego_decel) / 128^2, under 1e-3 m/s^2, more braking than the exact answer."""
 
 
 @dataclass(frozen=True)

@@ -50,14 +50,19 @@ def margin_rows(
     for label, controller in contenders:
         found = margins(controller, plant.dynamics, plant.dt, plant.actuator, v_e)
         checks: dict[str, float | None] = {}
+        varied: dict[str, Actuator] = {}
         for name, value in (("delay", found.delay), ("tau", found.lag)):
             for factor in (0.9, 1.1):
                 key = f"{'lag' if name == 'tau' else name}_{factor:g}x"
-                if value is None or value <= 0:
-                    checks[key] = None
-                    continue
-                varied = replace(plant, actuator=replace(plant.actuator, **{name: factor * value}))
-                checks[key] = simulate_decay(controller, varied, v_e, found.z_eq, 120.0)
+                checks[key] = None
+                if value is not None and value > 0:
+                    varied[key] = replace(plant.actuator, **{name: factor * value})
+        if varied:
+            ratios = simulate_decay(
+                controller, plant, v_e, found.z_eq, 120.0, actuators=list(varied.values())
+            )
+            assert isinstance(ratios, list)
+            checks.update(zip(varied, ratios, strict=True))
         rows.append(MarginRow(label, found, checks))
     return rows
 

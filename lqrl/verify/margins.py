@@ -250,26 +250,44 @@ DECAYED = 1e-2
 
 
 def simulate_decay(
-    controller: Any, plant: Any, v_e: float = 20.0, z_eq: float = 0.0, seconds: float = 60.0
-) -> float:
+    controller: Any,
+    plant: Any,
+    v_e: float = 20.0,
+    z_eq: float = 0.0,
+    seconds: float = 60.0,
+    actuators: list[Actuator] | None = None,
+) -> float | list[float]:
     """The nonlinear closed loop's check of a margin: from (z* + 1 m, 0.5 m/s, v_e) behind a
     lead at constant speed, the largest |z - z*| over the last 10 s over that of the first
-    10 s, on `plant` (`lqrl.envs.Plant`, its actuator the one to check). A stable loop takes
+    10 s, on `plant` (`lqrl.envs.Plant`, its actuator the one to check), or on each of
+    `actuators` as the episodes of one batched rollout (a list of ratios). A stable loop takes
     the perturbation down by orders of magnitude (below `DECAYED` over 120 s even at 0.9x a
     margin); an unstable one does not: its oscillation grows until u saturates and settles in
     a limit cycle of about the perturbation's size (a ratio near 1)."""
     from lqrl.envs import LeadProfile, rollout
+    from lqrl.envs.vehicle import EgoDraw
 
     steps = round(seconds / plant.dt)
-    x0 = torch.tensor([[z_eq + 1.0, 0.5, v_e]], dtype=F64)
+    batch = 1 if actuators is None else len(actuators)
+    x0 = torch.tensor([[z_eq + 1.0, 0.5, v_e]], dtype=F64).expand(batch, 3)
+    ego = None
+    if actuators is not None:
+        ego = EgoDraw(
+            *(
+                torch.tensor([getattr(a, name) for a in actuators], dtype=F64)
+                for name in ("tau", "delay", "drive_gain", "brake_gain")
+            )
+        )
     lead = LeadProfile(
         dt=plant.dt,
-        a_l=torch.zeros(steps, 1, dtype=F64),
+        a_l=torch.zeros(steps, batch, dtype=F64),
         v_l=None,
-        valid=torch.ones(steps, 1, dtype=torch.bool),
-        names=("constant",),
+        valid=torch.ones(steps, batch, dtype=torch.bool),
+        names=("constant",) * batch,
+        ego=ego,
     )
     with torch.no_grad():
-        z = rollout(controller, plant, x0, lead).z[:, 0] - z_eq
+        z = rollout(controller, plant, x0, lead).z - z_eq
     window = round(10.0 / plant.dt)
-    return float(z[-window:].abs().max() / z[:window].abs().max())
+    ratios = (z[-window:].abs().max(0).values / z[:window].abs().max(0).values).tolist()
+    return ratios[0] if actuators is None else ratios
