@@ -451,10 +451,15 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_robustness(args: argparse.Namespace) -> int:
+    import pandas as pd
+
     from lqrl.agents import check_same_plant
-    from lqrl.compare import load_contenders
+    from lqrl.compare import load_contenders, parse_scenarios
     from lqrl.config import apply_overrides, load_config
+    from lqrl.experiment import Experiment
     from lqrl.files import open_run, write_json
+    from lqrl.mismatch import FIGURES as VEHICLE_FIGURES
+    from lqrl.mismatch import mismatch_sweep, parse_mismatch
     from lqrl.robustness import (
         doubling,
         parse_noise_sweep,
@@ -466,34 +471,69 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
 
     sweeps = [parse_shots(args.shots)] if args.shots else []
     sweeps += [parse_noise_sweep(args.noise_sweep, args.points)] if args.noise_sweep else []
-    if not sweeps:
-        raise InputError("robustness: give --shots, --noise-sweep or both")
+    if not sweeps and not args.mismatch:
+        raise InputError("robustness: give --shots, --noise-sweep, --mismatch or several")
     check_outside(args.out, [args.config, args.agent])
-    if not Path(args.agent).exists():
-        raise InputError(f"--agent {args.agent}: no such run directory or agent.pt")
-    (agent,) = load_contenders([args.agent])
-    if not hasattr(agent.controller, "vqc"):
-        raise InputError(f"--agent {args.agent}: robustness sweeps a circuit; this agent has none")
-    assert agent.trained is not None
-    cfg = (
-        apply_overrides(agent.trained, args.set)
-        if args.config is None
-        else load_config(args.config, args.set)
-    )
-    check_same_plant(f"--agent {args.agent}", agent.trained, cfg, "robustness")
+    if args.agent is not None:
+        if not Path(args.agent).exists():
+            raise InputError(f"--agent {args.agent}: no such run directory or agent.pt")
+        (agent,) = load_contenders([args.agent])
+        if sweeps and not hasattr(agent.controller, "vqc"):
+            raise InputError(
+                f"--agent {args.agent}: --shots and --noise-sweep sweep a circuit; this agent "
+                "has none (--mismatch sweeps any controller)"
+            )
+        assert agent.trained is not None
+        cfg = (
+            apply_overrides(agent.trained, args.set)
+            if args.config is None
+            else load_config(args.config, args.set)
+        )
+        check_same_plant(f"--agent {args.agent}", agent.trained, cfg, "robustness")
+        controller = agent.controller
+    else:
+        if sweeps:
+            raise InputError(
+                "--shots and --noise-sweep sweep a trained circuit: give --agent (a classical "
+                "--controller takes --mismatch)"
+            )
+        cfg = load_config(args.config, args.set)
+        controller = Experiment(cfg).controller(args.controller)
+    axes = parse_mismatch(args.mismatch, args.points, cfg.plant.dt) if args.mismatch else []
+    scenarios = parse_scenarios(args.scenarios)
     with open_run(args.out, "robustness", overwrite=args.overwrite) as run:
-        table = sweep(agent, cfg, sweeps, args.seeds, args.duration)
-        text = robustness_markdown(table)
-        notes = [f"{s.axis}: paper's RMSE_z {doubling(table, s.axis)}" for s in sweeps]
+        parts, texts, notes = [], [], []
+        if sweeps:
+            device = sweep(agent, cfg, sweeps, args.seeds, args.duration)
+            parts.append(device)
+            texts.append(robustness_markdown(device))
+            notes += [f"{s.axis}: paper's RMSE_z {doubling(device, s.axis)}" for s in sweeps]
+        if axes:
+            vehicle = mismatch_sweep(
+                controller, cfg, axes, args.seeds, args.duration, scenarios=scenarios
+            )
+            parts.append(vehicle)
+            texts.append(robustness_markdown(vehicle, scenarios, VEHICLE_FIGURES))
+        table = pd.concat(parts, ignore_index=True)
+        text = "\n\n".join(texts)
         with run.staged() as stage:
             table.to_csv(stage.path / "robustness.csv", index=False)
             (stage.path / "robustness.md").write_text(text + "\n" + "\n".join(notes) + "\n")
-            plot_robustness(table, stage.path / "robustness.png")
+            if sweeps:
+                plot_robustness(device, stage.path / "robustness.png")
+            if axes:
+                plot_robustness(vehicle, stage.path / "mismatch.png", scenarios, VEHICLE_FIGURES)
             write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
     print(text)
-    print("\n".join(notes))
-    names = ("robustness.csv", "robustness.md", "robustness.png", "config.json")
-    print("wrote " + ", ".join(str(Path(args.out) / n) for n in names), file=sys.stderr)
+    if notes:
+        print("\n".join(notes))
+    names = ["robustness.csv", "robustness.md"]
+    names += ["robustness.png"] if sweeps else []
+    names += ["mismatch.png"] if axes else []
+    print(
+        "wrote " + ", ".join(str(Path(args.out) / n) for n in [*names, "config.json"]),
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -952,7 +992,23 @@ def build_parser() -> argparse.ArgumentParser:
     rob = sub.add_parser(
         "robustness", help="an agent's closed loop against shots and noise, over seeds"
     )
-    rob.add_argument("--agent", required=True, help="a trained quantum agent: DIR/agent.pt")
+    who = rob.add_mutually_exclusive_group(required=True)
+    who.add_argument("--agent", help="a trained agent: DIR/agent.pt (or DIR)")
+    who.add_argument(
+        "--controller", choices=("zero", "pid", "cth", "lqr"), help="a classical controller"
+    )
+    rob.add_argument(
+        "--mismatch",
+        metavar="AXIS=LO:HI,...",
+        help="vehicle parameters to sweep one at a time, --points values each, e.g. "
+        "tau=0:0.5,delay=0:0.2,brake_gain=0.8:1.0 (axes: tau, delay, drive_gain, brake_gain, "
+        "gap, v_r, v_e: the last three noise sigmas)",
+    )
+    rob.add_argument(
+        "--scenarios",
+        default="paper,hard-brake,emergency",
+        help="--mismatch: comma-separated scenarios (default: paper,hard-brake,emergency)",
+    )
     rob.add_argument(
         "--shots", metavar="N,N,...", help="shot counts to sweep, e.g. 10,100,1000,10000,exact"
     )

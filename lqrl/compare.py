@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -12,15 +13,18 @@ import torch
 from tqdm import tqdm
 
 from lqrl.agents import check_same_plant, load_agent
-from lqrl.config import Config, LyapunovConfig, update_config
+from lqrl.config import Config, LyapunovConfig, MismatchRanges, update_config
+from lqrl.control import VehicleLQRController
 from lqrl.control.base import MemorylessController
 from lqrl.envs import Controller, rollout
+from lqrl.envs.vehicle import Actuator
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.files import atomic_path, open_run
 from lqrl.policies import LearnedPolicy, MLPPolicy
 from lqrl.results import frame, markdown, measure, plot_comparison
 from lqrl.results.statistics import interval_text, iqm_interval
+from lqrl.verify.margins import margins
 
 __all__ = [
     "COLUMNS",
@@ -30,6 +34,7 @@ __all__ = [
     "Contender",
     "classical_contenders",
     "compare",
+    "designed_on",
     "human_follower_row",
     "load_contenders",
     "parse_scenarios",
@@ -55,7 +60,16 @@ METRICS = (
 )
 """The metrics of each row (`lqrl.results.METRICS`): episodes and, pooled over them, the rest."""
 
-COLUMNS = ("scenario", *METRICS[:1], "controller", *METRICS[1:], "verified_rho")
+COLUMNS = (
+    "scenario",
+    *METRICS[:1],
+    "controller",
+    "designed_on",
+    *METRICS[1:],
+    "verified_rho",
+    "delay_margin",
+    "lag_margin",
+)
 """The comparison's columns, in order (`lqrl.results.tables.column`)."""
 
 PLOT_KEYS = ("rmse_z", "mean_abs_u", "min_gap", "decrease_certified")
@@ -262,6 +276,7 @@ def compare(
         _check_same_plant(contender, cfg)
     configs = {name: scenario_config(cfg, name, duration) for name in scenarios}
     verified = _verified(contenders, Experiment(cfg), settings)
+    found = _margins(contenders, Experiment(cfg))
     rows: list[dict[str, Any]] = []
     bar = tqdm(
         total=len(scenarios) * len(contenders) * len(settings),
@@ -294,9 +309,14 @@ def compare(
                         label += f" + shield ({own.config.lyapunov.candidate} V)"
                     # Judged under the scenario's own candidates, the same for every row.
                     measured = measure(traj, METRICS, base.judges)
-                    rho = verified[contender.label, on]
                     rows.append(
-                        {"scenario": name, "controller": label, **measured, "verified_rho": rho}
+                        {
+                            "scenario": name,
+                            "controller": label,
+                            **measured,
+                            "verified_rho": verified[contender.label, on],
+                            **found[contender.label],
+                        }
                     )
                     bar.update()
             human = human_follower_row(scenario_cfg.scenario.name)
@@ -310,20 +330,62 @@ def _verified(
 ) -> dict[tuple[str, bool], float | None]:
     """Each memoryless contender's verified rho (`Experiment.certify`: the continuous
     condition at a_l = 0 on the default box, with the shield where the row has it), 0.0 where
-    nothing outside the core is verified; None for a controller with memory (PID) and for a
-    circuit run under noise or shots (the certificate is of the exact circuit's expectation)."""
+    nothing outside the core is verified; None for a controller with memory (PID), for a
+    circuit run under noise or shots (the certificate is of the exact circuit's expectation),
+    on a plant with an actuator model and behind the robust shield (neither is a closed loop
+    of (z, v_r, v_e) alone)."""
     out: dict[tuple[str, bool], float | None] = {}
     for contender in contenders:
         controller = experiment.executed(contender.controller)
         vqc = getattr(controller, "vqc", None)
         device_like = vqc is not None and (vqc.noise is not None or vqc.sampled)
         for on in settings:
-            if device_like or not isinstance(controller, MemorylessController):
+            uncovered = not experiment.actuator.ideal or (on and experiment.shield.robust)
+            if device_like or uncovered or not isinstance(controller, MemorylessController):
                 out[contender.label, on] = None
                 continue
             cert = experiment.certify(controller, shield=on, kinds=("continuous",))
             rho = cert["continuous"]
             out[contender.label, on] = rho.rho if rho.rho > rho.core else 0.0
+    return out
+
+
+def designed_on(actuator: Actuator, mismatch: MismatchRanges | None = None) -> str:
+    """The model a controller was designed or trained on, in words: "ideal" for the paper's
+    plant, else its lag and delay (and the ranges drawn, for domain randomisation)."""
+    text = "ideal" if actuator.ideal else f"tau {actuator.tau:g} s, delay {actuator.delay:g} s"
+    if mismatch is not None:
+        ranges = [
+            f"{name} {bounds[0]:g}-{bounds[1]:g}"
+            for name, bounds in mismatch.model_dump().items()
+            if bounds is not None
+        ]
+        text += f" (drawn: {', '.join(ranges)})"
+    return text
+
+
+def _margins(contenders: Sequence[Contender], experiment: Experiment) -> dict[str, dict[str, Any]]:
+    """Each contender's "designed_on" and its delay and lag margins on the experiment's plant
+    (`lqrl.verify.margins`, beyond the plant's own; inf where the loop keeps its stability
+    over the whole scan, to `DELAY_LIMIT`; None where the controller cannot be linearised,
+    an SB3 network evaluated without autograd)."""
+    plant = experiment.plant_with(False)
+    out: dict[str, dict[str, Any]] = {}
+    for contender in contenders:
+        if contender.trained is not None:
+            trained = Experiment(contender.trained)
+            model = "trained: " + designed_on(trained.actuator, contender.trained.train.mismatch)
+        elif isinstance(contender.controller, VehicleLQRController):
+            model = designed_on(contender.controller.lqr.actuator)
+        else:
+            model = "ideal"
+        try:
+            found = margins(contender.controller, plant.dynamics, plant.dt, plant.actuator)
+            delay = math.inf if found.delay_margin is None else found.delay_margin
+            lag = math.inf if found.lag_margin is None else found.lag_margin
+        except RuntimeError:
+            delay = lag = None
+        out[contender.label] = {"designed_on": model, "delay_margin": delay, "lag_margin": lag}
     return out
 
 

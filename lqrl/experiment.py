@@ -214,7 +214,8 @@ class Experiment:
         if name == "zero":
             return ZeroController()
         if name == "pid":
-            return PIDController(gains.pid.kp, gains.pid.ki, gains.pid.kd, self.config.plant.dt)
+            pid = gains.pid
+            return PIDController(pid.kp, pid.ki, pid.kd, self.config.plant.dt, pid.tf)
         if name == "cth":
             return LinearController(gains.cth.k1, gains.cth.k2)
         if name == "lqr":
@@ -318,6 +319,12 @@ class Experiment:
                 f"verify: {type(controller).__name__} has memory; the certificate is for a "
                 "memoryless closed loop u = pi(x)"
             )
+        if shield and self.shield.robust:
+            raise InputError(
+                "verify --shield: the robust shield keeps a memory of the commands it gave, so "
+                "its closed loop is not a function of the state alone; verify without --shield "
+                "(or on the ideal plant's shield, lyapunov.shield.bounds=null)"
+            )
         plant = self.config.plant
         return ClosedLoop.build(
             controller, plant.u_min, plant.u_max, self.shield if shield else None
@@ -348,7 +355,14 @@ class Experiment:
         constants) under `controller`'s closed loop (`closed_loop`), for |a_l| <= a_max
         [m/s^2] and every v_e in `box`: one for the continuous-time condition the penalty
         uses ("continuous"), one for the Euler plant's one-step decrease ("discrete"), or
-        those of `kinds`. `lqrl.verify` for the method."""
+        those of `kinds`. `lqrl.verify` for the method. On a plant with an actuator lag or
+        delay the condition on (z, v_r, v_e) is not the plant's: refused."""
+        if not self.actuator.ideal:
+            raise InputError(
+                "verify: the certificate on (z, v_r, v_e) is for the ideal actuator, and this "
+                f"plant's lags by {self.actuator.tau:g} s and {self.actuator.delay:g} s of delay; "
+                "verify on the ideal plant (--config configs/ideal.json)"
+            )
         loop = self.closed_loop(controller, shield)
         return {
             kind: certify(loop, self.condition(a_max, kind), box, core, depth, max_cells)

@@ -72,7 +72,13 @@ KNOWN_FILES = {
     "policy-map": ("policy_map.png", "policy_map.csv", "config.json"),
     "verify": ("certificate.json", "certificate.png", "config.json"),
     "margins": ("margins.json", "margins.csv", "margins.png", "config.json"),
-    "robustness": ("robustness.csv", "robustness.md", "robustness.png", "config.json"),
+    "robustness": (
+        "robustness.csv",
+        "robustness.md",
+        "robustness.png",
+        "mismatch.png",
+        "config.json",
+    ),
     "baseline": (
         "model.zip",
         "obs_norm.json",

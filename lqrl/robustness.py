@@ -11,7 +11,7 @@ Student-t interval; a setting without shots is deterministic, so its interval is
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +30,7 @@ __all__ = [
     "SCENARIOS",
     "Sweep",
     "doubling",
+    "interval",
     "parse_noise_sweep",
     "parse_shots",
     "plot_robustness",
@@ -104,7 +105,7 @@ def _setting(cfg: Config, sweep: Sweep, value: float | int | None, seed: int) ->
     return update_config(cfg, {"execution": execution})
 
 
-def _interval(values: Sequence[float]) -> tuple[float, float, float]:
+def interval(values: Sequence[float]) -> tuple[float, float, float]:
     """Mean and the 95% Student-t interval of the mean (a point for one value or no spread)."""
     mean = float(np.mean(values))
     spread = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
@@ -146,7 +147,7 @@ def robustness(
                         if (key == "shield_share") == shielded:
                             per_seed.setdefault((row["scenario"], key), []).append(row[key])
             for (scenario, key), values in per_seed.items():
-                mean, lo, hi = _interval(values)
+                mean, lo, hi = interval(values)
                 # The interval of a figure that cannot leave [0, 1] (shares) or [0, inf).
                 top = 1.0 if key in ("decrease_certified", "shield_share") else math.inf
                 lo, hi = max(lo, 0.0), min(hi, top)
@@ -165,12 +166,17 @@ def robustness(
     return pd.DataFrame(rows)
 
 
-def robustness_markdown(table: pd.DataFrame) -> str:
+def robustness_markdown(
+    table: pd.DataFrame,
+    scenarios: Sequence[str] = SCENARIOS,
+    figures: Mapping[str, str] = FIGURES,
+) -> str:
     """One row per setting, one column per (scenario, figure): 'mean [lo, hi]' (the mean
-    alone where the interval is a point)."""
+    alone where the interval is a point); a setting outside the shield's bounds (a
+    `within_bounds` column, `lqrl.mismatch`) is marked so."""
 
     def cell(row: pd.Series) -> str:
-        fmt = "{:.0f}" if row.figure == "collisions" else "{:.4g}"
+        fmt = "{:.0f}" if "collisions" in row.figure else "{:.4g}"
         if row.figure in ("decrease_certified", "shield_share"):
             fmt = "{:.1%}"
         text = fmt.format(row["mean"])
@@ -178,14 +184,17 @@ def robustness_markdown(table: pd.DataFrame) -> str:
             text += f" [{fmt.format(row.lo)}, {fmt.format(row.hi)}]"
         return text
 
-    keys = [(s, f) for s in SCENARIOS for f in FIGURES]
-    head = "| setting | seeds | " + " | ".join(f"{s}: {FIGURES[f]}" for s, f in keys) + " |"
+    keys = [(s, f) for s in scenarios for f in figures]
+    head = "| setting | seeds | " + " | ".join(f"{s}: {figures[f]}" for s, f in keys) + " |"
     lines = [head, "|---|---:|" + "---:|" * len(keys)]
     for (axis, value), part in table.groupby(["axis", "value"], sort=False):
         cells = {(r.scenario, r.figure): cell(r) for _, r in part.iterrows()}
         seeds = int(part.seeds.max())
+        setting = f"{axis} {value:g}" if isinstance(value, float) else f"{axis} {value}"
+        if "within_bounds" in part and not bool(part.within_bounds.iloc[0]):
+            setting += " (outside the shield's bounds)"
         lines.append(
-            f"| {axis} {value} | {seeds} | " + " | ".join(cells.get(k, "n/a") for k in keys) + " |"
+            f"| {setting} | {seeds} | " + " | ".join(cells.get(k, "n/a") for k in keys) + " |"
         )
     return "\n".join(lines)
 
@@ -209,19 +218,24 @@ def doubling(table: pd.DataFrame, axis: str) -> str:
     return f"does not double over the settings run (exact {base:.4g} m)"
 
 
-def plot_robustness(table: pd.DataFrame, path: Path) -> None:
-    """One row of panels per axis, one panel per figure, both scenarios, 95% intervals."""
+def plot_robustness(
+    table: pd.DataFrame,
+    path: Path,
+    scenarios: Sequence[str] = SCENARIOS,
+    figures: Mapping[str, str] = FIGURES,
+) -> None:
+    """One row of panels per axis, one panel per figure, every scenario, 95% intervals."""
     from matplotlib.figure import Figure
 
     axes_names = list(dict.fromkeys(table.axis))
-    fig = Figure(figsize=(4 * len(FIGURES), 3.2 * len(axes_names)), layout="constrained")
-    grid = fig.subplots(len(axes_names), len(FIGURES), squeeze=False)
+    fig = Figure(figsize=(4 * len(figures), 3.2 * len(axes_names)), layout="constrained")
+    grid = fig.subplots(len(axes_names), len(figures), squeeze=False)
     for i, axis in enumerate(axes_names):
         part = table[table.axis == axis]
         labels = list(dict.fromkeys(str(v) for v in part.value))
-        for j, (key, title) in enumerate(FIGURES.items()):
+        for j, (key, title) in enumerate(figures.items()):
             ax = grid[i, j]
-            for scenario in SCENARIOS:
+            for scenario in scenarios:
                 rows = part[(part.scenario == scenario) & (part.figure == key)]
                 x = [labels.index(str(v)) for v in rows.value]
                 err = [rows["mean"] - rows.lo, rows.hi - rows["mean"]]
@@ -231,5 +245,9 @@ def plot_robustness(table: pd.DataFrame, path: Path) -> None:
             ax.set_xlabel(axis, fontsize=8)
             if key == "rmse_z":
                 ax.set_yscale("log")
+            if "within_bounds" in part:
+                outside = [labels.index(str(v)) for v in part[~part.within_bounds].value.unique()]
+                for x in outside:
+                    ax.axvspan(x - 0.5, x + 0.5, color="0.9", zorder=0)
         grid[i, 0].legend(fontsize=8)
     fig.savefig(path, dpi=90)

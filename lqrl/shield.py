@@ -399,33 +399,47 @@ class Shield:
             u=safe, feasible=feasible, active=safe != u, emergency=safe < self.u_min
         )
 
+    @staticmethod
+    def _search(
+        barrier: RobustBarrier,
+        situation: tuple[Tensor, Tensor, Tensor],
+        u: Tensor,
+        bound: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        """(the largest command in [-ego_decel, u] the barrier passes, to `REFINEMENTS`'s
+        resolution on the safe side, or -ego_decel where none does; whether one does) for
+        episodes whose u fails."""
+        low = torch.full_like(u, -barrier.ego_decel)
+        feasible = barrier.margin(situation, low, bound) >= 0
+        lo, hi = low, u
+        count, rounds = REFINEMENTS
+        steps = torch.arange(1, count + 1, dtype=u.dtype, device=u.device)[:, None] / count
+        for _ in range(rounds):
+            candidates = lo + (hi - lo) * steps
+            passing = barrier.margin(situation, candidates, bound) >= 0
+            # The last passing candidate (they pass up to some index, the margin being
+            # monotone in c) and the first failing one bracket the answer.
+            index = passing.sum(0) - 1
+            below = torch.where(index >= 0, candidates.gather(0, index.clamp(min=0)[None])[0], lo)
+            above = candidates.gather(0, (index + 1).clamp(max=count - 1)[None])[0]
+            lo, hi = below, torch.where(index + 1 < count, above, hi)
+        return torch.where(feasible, lo, low), feasible
+
     def _robust(
         self, barrier: RobustBarrier, x: Tensor, u: Tensor, queue: Tensor, bound: Tensor
     ) -> ShieldResult:
         """The largest command <= u that the robust barrier passes (`REFINEMENTS`), else the
         emergency command; the memory after it."""
-        low = torch.full_like(u, -barrier.ego_decel)
         situation = barrier.situation(x, queue)
         ok = barrier.margin(situation, u, bound) >= 0
-        if bool(ok.all()):
-            safe, feasible = u, ok
-        else:
-            feasible = barrier.margin(situation, low, bound) >= 0
-            lo, hi = low, u
-            count, rounds = REFINEMENTS
-            steps = torch.arange(1, count + 1, dtype=u.dtype, device=u.device)[:, None] / count
-            for _ in range(rounds):
-                candidates = lo + (hi - lo) * steps
-                passing = barrier.margin(situation, candidates, bound) >= 0
-                # The last passing candidate (they pass up to some index, the margin being
-                # monotone in c) and the first failing one bracket the answer.
-                index = passing.sum(0) - 1
-                below = torch.where(
-                    index >= 0, candidates.gather(0, index.clamp(min=0)[None])[0], lo
-                )
-                above = candidates.gather(0, (index + 1).clamp(max=count - 1)[None])[0]
-                lo, hi = below, torch.where(index + 1 < count, above, hi)
-            safe = torch.where(ok, u, torch.where(feasible, lo, low))
+        safe, feasible = u, ok
+        if not bool(ok.all()):
+            # Only the episodes the command fails in are searched.
+            rows = (~ok).nonzero()[:, 0]
+            part = tuple(value[..., rows] for value in situation)
+            found, possible = self._search(barrier, part, u[rows], bound[rows])
+            safe = u.index_put((rows,), found)
+            feasible = ok.index_put((rows,), possible)
         return ShieldResult(
             u=safe,
             feasible=feasible,

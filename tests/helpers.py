@@ -3,15 +3,26 @@ differentiable in its gains."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 
-from lqrl.config import Config
+from lqrl.config import Config, load_config
 from lqrl.control.base import MemorylessController
 from lqrl.envs import Controller, LeadProfile, Trajectory, rollout
 from lqrl.experiment import Experiment
 from lqrl.results import measure
 
 F64 = torch.float64
+
+ROOT = Path(__file__).resolve().parents[1]
+
+IDEAL_PATH = str(ROOT / "configs" / "ideal.json")
+
+IDEAL = load_config(IDEAL_PATH)
+"""The embedded default on the paper's ideal plant (configs/ideal.json: no actuator lag or
+delay, exact sensors, the shield for that plant): what lqrl 0.5's default was, and what the
+figures quoted for it were measured on."""
 
 
 def episodes(

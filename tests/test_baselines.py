@@ -12,6 +12,7 @@ from gymnasium.utils.env_checker import check_env
 from lqrl.config import Config, update_config
 from lqrl.envs import ACCEnv, ACCVectorEnv
 from lqrl.experiment import Experiment
+from tests.helpers import IDEAL_PATH
 
 sb3 = pytest.importorskip("stable_baselines3")
 
@@ -172,7 +173,8 @@ def test_a_baseline_runs_through_simulate_compare_and_verify(sac_run, tmp_path, 
     table = (cmp / "comparison.md").read_text()
     assert "SAC (SB3, no Lyapunov) (sac)" in table
     capsys.readouterr()
-    assert main(["verify", "--agent", str(out), "--json"]) == 0
+    # Its certificate on (z, v_r, v_e) is the ideal plant's.
+    assert main(["verify", "--agent", str(out), "--json", "--config", IDEAL_PATH]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["rows"][0]["controller"] == "SAC (SB3, no Lyapunov) (sac)"
 

@@ -13,6 +13,7 @@ from lqrl.cli import main
 from lqrl.compare import HUMAN, human_follower_row, load_contenders
 from lqrl.config import Config, apply_overrides
 from lqrl.train import train
+from tests.helpers import IDEAL_PATH
 
 DATA = Path(__file__).resolve().parents[1] / "lqrl" / "data" / "ngsim_i80"
 
@@ -44,7 +45,8 @@ def test_compare_on_a_tiny_setting_lqr_beats_zero(agents, tmp_path, capsys):
     out = tmp_path / "cmp"
     argv = ["compare", "--agents", str(agents / "quantum"), str(agents / "mlp")]
     argv += ["--scenarios", "paper", "--duration", "4", "--out", str(out)]
-    assert main(argv) == 0
+    # On the ideal plant, where the LQR meets the certified condition at every step.
+    assert main([*argv, "--config", IDEAL_PATH]) == 0
     printed = capsys.readouterr().out
     assert printed == (out / "comparison.md").read_text()
     assert sorted(p.name for p in out.iterdir()) == [

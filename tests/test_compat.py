@@ -42,20 +42,24 @@ def test_a_whole_0_1_config_keeps_its_shield_and_training() -> None:
 
 def test_a_partial_config_takes_the_current_defaults(tmp_path) -> None:
     """Only a whole 0.1 dump is read as 0.1 meant it; a partial one gets today's defaults, so
-    0.1's shield section (lead_decel 5, no ego_decel) meets an ego braking at 8 and is refused."""
+    0.1's shield section (lead_decel 5, no ego_decel) meets an ego braking at 10 with brakes
+    down to 80% (8) and is refused, and its plant is today's default car."""
     data = json.loads(OLD.read_text())
     del data["reward"]
     with pytest.raises(
-        InputError, match=r"lead_decel 5\.0 must be >= lyapunov\.shield\.ego_decel 8"
+        InputError,
+        match=r"lead_decel 5\.0 must be >= lyapunov\.shield\.ego_decel 10\.0 x "
+        r"bounds\.brake_gain 0\.8 = 8",
     ):
         config_from_dict(data)
     del data["lyapunov"]["shield"]
     cfg = config_from_dict(data)
-    assert cfg.lyapunov.shield.ego_decel == 8.0 and not cfg.lyapunov.shield.decrease
+    assert cfg.lyapunov.shield.ego_decel == 10.0 and not cfg.lyapunov.shield.decrease
+    assert cfg.plant.actuator == Config().plant.actuator
     assert cfg.train.mixture == {"paper": 3.0, "random": 1.0}
     path = tmp_path / "partial.json"
     path.write_text(json.dumps({"lyapunov": {"shield": {"enabled": True}}}))
-    assert load_config(path).lyapunov.shield.ego_decel == 8.0
+    assert load_config(path).lyapunov.shield.ego_decel == 10.0
 
 
 def test_a_0_1_checkpoint_loads_simulates_and_resumes(tmp_path, capsys) -> None:

@@ -53,7 +53,10 @@ def test_override_values_parse_as_json_else_string() -> None:
         ("lyapunov.c=abc", "lyapunov.c: Input should be a valid number"),
         ("plant.init.z0=-40", "initial gap d = z0 + d0 + h v_e0 = -11 m must be > 0"),
         ("plant.init.ranges.z0=[3, 1]", "z0: low 3.0 must not exceed high 1.0"),
-        ("lyapunov.shield.lead_decel=2", "lead_decel 2.0 must be >= lyapunov.shield.ego_decel 8"),
+        (
+            "lyapunov.shield.lead_decel=2",
+            "lead_decel 2.0 must be >= lyapunov.shield.ego_decel 10.0 x bounds.brake_gain 0.8",
+        ),
         ("lyapunov.shield.ego_decel=2", "ego_decel 2.0 must be >= -plant.u_min 3.0"),
         ("controllers.pid.kd=0.9", "controllers.pid.kd 0.9 must be < 1 / plant.h"),
         ("plant.duration=0.01", "duration 0.01 s is shorter than one step"),

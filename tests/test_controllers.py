@@ -6,16 +6,16 @@ import pytest
 import torch
 
 from lqrl.cli import main
-from lqrl.config import Config
 from lqrl.control import LinearController, LQRController, PIDController, ZeroController
 from lqrl.experiment import Experiment
+from tests.helpers import IDEAL, IDEAL_PATH
 
 F64 = torch.float64
 
 
 def test_one_interface() -> None:
     x = torch.tensor([[1.0, -0.5, 20.0], [0.0, 0.0, 10.0]], dtype=F64)
-    for name, ctl in Experiment(Config()).controllers().items():
+    for name, ctl in Experiment(IDEAL).controllers().items():
         memory = ctl.initial_memory(x)
         u, memory = ctl.step(x, memory)
         assert u.shape == (2,) and u.dtype == F64, name
@@ -26,7 +26,7 @@ def test_one_interface() -> None:
 def test_linear_laws() -> None:
     x = torch.tensor([[2.0, -1.0, 20.0]], dtype=F64)
     assert LinearController(0.4, 0.8)(x).item() == pytest.approx(0.4 * 2 - 0.8)
-    lqr = LQRController(Experiment(Config()).lqr)
+    lqr = LQRController(Experiment(IDEAL).lqr)
     assert (round(lqr.k_z, 2), round(lqr.k_vr, 2)) == (2.83, 0.76)
     assert "k_z=2.827" in repr(lqr)
 
@@ -43,7 +43,7 @@ def test_pid_memory() -> None:
 
 
 def test_cli_table_reproduces_the_quoted_figures(capsys) -> None:
-    assert main(["controllers", "--json"]) == 0
+    assert main(["controllers", "--json", "--config", IDEAL_PATH]) == 0
     rows = {row["controller"]: row for row in json.loads(capsys.readouterr().out)}
     assert list(rows) == ["zero", "pid", "cth", "lqr"]
     assert rows["zero"]["rmse_z"] == pytest.approx(41.27, abs=0.05)
@@ -58,7 +58,8 @@ def test_cli_table_reproduces_the_quoted_figures(capsys) -> None:
 
 
 def test_cli_markdown_table_with_shield_on_a_recorded_profile(capsys) -> None:
-    assert main(["controllers", "--scenario", "ngsim:i80_121", "--shield"]) == 0
+    cli = ["controllers", "--scenario", "ngsim:i80_121", "--shield", "--config", IDEAL_PATH]
+    assert main(cli) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("| controller | RMSE_z [m] |") and len(out) == 6
     assert out[1] == "|---|---:|---:|---:|---:|---:|---:|---:|"

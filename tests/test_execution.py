@@ -13,6 +13,7 @@ from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.quantum import NoiseModel
 from lqrl.train import train
+from tests.helpers import IDEAL_PATH
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -57,8 +58,9 @@ def test_training_under_noise(tmp_path):
     assert not torch.equal(plain.policy.theta(), result.policy.theta())
 
 
-def test_noise_on_the_command_line(default_agents, tmp_path, capsys):
-    agent = default_agents["runs"] / "quantum"
+def test_noise_on_the_command_line(ideal_agents, tmp_path, capsys):
+    """On the ideal plant, whose exact circuit has a certificate and a noisy one none."""
+    agent = ideal_agents["runs"] / "quantum"
     out = tmp_path / "sim"
     args = ["simulate", "--agent", str(agent), "--no-video", "--duration", "5", "--out", str(out)]
     assert main([*args, "--noise", "depolarizing=0.05,readout=0.02"]) == 0
@@ -66,11 +68,11 @@ def test_noise_on_the_command_line(default_agents, tmp_path, capsys):
     assert recorded["depolarizing"] == 0.05 and recorded["readout"] == 0.02
     cmp = tmp_path / "cmp"
     rows = ["--agents", str(agent), "--scenarios", "paper", "--shield", "off", "--duration", "5"]
+    rows += ["--config", IDEAL_PATH]
     code = main(["compare", *rows, "--noise", "depolarizing=0.05", "--out", str(cmp)])
     assert code == 0
     table = (cmp / "comparison.md").read_text()
-    row = next(line for line in table.splitlines() if "[noise depolarizing=0.05]" in line)
-    assert row.rstrip().endswith("| n/a |")  # no certificate for a noisy circuit
+    assert _rho_cell(table, "[noise depolarizing=0.05]") == "n/a"  # none for a noisy circuit
     capsys.readouterr()
     with pytest.raises(SystemExit) as stop:
         main([*args, "--noise", "depolarizing=2"])
@@ -102,6 +104,14 @@ def test_shots_section_and_executed_copy():
         assert "\n" not in str(err.value)
 
 
+def _rho_cell(table: str, marker: str) -> str:
+    """The "verified rho" cell of the comparison row whose controller carries `marker`."""
+    lines = table.splitlines()
+    column = [c.strip() for c in lines[0].split("|")].index("verified rho")
+    row = next(line for line in lines if marker in line)
+    return [c.strip() for c in row.split("|")][column]
+
+
 def test_training_under_shots_counts_them(tmp_path):
     short = ["train.episodes=2", "train.batch=4", "train.duration=1.0", "execution.shots=100"]
     ps = train(apply_overrides(Config(), [*short, "train.grad=param-shift"]), tmp_path / "ps")
@@ -125,8 +135,8 @@ def test_training_under_shots_counts_them(tmp_path):
     assert not (tmp_path / "refused").exists()
 
 
-def test_shots_on_the_command_line(default_agents, tmp_path, capsys):
-    agent = default_agents["runs"] / "quantum"
+def test_shots_on_the_command_line(ideal_agents, tmp_path, capsys):
+    agent = ideal_agents["runs"] / "quantum"
     out = tmp_path / "sim"
     args = ["simulate", "--agent", str(agent), "--no-video", "--duration", "5", "--out", str(out)]
     assert main([*args, "--shots", "100"]) == 0
@@ -138,10 +148,10 @@ def test_shots_on_the_command_line(default_agents, tmp_path, capsys):
     assert (out / "simulation_log.csv").read_bytes() != first
     cmp = tmp_path / "cmp"
     rows = ["--agents", str(agent), "--scenarios", "paper", "--shield", "off", "--duration", "5"]
+    rows += ["--config", IDEAL_PATH]
     assert main(["compare", *rows, "--shots", "100", "--out", str(cmp)]) == 0
     table = (cmp / "comparison.md").read_text()
-    row = next(line for line in table.splitlines() if "[100 shots]" in line)
-    assert row.rstrip().endswith("| n/a |")
+    assert _rho_cell(table, "[100 shots]") == "n/a"
     capsys.readouterr()
     for bad in ("0", "-5", "ten", "1e3"):
         with pytest.raises(SystemExit) as stop:

@@ -24,6 +24,7 @@ LAYERS = (
     ("lqrl.sim",),
     ("lqrl.compare", "lqrl.demo"),
     ("lqrl.robustness", "lqrl.sweep"),
+    ("lqrl.mismatch",),
     ("lqrl.cli", "lqrl.__main__"),
 )
 """Lowest first; a module may import its own layer and the ones below."""

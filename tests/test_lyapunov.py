@@ -15,13 +15,13 @@ from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.lyapunov import Candidate, CertifiedCandidate, PaperCandidate
 from lqrl.shield import Shield
-from tests.helpers import episodes, metric, run
+from tests.helpers import IDEAL, episodes, metric, run
 
 # The paper's own candidate (eq. 5-8); the embedded default uses the certified one.
-PAPER = apply_overrides(Config(), ["lyapunov.candidate=paper"])
+PAPER = apply_overrides(IDEAL, ["lyapunov.candidate=paper"])
 
 F64 = torch.float64
-CERTIFIED = apply_overrides(Config(), ["lyapunov.candidate=certified"])
+CERTIFIED = apply_overrides(IDEAL, ["lyapunov.candidate=certified"])
 
 
 def make_candidate(cfg: Config) -> Candidate:
@@ -299,7 +299,7 @@ def test_the_emergency_barrier_leaves_the_lqr_alone_and_the_first_shield_does_no
     """With emergency braking (8 m/s^2, lead assumed at 9) the headway equilibrium lies deep
     inside the safe set: the shield must not touch the LQR tracking the paper's lead. The first
     shield (the ego no harder than u_min, a lead at 5 m/s^2) acted on most steps."""
-    cfg = apply_overrides(Config(), ["lyapunov.shield.enabled=true"])
+    cfg = apply_overrides(IDEAL, ["lyapunov.shield.enabled=true"])
     experiment, x0, lead = episodes(cfg)
     lqr = LQRController(experiment.lqr)
     shielded = rollout(lqr, experiment.plant, x0, lead)
@@ -312,7 +312,7 @@ def test_the_emergency_barrier_leaves_the_lqr_alone_and_the_first_shield_does_no
 
 def test_certified_candidate_needs_a_control_cost() -> None:
     with pytest.raises(InputError, match=r"reward\.w_a must be > 0, got 0\.0"):
-        make_candidate(apply_overrides(Config(), ["reward.w_a=0"]))
+        make_candidate(apply_overrides(IDEAL, ["reward.w_a=0"]))
 
 
 def test_a_control_on_the_edge_of_the_condition_meets_it() -> None:

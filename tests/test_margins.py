@@ -11,7 +11,7 @@ import scipy.linalg
 import torch
 
 from lqrl.cli import main
-from lqrl.config import Config, apply_overrides
+from lqrl.config import apply_overrides
 from lqrl.control import LinearController, LQRController
 from lqrl.control.lqr import vehicle_matrices
 from lqrl.envs import rollout
@@ -19,11 +19,13 @@ from lqrl.envs.vehicle import Actuator
 from lqrl.experiment import Experiment
 from lqrl.results import measure
 from lqrl.verify.margins import DECAYED, linearise, loop_radius, margins, simulate_decay
+from tests.helpers import IDEAL
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 F64 = torch.float64
 REALISTIC = ["plant.actuator.tau=0.3", "plant.actuator.delay=0.1"]
+"""The default's actuator on the ideal plant otherwise (exact sensors)."""
 
 
 def _by_hand(k_z: float, k_vr: float, h: float, dt: float, n: int) -> float:
@@ -50,7 +52,7 @@ def _by_hand(k_z: float, k_vr: float, h: float, dt: float, n: int) -> float:
 
 @pytest.mark.parametrize("n", [0, 1, 4, 7])
 def test_the_loop_matrix_is_the_one_written_by_hand(n: int) -> None:
-    experiment = Experiment(Config())
+    experiment = Experiment(IDEAL)
     lqr = experiment.lqr
     loop = linearise(LQRController(lqr), 20.0)
     act = Actuator(delay=n * 0.05)
@@ -63,7 +65,7 @@ def test_the_delay_margin_is_where_the_nonlinear_loop_stops_decaying(overrides) 
     """Just inside the margin a 1 m perturbation dies out on the plant; just past it the loop
     keeps oscillating (a limit cycle where u saturates): linear analysis and simulation agree,
     for the LQR (the augmented one on the realistic plant) and the CTH law."""
-    experiment = Experiment(apply_overrides(Config(), overrides))
+    experiment = Experiment(apply_overrides(IDEAL, overrides))
     plant = experiment.plant_with(False)
     for name in ("lqr", "cth"):
         controller = experiment.controller(name)
@@ -83,7 +85,7 @@ def test_the_lqr_on_the_augmented_model_is_optimal_there() -> None:
     actuator its gains are the LQR's."""
     experiment = Experiment(
         apply_overrides(
-            Config(), [*REALISTIC, "plant.init.z0=1.0", "plant.init.v_r0=0.5", "plant.duration=60"]
+            IDEAL, [*REALISTIC, "plant.init.z0=1.0", "plant.init.v_r0=0.5", "plant.duration=60"]
         )
     )
     x0, lead = experiment.evaluation.draw(dtype=F64)
@@ -104,7 +106,7 @@ def test_the_lqr_on_the_augmented_model_is_optimal_there() -> None:
     xi[:2] = (1.0, 0.5)
     assert cost["augmented"] == pytest.approx(float(xi @ p @ xi), rel=0.01)
     assert cost["augmented"] < 0.5 * cost["ideal"]
-    ideal = Experiment(Config())
+    ideal = Experiment(IDEAL)
     gains = ideal.vehicle_lqr.gain[0]
     np.testing.assert_allclose(gains[:2], (ideal.lqr.k_z, ideal.lqr.k_vr), rtol=1e-9)
     assert abs(gains[2]) < 1e-9
@@ -113,7 +115,7 @@ def test_the_lqr_on_the_augmented_model_is_optimal_there() -> None:
 def test_a_gain_margin_is_where_the_loop_gain_destabilises() -> None:
     """u = k z + 0 v_r is marginal at every gain; adding v_r feedback makes it stable up to a
     gain the radius crosses 1 at."""
-    experiment = Experiment(apply_overrides(Config(), REALISTIC))
+    experiment = Experiment(apply_overrides(IDEAL, REALISTIC))
     plant = experiment.plant_with(False)
     found = margins(LinearController(2.0, 1.5), plant.dynamics, plant.dt, plant.actuator)
     assert found.stable and found.gain_high is not None and found.gain_high > 1.0

@@ -15,6 +15,7 @@ from lqrl.experiment import Experiment
 from lqrl.policies import MLPPolicy, QuantumPolicy, RowBatched
 from lqrl.policies.base import squash
 from lqrl.quantum import DiffMethod
+from tests.helpers import IDEAL
 
 
 def _quantum(**kw) -> QuantumPolicy:
@@ -128,23 +129,33 @@ def test_diff_method_passes_through_and_gradients_agree() -> None:
 
 
 @pytest.mark.parametrize("kind", ["quantum", "mlp"])
-def test_learned_policies_drive_a_rollout(kind) -> None:
-    """Each step applies the policy to the state it observed (clipped to the limits), and the
-    plant moves on by eq. 2-4; the reward is eq. 9 of that control."""
+@pytest.mark.parametrize("plant", ["ideal", "default"])
+def test_learned_policies_drive_a_rollout(kind, plant) -> None:
+    """Each step applies the policy to the state it observed (clipped to the limits) and the
+    plant moves on by eq. 2-4, along the acceleration the car achieves (the command itself on
+    the ideal plant); the reward is eq. 9 of that control. On the default car the policy
+    observes the true state plus its sensors' errors."""
+    base = IDEAL if plant == "ideal" else Config()
     cfg = apply_overrides(
-        Config(), [f"policy.kind={kind}", "plant.duration=1.0", "plant.init.ranges.z0=[-8, 8]"]
+        base, [f"policy.kind={kind}", "plant.duration=1.0", "plant.init.ranges.z0=[-8, 8]"]
     )
     experiment = Experiment(cfg)
     policy = experiment.policy(dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     x0, lead = experiment.evaluation.draw(3, dtype=torch.float64)
     traj = rollout(policy, experiment.plant, x0, lead)
+    seen = traj.state()
+    if lead.ego is not None:
+        e = lead.ego.noise
+        seen = seen + torch.stack((e[..., 0] - 1.2 * e[..., 2], e[..., 1], e[..., 2]), -1)
     with torch.no_grad():
-        commanded = policy(traj.state().reshape(-1, 3)).reshape(20, 3)
+        commanded = policy(seen.reshape(-1, 3)).reshape(20, 3)
     torch.testing.assert_close(traj.u, commanded.clamp(-3.0, 3.0), rtol=0, atol=1e-12)
     assert traj.u.std() > 0.05  # the episodes differ: not a constant law
-    next_z = traj.z[:-1] + 0.05 * (traj.v_r[:-1] - 1.2 * traj.u[:-1])
+    a = traj.a_e
+    assert torch.equal(a, traj.u) == (plant == "ideal")
+    next_z = traj.z[:-1] + 0.05 * (traj.v_r[:-1] - 1.2 * a[:-1])
     torch.testing.assert_close(traj.z[1:], next_z)
-    torch.testing.assert_close(traj.v_r[1:], traj.v_r[:-1] + 0.05 * (traj.a_l[:-1] - traj.u[:-1]))
+    torch.testing.assert_close(traj.v_r[1:], traj.v_r[:-1] + 0.05 * (traj.a_l[:-1] - a[:-1]))
     torch.testing.assert_close(traj.reward, -(traj.z**2 + 0.1 * traj.u**2))
 
 

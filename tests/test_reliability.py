@@ -22,6 +22,7 @@ from lqrl.cli import MAX_MESSAGE, main
 from lqrl.config import Config, apply_overrides
 from lqrl.files import TEMP_PREFIX, open_run
 from lqrl.train import StopReason, train
+from tests.helpers import IDEAL_PATH
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -387,6 +388,7 @@ def test_the_lqr_needs_no_riccati_where_no_lqr_is_used(tmp_path, capsys):
 
 def test_a_fine_step_still_gives_a_stabilising_lqr(capsys):
     argv = ["controllers", "--json", "--set", "plant.dt=5e-5", "--set", "plant.duration=0.05"]
+    argv += ["--config", IDEAL_PATH]
     assert main(argv) == 0
     rows = {row["controller"]: row for row in json.loads(capsys.readouterr().out)}
     assert rows["lqr"]["collisions"] == 0 and rows["lqr"]["rmse_z"] < 1e-3

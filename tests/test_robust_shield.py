@@ -15,6 +15,7 @@ from lqrl.envs.vehicle import EgoDraw
 from lqrl.experiment import Experiment
 from lqrl.results import measure
 from lqrl.shield import Barrier, RobustBarrier, stopping_sum
+from tests.helpers import IDEAL
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -54,7 +55,7 @@ def test_the_euler_stopping_sum_is_exact() -> None:
 
 
 def test_ideal_bounds_keep_the_one_step_barrier() -> None:
-    experiment = Experiment(apply_overrides(Config(), ["lyapunov.shield.enabled=true"]))
+    experiment = Experiment(apply_overrides(IDEAL, ["lyapunov.shield.enabled=true"]))
     assert (
         type(experiment.shield.barrier) is Barrier
         and experiment.plant.initial(torch.tensor([[0.0, 0.0, 20.0]], dtype=F64)).rows is None

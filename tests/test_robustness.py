@@ -8,18 +8,18 @@ import pytest
 
 from lqrl.cli import main
 from lqrl.errors import InputError
-from lqrl.robustness import _interval, doubling, parse_noise_sweep, parse_shots
+from lqrl.robustness import doubling, interval, parse_noise_sweep, parse_shots
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_interval_is_students_t():
-    mean, lo, hi = _interval([1.0, 2.0, 3.0])
+    mean, lo, hi = interval([1.0, 2.0, 3.0])
     # t(0.975, 2) = 4.302653 (tables); sd = 1, n = 3.
     half = 4.302653 / math.sqrt(3)
     assert (mean, lo, hi) == pytest.approx((2.0, 2.0 - half, 2.0 + half), rel=1e-6)
-    assert _interval([0.5]) == (0.5, 0.5, 0.5)
-    assert _interval([0.5, 0.5]) == (0.5, 0.5, 0.5)
+    assert interval([0.5]) == (0.5, 0.5, 0.5)
+    assert interval([0.5, 0.5]) == (0.5, 0.5, 0.5)
 
 
 def test_sweeps_parse_and_refuse():
@@ -81,14 +81,46 @@ def test_robustness_command(default_agents, tmp_path, capsys):
     assert (out / "robustness.png").stat().st_size > 10_000
     capsys.readouterr()
     assert main([*args, "--overwrite"]) == 2
-    assert "give --shots, --noise-sweep or both" in capsys.readouterr().err
+    assert "give --shots, --noise-sweep, --mismatch or several" in capsys.readouterr().err
     assert main([*args, "--overwrite", "--noise-sweep", "bitflip=0:1"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--noise-sweep" in err and "\n" not in err
     missing = ["robustness", "--agent", str(tmp_path / "none"), "--shots", "10"]
     assert main([*missing, "--out", str(tmp_path / "r2")]) == 2
     assert "--agent " in capsys.readouterr().err
-    baseline = ["robustness", "--controller", "lqr"]
-    with pytest.raises(SystemExit) as stop:
-        main(baseline)
-    assert stop.value.code == 2
+    # A classical controller has no circuit to sweep shots over: --mismatch only.
+    classical = ["robustness", "--controller", "lqr", "--shots", "10"]
+    assert main([*classical, "--out", str(tmp_path / "r3")]) == 2
+    assert "give --agent" in capsys.readouterr().err
+
+
+def test_a_mismatch_sweep_runs_every_plant_as_one_rollout(tmp_path, capsys):
+    """The LQR over lag and brake gain: every setting's rows with intervals over seeds, the
+    values inside the shield's bounds collision-free behind it and the one outside marked."""
+    out = tmp_path / "mm"
+    args = ["robustness", "--controller", "lqr", "--mismatch", "tau=0.1:0.7,brake_gain=0.8"]
+    args += ["--points", "3", "--seeds", "2", "--duration", "6", "--out", str(out)]
+    args += ["--scenarios", "paper,emergency"]
+    assert main(args) == 0
+    table = pd.read_csv(out / "robustness.csv")
+    assert set(table.axis) == {"tau", "brake_gain"} and set(table.seeds) == {2}
+    assert sorted(set(table.value)) == pytest.approx([0.1, 0.4, 0.7, 0.8])
+    within = table[table.within_bounds]
+    assert (
+        set(within.value) == {0.1, 0.4, 0.8} and not table[table.value == 0.7].within_bounds.any()
+    )
+    behind = within[within.figure == "shielded_collisions"]
+    assert (behind["mean"] == 0).all() and (behind.hi == 0).all()
+    assert (within[within.figure == "min_gap"]["mean"] >= 2.0).all()
+    assert (table.lo <= table["mean"] + 1e-12).all() and (table["mean"] <= table.hi + 1e-12).all()
+    printed = capsys.readouterr().out
+    assert "tau 0.7 (outside the shield's bounds)" in printed
+    assert (out / "mismatch.png").stat().st_size > 10_000
+    for bad, message in (
+        ("tau=0.5:0.1", "LO < HI"),
+        ("lag=0:1", "an axis of tau, delay"),
+        ("tau=0:1,tau=0:2", "tau is given twice"),
+        ("delay=0:3", "values must lie in [0, 2]"),
+    ):
+        code = main(["robustness", "--controller", "lqr", "--mismatch", bad, "--out", str(out)])
+        assert code == 2 and message in capsys.readouterr().err

@@ -17,7 +17,7 @@ from lqrl.policies import LearnedPolicy, QuantumPolicy
 from lqrl.policies.base import RowBatched
 from lqrl.quantum import gradients as gradients_module
 from lqrl.quantum.shots import Shots
-from tests.helpers import Gains
+from tests.helpers import IDEAL, Gains
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -39,9 +39,10 @@ def _setup(
     batch: int = 6,
     z0: str = "[-25, 5]",
     v_r0: str = "[-12, 2]",
+    base: Config = IDEAL,
 ):
     cfg = apply_overrides(
-        Config(),
+        base,
         [
             f"policy.kind={kind}",
             f"scenario.name={scenario}",
@@ -93,15 +94,22 @@ class _Throttle(MemorylessController):
 
 @pytest.mark.parametrize("scenario", ["paper", "random", "hard-brake"])
 @pytest.mark.parametrize("shield", [False, True])
-def test_booking_a_rollout_at_once_is_booking_each_step(scenario: str, shield: bool) -> None:
-    experiment, _, x0, lead = _setup(scenario=scenario)
+@pytest.mark.parametrize("base", ["ideal", "default"])
+def test_booking_a_rollout_at_once_is_booking_each_step(
+    scenario: str, shield: bool, base: str
+) -> None:
+    """On the ideal plant and on the embedded default's vehicle (lag, delay, sensor errors,
+    the robust shield)."""
+    config = IDEAL if base == "ideal" else Config()
+    experiment, _, x0, lead = _setup(scenario=scenario, base=config)
     plant = experiment.plant_with(shield=shield)
     policy = _Throttle()
+    noise = (None,) * lead.steps if lead.ego is None else lead.ego.noise.unbind(0)
     with torch.no_grad():
         traj = rollout(policy, plant, x0, lead)
-        state, logs = plant.initial(x0), []
+        state, logs = plant.initial(x0, lead.ego), []
         for k in range(lead.steps):
-            u = policy(plant.observe(state))
+            u = policy(plant.measure(state, noise[k]))
             log, state = plant.step(
                 state,
                 u,
@@ -110,6 +118,7 @@ def test_booking_a_rollout_at_once_is_booking_each_step(scenario: str, shield: b
                 lead.valid[k],
                 None if lead.cut is None else lead.cut[k].to(x0),
                 None if lead.jump is None else lead.jump[k].to(x0),
+                noise[k],
             )
             logs.append(log)
     assert bool(traj.collided.any()) != shield
@@ -293,7 +302,7 @@ def test_the_vehicles_adjoint_is_autograds_gradient(scenario: str, vehicle: str)
     clipped controls, collisions and the achieved acceleration's term (the penalty's V_dot)
     included."""
     cfg = apply_overrides(
-        Config(),
+        IDEAL,
         [
             f"scenario.name={scenario}",
             "plant.duration=3.0",

@@ -10,11 +10,12 @@ import pytest
 import torch
 
 from lqrl.cli import main
-from lqrl.config import Config, update_config
+from lqrl.config import update_config
 from lqrl.control import LinearController
 from lqrl.experiment import Experiment
 from lqrl.verify import DEFAULT_BOX, Box, ClosedLoop, Condition, certify
 from lqrl.verify.condition import ROUND_OFF
+from tests.helpers import IDEAL, IDEAL_PATH
 
 F64 = torch.float64
 
@@ -25,7 +26,7 @@ LQR_UNSATURATED = 0.237
 
 @pytest.fixture(scope="module")
 def experiment():
-    return Experiment(Config())
+    return Experiment(IDEAL)
 
 
 @pytest.fixture(scope="module")
@@ -107,10 +108,10 @@ def _cells(n, seed, widths):
     return start, start + w
 
 
-def _loops(experiment, default_agents):
+def _loops(experiment, ideal_agents):
     lqr = experiment.controller("lqr")
-    quantum, _ = default_agents["quantum"]
-    mlp, _ = default_agents["mlp"]
+    quantum, _ = ideal_agents["quantum"]
+    mlp, _ = ideal_agents["mlp"]
     plant = experiment.config.plant
     fresh = experiment.policy(dtype=F64, generator=torch.Generator().manual_seed(5))
     loops = {
@@ -128,7 +129,7 @@ def _loops(experiment, default_agents):
 @pytest.mark.parametrize(
     "widths", [(0.05, 0.02, 0.5), (1.0, 0.5, 5.0), (8.0, 3.0, 30.0)], ids=["fine", "mid", "wide"]
 )
-def test_enclosures_and_condition_bounds_hold_over_each_cell(experiment, default_agents, widths):
+def test_enclosures_and_condition_bounds_hold_over_each_cell(experiment, ideal_agents, widths):
     """For 40 cells of each size, 2000 states in each: every u inside [u_lo, u_hi], every F
     at u in that range below the condition's bound; and the bounds are not vacuous."""
     n, per = 40, 2000
@@ -136,7 +137,7 @@ def test_enclosures_and_condition_bounds_hold_over_each_cell(experiment, default
     g = torch.Generator().manual_seed(8)
     x = lo[:, None] + (hi - lo)[:, None] * torch.rand(n, per, 3, generator=g, dtype=F64)
     condition = experiment.condition(1.0, "discrete")
-    for name, loop in _loops(experiment, default_agents).items():
+    for name, loop in _loops(experiment, ideal_agents).items():
         u_lo, u_hi = loop(lo, hi)
         u = loop.point(x.reshape(-1, 3)).reshape(n, per)
         assert bool((u >= u_lo[:, None]).all() and (u <= u_hi[:, None]).all()), name
@@ -211,9 +212,9 @@ def test_no_violation_among_a_million_states_of_the_lqrs_set(experiment, lqr_cer
 
 
 def test_quantum_agent_is_verified_nearly_as_far_as_the_lqr(
-    experiment, lqr_certificates, default_agents
+    experiment, lqr_certificates, ideal_agents
 ):
-    policy, _ = default_agents["quantum"]
+    policy, _ = ideal_agents["quantum"]
     certs = experiment.certify(policy)
     loop = experiment.closed_loop(policy)
     for kind, cert in certs.items():
@@ -224,10 +225,10 @@ def test_quantum_agent_is_verified_nearly_as_far_as_the_lqr(
     assert certs["continuous"].rho >= 0.99 * lqr_certificates["continuous"].rho
 
 
-def test_mlp_agent_is_verified_outside_its_offset(experiment, default_agents):
+def test_mlp_agent_is_verified_outside_its_offset(experiment, ideal_agents):
     """The MLP's u(0) is not 0, so its condition fails near the equilibrium: with the default
     core there is no set; a core that covers its offset gives one, sound on 10^6 states."""
-    policy, _ = default_agents["mlp"]
+    policy, _ = ideal_agents["mlp"]
     loop = experiment.closed_loop(policy)
     condition = experiment.condition()
     wide = certify(loop, condition, core=0.05)
@@ -250,7 +251,7 @@ def test_a_bounded_lead_acceleration_is_verified_on_a_smaller_set(experiment, lq
         assert _violations(loop, condition, _inside(condition, cert, 200_000, 13)) == 0
 
 
-def test_the_barrier_shield_does_not_shrink_the_set(experiment, lqr_certificates, default_agents):
+def test_the_barrier_shield_does_not_shrink_the_set(experiment, lqr_certificates, ideal_agents):
     lqr = experiment.controller("lqr")
     shielded = experiment.certify(lqr, shield=True)
     for kind in shielded:
@@ -270,9 +271,9 @@ def test_planted_bad_policies_yield_counterexamples(experiment, lqr_certificates
         assert cert.rho < 0.5 * lqr_certificates["continuous"].rho
 
 
-def test_a_planted_bad_quantum_policy_yields_counterexamples(experiment, default_agents):
+def test_a_planted_bad_quantum_policy_yields_counterexamples(experiment, ideal_agents):
     """The default agent with its readout's sign flipped (eq. 15: u = f(-s <Z> + b))."""
-    policy, _ = default_agents["quantum"]
+    policy, _ = ideal_agents["quantum"]
     good = experiment.certify(policy)["continuous"]
     bad = experiment.policy(dtype=F64)
     bad.load_state_dict(policy.state_dict())
@@ -284,7 +285,7 @@ def test_a_planted_bad_quantum_policy_yields_counterexamples(experiment, default
 
 
 def test_a_shield_with_the_lyapunov_clamp_is_refused(experiment):
-    cfg = update_config(Config(), {"lyapunov": {"shield": {"decrease": True}}})
+    cfg = update_config(IDEAL, {"lyapunov": {"shield": {"decrease": True}}})
     with pytest.raises(Exception, match="decrease=false"):
         Experiment(cfg).certify(experiment.controller("lqr"), shield=True)
 
@@ -292,8 +293,8 @@ def test_a_shield_with_the_lyapunov_clamp_is_refused(experiment):
 # --- the command ---
 
 
-def test_verify_command_writes_the_certificate_and_plot(tmp_path, capsys, default_agents):
-    agent = default_agents["runs"] / "quantum"
+def test_verify_command_writes_the_certificate_and_plot(tmp_path, capsys, ideal_agents):
+    agent = ideal_agents["runs"] / "quantum"
     out = tmp_path / "verify"
     assert main(["verify", "--agent", str(agent), "--plot", "--out", str(out), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
@@ -302,7 +303,8 @@ def test_verify_command_writes_the_certificate_and_plot(tmp_path, capsys, defaul
     assert (out / "certificate.png").stat().st_size > 10_000
     rho = report["rows"][0]["continuous"]["rho"]
     assert rho >= 0.8 * report["rows"][1]["continuous"]["rho"]
-    assert main(["verify", "--controller", "lqr", "--box", "z=-5:5,v_r=-3:3,v_e=10:20"]) == 0
+    box = ["--box", "z=-5:5,v_r=-3:3,v_e=10:20", "--config", IDEAL_PATH]
+    assert main(["verify", "--controller", "lqr", *box]) == 0
     table = capsys.readouterr().out
     assert table.count("| lqr |") == 2 and "n/a" in table
 
@@ -320,7 +322,9 @@ def test_verify_command_writes_the_certificate_and_plot(tmp_path, capsys, defaul
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, message):
     out = tmp_path / "v"
     try:
-        code = main(["verify", "--controller", "lqr", "--out", str(out), *args])
+        code = main(
+            ["verify", "--controller", "lqr", "--config", IDEAL_PATH, "--out", str(out), *args]
+        )
     except SystemExit as stop:
         code = stop.code
     err = capsys.readouterr().err
@@ -329,8 +333,8 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, message):
     assert not out.exists()
 
 
-def test_an_agent_of_another_plant_is_refused(tmp_path, capsys, default_agents):
-    agent = default_agents["runs"] / "quantum"
+def test_an_agent_of_another_plant_is_refused(tmp_path, capsys, ideal_agents):
+    agent = ideal_agents["runs"] / "quantum"
     code = main(["verify", "--agent", str(agent), "--set", "plant.u_max=1.0"])
     err = capsys.readouterr().err
     assert code == 2 and len(err.strip().splitlines()) == 1
@@ -349,16 +353,16 @@ def test_condition_needs_dt_for_the_discrete_kind(experiment):
     assert np.allclose(experiment.condition().p, experiment.condition(kind="discrete").p)
 
 
-def test_compare_reports_each_rows_verified_rho(experiment, lqr_certificates, default_agents):
+def test_compare_reports_each_rows_verified_rho(experiment, lqr_certificates, ideal_agents):
     from lqrl.compare import classical_contenders, compare, load_contenders
 
     contenders = [
         *classical_contenders(experiment),
-        *load_contenders([default_agents["runs"] / "quantum"]),
+        *load_contenders([ideal_agents["runs"] / "quantum"]),
     ]
-    rows = compare(contenders, ["paper"], Config(), shield="both", progress=False)
+    rows = compare(contenders, ["paper"], IDEAL, shield="both", progress=False)
     rho = {row["controller"]: row["verified_rho"] for row in rows}
     assert rho["LQR"] == rho["LQR + shield (certified V)"] == lqr_certificates["continuous"].rho
     assert rho["PID"] is None and rho["zero"] == 0.0
-    quantum = experiment.certify(default_agents["quantum"][0])["continuous"].rho
+    quantum = experiment.certify(ideal_agents["quantum"][0])["continuous"].rho
     assert [v for k, v in rho.items() if k.startswith("LQRL quantum")] == [quantum, quantum]

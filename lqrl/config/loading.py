@@ -40,9 +40,11 @@ def upgrade(data: Mapping[str, Any]) -> Mapping[str, Any]:
     shield braked no harder than plant.u_min and enforced the Lyapunov decrease, training had
     no scenario mixture and no barrier term. Written before 0.4 (every 0.1 section present, a
     policy section of exactly 0.3's fields, so without `overshoot`): eq. 15's squashing as it
-    stands, and no region term unless the config names one. Anything else is returned as it
-    is."""
-    data = _before_0_4(data)
+    stands, and no region term unless the config names one. Written before 0.6 (every 0.1
+    section present, a plant section of exactly 0.5's fields, so without the vehicle): the
+    ideal actuator, exact sensors, the shield for that plant alone, no randomised training
+    vehicles. Anything else is returned as it is."""
+    data = _before_0_6(_before_0_4(data))
     shield = (
         data.get("lyapunov", {}).get("shield") if isinstance(data.get("lyapunov"), dict) else None
     )
@@ -86,6 +88,31 @@ def _before_0_4(data: Mapping[str, Any]) -> Mapping[str, Any]:
     if isinstance(train, dict) and "region" not in train:
         changes["train"] = {"region": None}
     return _merged(dict(data), changes)
+
+
+PLANT_0_5 = ("dt", "h", "d0", "u_min", "u_max", "duration", "init")
+"""Every field of the plant section as lqrl 0.1 to 0.5 wrote it (before the vehicle)."""
+
+IDEAL_VEHICLE = {
+    "plant": {
+        "actuator": {"tau": 0.0, "delay": 0.0, "drive_gain": 1.0, "brake_gain": 1.0},
+        "sensors": {"gap": 0.0, "v_r": 0.0, "v_e": 0.0, "bias": [0.0, 0.0, 0.0]},
+    },
+    "lyapunov": {"shield": {"bounds": None}},
+    "controllers": {"pid": {"tf": 0.0}},
+    "train": {"mismatch": None},
+}
+"""What a config written before the vehicle meant: the ideal actuator, exact sensors, the
+shield for that plant alone, an unfiltered PID, no randomised vehicles in training."""
+
+
+def _before_0_6(data: Mapping[str, Any]) -> Mapping[str, Any]:
+    plant = data.get("plant")
+    whole = set(SECTIONS_0_1) <= set(data)
+    if not whole or not isinstance(plant, dict) or set(plant) != set(PLANT_0_5):
+        return data
+    # The dumped shield keeps its own braking (0.1's, without one, gets it from `upgrade`).
+    return _merged(dict(data), IDEAL_VEHICLE)
 
 
 def _merged(base: Mapping[str, Any], changes: Mapping[str, Any]) -> dict[str, Any]:

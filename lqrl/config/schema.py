@@ -141,8 +141,8 @@ class ActuatorConfig(_Section):
     (the shield's `bounds.brake_gain`). `a_min` is a car's full braking on dry asphalt (about
     1 g), `a_max` a passenger car's strongest acceleration at low speed."""
 
-    tau: StrictFloat = Field(0.0, ge=0.0, le=5.0, description="first-order lag [s]")
-    delay: StrictFloat = Field(0.0, ge=0.0, le=MAX_DELAY, description="input delay [s]")
+    tau: StrictFloat = Field(0.3, ge=0.0, le=5.0, description="first-order lag [s]")
+    delay: StrictFloat = Field(0.1, ge=0.0, le=MAX_DELAY, description="input delay [s]")
     drive_gain: StrictFloat = Field(
         1.0, gt=0.0, le=5.0, description="achieved / commanded acceleration for u >= 0"
     )
@@ -168,9 +168,9 @@ class SensorsConfig(_Section):
     resolves range to about 0.1-0.4 m and range rate to about 0.03-0.1 m/s (Continental ARS 408
     datasheet: +-0.40 m, +-0.1 km/h); wheel-speed odometry the ego speed to a few cm/s."""
 
-    gap: StrictFloat = Field(0.0, ge=0.0, le=10.0, description="noise sigma of the gap d [m]")
-    v_r: StrictFloat = Field(0.0, ge=0.0, le=10.0, description="noise sigma of v_r [m/s]")
-    v_e: StrictFloat = Field(0.0, ge=0.0, le=10.0, description="noise sigma of v_e [m/s]")
+    gap: StrictFloat = Field(0.1, ge=0.0, le=10.0, description="noise sigma of the gap d [m]")
+    v_r: StrictFloat = Field(0.05, ge=0.0, le=10.0, description="noise sigma of v_r [m/s]")
+    v_e: StrictFloat = Field(0.02, ge=0.0, le=10.0, description="noise sigma of v_e [m/s]")
     bias: tuple[
         Annotated[StrictFloat, Field(ge=-10.0, le=10.0)],
         Annotated[StrictFloat, Field(ge=-10.0, le=10.0)],
@@ -181,7 +181,7 @@ class SensorsConfig(_Section):
     )
 
 
-MAX_DELAY_STEPS = 100
+MAX_DELAY_STEPS = 400
 """The most plant steps an input delay may span: the command queue a plant carries."""
 
 
@@ -360,6 +360,14 @@ class ShieldBounds(_Section):
         return self == ShieldBounds()
 
 
+ROBUST_BOUNDS = ShieldBounds(
+    tau=0.5, delay=0.2, brake_gain=0.8, drive_gain=1.0, gap=1.5, v_r=0.9, v_e=0.3
+)
+"""The embedded default's bounds: brake-by-wire lags up to 0.5 s, radar-to-actuator delays up
+to 0.2 s, brakes down to 80% of their nominal effect, and the errors of sensors with sigma
+0.5 m (gap), 0.3 m/s (v_r) and 0.1 m/s (v_e) truncated at 3 sigma."""
+
+
 class ShieldConfig(_Section):
     """The safety shield (`lqrl.shield.Shield`); off by default.
 
@@ -367,15 +375,16 @@ class ShieldConfig(_Section):
     [plant.u_min, plant.u_max] (ISO 15622 caps automatic ACC braking at a few m/s^2), and the
     shield's collision barrier, an RSS-style safe distance (Shalev-Shwartz et al. 2017), may brake
     harder, down to `ego_decel`, only when the comfort range cannot keep the gap: automatic
-    emergency braking (UN R152). `ego_decel` = 8 m/s^2 is what a car's brakes reach on dry
-    asphalt (tyre grip about 0.8-0.9 g) with a margin; `lead_decel` = 9 m/s^2 is the hardest
-    a lead can brake there, the worst case the barrier assumes. The barrier is invariant only
-    when the lead is assumed to brake at least as hard as the ego can (`lead_decel` >=
-    `ego_decel` x `bounds.brake_gain`). `bounds` names the plants the barrier holds for
-    (`ShieldBounds`; None: the configured plant alone). `decrease` adds the Lyapunov decrease
-    condition as a third constraint (it overrides any controller that does not meet it, safe
-    or not). The first shield's behaviour is `ego_decel` = -plant.u_min, `lead_decel` = 5,
-    `decrease` = true.
+    emergency braking (UN R152). `ego_decel` = 10 m/s^2 is the emergency command, about a
+    car's full braking on dry asphalt (tyre grip about 0.8-1 g), of which brakes at 80% of their
+    nominal effect (`bounds.brake_gain`) still achieve 8; `lead_decel` = 9 m/s^2 is the hardest
+    a lead can brake there, the worst case the barrier assumes (RSS's a_max,brake). The
+    barrier is invariant only when the lead is assumed to brake at least as hard as the ego
+    can (`lead_decel` >= `ego_decel` x `bounds.brake_gain`). `bounds` names the plants the
+    barrier holds for (`ShieldBounds`; None: the configured plant alone). `decrease` adds the
+    Lyapunov decrease condition as a third constraint (it overrides any controller that does
+    not meet it, safe or not). The first shield's behaviour is `ego_decel` = -plant.u_min,
+    `lead_decel` = 5, `decrease` = true.
     """
 
     enabled: StrictBool = False
@@ -384,11 +393,12 @@ class ShieldConfig(_Section):
         9.0, gt=0.0, le=15.0, description="hardest lead braking the barrier assumes [m/s^2]"
     )
     ego_decel: StrictFloat = Field(
-        8.0, gt=0.0, le=15.0, description="the ego's emergency braking [m/s^2]"
+        10.0, gt=0.0, le=15.0, description="the ego's emergency braking command [m/s^2]"
     )
     decrease: StrictBool = False
     bounds: ShieldBounds | None = Field(
-        None, description="the plants the shield holds for (None: exactly the configured plant)"
+        ROBUST_BOUNDS,
+        description="the plants the shield holds for (None: exactly the configured plant)",
     )
 
 
@@ -425,15 +435,19 @@ class RewardConfig(_Section):
 
 
 class PIDGains(_Section):
-    """PID on the spacing error z: u = kp z + ki int z dt + kd dz/dt.
+    """PID on the spacing error z: u = kp z + ki int z dt + kd dz/dt, the derivative filtered.
 
     Tuned on the paper scenario and checked on the others; kd h must stay below 1 (the backward
-    difference of z contains -h u_prev, eq. 2, a loop of gain kd h).
+    difference of z contains -h u_prev, eq. 2, a loop of gain kd h). `tf` is the derivative's
+    first-order filter, D(s) = kd s / (1 + tf s) (Astrom and Murray, Feedback Systems, sec.
+    10.5): without it (0) the difference quotient of a measured z carries the sensor noise
+    divided by dt into u.
     """
 
     kp: StrictFloat = Field(3.0, ge=0.0, le=100.0, description="[1/s^2]")
     ki: StrictFloat = Field(0.2, ge=0.0, le=100.0, description="[1/s^3]")
     kd: StrictFloat = Field(0.5, ge=0.0, le=100.0, description="[1/s]")
+    tf: StrictFloat = Field(0.5, ge=0.0, le=100.0, description="derivative filter [s]")
 
 
 class CTHGains(_Section):
@@ -607,7 +621,8 @@ class TrainConfig(_Section):
         0.0, ge=0.0, le=1e9, description="weight of the collision-barrier term in J [1/m^2]"
     )
     mismatch: MismatchRanges | None = Field(
-        None, description="vehicle parameters drawn per training episode (None: the plant's)"
+        MismatchRanges(tau=(0.1, 0.5), delay=(0.0, 0.5)),
+        description="vehicle parameters drawn per training episode (None: the plant's)",
     )
     region: RegionConfig | None = Field(
         RegionConfig(),

@@ -56,29 +56,41 @@ class LQRController(LinearController):
 
 
 class PIDController(nn.Module):
-    """PID on the spacing error: u = kp z + ki sum(z dt) + kd (z - z_prev) / dt.
+    """PID on the spacing error: u = kp z + ki sum(z dt) + kd D, D the backward difference
+    (z - z_prev) / dt of the measured z (z_dot itself contains u, eq. 2), zero at the first
+    step, filtered by a first-order low pass of time constant tf (backward Euler:
+    D_k = a D_{k-1} + (1 - a) (z_k - z_{k-1}) / dt, a = tf / (tf + dt); tf = 0: unfiltered).
 
-    Gains kp [1/s^2], ki [1/s^3], kd [1/s]; dt [s]. Memory [B, 2] = (integral of z [m s],
-    previous z [m]); the derivative is the backward difference of the measured z (z_dot itself
-    contains u, eq. 2), zero at the first step.
+    Gains kp [1/s^2], ki [1/s^3], kd [1/s]; dt, tf [s]. Memory [B, 2] = (integral of z [m s],
+    previous z [m]), and the filtered derivative D [m/s] with a filter ([B, 3]).
     """
 
-    def __init__(self, kp: float, ki: float, kd: float, dt: float) -> None:
+    def __init__(self, kp: float, ki: float, kd: float, dt: float, tf: float = 0.0) -> None:
         super().__init__()
-        self.kp, self.ki, self.kd, self.dt = kp, ki, kd, dt
+        self.kp, self.ki, self.kd, self.dt, self.tf = kp, ki, kd, dt, tf
 
     def initial_memory(self, x0: Tensor) -> Tensor:
-        return torch.stack((torch.zeros_like(x0[..., 0]), x0[..., 0]), dim=-1)
+        zero = torch.zeros_like(x0[..., 0])
+        parts = (zero, x0[..., 0]) + ((zero,) if self.tf > 0 else ())
+        return torch.stack(parts, dim=-1)
 
     def step(self, x: Tensor, memory: Tensor) -> tuple[Tensor, Tensor]:
         z = x[..., 0]
         integral = memory[..., 0] + z * self.dt
         derivative = (z - memory[..., 1]) / self.dt
+        if self.tf > 0:
+            keep = self.tf / (self.tf + self.dt)
+            derivative = keep * memory[..., 2] + (1.0 - keep) * derivative
+            u = self.kp * z + self.ki * integral + self.kd * derivative
+            return u, torch.stack((integral, z, derivative), dim=-1)
         u = self.kp * z + self.ki * integral + self.kd * derivative
         return u, torch.stack((integral, z), dim=-1)
 
     def extra_repr(self) -> str:
-        return f"kp={self.kp:.4g}, ki={self.ki:.4g}, kd={self.kd:.4g}, dt={self.dt:.4g}"
+        return (
+            f"kp={self.kp:.4g}, ki={self.ki:.4g}, kd={self.kd:.4g}, dt={self.dt:.4g}, "
+            f"tf={self.tf:.4g}"
+        )
 
 
 class VehicleLQRController(nn.Module):

@@ -108,7 +108,8 @@ def _own_decrease(traj: Trajectory, judges: Judges | None) -> float:
 
 def _decrease(kind: str) -> Callable[[Trajectory, Judges | None], float]:
     def compute(traj: Trajectory, judges: Judges | None) -> float:
-        ok = _judge(judges, kind).decreasing(traj.state(), traj.u, traj.a_l)
+        # Along the acceleration the car achieved (the command on the ideal plant).
+        ok = _judge(judges, kind).decreasing(traj.state(), traj.a_e, traj.a_l)
         return _pooled(traj, ok)
 
     return compute

@@ -22,6 +22,8 @@ class Column:
     key: str
     title: str
     fmt: str
+    beyond: str = "inf"
+    """How an infinite value reads (a margin that no scanned value reaches)."""
 
     @property
     def numeric(self) -> bool:
@@ -31,14 +33,20 @@ class Column:
 _OTHER = {
     "scenario": Column("scenario", "scenario", "{}"),
     "controller": Column("controller", "controller", "{}"),
-    # Of the controller, not of a trajectory: `lqrl.verify`'s rho (0: no verified set).
+    # Of the controller, not of a trajectory: `lqrl.verify`'s rho (0: no verified set), the
+    # model it was designed or trained on, and its margins (`lqrl.verify.margins`) beyond the
+    # plant's own delay and lag.
     "verified_rho": Column("verified_rho", "verified rho", "{:.3f}"),
+    "designed_on": Column("designed_on", "designed on", "{}"),
+    "delay_margin": Column("delay_margin", "delay margin [s]", "{:.3f}", "> 1"),
+    "lag_margin": Column("lag_margin", "lag margin [s]", "{:.3f}", "> 1"),
 }
 
 
 def column(key: str) -> Column:
-    """The column of a metric (`METRICS`), of a label ("scenario", "controller") or of the
-    controller's certificate ("verified_rho")."""
+    """The column of a metric (`METRICS`), of a label ("scenario", "controller", "designed_on")
+    or of the controller's certificate and margins ("verified_rho", "delay_margin",
+    "lag_margin")."""
     if key in _OTHER:
         return _OTHER[key]
     metric = METRICS[key]
@@ -60,7 +68,12 @@ def markdown(rows: Iterable[Mapping[str, Any]], keys: Sequence[str]) -> str:
         cells = []
         for c in columns:
             value = row.get(c.key)
-            cells.append("n/a" if _missing(value) else c.fmt.format(value))
+            if _missing(value):
+                cells.append("n/a")
+            elif isinstance(value, float) and math.isinf(value):
+                cells.append(c.beyond)
+            else:
+                cells.append(c.fmt.format(value))
         body.append("| " + " | ".join(cells) + " |")
     return "\n".join([head, rule, *body])
 

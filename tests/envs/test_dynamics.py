@@ -5,10 +5,11 @@ import pytest
 import scipy.linalg
 import torch
 
-from lqrl.config import Config, apply_overrides
+from lqrl.config import apply_overrides
 from lqrl.control import LQRController
 from lqrl.envs import ErrorDynamics
 from lqrl.experiment import Experiment
+from tests.helpers import IDEAL
 
 F64 = torch.float64
 
@@ -52,7 +53,7 @@ def test_linear_form_is_eq_2_to_4() -> None:
 def test_the_plant_steps_the_linear_form_exactly() -> None:
     """Euler on the kinematics (what the plant integrates) is Euler on x_dot = A x + B u + E a_l
     while neither car stops: the plant's next state is x + dt x_dot."""
-    experiment = Experiment(Config())
+    experiment = Experiment(IDEAL)
     plant, model = experiment.plant, experiment.dynamics
     x, u, a_l = _states(2000, 2)
     state = plant.initial(x)
@@ -64,7 +65,7 @@ def test_the_plant_steps_the_linear_form_exactly() -> None:
 def test_the_lqr_is_designed_on_the_same_model() -> None:
     """The LQR solves the Riccati equation of the model's Euler discretisation, and the plant's
     closed loop under it follows e_k+1 = (I + dt (A + B K)) e_k + dt E a_l while unsaturated."""
-    cfg = apply_overrides(Config(), ["plant.h=1.6", "plant.dt=0.02", "reward.w_a=0.3"])
+    cfg = apply_overrides(IDEAL, ["plant.h=1.6", "plant.dt=0.02", "reward.w_a=0.3"])
     experiment = Experiment(cfg)
     a, b, e = experiment.dynamics.error_matrices()
     dt = cfg.plant.dt
@@ -90,7 +91,7 @@ def test_the_lqr_is_designed_on_the_same_model() -> None:
 def test_both_candidates_differentiate_along_the_model(kind: str) -> None:
     """V_dot = grad V . x_dot with x_dot from the model, for either candidate, and V along the
     plant's own Euler steps changes at that rate to O(dt)."""
-    cfg = apply_overrides(Config(), [f"lyapunov.candidate={kind}", "plant.dt=0.001"])
+    cfg = apply_overrides(IDEAL, [f"lyapunov.candidate={kind}", "plant.dt=0.001"])
     experiment = Experiment(cfg)
     cand, plant = experiment.candidate, experiment.plant
     x, u, a_l = _states(500, 3)
@@ -107,7 +108,7 @@ def test_both_candidates_differentiate_along_the_model(kind: str) -> None:
 def test_the_shield_barrier_predicts_the_plant_gap() -> None:
     """The shield's bound is computed on the plant's next state: braking at the bound while the
     lead brakes at lead_decel leaves the barrier H at exactly 0 after the plant's step."""
-    experiment = Experiment(Config())
+    experiment = Experiment(IDEAL)
     shield, plant = experiment.shield, experiment.plant
     x, _, _ = _states(20_000, 4)
     gap = 0.5 + 40 * torch.rand(20_000, generator=torch.Generator().manual_seed(5), dtype=F64)

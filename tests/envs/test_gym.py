@@ -9,6 +9,7 @@ import lqrl.envs
 from lqrl.config import Config, apply_overrides
 from lqrl.envs.render import EGO_COLOR, LEAD_COLOR
 from lqrl.experiment import make_env
+from tests.helpers import IDEAL
 
 
 def test_registered_and_passes_check_env() -> None:
@@ -37,7 +38,7 @@ def test_reset_is_deterministic_in_the_seed() -> None:
 
 
 def test_action_rescaling_reward_and_info() -> None:
-    env = make_env(apply_overrides(Config(), ["lyapunov.candidate=paper"]))
+    env = make_env(apply_overrides(IDEAL, ["lyapunov.candidate=paper"]))
     obs, info = env.reset(seed=0, options={"x0": [1.0, 0.5, 20.0]})
     np.testing.assert_allclose(obs, [1.0, 0.5, 20.0])
     assert info["d"] == pytest.approx(1.0 + 5.0 + 1.2 * 20.0)
@@ -47,6 +48,23 @@ def test_action_rescaling_reward_and_info() -> None:
     assert info["V"] == pytest.approx(0.5 * (1.0 + 0.6 * 0.25 + 0.05 * 400))
     assert {"V_dot", "collided", "v_l", "t", "a_l", "shield_active"} <= info.keys()
     assert not terminated and not truncated
+
+
+def test_the_default_car_observes_through_its_sensors_and_acts_through_its_actuator() -> None:
+    """On the embedded default the observation is the true state plus errors within the
+    sensors' truncation, and the achieved acceleration lags the command."""
+    env = make_env(Config())
+    obs, info = env.reset(seed=3, options={"x0": [1.0, 0.5, 20.0]})
+    sensors = Config().plant.sensors
+    assert abs(obs[2] - 20.0) <= sensors.clip * sensors.v_e + 1e-5
+    assert abs(obs[1] - 0.5) <= sensors.clip * sensors.v_r + 1e-5
+    assert not np.allclose(obs, [1.0, 0.5, 20.0])
+    achieved = []
+    for _ in range(10):
+        *_, info = env.step(np.array([0.5], dtype=np.float32))
+        achieved.append(info["a_e"])
+    # The 0.1 s delay holds the car for two steps, then the 0.3 s lag takes it towards 1.5.
+    assert achieved[:2] == [0.0, 0.0] and 0.0 < achieved[2] < achieved[-1] < 1.5
 
 
 def test_episode_ends_on_collision_or_at_the_end() -> None:

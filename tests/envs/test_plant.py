@@ -8,10 +8,10 @@ from lqrl.config import Config, apply_overrides
 from lqrl.control import LinearController, LQRController, MemorylessController, ZeroController
 from lqrl.envs import paper_lead, rollout
 from lqrl.experiment import Experiment
-from tests.helpers import Gains, episodes, metric, run
+from tests.helpers import IDEAL, Gains, episodes, metric, run
 
 # The paper's own candidate (eq. 5-8); the embedded default uses the certified one.
-PAPER = apply_overrides(Config(), ["lyapunov.candidate=paper"])
+PAPER = apply_overrides(IDEAL, ["lyapunov.candidate=paper"])
 
 F64 = torch.float64
 

@@ -12,6 +12,7 @@ from lqrl.envs import rollout
 from lqrl.envs.vehicle import EgoDraw, EgoModel, Ranges, Sensors, delay_weights, lag_coefficients
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
+from tests.helpers import IDEAL
 
 F64 = torch.float64
 
@@ -31,8 +32,9 @@ class _Schedule(MemorylessController):
 
 
 def _experiment(*overrides: str, duration: float = 3.0) -> Experiment:
+    """The ideal plant with the vehicle's parameters `overrides` changed."""
     base = ["lyapunov.candidate=paper", f"plant.duration={duration}", "plant.init.v_e0=10"]
-    return Experiment(apply_overrides(Config(), [*base, *overrides]))
+    return Experiment(apply_overrides(IDEAL, [*base, *overrides]))
 
 
 def _run(experiment: Experiment, schedule: torch.Tensor):
@@ -146,9 +148,7 @@ def test_domain_randomisation_draws_each_episodes_vehicle() -> None:
         assert low <= float(values.min()) < low + 0.01 and high - 0.01 < float(values.max()) <= high
     assert torch.all(draw.drive_gain == 1.0)
     assert model.queue(0.05) == 4
-    cfg = apply_overrides(
-        Config(), ["train.mismatch.tau=[0.1,0.5]", "train.mismatch.delay=[0,0.2]"]
-    )
+    cfg = apply_overrides(IDEAL, ["train.mismatch.tau=[0.1,0.5]", "train.mismatch.delay=[0,0.2]"])
     _, lead = Experiment(cfg).training.draw(16, torch.Generator().manual_seed(0), F64)
     assert lead.ego is not None and len(set(lead.ego.tau.tolist())) == 16
     assert Experiment(cfg).evaluation.draw(dtype=F64)[1].ego is None
@@ -159,7 +159,7 @@ def test_domain_randomisation_draws_each_episodes_vehicle() -> None:
     [
         ("plant.actuator.tau=-0.1", "greater than or equal to 0"),
         ("plant.actuator.delay=2.5", "less than or equal to 2"),
-        ("plant.actuator.delay=1.0", "more than the 100"),
+        ("plant.actuator.delay=1.0", "more than the 400"),
         ("plant.actuator.brake_gain=0", "greater than 0"),
         ("plant.sensors.gap=-1", "greater than or equal to 0"),
         ("plant.actuator.a_min=-2", "less than the comfort range"),
@@ -167,7 +167,7 @@ def test_domain_randomisation_draws_each_episodes_vehicle() -> None:
     ],
 )
 def test_bad_vehicles_are_refused_in_one_line(override: str, allowed: str) -> None:
-    base = ["plant.dt=0.005", "plant.actuator.tau=0.3"] if "delay=1.0" in override else []
+    base = ["plant.dt=0.001", "plant.actuator.tau=0.3"] if "delay=1.0" in override else []
     if "bounds" in override:
         base = ["plant.actuator.tau=0.3"]
     with pytest.raises(InputError, match=allowed) as err:
