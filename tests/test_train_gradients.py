@@ -9,6 +9,7 @@ from lqrl.config import Config, apply_overrides
 from lqrl.experiment import Experiment
 from lqrl.policies.base import RowBatched
 from lqrl.quantum import DiffMethod, circuit
+from lqrl.quantum import gradients as gradients_module
 from lqrl.train import Objective, gradient
 from lqrl.train.objective import RegionPenalty
 
@@ -162,16 +163,26 @@ def test_circuit_evaluations_are_counted(method, monkeypatch) -> None:
     objective, policy, x0, lead = _setup(steps=10, batch=3)
     rows = []
     # Every fused evaluation builds its encoding states [*k, 2^n, B] (one per circuit), the
-    # gate path not.
-    for name in ("product_amplitudes", "expval_gates"):
+    # gate path not; the closed form evaluates one circuit per output; the shifted weights
+    # are evaluated against the unshifted states, 2 K_w circuits per output, once per Function.
+    for name in ("product_amplitudes", "expval_gates", "harmonic_expval"):
         real = getattr(circuit, name)
 
-        def counting(spec, *args, real=real, name=name):
-            out = real(spec, *args)
+        def counting(*args, real=real, name=name):
+            out = real(*args)
             fused = name == "product_amplitudes"
             rows.append(out.numel() // out.shape[-2] if fused else out.numel())
             return out
 
         monkeypatch.setattr(circuit, name, counting)
+    differences = gradients_module._Shifts.differences
+
+    def shifted(self, *args):
+        if self.d_w is None and self.d_observable is None:
+            outputs = torch.broadcast_shapes(self.phi.shape[:-2], self.weights.shape[:-3])
+            rows.append(2 * self.weights.shape[-3:].numel() * outputs.numel())
+        return differences(self, *args)
+
+    monkeypatch.setattr(gradients_module._Shifts, "differences", shifted)
     result = gradient(method, policy, objective, x0, lead)
     assert result.circuit_evals == sum(rows)

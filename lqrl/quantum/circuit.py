@@ -18,14 +18,17 @@ product encoding state and U the trainable block's 2^n x 2^n unitary, built once
 
 from __future__ import annotations
 
+import itertools
+import math
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import torch
 from torch import Tensor
 
 from lqrl.quantum import gates
 from lqrl.quantum import statevector as sv
+from lqrl.quantum.gradients import Factored
 
 ENTANGLERS = ("ring", "linear", "none")
 ENCODINGS = ("rx", "ry")
@@ -149,37 +152,77 @@ def expval_gates(spec: CircuitSpec, phi: Tensor, weights: Tensor) -> Tensor:
 
 
 def _kron_wires(factors: Tensor) -> Tensor:
-    """Kronecker product over the wire axis: [*b, n, r, c] -> [*b, r^n, c^n], wire 0 leading."""
-    out = factors[..., 0, :, :]
-    for q in range(1, factors.shape[-3]):
-        f = factors[..., q, :, :]
-        out = out[..., :, None, :, None] * f[..., None, :, None, :]
-        out = out.reshape(*out.shape[:-4], out.shape[-4] * f.shape[-2], out.shape[-2] * f.shape[-1])
+    """Kronecker product over the wire axis: [*b, n, r, c] -> [*b, r^n, c^n], wire 0 leading.
+
+    Broadcast by reshapes alone (an index with None is several ops), since a small circuit's
+    fused observable costs its number of torch calls."""
+    *batch, _, r, c = factors.shape
+    wires = factors.unbind(-3)
+    out = wires[0]
+    for f in wires[1:]:
+        rows, cols = out.shape[-2:]
+        out = out.reshape(*batch, rows, 1, cols, 1) * f.reshape(*batch, 1, r, 1, c)
+        out = out.reshape(*batch, rows * r, cols * c)
     return out
+
+
+@lru_cache(maxsize=256)
+def _constants(spec: CircuitSpec, dtype: torch.dtype, device: torch.device) -> dict[str, Tensor]:
+    """The tensors every fused evaluation of `spec` in `dtype` on `device` reads, built once:
+    the entangler's row permutation and the readout's signs (a column)."""
+    return {
+        "perm": torch.tensor(spec.entangler_permutation, device=device),
+        "signs": torch.tensor(spec.readout_signs, dtype=dtype, device=device)[:, None],
+    }
+
+
+@lru_cache(maxsize=16)
+def _rotation_constants(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
+    """The half-angle offsets (0, pi/2) that turn one cosine into (cos, sin), and `_SU2`."""
+    offsets = torch.tensor([0.0, math.pi / 2], dtype=dtype, device=device)
+    return offsets, _SU2.to(dtype=dtype, device=device)
+
+
+def _su2_map() -> Tensor:
+    """[8, 8]: the products p = (c_z, s_z) x (c_y, s_y) x (c_x, s_x) (index 4 z + 2 y + x, 0 for
+    cos, 1 for sin of the half angles) -> the real and imaginary parts of R_z R_y R_x's entries
+    [[a, b], [-b*, a*]], row-major: a = (p0 + p7) + i (p3 - p4), b = -(p2 + p5) + i (p6 - p1)."""
+    a_re, a_im = {0: 1, 7: 1}, {3: 1, 4: -1}
+    b_re, b_im = {2: -1, 5: -1}, {6: 1, 1: -1}
+    entries = [(a_re, 1), (a_im, 1), (b_re, 1), (b_im, 1), (b_re, -1), (b_im, 1), (a_re, 1)]
+    entries.append((a_im, -1))
+    out = torch.zeros(8, 8, dtype=torch.float64)
+    for column, (terms, sign) in enumerate(entries):
+        for product, coefficient in terms.items():
+            out[product, column] = sign * coefficient
+    return out
+
+
+_SU2 = _su2_map()
 
 
 def layer_rotations(weights: Tensor) -> Tensor:
     """R_z(w_z) R_y(w_y) R_x(w_x) for every (layer, qubit), [*b', L, n, 2, 2].
 
-    Written out in closed form: the product is in SU(2), [[a, b], [-b*, a*]], and one set of
-    element-wise ops over all gates is much cheaper than three 2x2 matmuls per gate.
+    The product is in SU(2), [[a, b], [-b*, a*]], and each real part of its entries is a sum of
+    products of one cos or sin of each half angle: the eight products as one outer product,
+    mapped to the entries by one constant matrix (`_su2_map`), a few ops for every gate at
+    once where three 2x2 matmuls per gate would be dozens.
     """
-    c, s = torch.cos(weights / 2), torch.sin(weights / 2)
-    cx, cy, cz = c.unbind(-1)
-    sx, sy, sz = s.unbind(-1)
-    cycx, sysx, sycx, cysx = cy * cx, sy * sx, sy * cx, cy * sx
-    a_re, a_im = cz * cycx + sz * sysx, cz * sysx - sz * cycx
-    b_re, b_im = -(cz * sycx + sz * cysx), sz * sycx - cz * cysx
-    real = torch.stack((a_re, b_re, -b_re, a_re), -1)
-    imag = torch.stack((a_im, b_im, b_im, -a_im), -1)
-    return torch.complex(real, imag).reshape(*weights.shape[:-1], 2, 2)
+    offsets, su2 = _rotation_constants(weights.dtype, weights.device)
+    cs = torch.cos(weights.unsqueeze(-1) * 0.5 - offsets)  # [..., (x, y, z), (c, s)]
+    batch = weights.shape[:-1]
+    x, y, z = cs.unbind(-2)
+    zy = z.reshape(*batch, 2, 1) * y.reshape(*batch, 1, 2)
+    products = zy.reshape(*batch, 4, 1) * x.reshape(*batch, 1, 2)
+    parts = products.reshape(*batch, 8) @ su2
+    return torch.view_as_complex(parts.reshape(*batch, 2, 2, 2))
 
 
 def trainable_unitary(spec: CircuitSpec, weights: Tensor) -> Tensor:
     """U of the trainable layers (no encoding), [*b', 2^n, 2^n]. Valid without re-uploading."""
     layers = _kron_wires(layer_rotations(weights))
-    perm = torch.tensor(spec.entangler_permutation, device=weights.device)
-    layers = layers.index_select(-2, perm)
+    layers = layers.index_select(-2, _constants(spec, weights.dtype, weights.device)["perm"])
     unitary = layers[..., 0, :, :]
     for layer in range(1, spec.n_layers):
         unitary = layers[..., layer, :, :] @ unitary
@@ -189,8 +232,8 @@ def trainable_unitary(spec: CircuitSpec, weights: Tensor) -> Tensor:
 def fused_observable(spec: CircuitSpec, weights: Tensor) -> Tensor:
     """M = U^H Z_readout U, Hermitian [*b', 2^n, 2^n]: <Z> = psi^H M psi for any input state psi."""
     unitary = trainable_unitary(spec, weights)
-    z = torch.tensor(spec.readout_signs, dtype=weights.dtype, device=weights.device)
-    return unitary.mH @ (z[:, None] * unitary)
+    z = _constants(spec, unitary.dtype, unitary.device)["signs"]
+    return unitary.mH @ (z * unitary)
 
 
 def encoding_state(spec: CircuitSpec, phi: Tensor) -> Tensor:
@@ -224,23 +267,53 @@ def product_amplitudes(spec: CircuitSpec, half: Tensor) -> Tensor:
     return psi
 
 
+@dataclass(frozen=True)
+class Fused(Factored):
+    """The fused evaluator of a spec without re-uploading, <Z> = psi(phi)^H M psi(phi), in
+    its two factors: `observable` (of the weights alone) and `state` (of the encoding angles
+    alone), and their `contract`ion. Parameter-shift and finite differences use the factors
+    (`lqrl.quantum.gradients`): a shifted weight changes M only, a shifted angle psi only.
+
+    For the R_y encoding psi is real and only Re(M) enters (psi^T M psi = psi^T Re(M) psi),
+    so `observable` returns Re(M) and everything runs in real arithmetic.
+    """
+
+    spec: CircuitSpec
+
+    def __post_init__(self) -> None:
+        if self.spec.reupload:
+            raise ValueError(
+                "the fused evaluator needs reupload=False (the trainable block must not "
+                "depend on the input)"
+            )
+
+    def observable(self, weights: Tensor) -> Tensor:
+        """M (Re M for R_y) [*b', 2^n, 2^n] of weights [*b', L, n, 3]."""
+        observable = fused_observable(self.spec, weights)
+        return observable.real.contiguous() if self.spec.encoding == "ry" else observable
+
+    def state(self, phi: Tensor) -> Tensor:
+        """psi [*b, 2^n] of encoding angles [*b, 1, n]."""
+        return encoding_state(self.spec, phi)
+
+    def contract(self, observable: Tensor, state: Tensor) -> Tensor:
+        """psi^H M psi [*broadcast(b, b')] (`quadratic_form`)."""
+        return quadratic_form(state, observable)
+
+    def weighted(self, state: Tensor, grad: Tensor, batch: tuple[int, ...]) -> Tensor:
+        """S_ij = sum g conj(psi_i) psi_j over the output rows that share one observable, [*batch,
+        2^n, 2^n] for the observables' batch shape `batch` (padded to grad's axes): so that
+        sum_o g_o <Z>_o = sum_ij M_ij S_ij for every observable M of that batch."""
+        return weighted_outer(state, grad, batch)
+
+    def __call__(self, phi: Tensor, weights: Tensor) -> Tensor:
+        self.spec.check_angles(phi, weights)
+        return self.contract(self.observable(weights), self.state(phi))
+
+
 def expval_fused(spec: CircuitSpec, phi: Tensor, weights: Tensor) -> Tensor:
     """<Z_readout> = psi(phi)^H M psi(phi), shape broadcast(b, b'). Needs reupload=False."""
-    if spec.reupload:
-        raise ValueError(
-            "the fused evaluator needs reupload=False (the trainable block must not "
-            "depend on the input)"
-        )
-    spec.check_angles(phi, weights)
-    observable = fused_observable(spec, weights)
-    psi = encoding_state(spec, phi)
-    if not psi.is_complex():
-        # psi real and M Hermitian: psi^T M psi = psi^T Re(M) psi, all in real arithmetic.
-        observable = observable.real
-    if weights.dim() == 3:
-        return quadratic_form(psi, observable)
-    # Row-batched observables (shifted circuits): einsum contracts without expanding psi.
-    return torch.einsum("...i,...ij,...j->...", psi.conj(), observable, psi).real
+    return Fused(spec)(phi, weights)
 
 
 def encoding_slope(spec: CircuitSpec, psi: Tensor, m_psi: Tensor) -> Tensor:
@@ -263,9 +336,18 @@ def encoding_slope(spec: CircuitSpec, psi: Tensor, m_psi: Tensor) -> Tensor:
 
 
 def quadratic_form(psi: Tensor, observable: Tensor) -> Tensor:
-    """psi^H M psi for states psi [*k, B, 2^n] and one observable M [*k, 2^n, 2^n] per leading
-    index (real M for real psi: `expval_fused`), as one (batched) matmul; [*k, B]."""
-    return _contract(psi, psi @ observable.mT)
+    """psi^H M psi for states psi [*b, 2^n] and observables M [*b', 2^n, 2^n] (real M for real
+    psi: `Fused`), [*broadcast(b, b')]. One observable, or one per leading index with the
+    innermost batch axis shared ([*k, 1, D, D] against [*k, B, D]), is one (batched) matmul;
+    anything else an einsum."""
+    if observable.dim() == 2:
+        return _contract(psi, psi @ observable.mT)
+    axes = max(psi.dim() - 1, observable.dim() - 2)
+    psi = psi.reshape((1,) * (axes + 1 - psi.dim()) + psi.shape)
+    observable = observable.reshape((1,) * (axes + 2 - observable.dim()) + observable.shape)
+    if observable.shape[-3] == 1:
+        return _contract(psi, psi @ observable.squeeze(-3).mT)
+    return torch.einsum("...i,...ij,...j->...", psi.conj(), observable, psi).real
 
 
 def _contract(psi: Tensor, m_psi: Tensor) -> Tensor:
@@ -273,37 +355,126 @@ def _contract(psi: Tensor, m_psi: Tensor) -> Tensor:
     return (psi.conj() * m_psi).real.sum(-1) if psi.is_complex() else (psi * m_psi).sum(-1)
 
 
+def weighted_outer(psi: Tensor, grad: Tensor, batch: tuple[int, ...]) -> Tensor:
+    """S = sum over the axes where `batch` is 1 of g conj(psi) psi^T, [*batch, D, D], for
+    states psi [*b, D] broadcast against weights g [*o] (batch has len(o) axes): one (batched)
+    matmul over the folded axes."""
+    shape = grad.shape
+    psi = psi.expand(*shape, psi.shape[-1])
+    keep = [i for i, size in enumerate(batch) if size != 1]
+    fold = [i for i, size in enumerate(batch) if size == 1]
+    order = [*keep, *fold]
+    kept = math.prod(shape[i] for i in keep)
+    psi = psi.permute(*order, len(shape)).reshape(kept, -1, psi.shape[-1])
+    g = grad.permute(*order).reshape(kept, -1, 1)
+    s = (psi.conj() * g).mT @ psi
+    return s.reshape(*batch, *s.shape[-2:])
+
+
+def harmonic_expval(
+    angles: Tensor, frequencies: Tensor, amplitudes: Tensor, phases: Tensor
+) -> Tensor:
+    """<Z> = sum_j A_j cos(f_j . t + delta_j) [*b] for t [*b, n] (`harmonics` in the variables
+    t with phi = a t: the frequencies scaled by a): three torch calls for a batch [B, n], so a
+    small batch costs little more than the calls themselves. frequencies [n, K]; amplitudes
+    and phases [K], or [k, K] for rows of parameters against t [k, B, n]."""
+    if amplitudes.dim() == 1:
+        flat = angles if angles.dim() == 2 else angles.reshape(-1, angles.shape[-1])
+        z = torch.addmm(phases, flat, frequencies).cos_().mv(amplitudes)
+        return z if angles.dim() == 2 else z.reshape(angles.shape[:-1])
+    waves = torch.baddbmm(phases[:, None, :], angles, frequencies.expand(len(phases), -1, -1))
+    return (waves.cos_() @ amplitudes[..., None])[..., 0]
+
+
 FOURIER_BASIS = ("1", "cos", "sin")
 """The per-qubit functions of `fourier_coefficients`, in index order."""
 
 
 def fourier_coefficients(spec: CircuitSpec, weights: Tensor) -> Tensor:
-    """The circuit's closed form in its encoding angles: real T [3, ..., 3] (one axis per qubit)
-    with <Z>(phi) = sum_k T[k] prod_i f_{k_i}(phi_i), f = (1, cos, sin) (`FOURIER_BASIS`).
+    """The circuit's closed form in its encoding angles: real T [*b', 3, ..., 3] (one axis per
+    qubit) with <Z>(phi) = sum_k T[k] prod_i f_{k_i}(phi_i), f = (1, cos, sin) (`FOURIER_BASIS`),
+    for weights [*b', L, n, 3].
 
-    Valid for the R_y encoding without re-uploading: R_y(phi)|0> = (cos phi/2, sin phi/2) is
-    real, and its projector is (I + cos(phi) Z + sin(phi) X) / 2, so the product encoding
-    state's projector is the tensor product of these and <Z> = tr(M psi psi^T) with M = U^H Z U
-    (`fused_observable`) gives T[k] = tr(M sigma_k) / 2^n, sigma_k = sigma_{k_0} x ... with
-    sigma = (I, Z, X). A trigonometric polynomial of 3^n terms, first-order in each angle: what
-    a bound over a box of angles works on (`lqrl.verify`).
+    Valid without re-uploading. R_y(phi)|0> = (cos phi/2, sin phi/2) has the projector
+    (I + cos(phi) Z + sin(phi) X) / 2 (R_x(phi)|0>: (I + cos(phi) Z - sin(phi) Y) / 2), so the
+    product encoding state's projector is the tensor product of these and <Z> = tr(M psi psi^H)
+    with M = U^H Z U (`fused_observable`) gives T[k] = tr(M sigma_k) / 2^n, sigma_k =
+    sigma_{k_0} x ... with sigma = (I, Z, X) (R_x: (I, Z, -Y)). A trigonometric polynomial of
+    3^n terms, first-order in each angle: what a bound over a box of angles works on
+    (`lqrl.verify`), and what `harmonics` rewrites as a sum of cosines.
     """
-    if spec.encoding != "ry" or spec.reupload:
+    if spec.reupload:
         raise ValueError(
-            "the Fourier closed form needs the R_y encoding without re-uploading, got "
+            "the Fourier closed form needs a circuit without re-uploading, got "
             f"encoding={spec.encoding!r}, reupload={spec.reupload}"
         )
-    if weights.dim() != 3:
+    if weights.dim() < 3 or tuple(weights.shape[-3:]) != spec.weight_shape:
         raise ValueError(
-            f"weights must have shape {list(spec.weight_shape)}, got {list(weights.shape)}"
+            f"weights must have shape [*batch, {', '.join(map(str, spec.weight_shape))}], "
+            f"got {list(weights.shape)}"
         )
-    observable = fused_observable(spec, weights).real
-    pauli = [[[1, 0], [0, 1]], [[1, 0], [0, -1]], [[0, 1], [1, 0]]]
+    observable = fused_observable(spec, weights)
+    if spec.encoding == "ry":
+        observable = observable.real
+        pauli: list = [[[1, 0], [0, 1]], [[1, 0], [0, -1]], [[0, 1], [1, 0]]]
+    else:
+        pauli = [[[1, 0], [0, 1]], [[1, 0], [0, -1]], [[0, 1j], [-1j, 0]]]
     basis = torch.tensor(pauli, dtype=observable.dtype, device=observable.device)
     n = spec.n_qubits
     # tr(M (s_0 x ... x s_{n-1})) with M's indices split per wire (wire 0 leading).
-    m = observable.reshape((2,) * (2 * n))
+    m = observable.reshape(*observable.shape[:-2], *((2,) * (2 * n)))
     letters = "abcdefghijklmnopqrstuvwxyz"
     rows, cols, ks = letters[:n], letters[n : 2 * n], "ABCDEFGHIJKL"[:n]
     factors = ",".join(f"{ks[i]}{cols[i]}{rows[i]}" for i in range(n))
-    return torch.einsum(f"{rows}{cols},{factors}->{ks}", m, *([basis] * n)) / 2**n
+    coefficients = torch.einsum(f"...{rows}{cols},{factors}->...{ks}", m, *([basis] * n)) / 2**n
+    return coefficients if spec.encoding == "ry" else coefficients.real
+
+
+@dataclass(frozen=True)
+class Harmonics:
+    """<Z>(phi) = sum_j amplitudes_j cos(frequencies_j . phi + phases_j) (`harmonics`).
+
+    frequencies [K, n] (each entry -1, 0 or 1), amplitudes and phases [*b', K] (rad)."""
+
+    frequencies: Tensor
+    amplitudes: Tensor
+    phases: Tensor
+
+
+@lru_cache(maxsize=32)
+def _half_spectrum(n: int) -> tuple[list[int], list[tuple[int, ...]]]:
+    """The frequency vectors m in {-1, 0, 1}^n with m = 0 or a first nonzero entry of +1 (one
+    of each pair m, -m), and their flat indices in itertools.product order of (-1, 0, 1)."""
+    keep, freqs = [], []
+    for index, m in enumerate(itertools.product((-1, 0, 1), repeat=n)):
+        first = next((v for v in m if v), 1)
+        if first > 0:
+            keep.append(index)
+            freqs.append(m)
+    return keep, freqs
+
+
+def harmonics(spec: CircuitSpec, weights: Tensor) -> Harmonics:
+    """The Fourier closed form (`fourier_coefficients`) as (3^n + 1) / 2 cosines of integer
+    combinations of the angles: with 1 = e^0, cos = (e^{i phi} + e^{-i phi}) / 2 and sin =
+    (e^{i phi} - e^{-i phi}) / 2i on every axis, <Z> = sum_m C_m e^{i m . phi} over m in
+    {-1, 0, 1}^n, real, so C_{-m} = conj(C_m) and the pairs add to 2 |C_m| cos(m . phi +
+    arg C_m). Evaluating it takes one product of the angles with the frequencies, one cosine
+    and one dot product (`harmonic_expval`): the fewest torch calls of any form, and the
+    form `lqrl export` writes. For values only (arg has no derivative where C_m = 0)."""
+    t = fourier_coefficients(spec, weights)
+    cdt = gates.complex_dtype(t.dtype)
+    # Rows: 1, cos, sin; columns: e^{-i phi}, 1, e^{i phi}.
+    to_exp = torch.tensor([[0, 1, 0], [0.5, 0, 0.5], [0.5j, 0, -0.5j]], dtype=cdt, device=t.device)
+    c = t.to(cdt)
+    n = spec.n_qubits
+    for axis in range(c.dim() - n, c.dim()):
+        c = (c.movedim(axis, -1) @ to_exp).movedim(-1, axis)
+    keep, freqs = _half_spectrum(n)
+    c = c.reshape(*c.shape[: c.dim() - n], 3**n)[..., keep]
+    constant = torch.zeros(len(keep), dtype=torch.bool, device=t.device)
+    constant[keep.index((3**n - 1) // 2)] = True
+    amplitudes = torch.where(constant, c.real, 2 * c.abs())
+    phases = torch.where(constant, torch.zeros_like(c.real), c.angle())
+    frequencies = torch.tensor(freqs, dtype=t.dtype, device=t.device)
+    return Harmonics(frequencies, amplitudes, phases)

@@ -28,10 +28,12 @@ from torch import Tensor
 
 from lqrl.quantum import gates
 from lqrl.quantum.circuit import CircuitSpec
+from lqrl.quantum.gradients import Factored
 
 __all__ = [
     "CHANNELS",
     "NoiseModel",
+    "NoisyFused",
     "encoded_density",
     "expval_density",
     "expval_noisy",
@@ -236,22 +238,43 @@ def encoded_density(spec: CircuitSpec, phi: Tensor, noise: NoiseModel) -> Tensor
     return rho
 
 
+@dataclass(frozen=True)
+class NoisyFused(Factored):
+    """The noisy circuit without re-uploading in its two factors (`lqrl.quantum.gradients`):
+    the trainable block's noisy map in the Heisenberg picture, scaled by the readout error,
+    O(w) = (1 - 2q) E^dagger(Z) (`noisy_observable`), and each input's noisy product encoding
+    rho(phi) (`encoded_density`); <Z> = tr(O rho)."""
+
+    spec: CircuitSpec
+    noise: NoiseModel
+
+    def observable(self, weights: Tensor) -> Tensor:
+        n, dim = self.spec.n_qubits, 2**self.spec.n_qubits
+        observable = noisy_observable(self.spec, weights, self.noise)
+        observable = observable.reshape(*observable.shape[: observable.dim() - 2 * n], dim, dim)
+        return (1.0 - 2.0 * self.noise.readout) * observable
+
+    def state(self, phi: Tensor) -> Tensor:
+        return encoded_density(self.spec, phi, self.noise)
+
+    def contract(self, observable: Tensor, state: Tensor) -> Tensor:
+        return torch.einsum("...ij,...ji->...", observable, state).real
+
+    def weighted(self, state: Tensor, grad: Tensor, batch: tuple[int, ...]) -> Tensor:
+        weighted = grad[..., None, None] * state.mT
+        return weighted.sum_to_size(*batch, *state.shape[-2:])
+
+
 def expval_noisy(spec: CircuitSpec, phi: Tensor, weights: Tensor, noise: NoiseModel) -> Tensor:
     """<Z_readout> under `noise` (module docstring), shape broadcast(b, b'), real.
 
     Without re-uploading the trainable block's noisy map is the same for every input, so it
     is taken once into the Heisenberg picture (`noisy_observable`) and contracted with each
-    input's noisy product encoding (`encoded_density`); with re-uploading the density matrix is
-    evolved gate by gate (`run_density`). Both give the same number."""
-    n = spec.n_qubits
-    dim = 2**n
-    scale = 1.0 - 2.0 * noise.readout
+    input's noisy product encoding (`encoded_density`, `NoisyFused`); with re-uploading the
+    density matrix is evolved gate by gate (`run_density`). Both give the same number."""
     if not spec.reupload:
         spec.check_angles(phi, weights)
-        observable = noisy_observable(spec, weights, noise)
-        observable = observable.reshape(*observable.shape[: observable.dim() - 2 * n], dim, dim)
-        rho = encoded_density(spec, phi, noise)
-        return scale * torch.einsum("...ij,...ji->...", observable, rho).real
+        return NoisyFused(spec, noise)(phi, weights)
     return expval_density(spec, phi, weights, noise)
 
 

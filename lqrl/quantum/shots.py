@@ -75,13 +75,17 @@ class Shots:
         self.generator = generator
         self.spent = 0
 
+    def estimate(self, exact: Tensor) -> Tensor:
+        """Every <Z> of `exact` [*b] replaced by its estimate from `shots` shots, counted."""
+        self.spent += self.shots * exact.numel()
+        return estimate_expval(exact, self.shots, self.generator)
+
     def wrap(self, evaluate: Evaluator) -> Evaluator:
         """`evaluate` with its outputs replaced by estimates."""
 
         def sampled(phi: Tensor, weights: Tensor) -> Tensor:
             with torch.no_grad():
                 exact = evaluate(phi, weights)
-            self.spent += self.shots * exact.numel()
-            return estimate_expval(exact, self.shots, self.generator)
+            return self.estimate(exact)
 
         return sampled

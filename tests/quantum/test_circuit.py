@@ -163,7 +163,7 @@ def test_vqc_encoding_and_readout_range():
     z = model(torch.randn(1000, 3, generator=torch.Generator().manual_seed(0)) * 5)
     assert bool((z.abs() <= 1 + 1e-6).all())
     assert model.uses_fused and model(x).dtype == torch.float32
-    assert not VQC(reupload=True).uses_fused and not VQC(n_qubits=6).uses_fused
+    assert not VQC(reupload=True).uses_fused and VQC(n_qubits=6).uses_fused
 
 
 def test_vqc_double_runs_in_complex128():
@@ -253,8 +253,13 @@ def test_cuda_matches_cpu():
 
 @pytest.mark.parametrize(
     "spec",
-    [CircuitSpec(), CircuitSpec(n_qubits=4, n_layers=3, readout=2), CircuitSpec(n_qubits=2)],
-    ids=["paper", "4q", "2q"],
+    [
+        CircuitSpec(),
+        CircuitSpec(n_qubits=4, n_layers=3, readout=2),
+        CircuitSpec(n_qubits=2),
+        CircuitSpec(n_qubits=3, n_layers=2, encoding="rx", entangler="linear", readout=1),
+    ],
+    ids=["paper", "4q", "2q", "3q-rx"],
 )
 def test_fourier_closed_form_is_the_circuit(spec):
     """<Z>(phi) = sum_k T_k prod_i f_{k_i}(phi_i) at random angles and weights, against the
@@ -272,9 +277,44 @@ def test_fourier_closed_form_is_the_circuit(spec):
 
 def test_fourier_closed_form_refuses_what_it_cannot_write():
     w = torch.zeros(2, 3, 3, dtype=F64)
-    for spec in (CircuitSpec(encoding="rx"), CircuitSpec(n_layers=2, reupload=True)):
-        with pytest.raises(ValueError, match="R_y encoding without re-uploading"):
-            circuit.fourier_coefficients(spec, w)
+    with pytest.raises(ValueError, match="without re-uploading"):
+        circuit.fourier_coefficients(CircuitSpec(n_layers=2, reupload=True), w)
+    with pytest.raises(ValueError, match="weights must have shape"):
+        circuit.fourier_coefficients(CircuitSpec(), w[:1])
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        CircuitSpec(),
+        CircuitSpec(n_qubits=1, n_layers=3),
+        CircuitSpec(n_qubits=4, n_layers=2, encoding="rx", entangler="linear", readout=3),
+        CircuitSpec(n_qubits=5, n_layers=1, entangler="none", readout=2),
+    ],
+    ids=["paper", "1q", "4q-rx", "5q-none"],
+)
+def test_harmonics_are_the_circuit(spec):
+    """The closed form as (3^n + 1) / 2 cosines against the gate-by-gate engine, for one set of
+    weights and for rows of them, and against PennyLane."""
+    g = torch.Generator().manual_seed(20 + spec.n_qubits)
+    phi = torch.rand(32, 1, spec.n_qubits, generator=g, dtype=F64) * 8 - 4
+    w = torch.rand(3, *spec.weight_shape, generator=g, dtype=F64) * 6 - 3
+    form = circuit.harmonics(spec, w)
+    assert form.amplitudes.shape == (3, (3**spec.n_qubits + 1) // 2)
+    assert set(form.frequencies.unique().tolist()) <= {-1.0, 0.0, 1.0}
+    for k in range(3):
+        got = circuit.harmonic_expval(
+            phi[:, 0], form.frequencies.T, form.amplitudes[k], form.phases[k]
+        )
+        ref = circuit.expval_gates(spec, phi, w[k])
+        torch.testing.assert_close(got, ref, rtol=0, atol=1e-13)
+    rows = circuit.harmonic_expval(
+        phi[:, 0].expand(3, -1, -1), form.frequencies.T, form.amplitudes, form.phases
+    )
+    torch.testing.assert_close(
+        rows, circuit.expval_gates(spec, phi, w[:, None]), rtol=0, atol=1e-13
+    )
+    assert abs(rows[0, 0].item() - _pennylane(spec, phi[0], w[0])[1]) < 1e-6
 
 
 def test_the_encoding_slope_is_autograds_derivative_in_the_half_angles() -> None:

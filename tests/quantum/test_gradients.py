@@ -139,3 +139,69 @@ def test_single_precision_gradients_are_close():
         grads[method] = model.weights.grad
     torch.testing.assert_close(grads["param-shift"], grads["autograd"], rtol=0, atol=1e-5)
     torch.testing.assert_close(grads["finite-diff"], grads["autograd"], rtol=0, atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    ("phi_shape", "w_shape"),
+    [((5, 1), ()), ((4, 5, 1), (4, 1)), ((6, 1), (6,)), ((1,), (3,))],
+    ids=["one-weights", "rows", "weights-per-input", "inputs-broadcast"],
+)
+@pytest.mark.parametrize("encoding", ["ry", "rx"])
+def test_factored_shifts_equal_backprop_for_every_batch_layout(phi_shape, w_shape, encoding):
+    """The fused evaluator's shifted observables and states (`gradients.Factored`) against
+    autograd through it, for the batch layouts rows of theta and broadcasting produce."""
+    spec = CircuitSpec(encoding=encoding)
+    g = torch.Generator().manual_seed(11)
+    phi = torch.rand(*phi_shape, 3, generator=g, dtype=F64) * 6 - 3
+    w = torch.rand(*w_shape, 2, 3, 3, generator=g, dtype=F64) * 6 - 3
+    fused = circuit.Fused(spec)
+
+    def grads(fn):
+        p, q = phi.clone().requires_grad_(), w.clone().requires_grad_()
+        out = fn(p, q)
+        cotangent = torch.linspace(-1, 2, out.numel(), dtype=F64).reshape(out.shape)
+        return (out, *torch.autograd.grad((out * cotangent).sum(), [p, q]))
+
+    ref = grads(fused)
+    for fn, tol in ((parameter_shift, 1e-12), (lambda e, p, q: finite_diff(e, p, q, 1e-6), 1e-6)):
+        got = grads(lambda p, q, fn=fn: fn(fused, p, q))
+        for a, b in zip(ref, got, strict=True):
+            assert a.shape == b.shape
+            torch.testing.assert_close(b, a, rtol=0, atol=tol)
+
+
+def test_gradcheck_on_the_factored_functions():
+    fused = circuit.Fused(CircuitSpec(n_qubits=2, n_layers=2))
+    g = torch.Generator().manual_seed(12)
+    phi = (torch.rand(3, 1, 2, generator=g, dtype=F64) * 4 - 2).requires_grad_()
+    w = (torch.rand(2, 2, 3, generator=g, dtype=F64) * 4 - 2).requires_grad_()
+    assert torch.autograd.gradcheck(lambda p, q: parameter_shift(fused, p, q), (phi, w))
+    assert torch.autograd.gradcheck(
+        lambda p, q: finite_diff(fused, p, q, 1e-6), (phi, w), atol=1e-5
+    )
+
+
+def test_a_graph_walked_twice_shifts_once(monkeypatch):
+    """The input slope and then the weights' share (a rollout's adjoint) reuse one set of
+    shifted evaluations, and both walks give autograd's numbers."""
+    from lqrl.quantum import gradients
+
+    fused = circuit.Fused(CircuitSpec())
+    calls = []
+    real = gradients._Shifts.differences
+
+    def counting(self, *args):
+        calls.append(self.d_w is None and self.d_observable is None)
+        return real(self, *args)
+
+    monkeypatch.setattr(gradients._Shifts, "differences", counting)
+    g = torch.Generator().manual_seed(13)
+    phi = (torch.rand(4, 1, 3, generator=g, dtype=F64) * 4 - 2).requires_grad_()
+    w = (torch.rand(2, 3, 3, generator=g, dtype=F64) * 4 - 2).requires_grad_()
+    out = parameter_shift(fused, phi, w).sum()
+    (d_phi,) = torch.autograd.grad(out, [phi], retain_graph=True)
+    (d_w,) = torch.autograd.grad(out, [w])
+    ref_phi, ref_w = torch.autograd.grad(fused(phi, w).sum(), [phi, w])
+    assert calls == [True, False]
+    torch.testing.assert_close(d_phi, ref_phi, rtol=0, atol=1e-12)
+    torch.testing.assert_close(d_w, ref_w, rtol=0, atol=1e-12)
