@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import cached_property
 
 import torch
 from torch import Tensor, nn
@@ -124,9 +125,11 @@ class _FusedRollout(MemorylessController):
     """`QuantumPolicy.forward` (R_y encoding) with the fused observable of each theta row
     computed once: weights [L, n, 3] (one row) or [K, L, n, 3] with s, b [K, 1] over K x B
     episodes. u = squash(s q + b), q = psi^T M psi, psi the encoding state of
-    phi = a tanh(x / scale): the ops of that path, M given; `linearise` gives a rollout's
-    slope and the parameters' share of its gradient in closed form. With `generic` (a circuit
-    differentiated by shifts), everything that records a graph goes to it."""
+    phi = a tanh(x / scale): the ops of that path, M given, where a graph is recorded; without
+    one, q from the circuit's closed form (`closed_form`), the same number to round-off in a
+    third of the torch calls. `linearise` gives a rollout's slope and the parameters' share of
+    its gradient in closed form. With `generic` (a circuit differentiated by shifts),
+    everything that records a graph goes to it."""
 
     def __init__(
         self,
@@ -138,6 +141,7 @@ class _FusedRollout(MemorylessController):
     ) -> None:
         super().__init__()
         self.policy, self.s, self.b, self.generic = policy, s, b, generic
+        self.weights = weights.detach()
         vqc = policy.vqc
         self.rows = weights.shape[0] if weights.dim() == 4 else None
         # The R_y encoding's state is real, so only Re(M) enters (`circuit.expval_fused`);
@@ -148,14 +152,28 @@ class _FusedRollout(MemorylessController):
         self.spec, self.real, self.input_scale = vqc.spec, vqc.weights.dtype, vqc.input_scale
         self.half_scale, self.readout = vqc.encoding_scale / 2, self.observable.mT
 
+    @cached_property
+    def closed_form(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The circuit's closed form of each theta row (`circuit.harmonics`, computed in double
+        precision from the weights as they are now): frequencies scaled by the encoding's
+        amplitude [n, K], amplitudes and phases [K] or [rows, K]. What a step without a
+        gradient evaluates: three torch calls for <Z> where the quadratic form takes a dozen."""
+        vqc = self.policy.vqc
+        form = circuit.harmonics(vqc.spec, self.weights.detach().to(torch.float64))
+        frequencies = (vqc.encoding_scale * form.frequencies.T).to(self.real).contiguous()
+        return frequencies, form.amplitudes.to(self.real), form.phases.to(self.real)
+
     def forward(self, x: Tensor) -> Tensor:
         if self.generic is not None and torch.is_grad_enabled():
             return self.generic(x)
         xs = x if self.rows is None else x.view(self.rows, -1, x.shape[-1])
-        # h = phi / 2 = (a / 2) tanh(x / scale): halving is exact, so these are phi's bits / 2.
         t = torch.tanh((xs if xs.dtype == self.real else xs.to(self.real)) / self.input_scale)
-        psi = circuit.product_state(self.spec, self.half_scale * t)
-        q = (psi * torch.matmul(psi, self.readout)).sum(-1)
+        if torch.is_grad_enabled():
+            # h = phi / 2 = (a / 2) tanh(x / scale): halving is exact, so these are phi's bits / 2.
+            psi = circuit.product_state(self.spec, self.half_scale * t)
+            q = (psi * torch.matmul(psi, self.readout)).sum(-1)
+        else:
+            q = circuit.harmonic_expval(t, *self.closed_form)
         u = self.policy.squash(self.s * q + self.b)
         return u if self.rows is None else u.view(-1)
 

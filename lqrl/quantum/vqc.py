@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from enum import StrEnum
 from functools import partial
 
 import torch
 from torch import Tensor, nn
 
-from lqrl.quantum import circuit, gradients, qasm
+from lqrl.quantum import circuit, fusion, gradients, qasm
 from lqrl.quantum import noise as noisy
 from lqrl.quantum import shots as sampling
 from lqrl.quantum import statevector as sv
@@ -35,8 +36,35 @@ class DiffMethod(StrEnum):
 
 
 DIFF_METHODS = tuple(DiffMethod)
-# The dense fused observable costs 4^n per input against roughly (gates x 2^n) gate by gate.
-FUSE_MAX_QUBITS = 5
+REFERENCE_BATCH = 64
+"""The batch `VQC.uses_fused` answers for (a training batch)."""
+
+
+@dataclass(frozen=True)
+class _Inference:
+    """What a forward without a gradient reads, computed once for one value of the weights:
+    the closed form's frequencies (scaled by the encoding's amplitude a, so that its variable
+    is t = tanh(x / scale)), amplitudes and phases (`circuit.harmonic_expval`), and the fused
+    observable (Re M for R_y), built on first use."""
+
+    weights: Tensor
+    encoding_scale: float
+    frequencies: Tensor
+    amplitudes: Tensor
+    phases: Tensor
+    observable: dict[str, Tensor]
+
+    def holds(self, weights: Tensor, encoding_scale: float) -> bool:
+        """Whether it was computed for these weights (by value: any update, in place or not,
+        invalidates it) and this amplitude."""
+        w = self.weights
+        return (
+            w.dtype == weights.dtype
+            and w.device == weights.device
+            and w.shape == weights.shape
+            and self.encoding_scale == encoding_scale
+            and torch.equal(w, weights)
+        )
 
 
 class VQC(nn.Module):
@@ -54,9 +82,12 @@ class VQC(nn.Module):
         diff_method: a `DiffMethod`: "autograd" (backpropagation through the simulation),
             "param-shift" (exact shift rule, what hardware allows) or "finite-diff" (central
             differences).
-        fuse: evaluate with the fused observable psi^H (U^H Z U) psi (True), gate by gate
-            (False), or choose (None: fused when there is no re-uploading and at most
-            `FUSE_MAX_QUBITS` qubits). Both give the same numbers.
+        fuse: evaluate with the fused observable psi^H (U^H Z U) psi or, without a gradient,
+            its closed form (True), gate by gate (False), or choose (None: by the measured rule
+            of `lqrl.quantum.fusion`, for the call's batch, where there is no re-uploading).
+            All give the same numbers. Without a gradient the module's fused observable and
+            closed form are kept while its weights do not change (compared by value at every
+            call), so inference at a small batch costs a handful of torch calls.
         fd_step: finite-difference step in rad; None picks 1e-2 in single precision and 1e-6
             in double.
         dtype: precision, complex64 (default) or complex128 (float32/float64 name the same).
@@ -122,6 +153,7 @@ class VQC(nn.Module):
         weights = torch.empty(self.spec.weight_shape, dtype=real)
         nn.init.uniform_(weights, -math.pi, math.pi, generator=generator)
         self.weights = nn.Parameter(weights.to(device))
+        self._inference: _Inference | None = None
 
     @property
     def n_qubits(self) -> int:
@@ -134,12 +166,23 @@ class VQC(nn.Module):
 
     @property
     def uses_fused(self) -> bool:
-        """Whether forward evaluates with the fused observable."""
-        if self.fuse is not None:
-            return self.fuse
-        return (
-            self.noise is None and not self.spec.reupload and self.spec.n_qubits <= FUSE_MAX_QUBITS
-        )
+        """Whether forward evaluates the exact circuit with the fused observable (or its closed
+        form) rather than gate by gate, at a training batch (`REFERENCE_BATCH`) with a
+        gradient; False under noise (density matrices)."""
+        return self.noise is None and self.evaluator(REFERENCE_BATCH, inference=False) != "gates"
+
+    def evaluator(self, batch: int, inference: bool) -> str:
+        """ "gates", "fused" or "closed" (`lqrl.quantum.fusion`) for a call of `batch` inputs;
+        `inference`: without a gradient, on the module's own weights. Noise has its own
+        evaluators (density matrices) and answers "gates" with re-uploading, else "fused"."""
+        if self.spec.reupload or self.fuse is False:
+            return "gates"
+        if self.noise is not None:
+            return "fused"
+        if self.fuse:
+            return "closed" if inference else "fused"
+        s = self.spec
+        return fusion.choose(s.n_qubits, s.n_layers, batch, inference)
 
     def encode(self, x: Tensor) -> Tensor:
         """Encoding angles [*b, R, n] (rad) of inputs x [*b, n]."""
@@ -155,33 +198,85 @@ class VQC(nn.Module):
         """<Z_readout> [*b] for inputs x [*b, n], differentiable by `diff_method`; with `aer`
         (an evaluator such as `lqrl.quantum.aer.AerBackend`) that backend's estimates, not
         differentiable."""
-        phi = self.encode(x)
+        weights = self.weights
+        graph = torch.is_grad_enabled() and (x.requires_grad or weights.requires_grad)
         if self.aer is not None:
-            if torch.is_grad_enabled() and (phi.requires_grad or self.weights.requires_grad):
+            if graph:
                 raise ValueError("the aer backend runs circuits forward only; use no_grad")
-            return self.aer(phi.detach(), self.weights.detach())
-        if self.noise is not None:
-            evaluate = partial(noisy.expval_noisy, self.spec, noise=self.noise)
-        else:
-            evaluate = partial(
-                circuit.expval_fused if self.uses_fused else circuit.expval_gates, self.spec
+            return self.aer(self.encode(x).detach(), weights.detach())
+        estimate = None if self.shots is None else self.shots.estimate
+        if graph and estimate is not None and self.diff_method == DiffMethod.AUTOGRAD:
+            raise ValueError(
+                "shots: autograd cannot differentiate a sampled <Z>; use "
+                "diff_method param-shift or finite-diff, or evaluate under no_grad"
             )
-        if self.shots is not None:
-            evaluate = self.shots.wrap(evaluate)
-            if self.diff_method == DiffMethod.AUTOGRAD and torch.is_grad_enabled():
-                if phi.requires_grad or self.weights.requires_grad:
-                    raise ValueError(
-                        "shots: autograd cannot differentiate a sampled <Z>; use "
-                        "diff_method param-shift or finite-diff, or evaluate under no_grad"
-                    )
+        batch = x.shape[:-1].numel() if x.dim() else 1
+        # Weights with batch axes (rows of theta through functional_call) are not the module's.
+        inference = not graph and self.noise is None and weights.dim() == 3
+        path = self.evaluator(batch, inference)
+        if inference and path != "gates":
+            z = self._infer(x, weights, path)
+            return z if estimate is None else estimate(z)
+        phi = self.encode(x)
+        evaluate: Evaluator
+        if self.noise is not None:
+            evaluate = (
+                partial(noisy.expval_noisy, self.spec, noise=self.noise)
+                if self.spec.reupload
+                else noisy.NoisyFused(self.spec, self.noise)
+            )
+        elif path == "gates":
+            evaluate = partial(circuit.expval_gates, self.spec)
+        else:
+            evaluate = circuit.Fused(self.spec)
         if self.diff_method == DiffMethod.AUTOGRAD:
-            return evaluate(phi, self.weights)
+            z = evaluate(phi, weights)
+            return z if estimate is None else estimate(z)
         if self.diff_method == DiffMethod.PARAM_SHIFT:
-            return gradients.parameter_shift(evaluate, phi, self.weights)
+            return gradients.parameter_shift(evaluate, phi, weights, estimate)
         step = self.fd_step
         if step is None:
-            step = 1e-2 if self.weights.dtype == torch.float32 else 1e-6
-        return gradients.finite_diff(evaluate, phi, self.weights, step)
+            step = 1e-2 if weights.dtype == torch.float32 else 1e-6
+        return gradients.finite_diff(evaluate, phi, weights, step, estimate)
+
+    def inference(self, weights: Tensor | None = None) -> _Inference:
+        """The closed form of the current weights (`_Inference`), recomputed when they changed
+        (`weights`: the module's, looked up already)."""
+        weights = self.weights if weights is None else weights
+        a = self.encoding_scale
+        cached = self._inference
+        if cached is not None and cached.holds(weights, a):
+            return cached
+        with torch.no_grad():
+            # In double precision: the closed form's coefficients are sums of products of
+            # M's entries, kept to float64 round-off before they are rounded once.
+            form = circuit.harmonics(self.spec, weights.detach().to(torch.float64))
+            cached = _Inference(
+                weights=weights.detach().clone(),
+                encoding_scale=a,
+                frequencies=(a * form.frequencies.T).to(weights.dtype).contiguous(),
+                amplitudes=form.amplitudes.to(weights.dtype),
+                phases=form.phases.to(weights.dtype),
+                observable={},
+            )
+        self._inference = cached
+        return cached
+
+    def _infer(self, x: Tensor, weights: Tensor, path: str) -> Tensor:
+        """<Z> without a gradient from the cached closed form or fused observable."""
+        if x.dim() < 1 or x.shape[-1] != self.spec.n_qubits:
+            self.encode(x)  # its one-line refusal
+        cached = self.inference(weights)
+        real = cached.weights.dtype
+        t = torch.tanh((x if x.dtype == real else x.to(real)) / self.input_scale)
+        if path == "closed":
+            return circuit.harmonic_expval(t, cached.frequencies, cached.amplitudes, cached.phases)
+        fused = circuit.Fused(self.spec)
+        if "M" not in cached.observable:
+            with torch.no_grad():
+                cached.observable["M"] = fused.observable(weights)
+        psi = circuit.product_state(self.spec, (0.5 * self.encoding_scale) * t)
+        return fused.contract(cached.observable["M"], psi)
 
     def state(self, x: Tensor) -> Tensor:
         """The final statevector [*b, 2, ..., 2] for inputs x [*b, n] (gate by gate)."""
