@@ -579,6 +579,56 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from lqrl.agents import load_agent
+    from lqrl.export import FORMATS, check, evaluate, export, from_dict, policy_form
+
+    agent = Path(args.agent)
+    policy, _ = load_agent(agent)
+    out = Path(args.out if args.out is not None else f"policy{FORMATS[args.format]}")
+    folder = agent if agent.is_dir() else agent.parent
+    if out.resolve().parent == folder.resolve():
+        raise InputError(
+            f"--out {out}: a run folder holds only what lqrl wrote there; choose another --out"
+        )
+    if out.exists() and not args.overwrite:
+        raise InputError(f"--out {out}: exists; give --overwrite to replace it")
+    data = export(policy, args.format, source=str(args.agent))
+    with atomic_path(out) as tmp:
+        tmp.write_bytes(data)
+    if args.format == "onnx":
+        try:
+            import numpy as np
+            import onnxruntime
+        except ImportError:
+            run = None
+        else:
+            session = onnxruntime.InferenceSession(data, providers=["CPUExecutionProvider"])
+
+            def run(x: np.ndarray) -> np.ndarray:
+                return session.run(None, {"x": x})[0]
+
+        how = "by onnxruntime"
+    else:
+        import json
+
+        form = from_dict(json.loads(data)) if args.format == "json" else policy_form(policy)
+
+        def run(x):  # type: ignore[no-untyped-def]
+            return evaluate(form, x)
+
+        how = "its coefficients, with numpy" if args.format == "c" else "with numpy"
+    note = ""
+    if run is not None:
+        gap, outside = check(policy, run)
+        note = (
+            f"; evaluated {how}: max |u - policy| {gap:.1e} m/s^2 over 1e5 states of the "
+            f"verifier's box, {outside:.1e} outside its enclosures"
+        )
+    print(f"wrote {out} ({args.format}, {len(data):,} bytes; no shield){note}", file=sys.stderr)
+    return 0
+
+
 def _cmd_baseline(args: argparse.Namespace) -> int:
     from lqrl.baselines.train import train_baseline
     from lqrl.config import load_config
@@ -1038,6 +1088,15 @@ def build_parser() -> argparse.ArgumentParser:
     gc.add_argument("--seed", type=_seed, help="seed of theta and the episodes")
     gc.add_argument("--json", action="store_true", help="print the rows as JSON")
     gc.set_defaults(func=_cmd_gradcheck)
+
+    ex = sub.add_parser(
+        "export", help="the trained policy as ONNX, one C file or JSON coefficients (no shield)"
+    )
+    ex.add_argument("--agent", required=True, help="a trained run (DIR or DIR/agent.pt)")
+    ex.add_argument("--format", required=True, choices=("onnx", "c", "json"))
+    ex.add_argument("--out", help="file to write (default: policy.onnx, policy.c or policy.json)")
+    ex.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    ex.set_defaults(func=_cmd_export)
     return parser
 
 

@@ -20,7 +20,7 @@ LAYERS = (
     ("lqrl.results",),
     ("lqrl.experiment",),
     ("lqrl.agents",),
-    ("lqrl.train", "lqrl.baselines"),
+    ("lqrl.train", "lqrl.baselines", "lqrl.export"),
     ("lqrl.sim",),
     ("lqrl.compare", "lqrl.demo"),
     ("lqrl.robustness", "lqrl.sweep"),
