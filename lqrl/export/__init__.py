@@ -2,7 +2,7 @@
 
 `lqrl export --agent DIR --format onnx|c|json` writes the policy u = pi(x) (the encoding, the
 circuit's closed form or the MLP, eq. 15's head and the clip to the plant's limits) as an ONNX
-model (`onnx`), one C99 file needing only libm (`c`) or its coefficients as JSON (`form`), each
+model (`onnx`), one C99 file needing only libm (`c`) or its coefficients as JSON (`json`), each
 the same function as the policy (tests/test_export.py: to 1e-6 on 10^5 states of the verifier's
 box, compiled C and onnxruntime included). The safety shield is not part of the artefact.
 

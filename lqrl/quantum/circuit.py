@@ -177,45 +177,42 @@ def _constants(spec: CircuitSpec, dtype: torch.dtype, device: torch.device) -> d
 
 
 @lru_cache(maxsize=16)
-def _rotation_constants(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
-    """The half-angle offsets (0, pi/2) that turn one cosine into (cos, sin), and `_SU2`."""
+def _rotation_constants(
+    dtype: torch.dtype, device: torch.device
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The half-angle offsets (0, pi/2) that turn one cosine into (cos, sin), and the two
+    product indices and signs of each SU(2) entry (`_SU2_INDEX`, `_SU2_SIGN`)."""
     offsets = torch.tensor([0.0, math.pi / 2], dtype=dtype, device=device)
-    return offsets, _SU2.to(dtype=dtype, device=device)
+    first, second = (torch.tensor(i, device=device) for i in _SU2_INDEX)
+    return offsets, first, second, torch.tensor(_SU2_SIGN, dtype=dtype, device=device)
 
 
-def _su2_map() -> Tensor:
-    """[8, 8]: the products p = (c_z, s_z) x (c_y, s_y) x (c_x, s_x) (index 4 z + 2 y + x, 0 for
-    cos, 1 for sin of the half angles) -> the real and imaginary parts of R_z R_y R_x's entries
-    [[a, b], [-b*, a*]], row-major: a = (p0 + p7) + i (p3 - p4), b = -(p2 + p5) + i (p6 - p1)."""
-    a_re, a_im = {0: 1, 7: 1}, {3: 1, 4: -1}
-    b_re, b_im = {2: -1, 5: -1}, {6: 1, 1: -1}
-    entries = [(a_re, 1), (a_im, 1), (b_re, 1), (b_im, 1), (b_re, -1), (b_im, 1), (a_re, 1)]
-    entries.append((a_im, -1))
-    out = torch.zeros(8, 8, dtype=torch.float64)
-    for column, (terms, sign) in enumerate(entries):
-        for product, coefficient in terms.items():
-            out[product, column] = sign * coefficient
-    return out
-
-
-_SU2 = _su2_map()
+# The products p = (c_z, s_z) x (c_y, s_y) x (c_x, s_x) of the half angles' cos (0) and sin
+# (1), index 4 z + 2 y + x, give the real and imaginary parts of R_z R_y R_x = [[a, b], [-b*, a*]]
+# (row-major, re and im of each entry) as sums of two: a = (p0 + p7) + i (p3 - p4),
+# b = -(p2 + p5) + i (p6 - p1). Entry o is SIGN[0][o] p[INDEX[0][o]] + SIGN[1][o] p[INDEX[1][o]].
+_SU2_INDEX = ((0, 3, 2, 6, 2, 6, 0, 3), (7, 4, 5, 1, 5, 1, 7, 4))
+_SU2_SIGN = ((1, 1, -1, 1, 1, 1, 1, -1), (1, -1, -1, -1, 1, -1, 1, 1))
 
 
 def layer_rotations(weights: Tensor) -> Tensor:
     """R_z(w_z) R_y(w_y) R_x(w_x) for every (layer, qubit), [*b', L, n, 2, 2].
 
     The product is in SU(2), [[a, b], [-b*, a*]], and each real part of its entries is a sum of
-    products of one cos or sin of each half angle: the eight products as one outer product,
-    mapped to the entries by one constant matrix (`_su2_map`), a few ops for every gate at
-    once where three 2x2 matmuls per gate would be dozens.
+    two products of one cos or sin of each half angle: the eight products as one outer product,
+    then two gathers, a few element-wise ops for every gate at once where three 2x2 matmuls per
+    gate would be dozens. Element-wise, so a gate's matrix does not depend on how many others
+    share the call: a population's rows are their single runs' to the bit.
     """
-    offsets, su2 = _rotation_constants(weights.dtype, weights.device)
+    offsets, first, second, sign = _rotation_constants(weights.dtype, weights.device)
     cs = torch.cos(weights.unsqueeze(-1) * 0.5 - offsets)  # [..., (x, y, z), (c, s)]
     batch = weights.shape[:-1]
     x, y, z = cs.unbind(-2)
     zy = z.reshape(*batch, 2, 1) * y.reshape(*batch, 1, 2)
-    products = zy.reshape(*batch, 4, 1) * x.reshape(*batch, 1, 2)
-    parts = products.reshape(*batch, 8) @ su2
+    products = (zy.reshape(*batch, 4, 1) * x.reshape(*batch, 1, 2)).reshape(*batch, 8)
+    parts = torch.addcmul(
+        products.index_select(-1, first) * sign[0], products.index_select(-1, second), sign[1]
+    )
     return torch.view_as_complex(parts.reshape(*batch, 2, 2, 2))
 
 

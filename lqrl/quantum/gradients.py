@@ -124,10 +124,20 @@ class _Shifts:
     states, and, once asked for, the shifted evaluations (a graph walked twice, as a rollout's
     adjoint asks for the slope in the inputs and then the weights' share, evaluates them once)."""
 
-    def __init__(self, evaluate: Factored, phi: Tensor, weights: Tensor) -> None:
+    def __init__(
+        self, evaluate: Factored, phi: Tensor, weights: Tensor, shift: float | None
+    ) -> None:
+        """With `shift` (the weights' gradient will be asked for), the shifted observables are
+        built with the unshifted one, in one call: a small batch costs its torch calls."""
         self.evaluate = evaluate
         self.phi, self.weights = _aligned(phi, weights)
-        self.observable = evaluate.observable(self.weights)
+        self.shifted: Tensor | None = None
+        if shift is None:
+            self.observable = evaluate.observable(self.weights)
+        else:
+            rows = torch.cat((self.weights.unsqueeze(0), _shifted(self.weights, 3, shift)))
+            observables = evaluate.observable(rows)
+            self.observable, self.shifted = observables[0], observables[1:]
         self.state = evaluate.state(self.phi)
         self.d_phi: Tensor | None = None
         self.d_w: Tensor | None = None
@@ -143,12 +153,12 @@ class _Shifts:
             return
         ev, phi, weights = self.evaluate, self.phi, self.weights
         k_phi, k_w = phi.shape[-2:].numel() if with_phi else 0, weights.shape[-3:].numel()
-        observables = ev.observable(_shifted(weights, 3, shift))
+        observables = (
+            ev.observable(_shifted(weights, 3, shift)) if self.shifted is None else self.shifted
+        )
         rows = []
         if with_phi:
-            rows.append(
-                ev.contract(self.observable.unsqueeze(0), ev.state(_shifted(phi, 2, shift)))
-            )
+            rows.append(self._shifted_states(shift))
         if estimate is None:
             self.d_observable = observables[:k_w] - observables[k_w:]
         else:
@@ -164,6 +174,24 @@ class _Shifts:
             assert f is not None
             rest = f[2 * k_phi :]
             self.d_w = _per_angle(rest[:k_w] - rest[k_w:], tuple(weights.shape[-3:]))
+
+    def _shifted_states(self, shift: float) -> Tensor:
+        """<Z> of the 2 K_phi shifted encodings against the one observable, [2 K_phi, *o].
+
+        Where one observable serves the innermost batch axis (one per theta row), the shifted
+        rows join that axis, so every row's product has the same shape whatever the number of
+        rows: a population's member is its single run to the bit."""
+        ev, states = self.evaluate, self.evaluate.state(_shifted(self.phi, 2, shift))
+        rows, observable = states.shape[0], self.observable
+        # Pure states [rows, *b, D] against [*b', D, D]; density matrices have one axis more.
+        pure = states.dim() == observable.dim()
+        if not pure or states.dim() < 3 or observable.shape[-3] != 1:
+            return ev.contract(observable.unsqueeze(0), states)
+        joined = states.movedim(0, -3)
+        joined = joined.reshape(*joined.shape[:-3], -1, *joined.shape[-1:])
+        values = ev.contract(observable, joined)
+        values = values.reshape(*values.shape[:-1], rows, -1)
+        return values.movedim(-2, 0)
 
     def weight_grad(self, grad_out: Tensor, scale: float) -> Tensor:
         """scale sum_o g_o (f_k+ - f_k-)(o) for every weight, [*b', L, n, 3] (aligned)."""
@@ -185,7 +213,7 @@ class _ShiftRuleFunction(torch.autograd.Function):
     def forward(ctx, phi, weights, evaluate, shift, scale, estimate):  # type: ignore[override]
         ctx.shift, ctx.scale, ctx.estimate = shift, scale, estimate
         if isinstance(evaluate, Factored):
-            ctx.shifts = _Shifts(evaluate, phi, weights)
+            ctx.shifts = _Shifts(evaluate, phi, weights, shift if ctx.needs_input_grad[1] else None)
             value = ctx.shifts.value().reshape(
                 torch.broadcast_shapes(phi.shape[:-2], weights.shape[:-3])
             )
