@@ -255,10 +255,12 @@ class RobustBarrier:
         return torch.maximum(top, alpha * bound + (1.0 - alpha) * top)
 
 
-REFINEMENTS = (128, 2)
+REFINEMENTS = (8, 5)
 """The robust shield's search for the largest safe command: `REFINEMENTS[0]` candidates a round
-over `REFINEMENTS[1]` rounds, the bracket narrowing 128-fold each, always kept on the safe side:
-at most (u_max + ego_decel) / 128^2, under 1e-3 m/s^2, more braking than the exact answer."""
+over `REFINEMENTS[1]` rounds, the bracket narrowing 8-fold each, always kept on the safe side:
+at most (u_max + ego_decel) / 8^5, about 4e-4 m/s^2, more braking than the exact answer. Few
+candidates over more rounds: on large batches the candidates' arithmetic, not the rounds' op
+count, is what costs."""
 
 
 @dataclass(frozen=True)
