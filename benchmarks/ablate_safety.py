@@ -18,7 +18,7 @@ import math
 
 import torch
 
-from lqrl.config import Config, apply_overrides, update_config
+from lqrl.config import Config, apply_overrides, load_config, update_config
 from lqrl.envs import rollout
 from lqrl.envs.rollout import Controller
 from lqrl.experiment import Experiment
@@ -61,7 +61,9 @@ def main() -> None:
     parser.add_argument("--policy", choices=("quantum", "mlp"), default="quantum")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--only", nargs="+", choices=ABLATIONS, help="rows to run")
+    parser.add_argument("--config", help="base config (default: the embedded default)")
     args = parser.parse_args()
+    base = load_config(args.config)
     torch.set_num_threads(1)
     danger = danger_states()
     print(
@@ -71,7 +73,7 @@ def main() -> None:
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for name in args.only or ABLATIONS:
         overrides = [f"policy.kind={args.policy}", f"train.seed={args.seed}", *ABLATIONS[name]]
-        cfg = apply_overrides(Config(), overrides)
+        cfg = apply_overrides(base, overrides)
         policy = train(cfg, progress=False).policy
         experiment = Experiment(cfg)
         lqr = experiment.controller("lqr")

@@ -81,10 +81,10 @@ def main() -> None:
 
     line("LQR on the augmented model", lqr, "n/a")
     with tempfile.TemporaryDirectory() as folder:
-        for name, overrides in rows.items():
+        for i, (name, overrides) in enumerate(rows.items()):
             cfg = apply_overrides(base, overrides)
             start = time.perf_counter()
-            result = train(cfg, Path(folder) / str(len(name)), progress=False)
+            result = train(cfg, Path(folder) / str(i), progress=False)
             wall = time.perf_counter() - start
             line(name, figures(result.policy, cfg), f"{wall:.0f}")
 

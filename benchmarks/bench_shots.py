@@ -20,12 +20,15 @@ import time
 
 import torch
 
-from lqrl.config import Config, apply_overrides
+from lqrl.config import Config, apply_overrides, load_config
 from lqrl.envs import rollout
 from lqrl.experiment import Experiment
 from lqrl.policies import LearnedPolicy
 from lqrl.results import measure
 from lqrl.train import train
+
+BASE = Config()
+"""The config every run starts from (`--config`; default: the embedded default)."""
 
 SHOTS = (10, 100, 1000, 10_000, 100_000)
 SEEDS = range(5)
@@ -49,9 +52,7 @@ TRAINING = {
 
 def run(policy: LearnedPolicy, shots: int | None, seed: int = 0) -> dict[str, float]:
     """The paper run's RMSE_z [m], return and jerk RMS [m/s^3] under `shots` (None: exact)."""
-    cfg = apply_overrides(
-        Config(), [f"execution.shots={shots or 'null'}", f"execution.seed={seed}"]
-    )
+    cfg = apply_overrides(BASE, [f"execution.shots={shots or 'null'}", f"execution.seed={seed}"])
     experiment = Experiment(cfg)
     x0, lead = experiment.evaluation.draw(dtype=policy.dtype)
     with torch.no_grad():
@@ -60,7 +61,7 @@ def run(policy: LearnedPolicy, shots: int | None, seed: int = 0) -> dict[str, fl
 
 
 def tolerance() -> None:
-    policy = train(Config(), progress=False).policy
+    policy = train(BASE, progress=False).policy
     exact = run(policy, None)
     print("| shots per control step | RMSE_z [m] (mean of 5 seeds) | worst | return | jerk RMS |")
     print("|---:|---:|---:|---:|---:|")
@@ -88,7 +89,7 @@ def training() -> None:
     base = 1.0
     for name, overrides in TRAINING.items():
         start = time.perf_counter()
-        result = train(apply_overrides(Config(), overrides), progress=False)
+        result = train(apply_overrides(BASE, overrides), progress=False)
         wall = time.perf_counter() - start
         base = wall if name.endswith("exact") else base
         last = result.log.iloc[-1]
@@ -103,7 +104,10 @@ def training() -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--no-training", action="store_true", help="skip the training table")
+    parser.add_argument("--config", help="base config (default: the embedded default)")
     args = parser.parse_args()
+    global BASE
+    BASE = load_config(args.config)
     torch.set_num_threads(1)
     tolerance()
     if not args.no_training:

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
-from lqrl.config import Config
+from lqrl.config import load_config
 from lqrl.envs import ACCEnv, ACCVectorEnv
 from lqrl.experiment import Experiment
 
@@ -44,9 +44,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--k", type=int, nargs="+", default=[1, 16, 256, 1024])
     parser.add_argument("--calls", type=int, default=200)
+    parser.add_argument("--config", help="config (default: the embedded default)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    experiment = Experiment(Config())
+    experiment = Experiment(load_config(args.config))
     print("| K | native [steps/s] | SyncVectorEnv [steps/s] | ratio |")
     print("|---:|---:|---:|---:|")
     for k in args.k:

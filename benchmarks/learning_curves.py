@@ -30,9 +30,12 @@ from matplotlib.figure import Figure
 
 from lqrl.agents import load_agent
 from lqrl.baselines.train import Evaluator, train_baseline
-from lqrl.config import Config, apply_overrides
+from lqrl.config import Config, apply_overrides, load_config
 from lqrl.experiment import Experiment
 from lqrl.train import train
+
+BASE = Config()
+"""The config every run starts from (`--config`; default: the embedded default)."""
 
 METHODS = ("sac", "td3", "ppo", "quantum-autograd", "quantum-fd")
 SEEDS = (0, 1, 2)
@@ -42,16 +45,16 @@ WITHIN = 0.05
 
 def lqr_reference() -> dict[str, float]:
     """The LQR's return, RMSE_z and hard-brake collisions, measured as every run is."""
-    return Evaluator(Config())(Experiment(Config()).controller("lqr"))
+    return Evaluator(BASE)(Experiment(BASE).controller("lqr"))
 
 
 def run_drl(algo: str, seed: int, steps: int) -> pd.DataFrame:
-    result = train_baseline(Config(), algo, steps, None, seed=seed, eval_every=steps // 20)
+    result = train_baseline(BASE, algo, steps, None, seed=seed, eval_every=steps // 20)
     return result.curve
 
 
 def run_quantum(grad: str, seed: int, every: int = 3) -> pd.DataFrame:
-    cfg = apply_overrides(Config(), [f"train.grad={grad}", f"train.seed={seed}"])
+    cfg = apply_overrides(BASE, [f"train.grad={grad}", f"train.seed={seed}"])
     evaluator = Evaluator(cfg)
     experiment = Experiment(cfg)
     per_rollout = cfg.train.batch * experiment.training.steps
@@ -152,7 +155,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=DRL_STEPS, help="env steps of DRL runs")
     parser.add_argument("--out", default="runs/curves")
     parser.add_argument("--report", action="store_true", help="only the table and the PNG")
+    parser.add_argument("--config", help="base config (default: the embedded default)")
     args = parser.parse_args()
+    global BASE
+    BASE = load_config(args.config)
     torch.set_num_threads(1)
     folder = Path(args.out)
     folder.mkdir(parents=True, exist_ok=True)

@@ -61,7 +61,7 @@ def _equilibrium_z(step: Callable[[Tensor], Tensor], v_e: float, span: float = 5
     lo, hi = -span, span
 
     def u(z: float) -> float:
-        return float(step(torch.tensor([[z, 0.0, v_e]], dtype=F64))[0])
+        return float(step(torch.tensor([[z, 0.0, v_e]], dtype=F64)).detach()[0])
 
     if u(0.0) == 0.0 or u(lo) * u(hi) > 0:
         return 0.0

@@ -173,3 +173,27 @@ def test_bad_vehicles_are_refused_in_one_line(override: str, allowed: str) -> No
     with pytest.raises(InputError, match=allowed) as err:
         apply_overrides(Config(), [*base, override])
     assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "override",
+    [
+        "plant.actuator.tau=-0.1",
+        "plant.actuator.delay=NaN",
+        "plant.sensors.v_r=-0.5",
+        "plant.actuator.brake_gain=0",
+        "plant.actuator.delay=21",
+        'lyapunov.shield.bounds={"tau": 0.1}',
+    ],
+)
+def test_bad_vehicles_on_the_command_line_write_nothing(override, tmp_path, capsys) -> None:
+    """One line, exit code 2, no folder: the bounds tighter than the default car (tau 0.3 s)
+    are refused, since the shield's guarantee would not hold for the car it runs on."""
+    from lqrl.cli import main
+
+    out = tmp_path / "sim"
+    code = main(
+        ["simulate", "--controller", "lqr", "--no-video", "--out", str(out), "--set", override]
+    )
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and not out.exists()
