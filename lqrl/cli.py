@@ -18,6 +18,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -470,10 +471,15 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_robustness(args: argparse.Namespace) -> int:
+    import pandas as pd
+
     from lqrl.agents import check_same_plant
-    from lqrl.compare import load_contenders
+    from lqrl.compare import load_contenders, parse_scenarios
     from lqrl.config import apply_overrides, load_config
+    from lqrl.experiment import Experiment
     from lqrl.files import open_run, write_json
+    from lqrl.mismatch import FIGURES as VEHICLE_FIGURES
+    from lqrl.mismatch import mismatch_sweep, parse_mismatch
     from lqrl.robustness import (
         check_size,
         doubling,
@@ -486,35 +492,70 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
 
     sweeps = [parse_shots(args.shots)] if args.shots else []
     sweeps += [parse_noise_sweep(args.noise_sweep, args.points)] if args.noise_sweep else []
-    if not sweeps:
-        raise InputError("robustness: give --shots, --noise-sweep or both")
+    if not sweeps and not args.mismatch:
+        raise InputError("robustness: give --shots, --noise-sweep, --mismatch or several")
     check_size(sweeps, args.seeds)
     check_outside(args.out, [args.config, args.agent])
-    if not Path(args.agent).exists():
-        raise InputError(f"--agent {args.agent}: no such run directory or agent.pt")
-    (agent,) = load_contenders([args.agent])
-    if not hasattr(agent.controller, "vqc"):
-        raise InputError(f"--agent {args.agent}: robustness sweeps a circuit; this agent has none")
-    assert agent.trained is not None
-    cfg = (
-        apply_overrides(agent.trained, args.set)
-        if args.config is None
-        else load_config(args.config, args.set)
-    )
-    check_same_plant(f"--agent {args.agent}", agent.trained, cfg, "robustness")
+    if args.agent is not None:
+        if not Path(args.agent).exists():
+            raise InputError(f"--agent {args.agent}: no such run directory or agent.pt")
+        (agent,) = load_contenders([args.agent])
+        if sweeps and not hasattr(agent.controller, "vqc"):
+            raise InputError(
+                f"--agent {args.agent}: --shots and --noise-sweep sweep a circuit; this agent "
+                "has none (--mismatch sweeps any controller)"
+            )
+        assert agent.trained is not None
+        cfg = (
+            apply_overrides(agent.trained, args.set)
+            if args.config is None
+            else load_config(args.config, args.set)
+        )
+        check_same_plant(f"--agent {args.agent}", agent.trained, cfg, "robustness")
+        controller = agent.controller
+    else:
+        if sweeps:
+            raise InputError(
+                "--shots and --noise-sweep sweep a trained circuit: give --agent (a classical "
+                "--controller takes --mismatch)"
+            )
+        cfg = load_config(args.config, args.set)
+        controller = Experiment(cfg).controller(args.controller)
+    axes = parse_mismatch(args.mismatch, args.points, cfg.plant.dt) if args.mismatch else []
+    scenarios = parse_scenarios(args.scenarios)
     with open_run(args.out, "robustness", overwrite=args.overwrite) as run:
-        table = sweep(agent, cfg, sweeps, args.seeds, args.duration)
-        text = robustness_markdown(table)
-        notes = [f"{s.axis}: paper's RMSE_z {doubling(table, s.axis)}" for s in sweeps]
+        parts, texts, notes = [], [], []
+        if sweeps:
+            device = sweep(agent, cfg, sweeps, args.seeds, args.duration)
+            parts.append(device)
+            texts.append(robustness_markdown(device))
+            notes += [f"{s.axis}: paper's RMSE_z {doubling(device, s.axis)}" for s in sweeps]
+        if axes:
+            vehicle = mismatch_sweep(
+                controller, cfg, axes, args.seeds, args.duration, scenarios=scenarios
+            )
+            parts.append(vehicle)
+            texts.append(robustness_markdown(vehicle, scenarios, VEHICLE_FIGURES))
+        table = pd.concat(parts, ignore_index=True)
+        text = "\n\n".join(texts)
         with run.staged() as stage:
             table.to_csv(stage.path / "robustness.csv", index=False)
             (stage.path / "robustness.md").write_text(text + "\n" + "\n".join(notes) + "\n")
-            plot_robustness(table, stage.path / "robustness.png")
+            if sweeps:
+                plot_robustness(device, stage.path / "robustness.png")
+            if axes:
+                plot_robustness(vehicle, stage.path / "mismatch.png", scenarios, VEHICLE_FIGURES)
             write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
     print(text)
-    print("\n".join(notes))
-    names = ("robustness.csv", "robustness.md", "robustness.png", "config.json")
-    print("wrote " + ", ".join(str(Path(args.out) / n) for n in names), file=sys.stderr)
+    if notes:
+        print("\n".join(notes))
+    names = ["robustness.csv", "robustness.md"]
+    names += ["robustness.png"] if sweeps else []
+    names += ["mismatch.png"] if axes else []
+    print(
+        "wrote " + ", ".join(str(Path(args.out) / n) for n in [*names, "config.json"]),
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -624,6 +665,115 @@ def _certificate_plot(
         for row, (_, controller) in zip(rows, contenders, strict=True)
     ]
     plot_certificates(panels, folder / "certificate.png")
+
+
+def _cmd_margins(args: argparse.Namespace) -> int:
+    import json
+
+    from lqrl.agents import check_same_plant
+    from lqrl.config import apply_overrides, load_config
+    from lqrl.experiment import Experiment
+    from lqrl.files import open_run, write_json
+    from lqrl.results.margins import margin_curves, margin_rows, margins_table, plot_margins
+
+    out = args.out
+    if out is not None:
+        check_outside(out, [args.config, args.agent])
+    if args.agent is not None:
+        from lqrl.compare import load_contenders
+
+        (agent,) = load_contenders([args.agent])
+        assert agent.trained is not None
+        cfg = (
+            apply_overrides(agent.trained, args.set)
+            if args.config is None
+            else load_config(args.config, args.set)
+        )
+        check_same_plant(f"--agent {args.agent}", agent.trained, cfg, "margins")
+        contenders = [(agent.label, agent.controller)]
+    else:
+        cfg = load_config(args.config, args.set)
+        contenders = []
+    experiment = Experiment(cfg)
+    if args.agent is None:
+        contenders.append((args.controller, experiment.controller(args.controller)))
+    if args.controller != "lqr":
+        contenders.append(("LQR", experiment.controller("lqr")))
+    plant = experiment.plant_with(shield=False)
+    rows = margin_rows(contenders, plant, args.v_e)
+    if not args.no_verify:
+        rows = [
+            replace(row, a_l_max=experiment.verified_a_l_max(controller))
+            for row, (_, controller) in zip(rows, contenders, strict=True)
+        ]
+    report = {
+        "plant": {"actuator": cfg.plant.actuator.model_dump(), "dt": cfg.plant.dt},
+        "v_e": args.v_e,
+        "rows": [row.as_dict() for row in rows],
+    }
+    sys.stdout.write(json.dumps(report, indent=2) + "\n" if args.json else margins_table(rows))
+    if out is None:
+        return 0
+    curves = margin_curves(contenders, plant.dynamics, plant.dt, plant.actuator, args.v_e)
+    with open_run(out, "margins", overwrite=args.overwrite) as run, run.staged() as stage:
+        write_json(report, stage.path / "margins.json")
+        with atomic_path(stage.path / "margins.csv") as tmp:
+            curves.to_csv(tmp, index=False)
+        plot_margins(curves, stage.path / "margins.png", plant.actuator)
+        write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
+    names = ("margins.json", "margins.csv", "margins.png", "config.json")
+    print("wrote " + ", ".join(str(Path(out) / name) for name in names), file=sys.stderr)
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from lqrl.agents import load_agent
+    from lqrl.export import FORMATS, check, evaluate, export, from_dict, policy_form
+
+    agent = Path(args.agent)
+    policy, _ = load_agent(agent)
+    out = Path(args.out if args.out is not None else f"policy{FORMATS[args.format]}")
+    folder = agent if agent.is_dir() else agent.parent
+    if out.resolve().parent == folder.resolve():
+        raise InputError(
+            f"--out {out}: a run folder holds only what lqrl wrote there; choose another --out"
+        )
+    if out.exists() and not args.overwrite:
+        raise InputError(f"--out {out}: exists; give --overwrite to replace it")
+    data = export(policy, args.format, source=str(args.agent))
+    with atomic_path(out) as tmp:
+        tmp.write_bytes(data)
+    if args.format == "onnx":
+        try:
+            import numpy as np
+            import onnxruntime
+        except ImportError:
+            run = None
+        else:
+            session = onnxruntime.InferenceSession(data, providers=["CPUExecutionProvider"])
+
+            def run(x: np.ndarray) -> np.ndarray:
+                return session.run(None, {"x": x})[0]
+
+        how = "by onnxruntime"
+    else:
+        import json
+
+        form = from_dict(json.loads(data)) if args.format == "json" else policy_form(policy)
+
+        def run(x):  # type: ignore[no-untyped-def]
+            return evaluate(form, x)
+
+        how = "its coefficients, with numpy" if args.format == "c" else "with numpy"
+    note = ""
+    if run is not None:
+        gap, outside = check(policy, run)
+        note = (
+            f"; evaluated {how}: max |u - policy| {gap:.1e} m/s^2 over 1e5 states of the "
+            f"verifier's box, {outside:.1e} outside its enclosures"
+        )
+    print(f"wrote {out} ({args.format}, {len(data):,} bytes; no shield){note}", file=sys.stderr)
+    return 0
 
 
 def _cmd_baseline(args: argparse.Namespace) -> int:
@@ -948,7 +1098,23 @@ def build_parser() -> argparse.ArgumentParser:
     rob = sub.add_parser(
         "robustness", help="an agent's closed loop against shots and noise, over seeds"
     )
-    rob.add_argument("--agent", required=True, help="a trained quantum agent: DIR/agent.pt")
+    who = rob.add_mutually_exclusive_group(required=True)
+    who.add_argument("--agent", help="a trained agent: DIR/agent.pt (or DIR)")
+    who.add_argument(
+        "--controller", choices=("zero", "pid", "cth", "lqr"), help="a classical controller"
+    )
+    rob.add_argument(
+        "--mismatch",
+        metavar="AXIS=LO:HI,...",
+        help="vehicle parameters to sweep one at a time, --points values each, e.g. "
+        "tau=0:0.5,delay=0:0.2,brake_gain=0.8:1.0 (axes: tau, delay, drive_gain, brake_gain, "
+        "gap, v_r, v_e: the last three noise sigmas)",
+    )
+    rob.add_argument(
+        "--scenarios",
+        default="paper,hard-brake,emergency",
+        help="--mismatch: comma-separated scenarios (default: paper,hard-brake,emergency)",
+    )
     rob.add_argument(
         "--shots", metavar="N,N,...", help="shot counts to sweep, e.g. 10,100,1000,10000,exact"
     )
@@ -1034,6 +1200,34 @@ def build_parser() -> argparse.ArgumentParser:
     ver.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     ver.set_defaults(func=_cmd_verify)
 
+    mar = sub.add_parser(
+        "margins",
+        help="delay, lag and gain margins of a closed loop by linear analysis, checked by "
+        "simulation, beside the LQR's",
+    )
+    who = mar.add_mutually_exclusive_group(required=True)
+    who.add_argument("--agent", help="a trained agent: DIR/agent.pt (or DIR)")
+    who.add_argument("--controller", choices=("zero", "pid", "cth", "lqr"))
+    mar.add_argument(
+        "--v-e",
+        type=_bounded(float, 0.5, 100.0),
+        default=20.0,
+        help="the speed of the equilibrium [m/s] (default 20)",
+    )
+    mar.add_argument(
+        "--no-verify",
+        action="store_true",
+        help="skip the largest |a_l| with a verified set (a certificate per bisection step)",
+    )
+    mar.add_argument("--json", action="store_true", help="print the margins as JSON")
+    mar.add_argument(
+        "--out", help="write margins.json, margins.csv, margins.png and config.json here"
+    )
+    mar.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
+    mar.add_argument("--config", help="JSON config file (default: the agent's own, else embedded)")
+    mar.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    mar.set_defaults(func=_cmd_margins)
+
     bl = sub.add_parser(
         "baseline", help="train a Stable-Baselines3 agent (SAC, TD3, PPO) on lqrl/ACC-v0"
     )
@@ -1099,6 +1293,15 @@ def build_parser() -> argparse.ArgumentParser:
     gc.add_argument("--seed", type=_seed, help="seed of theta and the episodes")
     gc.add_argument("--json", action="store_true", help="print the rows as JSON")
     gc.set_defaults(func=_cmd_gradcheck)
+
+    ex = sub.add_parser(
+        "export", help="the trained policy as ONNX, one C file or JSON coefficients (no shield)"
+    )
+    ex.add_argument("--agent", required=True, help="a trained run (DIR or DIR/agent.pt)")
+    ex.add_argument("--format", required=True, choices=("onnx", "c", "json"))
+    ex.add_argument("--out", help="file to write (default: policy.onnx, policy.c or policy.json)")
+    ex.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    ex.set_defaults(func=_cmd_export)
     return parser
 
 

@@ -20,10 +20,11 @@ LAYERS = (
     ("lqrl.results",),
     ("lqrl.experiment",),
     ("lqrl.agents",),
-    ("lqrl.train", "lqrl.baselines"),
+    ("lqrl.train", "lqrl.baselines", "lqrl.export"),
     ("lqrl.sim",),
     ("lqrl.compare", "lqrl.demo"),
     ("lqrl.robustness", "lqrl.sweep"),
+    ("lqrl.mismatch",),
     ("lqrl.cli", "lqrl.__main__"),
 )
 """Lowest first; a module may import its own layer and the ones below."""
