@@ -20,7 +20,7 @@ import lqrl.limits
 from lqrl.cli import MAX_MESSAGE, main
 from lqrl.config import Config, apply_overrides
 from lqrl.train import train
-from tests.helpers import write_baseline
+from tests.helpers import IDEAL_PATH, write_baseline
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -604,11 +604,28 @@ def test_deeply_nested_baseline_files_are_one_line(target, baseline, tmp_path, c
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        # C7: OverflowError.
-        (["verify", "--controller", "lqr", "--a-l-max", "1e155"], "--a-l-max: expected a number"),
+        # C7: OverflowError. verify runs on the ideal plant, where the certificate exists.
+        (
+            ["verify", "--controller", "lqr", "--a-l-max", "1e155", "--config", IDEAL_PATH],
+            "--a-l-max: expected a number",
+        ),
         # U5: blamed a --core never given.
-        (["verify", "--controller", "lqr", "--a-l-max", "90"], "--a-l-max 90: the level left"),
-        (["verify", "--controller", "lqr", "--box", "z=-0.01:0.01,v_r=-0.01:0.01"], "--box z="),
+        (
+            ["verify", "--controller", "lqr", "--a-l-max", "90", "--config", IDEAL_PATH],
+            "--a-l-max 90: the level left",
+        ),
+        (
+            [
+                "verify",
+                "--controller",
+                "lqr",
+                "--box",
+                "z=-0.01:0.01,v_r=-0.01:0.01",
+                "--config",
+                IDEAL_PATH,
+            ],
+            "--box z=",
+        ),
         # C8.
         (["policy-map", "--controller", "lqr", "--z=-1e308:1e308"], "within +-1000 m"),
         # C13: std::bad_alloc after 70 s.
@@ -626,7 +643,10 @@ def test_deeply_nested_baseline_files_are_one_line(target, baseline, tmp_path, c
         ),
         # U6: the last of repeated keys silently won.
         (["simulate", "--controller", "lqr", "--noise", "readout=0.1,readout=0"], "given twice"),
-        (["verify", "--controller", "lqr", "--box", "z=-1:1,z=-2:2"], "--box: z: given twice"),
+        (
+            ["verify", "--controller", "lqr", "--box", "z=-1:1,z=-2:2", "--config", IDEAL_PATH],
+            "--box: z: given twice",
+        ),
     ],
 )
 def test_arguments_out_of_bounds_are_one_line_naming_the_limit(
