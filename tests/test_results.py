@@ -21,6 +21,7 @@ from lqrl.results import (
     check_candidate,
     markdown,
     measure,
+    measure_rows,
     simulation_figure,
     text_view,
     write_plots,
@@ -125,6 +126,21 @@ def test_the_registry_pools_a_batch_of_episodes():
     paper = experiment.judges.paper.decreasing(traj.state(), traj.u, traj.a_l)
     assert values["decrease_paper"] == pytest.approx(float(paper[alive].double().mean()))
     assert values["violation_share"] == pytest.approx(1 - values["lyapunov_decrease_share"])
+
+
+def test_each_groups_figures_are_the_registrys_on_its_episodes():
+    """`measure_rows` of three groups of episodes (a population's members, some cut short by
+    collisions) against `measure` of each group's slice."""
+    cfg = apply_overrides(Config(), ["scenario.name=hard-brake", "plant.duration=12"])
+    judges = Experiment(cfg).judges
+    traj = run(ZeroController(), cfg, 6)
+    keys = ("return", "L_stab", "rmse_z", "violation_share")
+    rows = measure_rows(traj, keys, judges, 3)
+    for k in range(3):
+        alone = measure(traj.select(slice(2 * k, 2 * k + 2)), keys, judges)
+        for key in keys:
+            assert float(rows[key][k]) == pytest.approx(alone[key], rel=1e-12, abs=1e-15), key
+    assert len({float(v) for v in rows["rmse_z"]}) == 3
 
 
 def test_a_log_of_another_candidate_is_refused():

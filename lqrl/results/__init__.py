@@ -15,6 +15,7 @@ from lqrl.results.metrics import (
     check_candidate,
     evaluate,
     measure,
+    measure_rows,
 )
 from lqrl.results.plots import plot_comparison, simulation_figure, write_plots
 from lqrl.results.policy_map import map_grid, plot_policy_map, policy_map
@@ -36,6 +37,7 @@ __all__ = [
     "map_grid",
     "markdown",
     "measure",
+    "measure_rows",
     "plot_certificates",
     "plot_comparison",
     "plot_policy_map",

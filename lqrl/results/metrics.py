@@ -30,10 +30,12 @@ __all__ = [
     "ANALYZE",
     "CONTROLLER_TABLE",
     "METRICS",
+    "ROW_METRICS",
     "Metric",
     "check_candidate",
     "evaluate",
     "measure",
+    "measure_rows",
 ]
 
 Value = float | int | bool
@@ -278,6 +280,44 @@ def measure(
     """The metrics `keys` of a trajectory (pooled over its episodes), by key."""
     with torch.no_grad():
         return {key: METRICS[key].compute(traj, judges) for key in keys}
+
+
+def _pooled_rows(traj: Trajectory, values: Tensor, rows: int) -> Tensor:
+    """`_pooled` of each of `rows` consecutive groups of episodes [rows]."""
+    steps = traj.alive.shape[0]
+
+    def grouped(x: Tensor) -> Tensor:
+        # Each group's values contiguous, so that its sum does not depend on the others'.
+        return x.to(torch.float64).reshape(steps, rows, -1).transpose(0, 1).reshape(rows, -1)
+
+    weight = grouped(traj.alive)
+    return (grouped(values) * weight).sum(1) / weight.sum(1).clamp(min=1)
+
+
+def _per_row(values: Tensor, rows: int) -> Tensor:
+    """The mean of per-episode `values` [B] over each of `rows` consecutive groups [rows]."""
+    return values.to(torch.float64).reshape(rows, -1).mean(1)
+
+
+ROW_METRICS: dict[str, Callable[[Trajectory, Judges | None, int], Tensor]] = {
+    "return": lambda traj, _, rows: _per_row(traj.returns(), rows),
+    "L_stab": lambda traj, _, rows: _per_row(traj.penalty.sum(0), rows),
+    "rmse_z": lambda traj, _, rows: _pooled_rows(traj, traj.z**2, rows).sqrt(),
+    "violation_share": lambda traj, judges, rows: (
+        1.0 - _pooled_rows(traj, _judge(judges, "own").meets(traj.V, traj.V_dot, traj.a_l), rows)
+    ),
+}
+"""The metrics of those keys (`METRICS`, the same definitions) of each of several groups of
+episodes at once: (trajectory, judges, groups) -> [groups] (`measure_rows`)."""
+
+
+def measure_rows(
+    traj: Trajectory, keys: Iterable[str], judges: Judges | None, rows: int
+) -> dict[str, Tensor]:
+    """The metrics `keys` (of `ROW_METRICS`) of each of `rows` consecutive, equal groups of the
+    trajectory's episodes (a population's members), by key: tensors [rows], float64."""
+    with torch.no_grad():
+        return {key: ROW_METRICS[key](traj, judges, rows) for key in keys}
 
 
 def evaluate(
