@@ -877,7 +877,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _train_population(args: argparse.Namespace, cfg: Config, seeds: list[int]) -> int:
     from lqrl.train import StopReason, train_population
-    from lqrl.train.trainer import summary_markdown
+    from lqrl.train.population import summary_markdown
 
     result = train_population(
         cfg,

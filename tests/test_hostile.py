@@ -360,9 +360,9 @@ def test_a_killed_worker_is_one_line_and_resume_catches_its_members_up(
     import os
     import signal
 
-    import lqrl.train.trainer as trainer_module
+    import lqrl.train.update as update_module
 
-    marker, real, calls = tmp_path / "killed", trainer_module.row_gradients, []
+    marker, real, calls = tmp_path / "killed", update_module.row_gradients, []
 
     def dying(*args, **kwargs):
         calls.append(1)
@@ -375,12 +375,12 @@ def test_a_killed_worker_is_one_line_and_resume_catches_its_members_up(
                 os.kill(os.getpid(), signal.SIGKILL)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(trainer_module, "row_gradients", dying)
+    monkeypatch.setattr(update_module, "row_gradients", dying)
     population = tmp_path / "P"
     argv = ["train", *SET, "--episodes", "4", "--seeds", "0:2"]
     argv += ["--workers", "2", "--out", str(population)]
     _refused([*argv, "--checkpoint-every", "2"], capsys, "died (killed by SIGKILL)", "--resume")
-    monkeypatch.setattr(trainer_module, "row_gradients", real)
+    monkeypatch.setattr(update_module, "row_gradients", real)
     episodes = sorted(
         torch.load(population / f"seed-{s}" / "agent.pt", weights_only=True)["episode"]
         for s in (0, 1)

@@ -20,7 +20,7 @@ from lqrl.cli import main
 from lqrl.config import Config, apply_overrides
 from lqrl.errors import Fault, InputError
 from lqrl.train import StopReason, parse_seeds, train, train_population
-from lqrl.train import trainer as trainer_module
+from lqrl.train import update as update_module
 from lqrl.train.lockstep import run_in_lockstep, usable_cpus
 from lqrl.train.trainer import resolve_workers
 
@@ -87,7 +87,7 @@ def test_an_interrupt_resumes_every_member_to_the_uninterrupted_run(
 ) -> None:
     cfg = _cfg("train.episodes=5")
     train_population(cfg, SEEDS, tmp_path / "whole", progress=False, workers=workers)
-    real, calls = trainer_module.row_gradients, []
+    real, calls = update_module.row_gradients, []
 
     def interrupted(*args, **kwargs):
         calls.append(1)
@@ -95,11 +95,11 @@ def test_an_interrupt_resumes_every_member_to_the_uninterrupted_run(
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(trainer_module, "row_gradients", interrupted)
+    monkeypatch.setattr(update_module, "row_gradients", interrupted)
     cut = train_population(
         cfg, SEEDS, tmp_path / "cut", progress=False, checkpoint_every=2, workers=workers
     )
-    monkeypatch.setattr(trainer_module, "row_gradients", real)
+    monkeypatch.setattr(update_module, "row_gradients", real)
     assert cut.stop is StopReason.INTERRUPTED and cut.note.startswith("interrupted after episode 3")
     for seed in SEEDS:
         assert load_checkpoint(tmp_path / f"cut/seed-{seed}/agent.pt").episode == 3
@@ -121,7 +121,7 @@ def test_an_interrupt_resumes_every_member_to_the_uninterrupted_run(
 def test_a_member_that_hits_nan_stops_alone_and_keeps_its_last_good_checkpoint(
     tmp_path, monkeypatch, workers
 ) -> None:
-    real, calls = trainer_module.row_gradients, []
+    real, calls = update_module.row_gradients, []
 
     def poisoned(*args, **kwargs):
         result = real(*args, **kwargs)
@@ -133,12 +133,12 @@ def test_a_member_that_hits_nan_stops_alone_and_keeps_its_last_good_checkpoint(
             return replace(result, grad=grad)
         return result
 
-    monkeypatch.setattr(trainer_module, "row_gradients", poisoned)
+    monkeypatch.setattr(update_module, "row_gradients", poisoned)
     cfg = _cfg("train.episodes=5")
     pop = train_population(
         cfg, SEEDS, tmp_path / "pop", progress=False, checkpoint_every=10, workers=workers
     )
-    monkeypatch.setattr(trainer_module, "row_gradients", real)
+    monkeypatch.setattr(update_module, "row_gradients", real)
     assert pop.stop is StopReason.NOT_FINITE and "seeds 5" in pop.note
     stops = [m.stop for m in pop.members]
     assert stops == [StopReason.COMPLETED, StopReason.NOT_FINITE, StopReason.COMPLETED]
@@ -260,14 +260,14 @@ def test_ctrl_c_stops_every_shard_after_the_same_episode(tmp_path, how) -> None:
 
 
 def _fail_in_the_shard_of_seed_2(monkeypatch, fail) -> None:
-    real = trainer_module.row_gradients
+    real = update_module.row_gradients
 
     def failing(method, policy, objective, theta, *args, **kwargs):
         if theta.shape[0] == 1:  # the shard [2] of [0, 5], [2]
             fail()
         return real(method, policy, objective, theta, *args, **kwargs)
 
-    monkeypatch.setattr(trainer_module, "row_gradients", failing)
+    monkeypatch.setattr(update_module, "row_gradients", failing)
 
 
 def _boom() -> None:

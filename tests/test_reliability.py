@@ -174,7 +174,7 @@ def test_a_write_failure_mid_training_keeps_the_last_complete_set(tmp_path, monk
             return real(folder, wrapped)
         return real(folder, writers)
 
-    monkeypatch.setattr("lqrl.train.trainer.write_together", full_disk)
+    monkeypatch.setattr("lqrl.train.checkpoints.write_together", full_disk)
     cfg = apply_overrides(Config(), ["train.episodes=5", *TINY[1::2]])
     out = tmp_path / "run"
     with pytest.raises(Exception, match=r"No space left on device\); stopped, .* episode 2$"):
@@ -215,7 +215,7 @@ def test_sigkill_during_a_checkpoint_write_then_resume_is_the_uninterrupted_run(
     script = textwrap.dedent(
         f"""
         import os, signal
-        import lqrl.files, lqrl.train.trainer
+        import lqrl.files, lqrl.train.checkpoints
         from lqrl.cli import main
         real, calls = lqrl.files.write_together, []
 
@@ -227,7 +227,7 @@ def test_sigkill_during_a_checkpoint_write_then_resume_is_the_uninterrupted_run(
                 os.kill(os.getpid(), signal.SIGKILL)
             return real(folder, writers)
 
-        lqrl.train.trainer.write_together = dying
+        lqrl.train.checkpoints.write_together = dying
         main({[*argv, "--out", str(cut)]!r})
         """
     )

@@ -15,7 +15,8 @@ from lqrl.config import Config, apply_overrides, load_config
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.train import LOG_COLUMNS, Objective, StopReason, train
-from lqrl.train import trainer as trainer_module
+from lqrl.train import update as update_module
+from tests.helpers import IDEAL
 
 SHORT = ["train.duration=2.0", "train.batch=4", "train.episodes=5"]
 
@@ -41,7 +42,10 @@ def _fixed_J(policy, cfg) -> float:
     [("autograd", "quantum"), ("param-shift", "quantum"), ("fd", "quantum"), ("autograd", "mlp")],
 )
 def test_five_episodes_improve_J(method, kind) -> None:
-    cfg = _cfg(f"train.grad={method}", f"policy.kind={kind}")
+    """On the ideal plant, where five updates of four episodes improve J for every one of 32
+    seeds; on the realistic car (randomised lag and delay, sensor noise) they do for about
+    half, so a single seed's outcome there would be luck, not a check."""
+    cfg = apply_overrides(IDEAL, [*SHORT, f"train.grad={method}", f"policy.kind={kind}"])
     start = Experiment(cfg).policy(dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     result = train(cfg, progress=False)
     assert result.stop is StopReason.COMPLETED and result.note is None and len(result.log) == 5
@@ -126,7 +130,7 @@ def test_files_round_trip(tmp_path) -> None:
 
 
 def test_non_finite_gradient_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
-    real = trainer_module.row_gradients
+    real = update_module.row_gradients
     calls = []
 
     def poisoned(*args, **kwargs):
@@ -136,7 +140,7 @@ def test_non_finite_gradient_stops_and_keeps_the_last_good_checkpoint(tmp_path, 
             return replace(result, grad=result.grad * np.nan, circuit_evals=0)
         return result
 
-    monkeypatch.setattr(trainer_module, "row_gradients", poisoned)
+    monkeypatch.setattr(update_module, "row_gradients", poisoned)
     result = train(_cfg(), tmp_path, progress=False)
     assert result.stop is StopReason.NOT_FINITE
     assert "episode 3" in result.note and "not finite" in result.note
@@ -254,7 +258,7 @@ def test_an_interrupt_inside_a_gradient_resumes_to_the_uninterrupted_run(
     cfg = _cfg("train.grad=param-shift", "train.episodes=4")
     train(cfg, tmp_path / "whole", progress=False)
 
-    real, calls = trainer_module.row_gradients, []
+    real, calls = update_module.row_gradients, []
 
     def interrupted(*args, **kwargs):
         calls.append(1)
@@ -262,9 +266,9 @@ def test_an_interrupt_inside_a_gradient_resumes_to_the_uninterrupted_run(
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(trainer_module, "row_gradients", interrupted)
+    monkeypatch.setattr(update_module, "row_gradients", interrupted)
     cut = train(cfg, tmp_path / "cut", progress=False)
-    monkeypatch.setattr(trainer_module, "row_gradients", real)
+    monkeypatch.setattr(update_module, "row_gradients", real)
     assert cut.stop is StopReason.INTERRUPTED
     assert cut.note.startswith("interrupted after episode 2")
     assert load_checkpoint(tmp_path / "cut/agent.pt").episode == 2

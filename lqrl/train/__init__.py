@@ -1,6 +1,8 @@
 """Training (section III-F): the rollout objective (eq. 9-10), its three gradient estimators
 (autograd, parameter-shift, finite differences) and the trainer behind `lqrl train`, one seed
-or a population of seeds in one batched run."""
+or a population of seeds in one batched run: a pure update batched over members plus one loop
+around it. The map of the modules, in the order data flows through them, is
+`lqrl.train.trainer`'s docstring."""
 
 from lqrl.train.gradients import (
     METHODS,
