@@ -9,18 +9,21 @@ episodes (plant.init, scenario: the paper's 30 s run from z0 = v_r0 = 0, v0 = 20
 return and collisions beside the LQR's, the training wall time and circuit evaluations.
 
 Speed (autograd on the config): the time per step of one forward + backward of the training
-objective (its rollout of train.batch episodes over train.duration), the wall time of one
-seed's whole run and of a population of `--population` seeds in one batched run (in one
-process, and in one worker process per usable CPU: `lqrl.train.lockstep`), each beside the
-same measurement of the `--baseline` git revision (default: lqrl 0.4.0, before the rollout was
-cut and populations existed), run by this script in a subprocess on a copy of that revision,
-in the same command. The baseline trains P seeds as P runs, so its P-seed wall is P times its
-one-seed wall (the better of two). This tree's walls, and that of one worker's share of the
+objective (its rollout of train.batch episodes over train.duration), the wall time of one seed's
+whole run and of a population of `--population` seeds in one batched run (in one process, and in
+one worker process per usable CPU: `lqrl.train.lockstep`), each beside the same measurement of
+the `--previous` git revision (the trainer before it was one pure update over the population)
+and of the `--baseline` one (lqrl 0.4.0, before the rollout was cut and populations existed),
+each run by this script in a subprocess on a copy of that revision, in the same command (their
+one-seed wall the median of `RUNS`). The baseline trains P seeds as P runs, so its P-seed wall
+is P times its one-seed wall. This tree's walls, and that of one worker's share of the
 population alone in one process, are timed in `--rounds` rounds, one after the other in each,
-after an untimed one-episode run; the tables give their medians and each round's ratios to
-one seed's wall, since this machine's speed drifts from minute to minute (its cores are a
-shared host's). One intra-op thread per process
-throughout (these tensors are tiny; more only add contention). Prints Markdown tables.
+after an untimed one-episode run; the tables give their medians and each round's ratios to one
+seed's wall, since this machine's speed drifts from minute to minute (its cores are a shared
+host's). Members 0, P/2 and P - 1 of the last round's populations (one process and workers) are
+compared with single runs of their seeds: the largest relative difference in theta and in every
+logged figure (wall times aside). One intra-op thread per process throughout (these tensors are
+tiny; more only add contention). Prints Markdown tables.
 """
 
 from __future__ import annotations
@@ -40,11 +43,15 @@ import torch
 BASELINE = "82f71ef"
 """lqrl 0.4.0: the last revision before the rollout's cut and population training."""
 
+PREVIOUS = "ec2a38f"
+"""The trainer before the pure batched update (lqrl 0.5.0 with the realistic car and the
+hardened inputs)."""
+
 REPEATS = 5
 """Forward + backward passes timed for the per-step figure (after one untimed)."""
 
-RUNS = 2
-"""Whole one-seed runs timed; the better counts (the machine is shared)."""
+RUNS = 3
+"""Whole one-seed runs a baseline times; the median counts (the machine is shared)."""
 
 
 def _per_step(cfg) -> float:
@@ -68,7 +75,7 @@ def _per_step(cfg) -> float:
 
 
 def _one_seed(cfg) -> tuple[float, float]:
-    """(wall [s], J of the last episode) of one seed's run: the better of `RUNS`, after an
+    """(wall [s], J of the last episode) of one seed's run: the median of `RUNS`, after an
     untimed run of one episode, so that what a process pays once (the modules torch.optim
     imports on first use, about 1.5 s here; first-call caches) is not counted as the run's."""
     from lqrl.config import apply_overrides
@@ -80,7 +87,7 @@ def _one_seed(cfg) -> tuple[float, float]:
         start = time.perf_counter()
         result = train(cfg, progress=False)
         walls.append(time.perf_counter() - start)
-    return min(walls), float(result.log["J"].iloc[-1])
+    return statistics.median(walls), float(result.log["J"].iloc[-1])
 
 
 def _autograd_config(config: str | None, overrides: list[str]):
@@ -146,47 +153,81 @@ def _methods(base, overrides: list[str], methods: list[str]) -> None:
         )
 
 
-def _population(cfg, population: int, workers: int) -> tuple[float, float]:
-    """(wall [s], member 0's last J) of a population run in `workers` processes."""
+def _population(cfg, population: int, workers: int):
+    """(wall [s], the result) of a population run in `workers` processes."""
     from lqrl.train import train_population
 
     start = time.perf_counter()
     result = train_population(cfg, range(population), progress=False, workers=workers)
-    return time.perf_counter() - start, float(result.members[0].log["J"].iloc[-1])
+    return time.perf_counter() - start, result
 
 
-def _round(cfg, population: int, workers: int) -> dict[str, float]:
+def _round(cfg, population: int, workers: int) -> dict:
     """One seed's run, then the population in one process and in `workers`, then one worker's
-    share of it alone in one process, back to back: walls [s] and the last J of seed 0 in
-    each."""
+    share of it alone in one process, back to back: walls [s], seed 0's run and the two
+    populations."""
     from lqrl.train import train
 
     start = time.perf_counter()
     single = train(cfg, progress=False)
     one = time.perf_counter() - start
-    many_one, J_one = _population(cfg, population, 1)
-    many, J_many = _population(cfg, population, workers)
-    share, J_share = _population(cfg, -(-population // workers), 1)
-    J = float(single.log["J"].iloc[-1])
+    many_one, in_one = _population(cfg, population, 1)
+    many, in_workers = _population(cfg, population, workers)
+    share, _ = _population(cfg, -(-population // workers), 1)
     return {
         "one": one,
         "one_process": many_one,
         "workers": many,
         "share": share,
-        "J": J,
-        "same": J_one == J_many == J_share == J,
+        "single": single,
+        "populations": (in_one, in_workers),
     }
 
 
+def _relative(a, b) -> float:
+    """The largest |a - b| / max(|a|, |b|) over two arrays (0 where both are 0)."""
+    import numpy as np
+
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    scale = np.maximum(np.abs(a), np.abs(b))
+    diff = np.abs(a - b)
+    return float(np.max(np.where(scale > 0, diff / np.where(scale > 0, scale, 1), 0.0)))
+
+
+def _agreement(cfg, last: dict, population: int) -> tuple[list[int], float]:
+    """Members 0, P/2 and P - 1 of the last round's populations against single runs of their
+    seeds: (the seeds, the largest relative difference in theta and in the logged figures)."""
+    from lqrl.config import apply_overrides
+    from lqrl.train import train
+
+    seeds = sorted({0, population // 2, population - 1})
+    worst = 0.0
+    for seed in seeds:
+        single = last["single"] if seed == 0 else None
+        if single is None:
+            single = train(apply_overrides(cfg, [f"train.seed={seed}"]), progress=False)
+        log = single.log.drop(columns="wall_s")
+        for pop in last["populations"]:
+            member = pop.members[seed]
+            worst = max(worst, _relative(member.policy.theta(), single.policy.theta()))
+            worst = max(worst, _relative(member.log.drop(columns="wall_s"), log))
+    return seeds, worst
+
+
 def _speed(
-    config: str | None, overrides: list[str], population: int, revision: str, rounds: int
+    config: str | None,
+    overrides: list[str],
+    population: int,
+    revisions: tuple[str, str],
+    rounds: int,
 ) -> None:
     from lqrl.config import apply_overrides
     from lqrl.train import train
     from lqrl.train.trainer import resolve_workers
 
     print()
-    old = _baseline(revision, config, overrides)
+    previous, baseline = revisions
+    old = {rev: _baseline(rev, config, overrides) for rev in revisions}
     cfg = _autograd_config(config, overrides)
     step = _per_step(cfg)
     workers = resolve_workers(None, population)
@@ -197,24 +238,26 @@ def _speed(
         return statistics.median(values)
 
     walls = {key: median([r[key] for r in timed]) for key in ("one", "one_process", "workers")}
-    rows = [
-        ("per step, forward + backward [ms]", old["per_step_s"] * 1e3, step * 1e3),
-        ("one seed, whole run [s]", old["one_seed_s"], walls["one"]),
-        (
-            f"{population} seeds, one process [s]",
-            population * old["one_seed_s"],
-            walls["one_process"],
-        ),
-        (
-            f"{population} seeds, {workers} processes [s]",
-            population * old["one_seed_s"],
-            walls["workers"],
-        ),
-    ]
-    print(f"| autograd, {cfg.train.episodes} episodes | {revision} | this tree | speed-up |")
-    print("|---|---:|---:|---:|")
-    for name, before, after in rows:
-        print(f"| {name} | {before:.3g} | {after:.3g} | {before / after:.1f}x |")
+    print(
+        f"| autograd, {cfg.train.episodes} episodes | {baseline} | {previous} | this tree "
+        f"| over {previous} |"
+    )
+    print("|---|---:|---:|---:|---:|")
+    ours = {"per_step_s": step, "one_seed_s": walls["one"]}
+    for name, key, scale in (
+        ("per step, forward + backward [ms]", "per_step_s", 1e3),
+        ("one seed, whole run [s]", "one_seed_s", 1.0),
+    ):
+        b, p, t = old[baseline][key] * scale, old[previous][key] * scale, ours[key] * scale
+        print(f"| {name} | {b:.3g} | {p:.3g} | {t:.3g} | {p / t:.2f}x |")
+    for name, key in (
+        (f"{population} seeds, one process [s]", "one_process"),
+        (f"{population} seeds, {workers} processes [s]", "workers"),
+    ):
+        print(
+            f"| {name} | {population * old[baseline]['one_seed_s']:.3g} ({population} runs) "
+            f"| | {walls[key]:.3g} | |"
+        )
     print(f"\n{population} seeds over one seed's wall, round by round ({rounds} rounds):\n")
     share = -(-population // workers)
     print(
@@ -233,12 +276,15 @@ def _speed(
         f"\nThe {workers} processes side by side take {contention:.2f}x the wall of one "
         f"worker's share ({share} seeds) alone in one process (median over rounds)."
     )
-    same = all(r["same"] for r in timed)
+    seeds, worst = _agreement(cfg, timed[-1], population)
+    J = float(timed[0]["single"].log["J"].iloc[-1])
     print(
         f"\nMedian ratio {median([r['one_process'] / r['one'] for r in timed]):.2f}x in one "
         f"process, {median([r['workers'] / r['one'] for r in timed]):.2f}x in {workers} (one "
-        f"per usable CPU); member 0's last J {'equals' if same else 'differs from'} the single "
-        f"run's ({timed[0]['J']:.10g}) in every round; the baseline's last J {old['J']:.10g}."
+        f"per usable CPU). Members {', '.join(map(str, seeds))} against single runs of their "
+        f"seeds, in one process and in {workers}: largest relative difference {worst:.3g} in "
+        f"theta and the logged figures. Seed 0's last J {J:.10g}; {previous}'s "
+        f"{old[previous]['J']:.10g}, {baseline}'s {old[baseline]['J']:.10g}."
     )
 
 
@@ -249,7 +295,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--population", type=int, default=64, help="seeds of the population")
-    parser.add_argument("--baseline", default=BASELINE, help="git revision to compare with")
+    parser.add_argument("--baseline", default=BASELINE, help="an older revision to compare with")
+    parser.add_argument("--previous", default=PREVIOUS, help="the previous release's revision")
     parser.add_argument("--rounds", type=int, default=3, help="rounds of this tree's walls")
     parser.add_argument("--skip-methods", action="store_true", help="only the speed table")
     parser.add_argument("--skip-speed", action="store_true", help="only the methods table")
@@ -266,7 +313,8 @@ def main() -> None:
         base = load_config(args.config, overrides) if args.config else None
         _methods(base, overrides, args.methods)
     if not args.skip_speed:
-        _speed(args.config, overrides, args.population, args.baseline, args.rounds)
+        revisions = (args.previous, args.baseline)
+        _speed(args.config, overrides, args.population, revisions, args.rounds)
 
 
 if __name__ == "__main__":

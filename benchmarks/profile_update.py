@@ -15,7 +15,9 @@ at P seeds, and what each seed added costs. The parts:
 - booking: reward, V, V_dot and penalty over [T, B] (`Plant.book`);
 - backward: `torch.autograd.grad` of J, of which adjoint (`_ClosedLoop.backward`) and pullback
   (`_Pullback.backward`, the circuit parameters' share);
-- draws, region states, log rows: each member's episodes, region states and log metrics;
+- draws, region states: the members' episodes and region states (`lqrl.train.episodes`);
+- log rows: the log's figures of every member (`lqrl.results.measure_rows`) and their booking
+  into each member's log (`lqrl.train.members.book`);
 - rest: the update's remainder (region term, clipping, the optimiser, the run's start and end).
 
 The timers add a few microseconds a call; the parts are of milliseconds. One intra-op thread.
@@ -64,9 +66,8 @@ def _timed(owner: object, name: str, totals: dict[str, float], part: str) -> Non
 
 def _instrument(totals: dict[str, float]) -> None:
     from lqrl.envs.plant import Plant
-    from lqrl.experiment import Experiment
     from lqrl.policies.quantum import _Pullback
-    from lqrl.train import trainer
+    from lqrl.train import loop, update
 
     rollout = importlib.import_module("lqrl.envs.rollout")
     objective = importlib.import_module("lqrl.train.objective")
@@ -76,9 +77,10 @@ def _instrument(totals: dict[str, float]) -> None:
     _timed(torch.autograd, "grad", totals, "backward")
     _timed(rollout._ClosedLoop, "backward", totals, "adjoint")
     _timed(_Pullback, "backward", totals, "pullback")
-    _timed(type(Experiment(_config(1)).training), "draw", totals, "draws")
-    _timed(trainer._Training, "objective_for_update", totals, "region states")
-    _timed(trainer, "measure", totals, "log rows")
+    _timed(loop, "draw_episodes", totals, "draws")
+    _timed(loop, "draw_region", totals, "region states")
+    _timed(update, "measure_rows", totals, "log rows")
+    _timed(loop, "book", totals, "log rows")
 
 
 def _config(episodes: int):
