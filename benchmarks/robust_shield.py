@@ -32,6 +32,7 @@ from lqrl.results import measure
 from lqrl.train import train
 
 F64 = torch.float64
+CHUNK = 8
 FAMILIES = {"hard-brake": 64, "emergency": 1024, "cut-in": 64, "stop-and-go": 1, "ngsim": None}
 
 
@@ -97,16 +98,28 @@ def vehicles(specs: list[dict], batch: int, steps: int, clip: float, gen: torch.
 
 
 def family_run(cfg: Config, family: str, episodes: int | None, controller, specs, gen) -> dict:
+    """One family on every plant, CHUNK plants to a batched rollout so its memory stays bounded."""
     experiment = Experiment(update_config(cfg, {"scenario": {"name": family}}))
     x0, lead = experiment.evaluation.draw(episodes, gen, F64)
     n = lead.batch
-    lead = lead.select(torch.arange(len(specs) * n) % n)
-    lead = replace(lead, ego=vehicles(specs, n, lead.steps, cfg.plant.sensors.clip, gen))
-    x0 = x0.repeat(len(specs), 1)
-    with torch.no_grad():
-        traj = rollout(controller, experiment.plant_with(True), x0, lead)
     keys = ["episodes", "collisions", "min_gap", "decel_max", "jerk_max", "shield_share"]
-    return measure(traj, keys)
+    rows = []
+    for start in range(0, len(specs), CHUNK):
+        part = specs[start : start + CHUNK]
+        drawn = lead.select(torch.arange(len(part) * n) % n)
+        drawn = replace(drawn, ego=vehicles(part, n, lead.steps, cfg.plant.sensors.clip, gen))
+        with torch.no_grad():
+            traj = rollout(controller, experiment.plant_with(True), x0.repeat(len(part), 1), drawn)
+        rows.append(measure(traj, keys))
+    total = sum(r["episodes"] for r in rows)
+    return {
+        "episodes": total,
+        "collisions": sum(r["collisions"] for r in rows),
+        "min_gap": min(r["min_gap"] for r in rows),
+        "decel_max": max(r["decel_max"] for r in rows),
+        "jerk_max": max(r["jerk_max"] for r in rows),
+        "shield_share": sum(r["shield_share"] * r["episodes"] for r in rows) / total,
+    }
 
 
 def main() -> None:

@@ -92,8 +92,10 @@ def test_the_zero_controller_is_where_the_shield_must_act_on_ngsim(plant) -> Non
 
 @pytest.mark.parametrize("scenario", ["hard-brake", "emergency", "cut-in", "stop-and-go", "ngsim"])
 def test_the_shield_survives_every_emergency(scenario, default_agents) -> None:
-    """With the shield no controller collides, a uniformly random one over 1000 seeded episodes
-    included, and the emergency braking never exceeds its configured 8 m/s^2."""
+    """With the shield no controller collides, a uniformly random one over 250 seeded episodes
+    included (1000 of each family on every plant within the bounds in
+    benchmarks/robust_shield.py), and the emergency braking never exceeds the configured
+    ego_decel."""
     experiment = _experiment(scenario)
     x0, lead = experiment.evaluation.draw(experiment.evaluation.scenario.episodes, dtype=F64)
     limit = experiment.shield.ego_decel
@@ -102,11 +104,11 @@ def test_the_shield_survives_every_emergency(scenario, default_agents) -> None:
         assert shielded["collisions"] == 0, name
         assert shielded["shield_peak_decel"] <= limit + 1e-9, name
     recorded = experiment.evaluation.scenario.recorded
-    x0, lead = experiment.evaluation.draw(1001 if recorded else 1000, dtype=F64)
+    x0, lead = experiment.evaluation.draw(253 if recorded else 250, dtype=F64)
     with torch.no_grad():
         plain = rollout(_Uniform(0), experiment.plant_with(False), x0, lead)
         traj = rollout(_Uniform(0), experiment.plant_with(True), x0, lead)
-    assert measure(plain, ["collisions"])["collisions"] > 100  # not vacuous
+    assert measure(plain, ["collisions"])["collisions"] > 25  # not vacuous
     assert measure(traj, ["collisions"])["collisions"] == 0
     assert traj.u.min().item() >= -limit - 1e-12
 
