@@ -11,7 +11,7 @@ from functools import partial
 import torch
 from torch import Tensor, nn
 
-from lqrl.quantum import circuit, fusion, gradients, qasm
+from lqrl.quantum import circuit, fusion, gradients, lean, qasm
 from lqrl.quantum import noise as noisy
 from lqrl.quantum import shots as sampling
 from lqrl.quantum import statevector as sv
@@ -154,6 +154,7 @@ class VQC(nn.Module):
         nn.init.uniform_(weights, -math.pi, math.pi, generator=generator)
         self.weights = nn.Parameter(weights.to(device))
         self._inference: _Inference | None = None
+        self._lean: lean.LeanForm | None = None
 
     @property
     def n_qubits(self) -> int:
@@ -198,8 +199,13 @@ class VQC(nn.Module):
         """<Z_readout> [*b] for inputs x [*b, n], differentiable by `diff_method`; with `aer`
         (an evaluator such as `lqrl.quantum.aer.AerBackend`) that backend's estimates, not
         differentiable."""
-        weights = self.weights
+        # The dict, not the attribute: nn.Module's attribute lookup is a measurable share of a
+        # batch-1 call (functional_call swaps the same entry).
+        weights = self._parameters["weights"]
         graph = torch.is_grad_enabled() and (x.requires_grad or weights.requires_grad)
+        if self.aer is None and self.shots is None and self._lean_fits(x, weights, graph):
+            form = self._lean_form(weights, graph)
+            return lean.lean_expval(x, weights, form, self._buffers["input_scale"])
         if self.aer is not None:
             if graph:
                 raise ValueError("the aer backend runs circuits forward only; use no_grad")
@@ -238,6 +244,35 @@ class VQC(nn.Module):
         if step is None:
             step = 1e-2 if weights.dtype == torch.float32 else 1e-6
         return gradients.finite_diff(evaluate, phi, weights, step, estimate)
+
+    def _lean_fits(self, x: Tensor, weights: Tensor, graph: bool) -> bool:
+        """Whether a call goes to the small-batch closed form (`lqrl.quantum.lean`): the exact
+        circuit without re-uploading (not the gate-by-gate reference `fuse=False`), on the CPU,
+        one set of weights, differentiated (if at all) by autograd or the shift rule (the same
+        exact derivatives), and a batch within `lean.LEAN_MAX_WORK`."""
+        s = self.spec
+        if (
+            self.noise is not None
+            or self.fuse is False
+            or s.reupload
+            or weights.dim() != 3
+            or x.dim() < 1
+            or x.shape[-1] != s.n_qubits
+            or not (x.is_cpu and weights.is_cpu)
+            or (graph and self.diff_method == DiffMethod.FINITE_DIFF)
+        ):
+            return False
+        batch = x.shape[0] if x.dim() == 2 else x.shape[:-1].numel()
+        return batch <= lean.max_batch(s.n_qubits, s.n_layers, graph and weights.requires_grad)
+
+    def _lean_form(self, weights: Tensor, graph: bool) -> lean.LeanForm:
+        """The lean path's G of the current weights, rebuilt when they changed (by value)."""
+        gradient = graph and weights.requires_grad
+        form = self._lean
+        if form is None or not form.holds(weights, self.encoding_scale, gradient):
+            form = lean.LeanForm.build(self.spec, weights, self.encoding_scale, gradient)
+            self._lean = form
+        return form
 
     def inference(self, weights: Tensor | None = None) -> _Inference:
         """The closed form of the current weights (`_Inference`), recomputed when they changed

@@ -1,6 +1,6 @@
 """Inference without a gradient: the cached closed form and fused observable against the
-gate-by-gate reference, their invalidation on every kind of parameter update, and the fusion
-rule's choices."""
+gate-by-gate reference; the small-batch closed form (`lqrl.quantum.lean`) with its gradient;
+their invalidation on every kind of parameter update, and the fusion rule's choices."""
 
 import math
 
@@ -10,7 +10,7 @@ import torch
 
 from lqrl.config import Config
 from lqrl.experiment import Experiment
-from lqrl.quantum import VQC, CircuitSpec, circuit, fusion
+from lqrl.quantum import VQC, CircuitSpec, NoiseModel, circuit, fusion, lean
 
 F64 = torch.float64
 
@@ -63,11 +63,12 @@ def test_cached_inference_is_the_circuit(kwargs, path):
 
 def test_a_forward_without_gradient_takes_the_cache_and_one_with_does_not():
     model = VQC(generator=torch.Generator().manual_seed(0))
-    x = torch.randn(5, 3, generator=torch.Generator().manual_seed(1))
+    batch = lean.max_batch(3, 2, gradient=False) + 1  # past the lean path: the torch closed form
+    x = torch.randn(batch, 3, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
         z = model(x)
     cached = model._inference
-    assert cached is not None and model.evaluator(5, inference=True) == "closed"
+    assert cached is not None and model.evaluator(batch, inference=True) == "closed"
     with torch.no_grad():
         model(x)
     assert model._inference is cached  # weights unchanged: not rebuilt
@@ -75,6 +76,75 @@ def test_a_forward_without_gradient_takes_the_cache_and_one_with_does_not():
     assert with_grad.requires_grad
     torch.testing.assert_close(z, with_grad.detach(), rtol=0, atol=1e-6)
     torch.testing.assert_close(z.double(), _reference(model, x), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["autograd", "param-shift"])
+@pytest.mark.parametrize(
+    "kwargs",
+    [{}, {"n_qubits": 2, "n_layers": 3, "encoding": "rx", "readout": 1}, {"n_qubits": 4}],
+    ids=["paper", "2q-rx", "4q"],
+)
+def test_the_lean_path_is_the_circuit_and_its_gradient(kwargs, method):
+    """Small batches (`lqrl.quantum.lean`): values, weight and input gradients against the
+    gate-by-gate reference differentiated by autograd, for every batch layout."""
+    model = VQC(
+        dtype=torch.complex128,
+        diff_method=method,
+        input_scale=0.7,
+        encoding_scale=2.5,
+        generator=torch.Generator().manual_seed(3),
+        **kwargs,
+    )
+    reference = VQC(
+        dtype=torch.complex128,
+        fuse=False,
+        input_scale=0.7,
+        encoding_scale=2.5,
+        generator=torch.Generator().manual_seed(3),
+        **kwargs,
+    )
+    n = model.n_qubits
+    gen = torch.Generator().manual_seed(4)
+    for batch in ((), (1,), (2, 3)):
+        x = torch.randn(*batch, n, generator=gen, dtype=F64).requires_grad_()
+        x_ref = x.detach().clone().requires_grad_()
+        cotangent = torch.randn(batch, generator=gen, dtype=F64)
+        model.zero_grad()
+        reference.zero_grad()
+        z, z_ref = model(x), reference(x_ref)
+        assert model._lean is not None and z.shape == batch
+        (z * cotangent).sum().backward()
+        (z_ref * cotangent).sum().backward()
+        torch.testing.assert_close(z, z_ref, rtol=0, atol=1e-12)
+        torch.testing.assert_close(model.weights.grad, reference.weights.grad, rtol=0, atol=1e-12)
+        torch.testing.assert_close(x.grad, x_ref.grad, rtol=0, atol=1e-12)
+        with torch.no_grad():
+            torch.testing.assert_close(model(x), z.detach(), rtol=0, atol=1e-12)
+
+
+def test_the_lean_path_is_taken_where_it_should_be():
+    model = VQC(generator=torch.Generator().manual_seed(0))
+    x = torch.randn(1, 3)
+    model(x).sum().backward()
+    form = model._lean
+    assert form is not None and len(form.rows) == 1 + model.weights.numel()
+    with torch.no_grad():
+        model(x)
+    assert model._lean is form  # the gradient rows serve a forward without one
+    assert len(form.rows[0]) == 27
+    # Not for the reference path, finite differences, shots or past the measured batch.
+    for other in (
+        VQC(fuse=False),
+        VQC(diff_method="finite-diff"),
+        VQC(shots=100, diff_method="param-shift"),
+        VQC(noise=NoiseModel(depolarizing=0.01)),
+    ):
+        other(x).sum().backward()
+        assert other._lean is None
+    big = torch.randn(lean.max_batch(3, 2, gradient=True) + 1, 3)
+    fresh = VQC()
+    fresh(big).sum().backward()
+    assert fresh._lean is None
 
 
 def _updates():
@@ -118,9 +188,12 @@ def test_any_parameter_update_invalidates_the_cache(name, update):
     model = VQC(generator=torch.Generator().manual_seed(0))
     x = torch.randn(4, 3, generator=torch.Generator().manual_seed(2))
     with torch.no_grad():
-        before = model(x)
-        model._infer(x, model.weights, "fused")  # both caches filled
+        before = model(x)  # the lean path's form
+        model._infer(x, model.weights, "fused")  # both other caches filled
     update(model)
+    with torch.no_grad():
+        lean_after = model(x)
+    torch.testing.assert_close(lean_after.double(), _reference(model, x), rtol=0, atol=2e-6)
     for path in ("closed", "fused"):
         with torch.no_grad():
             after = model._infer(x, model.weights, path)
@@ -165,8 +238,10 @@ def test_the_cache_is_not_the_modules_state():
     model = VQC(generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         model(torch.zeros(1, 3))
+        model(torch.zeros(lean.max_batch(3, 2, gradient=False) + 1, 3))
     assert set(model.state_dict()) == {"input_scale", "weights"}
     assert math.isclose(model.encoding_scale, model._inference.encoding_scale)
+    assert math.isclose(model.encoding_scale, model._lean.encoding_scale)
 
 
 def test_rows_of_weights_bypass_the_cache():
