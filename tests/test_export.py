@@ -124,3 +124,125 @@ def test_what_cannot_be_exported_is_refused():
         from_dict({"format": "other"})
     with pytest.raises(InputError, match="format must be one of"):
         export(QuantumPolicy(-3.0, 2.0), "xml")
+
+
+def _deployed_shield():
+    from lqrl.config import Config
+    from lqrl.config.overrides import apply_overrides
+    from lqrl.export import deployed_shield
+
+    config = Config()
+    shielded = apply_overrides(config, ["lyapunov.shield.enabled=true"])
+    assert deployed_shield(config) is None  # off in the embedded default: nothing to export
+    shield = deployed_shield(shielded)
+    assert shield is not None and shield.robust and shield.queue > 0
+    return shield
+
+
+def _memory_type(queue: int):
+    class Memory(ctypes.Structure):
+        _fields_ = [("queue", ctypes.c_double * max(queue, 1)), ("bound", ctypes.c_double)]
+
+    return Memory
+
+
+def _shield_states(shield, count: int, seed: int):
+    """States of the verifier's box, commands in the comfort range, queues of commands the
+    shield can issue and bounds within the actuator's reach: most of them searched."""
+    rng = np.random.default_rng(seed)
+    x = sample_states(count, seed=seed)
+    u = rng.uniform(shield.u_min, shield.u_max, count)
+    queue = rng.uniform(-shield.ego_decel, shield.u_max, (count, shield.queue))
+    act = shield.plant.actuator
+    bound = rng.uniform(act.a_min, act.a_max, count)
+    return x, u, queue, bound
+
+
+def _lqrl_shield(shield, x, u, queue, bound):
+    from types import SimpleNamespace
+
+    memory = SimpleNamespace(queue=torch.from_numpy(queue), bound=torch.from_numpy(bound))
+    out = shield.project(
+        torch.from_numpy(x), torch.from_numpy(u), torch.zeros(len(u), dtype=torch.float64), memory
+    )
+    return out.u.numpy(), out.bound.numpy(), out.feasible.numpy()
+
+
+def test_the_exported_shield_is_lqrls_shield(default_agents, tmp_path):
+    """C (compiled, called per state) and JSON (its numpy procedure) against `Shield.project`
+    in float64 on 20000 sampled states and memories, about half of them searched."""
+    from lqrl.export import shield_from_dict
+
+    shield = _deployed_shield()
+    policy, _ = default_agents["quantum"]
+    x, u, queue, bound = _shield_states(shield, 20_000, seed=3)
+    expected_u, expected_bound, expected_ok = _lqrl_shield(shield, x, u, queue, bound)
+    assert 0.2 < float(np.mean(expected_u != u)) < 0.8  # the search is exercised
+    data = json.loads(export(policy, "json", shield=shield))
+    assert from_dict(data) == from_dict(json.loads(export(policy, "json")))
+    form = shield_from_dict(data["shield"])
+    got_u, got_bound, got_ok = form.apply(x, u, queue, bound)
+    assert np.abs(got_u - expected_u).max() < 1e-6
+    assert np.abs(got_bound - expected_bound).max() < 1e-6 and (got_ok == expected_ok).all()
+    compiler = shutil.which("gcc") or shutil.which("cc")
+    if compiler is None:
+        pytest.skip("no C compiler")
+    source = tmp_path / "controller.c"
+    source.write_bytes(export(policy, "c", shield=shield))
+    library = tmp_path / "controller.so"
+    flags = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-shared", "-fPIC"]
+    subprocess.run([compiler, *flags, "-o", str(library), str(source), "-lm"], check=True)
+    lib = ctypes.CDLL(str(library))
+    memory_type = _memory_type(shield.queue)
+    lib.lqrl_shield.restype = ctypes.c_double
+    lib.lqrl_shield.argtypes = [
+        ctypes.POINTER(ctypes.c_double),
+        ctypes.c_double,
+        ctypes.POINTER(memory_type),
+        ctypes.POINTER(ctypes.c_double),
+        ctypes.POINTER(ctypes.c_int),
+    ]
+    c_u, c_bound, c_ok = np.empty(len(u)), np.empty(len(u)), np.empty(len(u), dtype=bool)
+    nxt, ok = ctypes.c_double(), ctypes.c_int()
+    for i in range(len(u)):
+        memory = memory_type((ctypes.c_double * max(shield.queue, 1))(*queue[i]), bound[i])
+        state = (ctypes.c_double * 3)(*x[i])
+        c_u[i] = lib.lqrl_shield(state, u[i], ctypes.byref(memory), ctypes.byref(nxt), ok)
+        c_bound[i], c_ok[i] = nxt.value, bool(ok.value)
+    assert np.abs(c_u - expected_u).max() < 1e-6
+    assert np.abs(c_bound - expected_bound).max() < 1e-6 and (c_ok == expected_ok).all()
+
+    # The controller's own memory along a run: the policy, the shield, the queue and the bound
+    # moved on by C, against lqrl's shield fed the same memory by hand.
+    lib.lqrl_controller_step.restype = ctypes.c_double
+    lib.lqrl_controller_step.argtypes = [
+        ctypes.POINTER(ctypes.c_double),
+        ctypes.POINTER(memory_type),
+    ]
+    memory = memory_type()
+    queue_now, bound_now = np.zeros((1, shield.queue)), np.zeros(1)
+    path = sample_states(400, seed=5)
+    path[:, 0] = np.linspace(20.0, -30.0, len(path))  # closing in: the shield acts
+    issued = []
+    for row in path:
+        c = lib.lqrl_controller_step((ctypes.c_double * 3)(*row), ctypes.byref(memory))
+        wanted = reference(policy, row[None])
+        safe, bound_now, _ = _lqrl_shield(shield, row[None], wanted, queue_now, bound_now)
+        queue_now = np.concatenate((safe[:, None], queue_now[:, :-1]), axis=1)
+        issued.append((c, float(safe[0])))
+        assert abs(memory.bound - float(bound_now[0])) < 1e-6
+        assert np.abs(np.asarray(memory.queue[: shield.queue]) - queue_now[0]).max() < 1e-6
+    issued = np.asarray(issued)
+    assert np.abs(issued[:, 0] - issued[:, 1]).max() < 1e-6
+    assert (issued[:, 1] < shield.u_min).any()  # some emergency braking along the way
+
+
+def test_a_shield_that_is_not_exported_is_refused(default_agents):
+    from dataclasses import replace
+
+    shield = _deployed_shield()
+    policy, _ = default_agents["quantum"]
+    with pytest.raises(InputError, match="C and JSON only"):
+        export(policy, "onnx", shield=shield)
+    with pytest.raises(InputError, match="decrease"):
+        export(policy, "c", shield=replace(shield, decrease=True))

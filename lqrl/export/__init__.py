@@ -21,6 +21,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from lqrl.config import Config
 from lqrl.errors import InputError
 from lqrl.export.c import to_c
 from lqrl.export.form import (
@@ -35,24 +36,38 @@ from lqrl.export.form import (
     policy_form,
 )
 from lqrl.export.onnx import to_onnx
+from lqrl.export.shield import (
+    SHIELD_FORMAT,
+    ShieldForm,
+    shield_as_dict,
+    shield_form,
+    shield_from_dict,
+)
 from lqrl.policies import LearnedPolicy
+from lqrl.shield import Shield
 from lqrl.verify import DEFAULT_BOX, Box, ClosedLoop
 
 __all__ = [
     "FORMAT",
     "FORMATS",
+    "SHIELD_FORMAT",
     "Head",
     "MLPForm",
     "PolicyForm",
     "QuantumForm",
+    "ShieldForm",
     "as_dict",
     "check",
+    "deployed_shield",
     "evaluate",
     "export",
     "from_dict",
     "policy_form",
     "reference",
     "sample_states",
+    "shield_as_dict",
+    "shield_form",
+    "shield_from_dict",
     "to_c",
     "to_onnx",
 ]
@@ -61,16 +76,38 @@ FORMATS = {"onnx": ".onnx", "c": ".c", "json": ".json"}
 """Export formats and their file suffixes."""
 
 
-def export(policy: LearnedPolicy, fmt: str, source: str = "") -> bytes:
-    """The artefact of `fmt` (`FORMATS`) for a trained policy, as the bytes of its file."""
+def export(
+    policy: LearnedPolicy, fmt: str, source: str = "", shield: Shield | None = None
+) -> bytes:
+    """The artefact of `fmt` (`FORMATS`) for a trained policy, as the bytes of its file; with
+    `shield` (the deployed controller's, `deployed_shield`), the robust shield beside it (C:
+    `lqrl_shield` and `lqrl_controller_step`; JSON: its constants under "shield"; ONNX: refused,
+    the search's rounds are not written as a graph)."""
     form = policy_form(policy)
+    extra = None if shield is None else shield_form(shield)
     if fmt == "onnx":
+        if extra is not None:
+            raise InputError(
+                "export: the shield is exported in C and JSON only (--format c or json); "
+                "ONNX carries the policy alone"
+            )
         return to_onnx(form, source)
     if fmt == "c":
-        return to_c(form, source).encode()
+        return to_c(form, source, extra).encode()
     if fmt == "json":
-        return (json.dumps(as_dict(form), indent=1) + "\n").encode()
+        data = as_dict(form)
+        if extra is not None:
+            data["shield"] = shield_as_dict(extra)
+        return (json.dumps(data, indent=1) + "\n").encode()
     raise InputError(f"export format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+
+
+def deployed_shield(config: Config) -> Shield | None:
+    """The shield of the controller a config deploys: the experiment's, where
+    `lyapunov.shield.enabled`; None otherwise."""
+    from lqrl.experiment import Experiment
+
+    return Experiment(config).plant.shield
 
 
 def sample_states(count: int, box: Box = DEFAULT_BOX, seed: int = 0) -> np.ndarray:

@@ -142,7 +142,8 @@ def from_dict(data: dict[str, Any]) -> PolicyForm:
     """The form of a JSON export (`as_dict`); anything else is an `InputError`."""
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise InputError(f"not an lqrl policy export (expected format {FORMAT})")
-    fields = {k: v for k, v in data.items() if k != "format"}
+    # A shield exported beside the policy is read by `lqrl.export.shield.shield_from_dict`.
+    fields = {k: v for k, v in data.items() if k not in ("format", "shield")}
     try:
         head = Head(**fields.pop("head"))
         kind = fields.get("kind")
