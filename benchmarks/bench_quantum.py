@@ -16,6 +16,9 @@ Three parts, each printing Markdown:
   in onnxruntime; batch 4096 forward against "main"; parameter-shift against autograd at 2
   and 6 layers; 6 qubits against the best peer; and the rollout's cost per step (the default
   agent's policy, bound, on the paper scenario) against "main".
+- `--lean`: the small-batch closed form (`lqrl.quantum.lean`) against the torch paths it
+  replaces, 1 to 6 qubits, batches 1 to 256, with and without a gradient: where it stops
+  paying (`LEAN_MAX_WORK`).
 - `--fusion`: forward times of every evaluator (gate by gate, fused cold and cached, the closed
   form cached) for 1 to 10 qubits, 1 to 12 layers and batches 1, 64 and 4096, the fit of
   `lqrl.quantum.fusion`'s cost model to them (printed as the COEFFICIENTS to paste there) and
@@ -25,14 +28,15 @@ Every figure is the median over `--rounds` interleaved rounds (each round times 
 turn, so a burst of other load slows one round of every case, not all rounds of one), each
 round's figure the mean over calls filling `--budget` seconds / rounds.
 
-    python benchmarks/bench_quantum.py [--table] [--targets] [--fusion] [--batches 1 64 4096]
-        [--budget 0.6] [--rounds 5] [--ref main] [--out FILE]
+    python benchmarks/bench_quantum.py [--table] [--targets] [--fusion] [--lean]
+        [--batches 1 64 4096] [--budget 0.6] [--rounds 5] [--ref main] [--out FILE]
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import math
 import platform
 import statistics
@@ -334,6 +338,22 @@ def table(args: argparse.Namespace, ref: object) -> str:
 # --- the targets --------------------------------------------------------------------------------
 
 
+def _reference_onnx(ref: str) -> object:
+    """lqrl/export/onnx.py of git revision `ref` as a module (it reads today's forms)."""
+    text = subprocess.run(
+        ["git", "-C", str(ROOT), "show", f"{ref}:lqrl/export/onnx.py"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    path = Path(tempfile.mkdtemp(prefix="lqrl-ref-onnx-")) / "lqrl_ref_onnx.py"
+    path.write_text(text)
+    spec = importlib.util.spec_from_file_location("lqrl_ref_onnx", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def _default_policy() -> tuple[object, object]:
     from lqrl.config import Config
     from lqrl.experiment import Experiment
@@ -408,7 +428,7 @@ def targets(args: argparse.Namespace, ref: object) -> str:
     try:
         import onnxruntime
 
-        from lqrl.export import export
+        from lqrl.export import export, policy_form
 
         options = onnxruntime.SessionOptions()
         options.intra_op_num_threads = options.inter_op_num_threads = 1
@@ -417,6 +437,16 @@ def targets(args: argparse.Namespace, ref: object) -> str:
         )
         state = np.array([[0.5, -0.2, 20.0]])
         cases["onnxruntime policy 1"] = lambda: session.run(None, {"x": state})
+        # The same input and output buffers every call, as an embedded caller keeps them.
+        binding = session.io_binding()
+        binding.bind_cpu_input("x", state)
+        binding.bind_output("u")
+        cases["onnxruntime bound 1"] = lambda: session.run_with_iobinding(binding)
+        old_graph = _reference_onnx(args.ref).to_onnx(policy_form(policy))
+        old_session = onnxruntime.InferenceSession(
+            old_graph, options, providers=["CPUExecutionProvider"]
+        )
+        cases["onnxruntime main 1"] = lambda: old_session.run(None, {"x": state})
     except ImportError:
         pass
     state_t = torch.tensor([[0.5, -0.2, 20.0]])
@@ -442,7 +472,9 @@ def targets(args: argparse.Namespace, ref: object) -> str:
     report(
         f"the default policy u = pi(x) at batch 1 in torch: {t['torch policy 1'] * us:.1f} us"
         + (
-            f"; exported, in onnxruntime: {t['onnxruntime policy 1'] * us:.1f} us (target <= 20 us)"
+            f"; exported, in onnxruntime: {t['onnxruntime policy 1'] * us:.1f} us (target <= 20 us;"
+            f" main's graph {t['onnxruntime main 1'] * us:.1f} us; with bound buffers "
+            f"{t['onnxruntime bound 1'] * us:.1f} us)"
             if "onnxruntime policy 1" in t
             else ""
         )
@@ -690,18 +722,81 @@ def fusion_grid(args: argparse.Namespace) -> str:
     return header + "\n".join(rows) + "\n\n" + summary
 
 
+# --- the lean path's limit ------------------------------------------------------------------------
+
+LEAN_QUBITS = (1, 2, 3, 4, 5, 6)
+LEAN_BATCHES = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+
+
+def lean_grid(args: argparse.Namespace) -> str:
+    """The small-batch closed form (`lqrl.quantum.lean`) against the torch paths it replaces, at
+    2 layers, forward and forward + gradient, for every register and batch: the work
+    batch x 3^n x rows (1 row without a gradient, 1 + 3 L n with) where it stops paying is
+    `LEAN_MAX_WORK`."""
+    from lqrl.quantum import lean
+
+    limit = lean.LEAN_MAX_WORK
+    rows, crossings = [], {False: [], True: []}
+    for n in LEAN_QUBITS:
+        paper = Paper(n, 2)
+        cases: dict[str, Case] = {}
+        for batch in LEAN_BATCHES:
+            vqc = paper.lqrl()
+            forward, gradient = lqrl_case(vqc, paper.inputs(batch))
+            for label, work in (("lean", (10**12, 10**12)), ("torch", (0, 0))):
+
+                def run(fn: Case = forward, work: tuple[int, int] = work) -> None:
+                    lean.LEAN_MAX_WORK = work
+                    fn()
+
+                def grad(fn: Case = gradient, work: tuple[int, int] = work) -> None:
+                    lean.LEAN_MAX_WORK = work
+                    fn()
+
+                cases[f"{label} fwd {batch}"], cases[f"{label} grad {batch}"] = run, grad
+        t = interleaved(cases, args.budget * len(cases) / 8, args.rounds)
+        lean.LEAN_MAX_WORK = limit
+        for gradient in (False, True):
+            kind = "grad" if gradient else "fwd"
+            per_row = 3**n * (1 + 6 * n if gradient else 1)
+            faster = [b for b in LEAN_BATCHES if t[f"lean {kind} {b}"] < t[f"torch {kind} {b}"]]
+            last = max(faster, default=0)
+            crossings[gradient].append(last * per_row)
+            ratios = " / ".join(
+                f"{t[f'torch {kind} {b}'] / t[f'lean {kind} {b}']:.2f}" for b in LEAN_BATCHES
+            )
+            rows.append(
+                f"| {n} | {'fwd+grad' if gradient else 'forward'} | "
+                f"{t[f'lean {kind} 1'] * 1e6:.1f} | {t[f'torch {kind} 1'] * 1e6:.1f} | {ratios} "
+                f"| {last} |"
+            )
+            print(rows[-1], flush=True)
+    header = (
+        "| qubits | call | lean us, batch 1 | torch us, batch 1 | torch / lean at batch "
+        + ", ".join(map(str, LEAN_BATCHES))
+        + " | largest batch lean is faster |\n|---:|---|---:|---:|---|---:|\n"
+    )
+    work = sorted(w for ws in crossings.values() for w in ws if w)
+    summary = (
+        f"Largest work (batch x 3^n x rows) where the lean path was faster: {work}; "
+        f"median {statistics.median(work) if work else 0}; LEAN_MAX_WORK = {limit}.\n"
+    )
+    return header + "\n".join(rows) + "\n\n" + summary
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--table", action="store_true", help="the paper circuit's table")
     parser.add_argument("--targets", action="store_true", help="the engine's targets")
     parser.add_argument("--fusion", action="store_true", help="the fusion rule's grid and fit")
+    parser.add_argument("--lean", action="store_true", help="the small-batch path's limit")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 4096])
     parser.add_argument("--budget", type=float, default=0.6, help="seconds per case")
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds")
     parser.add_argument("--ref", default="main", help="git revision of 'main' (before)")
     parser.add_argument("--out", help="also write the Markdown here")
     args = parser.parse_args()
-    if not (args.table or args.targets or args.fusion):
+    if not (args.table or args.targets or args.fusion or args.lean):
         args.table = args.targets = True
     torch.set_num_threads(1)
     ref = load_reference(args.ref)
@@ -716,6 +811,8 @@ def main() -> None:
         text += targets(args, ref) + "\n"
     if args.fusion:
         text += fusion_grid(args)
+    if args.lean:
+        text += lean_grid(args)
     print("\n" + text)
     if args.out:
         Path(args.out).write_text(text)

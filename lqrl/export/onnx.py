@@ -3,8 +3,8 @@ ONNX engines an embedded target runs.
 
 One input `x` [N, 3] (z, v_r, v_e) and one output `u` [N] (m/s^2), float64 throughout, the
 graph the form of `lqrl.export.form` written in standard operators (opset 17: Div, Tanh,
-MatMul, Add, Cos, Mul, Clip, Squeeze), IR version 8 so that onnxruntime 1.17 and newer load
-it. Needs the `onnx` package (the `export` extra).
+MatMul, Add, Cos, Mul, Clip; ten nodes for the quantum policy), IR version 8 so that
+onnxruntime 1.17 and newer load it. Needs the `onnx` package (the `export` extra).
 """
 
 from __future__ import annotations
@@ -18,6 +18,17 @@ __all__ = ["OPSET", "to_onnx"]
 
 OPSET = 17
 IR_VERSION = 8
+
+
+def _folded(form: QuantumForm) -> np.ndarray:
+    """s A_j, with b added to the constant term's (frequency 0, phase 0): pre = s q + b as one
+    product with the cosines."""
+    amplitudes = form.s * np.asarray(form.amplitudes, dtype=np.float64)
+    constant = [j for j, column in enumerate(np.asarray(form.frequencies).T) if not column.any()]
+    if len(constant) != 1 or form.phases[constant[0]] != 0.0:
+        raise InputError("export: the closed form has no constant term to fold the offset into")
+    amplitudes[constant[0]] += form.b
+    return amplitudes
 
 
 def to_onnx(form: PolicyForm, source: str = "") -> bytes:
@@ -41,20 +52,23 @@ def to_onnx(form: PolicyForm, source: str = "") -> bytes:
         nodes.append(helper.make_node(kind, inputs, [output]))
         return output
 
+    # Few nodes: onnxruntime's cost at batch 1 is per node. The head's scale s and offset b
+    # fold into the amplitudes (b onto the constant term, whose cosine is cos(0) = 1), the
+    # last product is with a vector (no Squeeze), and the head is Tanh, Mul, Add, Clip.
     h = op("Div", ["x", const("input_scale", form.input_scale)], "normalised")
     if isinstance(form, QuantumForm):
         t = op("Tanh", [h], "t")
         angles = op("MatMul", [t, const("frequencies", form.frequencies)], "angles")
         waves = op("Cos", [op("Add", [angles, const("phases", form.phases)], "shifted")], "waves")
-        amplitudes = np.asarray(form.amplitudes)[:, None]
-        q = op("MatMul", [waves, const("amplitudes", amplitudes)], "q")
-        pre = op("Add", [op("Mul", [q, const("s", form.s)], "sq"), const("b", form.b)], "pre")
+        pre = op("MatMul", [waves, const("amplitudes", _folded(form))], "pre")
     else:
         assert isinstance(form, MLPForm)
+        last = len(form.weights) - 1
         for k, (w, c) in enumerate(zip(form.weights, form.biases, strict=True)):
-            product = op("MatMul", [h, const(f"w{k}", np.asarray(w).T)], f"product{k}")
-            h = op("Add", [product, const(f"c{k}", c)], f"affine{k}")
-            if k < len(form.weights) - 1:
+            weight = np.asarray(w)[0] if k == last else np.asarray(w).T
+            product = op("MatMul", [h, const(f"w{k}", weight)], f"product{k}")
+            h = op("Add", [product, const(f"c{k}", c[0] if k == last else c)], f"affine{k}")
+            if k < last:
                 h = op("Tanh", [h], f"hidden{k}")
         pre = h
     head = form.head
@@ -63,9 +77,7 @@ def to_onnx(form: PolicyForm, source: str = "") -> bytes:
     reach = op("Mul", [squashed, const("reach", (1.0 + head.overshoot) * half_span)], "reach_t")
     raw = op("Add", [reach, const("offset", head.u_min + half_span)], "raw")
     limits = [const("u_min", head.u_min), const("u_max", head.u_max)]
-    clipped = op("Clip", [raw, *limits], "clipped")
-    op("Squeeze", [clipped, "axis"], "u")
-    constants.append(numpy_helper.from_array(np.asarray([1], dtype=np.int64), "axis"))
+    op("Clip", [raw, *limits], "u")
     graph = helper.make_graph(
         nodes,
         f"lqrl_{form.kind}_policy",

@@ -26,7 +26,6 @@ from __future__ import annotations
 import math
 import operator
 from dataclasses import dataclass, field
-from functools import lru_cache
 
 import numpy as np
 import torch
@@ -37,23 +36,27 @@ from lqrl.quantum import circuit
 
 __all__ = ["LEAN_MAX_QUBITS", "LEAN_MAX_WORK", "LeanForm", "lean_expval", "max_batch"]
 
-LEAN_MAX_WORK = 4096
-"""The largest batch x 3^n x (1 + P) (entries of the product G b) the lean path takes: measured
-(`python benchmarks/bench_quantum.py --lean`; README, "Circuit benchmark") as where its numpy
-arithmetic starts to cost more than the torch calls it saves, with and without a gradient."""
+LEAN_MAX_WORK = (45, 16384)
+"""The largest batch x 3^n x rows (entries of the product G b: 1 row without a gradient, 1 + P
+with) the lean path takes, (without, with a gradient): where its Python and numpy arithmetic
+stops costing less than the torch calls it saves, measured by `python
+benchmarks/bench_quantum.py --lean` (README, "Circuit benchmark"). Without a gradient the
+torch closed form is five calls, so the lean path pays only at a handful of inputs (it stopped
+paying at 24 to 81 entries for 1 to 4 qubits: the median); with one, the fused path records and
+walks forty, and the lean path paid up to 5376 to 431568 entries (1 to 6 qubits; 29952 and up
+from 2 qubits): the largest power of two below those."""
 
 LEAN_MAX_QUBITS = 6
 """The largest register the lean path takes (3^n basis functions per input)."""
 
 
-@lru_cache(maxsize=256)
 def max_batch(n_qubits: int, n_layers: int, gradient: bool) -> int:
     """The largest batch the lean path takes for a circuit (`LEAN_MAX_WORK`); 0 above
     `LEAN_MAX_QUBITS`."""
     if n_qubits > LEAN_MAX_QUBITS:
         return 0
     rows = 1 + 3 * n_layers * n_qubits if gradient else 1
-    return LEAN_MAX_WORK // (3**n_qubits * rows)
+    return LEAN_MAX_WORK[gradient] // (3**n_qubits * rows)
 
 
 @dataclass(frozen=True)

@@ -188,12 +188,14 @@ def test_any_parameter_update_invalidates_the_cache(name, update):
     model = VQC(generator=torch.Generator().manual_seed(0))
     x = torch.randn(4, 3, generator=torch.Generator().manual_seed(2))
     with torch.no_grad():
-        before = model(x)  # the lean path's form
-        model._infer(x, model.weights, "fused")  # both other caches filled
+        before = model(x)
+        model(x[:1])  # the lean path's form
+        model._infer(x, model.weights, "fused")  # all three caches filled
+    assert model._lean is not None and model._inference is not None
     update(model)
     with torch.no_grad():
-        lean_after = model(x)
-    torch.testing.assert_close(lean_after.double(), _reference(model, x), rtol=0, atol=2e-6)
+        lean_after = model(x[:1])
+    torch.testing.assert_close(lean_after.double(), _reference(model, x[:1]), rtol=0, atol=2e-6)
     for path in ("closed", "fused"):
         with torch.no_grad():
             after = model._infer(x, model.weights, path)
