@@ -603,7 +603,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
             z = np.linspace(max(box.z[0], -3 * reach), min(box.z[1], 3 * reach), 241)
             v_r = np.linspace(max(box.v_r[0], -6 * reach), min(box.v_r[1], 6 * reach), 161)
             speeds = np.linspace(*box.v_e, 3).tolist()
-            condition = experiment.condition(args.a_l_max, "continuous")
+            condition = experiment.certificate_condition(args.a_l_max, "continuous")
             panels = [
                 (
                     row.label,

@@ -12,6 +12,7 @@ profile is refused before anything runs.
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Sequence
 from dataclasses import replace
 from functools import cached_property
@@ -52,12 +53,27 @@ from lqrl.envs.gym_env import ACCEnv
 from lqrl.envs.vector_env import ACCVectorEnv
 from lqrl.envs.vehicle import Actuator, EgoModel, Ranges, Sensors
 from lqrl.errors import InputError
-from lqrl.lyapunov import Candidate, CertifiedCandidate, Judges, PaperCandidate
+from lqrl.lyapunov import (
+    AugmentedCandidate,
+    Candidate,
+    CertifiedCandidate,
+    Judges,
+    PaperCandidate,
+)
 from lqrl.policies import LearnedPolicy, MLPPolicy, QuantumPolicy
 from lqrl.quantum import DiffMethod, NoiseModel
 from lqrl.quantum.shots import Shots
 from lqrl.shield import Barrier, Shield
-from lqrl.verify import CONDITIONS, DEFAULT_BOX, Box, Certificate, ClosedLoop, Condition, certify
+from lqrl.verify import (
+    CONDITIONS,
+    DEFAULT_BOX,
+    AugmentedCondition,
+    Box,
+    Certificate,
+    ClosedLoop,
+    Condition,
+    certify,
+)
 from lqrl.verify.region import DEFAULT_DEPTH, MAX_CELLS
 
 __all__ = ["CLASSICAL", "Experiment", "make_env", "make_vector_env"]
@@ -330,14 +346,73 @@ class Experiment:
             controller, plant.u_min, plant.u_max, self.shield if shield else None
         )
 
+    @cached_property
+    def augmented_candidate(self) -> AugmentedCandidate:
+        """The certified candidate on the actuator's augmented state (lag and delay as states,
+        `lqrl.lyapunov.AugmentedCandidate`) for the nominal actuator, the reward's weights and
+        `lyapunov.c`."""
+        cfg = self.config
+        return AugmentedCandidate.for_actuator(
+            self.dynamics,
+            cfg.plant.dt,
+            self.actuator,
+            cfg.reward.w_z,
+            cfg.reward.w_a,
+            cfg.lyapunov.c,
+            (cfg.plant.u_min, cfg.plant.u_max),
+        )
+
+    @cached_property
+    def certified_reference(self) -> MemorylessController:
+        """The linear law the certificate's candidate is built for, the row a certificate is
+        judged against: the LQR on the ideal plant; on a plant with an actuator model, the
+        static law on (z, v_r) of `augmented_candidate` (the augmented LQR feeds back the
+        actuator's state, which a memoryless policy does not see)."""
+        if self.actuator.ideal:
+            controller = self.controller("lqr")
+            assert isinstance(controller, MemorylessController)
+            return controller
+        k = self.augmented_candidate.gain
+        return LinearController(float(k[0]), float(k[1]))
+
     def condition(
         self, a_max: float = 0.0, kind: Literal["continuous", "discrete"] = "continuous"
     ) -> Condition:
-        """The certified candidate's decrease condition for |a_l| <= a_max [m/s^2]:
-        "continuous" (the penalty's) or "discrete" (the Euler plant's one-step decrease)."""
+        """The certified candidate's decrease condition on (z, v_r) for |a_l| <= a_max [m/s^2]:
+        "continuous" (the penalty's) or "discrete" (the Euler plant's one-step decrease). On
+        the ideal plant it is the certificate's; on one with an actuator model it is the
+        training's region term, and the certificate's is `certificate_condition`."""
         candidate = self.judges.certified
         assert isinstance(candidate, CertifiedCandidate)
         return Condition.of(candidate, a_max, kind, self.config.plant.dt)
+
+    def certificate_condition(
+        self, a_max: float = 0.0, kind: Literal["continuous", "discrete"] = "continuous"
+    ) -> Condition | AugmentedCondition:
+        """The condition `certify` proves for |a_l| <= a_max [m/s^2]: `condition` on the ideal
+        plant; on a plant with an actuator model, the augmented candidate's on the augmented
+        state (`lqrl.verify.augmented`)."""
+        if self.actuator.ideal:
+            return self.condition(a_max, kind)
+        return AugmentedCondition.of(self.augmented_candidate, a_max, kind)
+
+    def lead_acceleration_bound(self) -> float:
+        """The largest |a_l| [m/s^2] the evaluation episodes' leads reach, rounded up to
+        0.1 m/s^2: the effective a_l (a lead that would reverse stops), a recording's from its
+        speeds; a cut-in's change of lead is not an acceleration. 1.3 for `paper` (1.263)."""
+        dt = self.config.plant.dt
+        x0, lead = self.evaluation.draw(dtype=torch.float64)
+        if lead.v_l is not None:
+            a_l = (lead.v_l[1:] - lead.v_l[:-1]) / dt
+        else:
+            v_l, steps = self.dynamics.lead_speed(x0), []
+            for asked in lead.a_l.to(torch.float64).unbind(0):
+                effective, v_l = self.dynamics.next_lead(v_l, asked, dt)
+                steps.append(effective)
+            a_l = torch.stack(steps)
+        valid = lead.valid.to(torch.bool)
+        reach = float(a_l[valid].abs().max()) if bool(valid.any()) else 0.0
+        return math.ceil(reach * 10.0 - 1e-9) / 10.0
 
     def certify(
         self,
@@ -354,18 +429,19 @@ class Experiment:
         """The largest verified sublevel sets of the certified candidate (with this config's
         constants) under `controller`'s closed loop (`closed_loop`), for |a_l| <= a_max
         [m/s^2] and every v_e in `box`: one for the continuous-time condition the penalty
-        uses ("continuous"), one for the Euler plant's one-step decrease ("discrete"), or
-        those of `kinds`. `lqrl.verify` for the method. On a plant with an actuator lag or
-        delay the condition on (z, v_r, v_e) is not the plant's: refused."""
-        if not self.actuator.ideal:
+        uses ("continuous"), one for the plant's one-step decrease ("discrete"), or those of
+        `kinds`. `lqrl.verify` for the method. On a plant with an actuator lag or delay, the
+        candidate and the conditions are on the augmented state (`condition`), for the
+        nominal actuator and exact sensors, without a shield (refused)."""
+        if shield and not self.actuator.ideal:
             raise InputError(
-                "verify: the certificate on (z, v_r, v_e) is for the ideal actuator, and this "
-                f"plant's lags by {self.actuator.tau:g} s and {self.actuator.delay:g} s of delay; "
-                "verify on the ideal plant (--config configs/ideal.json)"
+                "verify --shield: on a plant with an actuator model the certificate is of the "
+                "unshielded loop (the shield for it is the robust one, which keeps a memory of "
+                "its commands); verify without --shield"
             )
         loop = self.closed_loop(controller, shield)
         return {
-            kind: certify(loop, self.condition(a_max, kind), box, core, depth, max_cells)
+            kind: certify(loop, self.certificate_condition(a_max, kind), box, core, depth, max_cells)
             for kind in kinds
         }
 
@@ -373,10 +449,10 @@ class Experiment:
         self, controller: Controller, top: float = 3.0, steps: int = 4
     ) -> float | None:
         """The largest |a_l| bound A [m/s^2] (to `top` / 2^steps) for which `controller` has a
-        verified set under both conditions (`certify`), by bisection over [0, top]; None
-        where it has none even at 0, or on a plant with an actuator model (whose certificate
-        is the augmented one) or a controller with memory."""
-        if not self.actuator.ideal or not isinstance(controller, MemorylessController):
+        verified set under both conditions (`certify`; on a plant with an actuator model, the
+        augmented certificate), by bisection over [0, top]; None where it has none even at 0
+        or for a controller with memory."""
+        if not isinstance(controller, MemorylessController):
             return None
 
         def holds(a_max: float) -> bool:

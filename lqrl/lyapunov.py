@@ -16,26 +16,43 @@ affine in u, which is what makes the shield a closed form. Two candidates share 
   condition V_dot + c V <= sigma a_l^2 that the LQR closed loop provably satisfies (derivation in
   its docstring).
 
+On a plant whose actuator lags or delays the command (`lqrl.envs.vehicle`), (z, v_r) is not the
+plant's state: `AugmentedCandidate` is V = xi^T P xi on the augmented state xi = (z, v_r, a,
+u_{k-1}, ..., u_{k-L}) of `lqrl.control.lqr.vehicle_matrices`, certified in the same ISS form for
+the best linear law on what a policy sees; `lqrl.verify` proves where it decreases. It is not a
+`Candidate` (its V is not a function of x = (z, v_r, v_e)).
+
 The candidates are torch, batched, any dtype and device, differentiable in x and u; the certified
 one's 2x2 linear algebra is scipy's, in float64.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 import torch
 from torch import Tensor
 
-from lqrl.control.lqr import LQR
+from lqrl.control.lqr import LQR, VehicleLQR, vehicle_matrices
 from lqrl.envs.dynamics import Components, ErrorDynamics, dot
+from lqrl.envs.vehicle import Actuator
 from lqrl.errors import InputError
 
-__all__ = ["Candidate", "CertifiedCandidate", "Judges", "PaperCandidate", "stability_penalty"]
+__all__ = [
+    "AugmentedCandidate",
+    "Candidate",
+    "CertifiedCandidate",
+    "Judges",
+    "PaperCandidate",
+    "stability_penalty",
+    "static_gain",
+]
 
 
 ROUND_OFF = 1e-9
@@ -206,6 +223,165 @@ class CertifiedCandidate(Candidate):
 
     def budget(self, a_l: Tensor) -> Tensor:
         return self.sigma * a_l**2
+
+
+def static_gain(
+    a: np.ndarray, b: np.ndarray, e: np.ndarray, q: np.ndarray, r: float, starts: list[np.ndarray]
+) -> np.ndarray:
+    """The static law u = k_z z + k_vr v_r [1/s^2, 1/s] on the first two states of the discrete
+    model xi' = A xi + B u + E a_l that minimises the stationary mean of the stage cost
+    xi^T Q xi + r u^2 when a_l is unit white noise: J(K) = trace(P_K E E^T), with
+    P_K = A_K^T P_K A_K + Q + r K^T K and A_K = A + B K (the H2-optimal static output feedback;
+    for a full-state model it is the LQR's gain). Nelder-Mead over (k_z, k_vr) from the best
+    stabilising gain of `starts` ([2] each); returns K [1, n]. No stabilising start is an
+    `InputError`."""
+    n = a.shape[0]
+    noise = e @ e.T
+
+    def gain(k: np.ndarray) -> np.ndarray:
+        full = np.zeros((1, n))
+        full[0, :2] = k
+        return full
+
+    def cost(k: np.ndarray) -> float:
+        full = gain(k)
+        closed = a + b @ full
+        if np.abs(np.linalg.eigvals(closed)).max() >= 1.0:
+            return math.inf
+        p = scipy.linalg.solve_discrete_lyapunov(closed.T, q + r * full.T @ full)
+        return float(np.trace(p @ noise))
+
+    costs = [cost(k) for k in starts]
+    if not np.isfinite(min(costs)):
+        raise InputError(
+            "verify: no static law on (z, v_r) from the LQR's gains stabilises this plant's "
+            "actuator (plant.actuator); its certificate needs one"
+        )
+    start = starts[int(np.argmin(costs))]
+    found = scipy.optimize.minimize(
+        cost,
+        start,
+        method="Nelder-Mead",
+        options={"xatol": 1e-10, "fatol": 1e-14, "maxiter": 4000},
+    )
+    return gain(found.x if found.fun <= min(costs) else start)
+
+
+@dataclass(frozen=True)
+class AugmentedCandidate:
+    """V = xi^T P xi on the augmented state xi = (z, v_r, a, u_{k-1}, ..., u_{k-L}) [m, m/s,
+    m/s^2, ...] of a plant whose actuator lags (tau) and delays (L queued commands) the
+    command, certified in ISS form for a memoryless reference law.
+
+    Model. The plant's one step is exact and linear on xi (`lqrl.control.lqr.vehicle_matrices`:
+    the lag's exact zero-order hold, the delay as the queue of past commands, the gap's Euler
+    step), xi' = A_d xi + B_d u + E_d a_l, while the actuator's target stays inside its reach.
+    Its rate over a step, xi_dot = (xi' - xi) / dt = A xi + B u + E a_l with
+    A = (A_d - I) / dt, B = B_d / dt, E = E_d / dt (`matrices`), is the model of both
+    conditions (`lqrl.verify.augmented`): on the ideal actuator it is eq. 2-3 itself, as the
+    Euler plant's step is. (The lag's and kinematics' own derivative with the queue held cannot
+    serve: the queue does not move within a step, so V could not fall at a state where only the
+    queue is non-zero.)
+
+    Reference law. A policy sees (z, v_r, v_e), not the actuator's state, and a V built for the
+    LQR of the augmented model (`VehicleLQR`, which feeds back a and the queue) asks for that
+    feedback: along every linear law on (z, v_r) tried its V grows near the equilibrium. The
+    reference is therefore the best law on what a policy sees, u = K xi with K = (k_z, k_vr,
+    0, ..., 0), `static_gain` for the reward's stage cost w_z z^2 + w_a u^2 (the H2-optimal
+    static output feedback, from the augmented LQR's (z, v_r) gains or the ideal LQR's).
+
+    Candidate. A_cl = A + B K is Hurwitz (A_d + B_d K is Schur), and P solves
+    A_cl^T P + P A_cl = -Q_L with Q_L = diag(w_z, 0, w_a, ..., w_a) + w_a K^T K: the stage
+    cost, the actuator's acceleration and queued commands charged as commands are (on
+    (z, v_r) it is `CertifiedCandidate`'s Q + K^T R K). Along u = K xi, Young's inequality
+    gives, as for `CertifiedCandidate`,
+
+        V_dot + c V <= sigma a_l^2,   sigma = w^T (Q_L - c P)^-1 w,   w = P E,
+
+    at every state, for c below the smallest eigenvalue of P^-1 Q_L. Units: V [m^2 * P's
+    scale], sigma [s^2 * same].
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    e: np.ndarray
+    p: np.ndarray
+    sigma: float
+    gain: np.ndarray
+    c: float
+    dt: float
+    actuator: Actuator
+
+    @classmethod
+    def for_actuator(
+        cls,
+        dynamics: ErrorDynamics,
+        dt: float,
+        actuator: Actuator,
+        w_z: float,
+        w_a: float,
+        c: float,
+        u_limits: tuple[float, float],
+    ) -> AugmentedCandidate:
+        """The candidate of the plant with `actuator` at step dt [s], the reward's weights and
+        decay rate c [1/s]. Refused (`InputError`): drive and brake gains that differ (the step
+        is then not linear), a reach the gained limits `u_limits` [m/s^2] leave, a c the
+        reference loop cannot certify."""
+        if actuator.drive_gain != actuator.brake_gain:
+            raise InputError(
+                "verify: the certificate needs plant.actuator.drive_gain = brake_gain (the "
+                f"step is linear only then), got {actuator.drive_gain} and {actuator.brake_gain}"
+            )
+        gain = actuator.drive_gain
+        lo, hi = sorted((gain * u_limits[0], gain * u_limits[1]))
+        if lo < actuator.a_min or hi > actuator.a_max:
+            raise InputError(
+                f"verify: the gained limits [{lo:g}, {hi:g}] m/s^2 leave the actuator's reach "
+                f"plant.actuator.a_min, a_max = [{actuator.a_min:g}, {actuator.a_max:g}]; the "
+                "certificate's model is linear only inside it"
+            )
+        a_d, b_d, e_d = vehicle_matrices(dynamics, dt, actuator)
+        n = a_d.shape[0]
+        q = np.zeros((n, n))
+        q[0, 0] = w_z
+        starts = [VehicleLQR.design(dynamics, dt, w_z, w_a, actuator).gain[0, :2]]
+        ideal = LQR.design(dynamics, dt, w_z, w_a)
+        starts.append(np.array([ideal.k_z, ideal.k_vr]))
+        k = static_gain(a_d, b_d, e_d, q, w_a, starts)
+        closed = a_d + b_d @ k
+        q_l = q + w_a * k.T @ k
+        q_l[2:, 2:] += w_a * np.eye(n - 2)
+        p = scipy.linalg.solve_discrete_lyapunov(closed.T, dt * q_l)
+        p = 0.5 * (p + p.T)
+        c_max = float(np.min(np.linalg.eigvals(np.linalg.solve(p, q_l)).real))
+        if c >= c_max:
+            raise InputError(
+                f"lyapunov.c = {c} is too fast for the actuator's certified candidate: must be "
+                f"< {c_max:.4g} 1/s (the reference loop's decay rate measured by V = xi^T P xi)"
+            )
+        w = closed.T @ p @ e_d / dt
+        sigma = float((w.T @ np.linalg.solve(q_l - c * p, w))[0, 0] + (e_d.T @ p @ e_d)[0, 0] / dt)
+        return cls(
+            a=(a_d - np.eye(n)) / dt,
+            b=b_d / dt,
+            e=e_d / dt,
+            p=p,
+            sigma=sigma,
+            gain=k[0],
+            c=c,
+            dt=dt,
+            actuator=actuator,
+        )
+
+    @property
+    def queue(self) -> int:
+        """L, the past commands in xi."""
+        return self.p.shape[0] - 3
+
+    def value(self, xi: Tensor) -> Tensor:
+        """V(xi) [N] at augmented states xi [N, n], in xi's dtype."""
+        p = torch.as_tensor(self.p, dtype=xi.dtype, device=xi.device)
+        return torch.einsum("ni,ij,nj->n", xi, p, xi)
 
 
 class Judges:

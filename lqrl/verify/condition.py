@@ -34,8 +34,9 @@ since W'' <= 1 / (2 k) (for k <= 0, W is A_max |q| - k A_max^2 and Lipschitz wit
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -43,7 +44,7 @@ from torch import Tensor
 
 from lqrl.lyapunov import CertifiedCandidate
 
-__all__ = ["CONDITIONS", "DEFAULT_CORE", "ROUND_OFF", "Condition"]
+__all__ = ["CONDITIONS", "DEFAULT_CORE", "ROUND_OFF", "Condition", "Witness"]
 
 CONDITIONS: tuple[Literal["continuous", "discrete"], ...] = ("continuous", "discrete")
 """The two conditions, in report order."""
@@ -57,6 +58,17 @@ the default candidate."""
 ROUND_OFF = 1e-9
 """Relative slack on the verdicts, for float64 round-off: a box is verified when its bound is
 below -ROUND_OFF times the terms' size, and a state is a counterexample when F exceeds it."""
+
+
+class Witness(NamedTuple):
+    """What a search at cells' centres found, tensors [N]: whether a state fails the condition
+    there (`bad`: F above its round-off allowance, V at least the core), its level `v` and `f`
+    = F, and the state [N, d] ((z, v_r, v_e), then the actuator's state where it has one)."""
+
+    bad: Tensor
+    v: Tensor
+    f: Tensor
+    state: Tensor
 
 
 @dataclass(frozen=True)
@@ -160,6 +172,48 @@ class Condition:
             best = bound if best is None else torch.maximum(best, bound)
         assert best is not None
         return best
+
+    def bound(
+        self, lo: Tensor, hi: Tensor, u_lo: Tensor, u_hi: Tensor, core: float, rho: float
+    ) -> Tensor:
+        """`upper` over boxes of errors lo, hi [N, 2] (the set's levels do not enter it)."""
+        return self.upper(lo, hi, u_lo, u_hi)
+
+    def witness(self, mid: Tensor, u: Tensor, core: float, rho: float) -> Witness:
+        """F and V at the cells' centres mid [N, 3] under their controls u [N]."""
+        f_mid = self.value(mid[:, :2], u)
+        v_mid = self.level(mid[:, :2], mid[:, :2])[0]
+        bad = (f_mid > ROUND_OFF * self.size(mid[:, :2], u)) & (v_mid >= core)
+        return Witness(bad, v_mid, f_mid, mid)
+
+    def proved_level(
+        self,
+        lo: Tensor,
+        hi: Tensor,
+        u_lo: Tensor,
+        u_hi: Tensor,
+        v_min: Tensor,
+        core: float,
+        rho: float,
+    ) -> Tensor:
+        """The level [N] below which unresolved cells (boxes of errors lo, hi [N, 2], least V
+        `v_min`) hold nothing unproved: their least V (at least the core)."""
+        return torch.clamp(v_min, min=core)
+
+    @property
+    def splitting(self) -> Condition:
+        """The form `region`'s splitting rule reads: this one."""
+        return self
+
+    def extent(self, rho: float) -> tuple[float, float]:
+        """The set's half-widths in z and v_r at level rho [m, m/s]."""
+        inverse = torch.linalg.inv(torch.as_tensor(self.p, dtype=F64))
+        return math.sqrt(rho * float(inverse[0, 0])), math.sqrt(rho * float(inverse[1, 1]))
+
+    def area(self, rho: float, core: float) -> float:
+        """The area of {core <= V < rho} [m^2/s]."""
+        det = float(torch.linalg.det(torch.as_tensor(self.p, dtype=F64)))
+        return math.pi * max(rho - core, 0.0) / math.sqrt(det)
 
     def sample(
         self,

@@ -15,12 +15,18 @@ The refinement partitions the box into cells. Each cell is
   `Condition.upper`) is <= 0: every state in it meets the condition;
 - a counterexample, when F at the cell's centre is > 0: rho can be at most V there;
 - split in two along the dimension that contributes most to the bound, otherwise; or, once it
-  has been split `depth` times, unresolved: rho can be at most the cell's least V.
+  has been split `depth` times, unresolved: rho can be at most the level up to which the cell
+  is proved (`proved_level`: the cell's least V on (z, v_r); on the augmented state, where a
+  cell spans every actuator state, the largest level its bound proves).
 
 Only cells that reach below the current rho matter, so rho starts at the largest level inside
 the box and falls as counterexamples and unresolved cells appear; cells entirely above it are
 dropped. The result is sound up to float64 round-off (`condition.ROUND_OFF`, `MARGIN`): rho is
 a level below which nothing was left unproved, not an estimate from samples.
+
+On a plant with an actuator model the condition is `lqrl.verify.augmented.AugmentedCondition`:
+the cells stay boxes of (z, v_r, v_e), each standing for every actuator state (a, queued
+commands) over it, which the condition bounds in closed form; V is the augmented candidate's.
 """
 
 from __future__ import annotations
@@ -34,7 +40,8 @@ import torch
 from torch import Tensor
 
 from lqrl.errors import InputError
-from lqrl.verify.condition import ROUND_OFF, Condition
+from lqrl.verify.augmented import AugmentedCondition
+from lqrl.verify.condition import Condition
 from lqrl.verify.enclosure import ClosedLoop
 
 __all__ = ["DEFAULT_BOX", "Box", "Certificate", "Counterexample", "certify"]
@@ -99,7 +106,8 @@ DEFAULT_BOX = Box()
 
 @dataclass(frozen=True)
 class Counterexample:
-    """A state where the condition fails: F > 0 at u, with its level V."""
+    """A state where the condition fails: F > 0 at u, with its level V; on a plant with an
+    actuator model, `actuator` is the state's (a, u_{k-1}, ..., u_{k-L}) [m/s^2]."""
 
     z: float
     v_r: float
@@ -107,6 +115,13 @@ class Counterexample:
     u: float
     F: float
     V: float
+    actuator: tuple[float, ...] = ()
+
+    def as_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        if not self.actuator:
+            del out["actuator"]
+        return out
 
 
 @dataclass(frozen=True)
@@ -119,7 +134,10 @@ class Certificate:
     `extent_z`, `extent_v_r` the set's half-widths [m, m/s]; `share` its share of the box's
     volume; `counterexamples` the failing states found nearest the equilibrium (lowest V);
     `cells` the cells examined, `verified` those proved, `unresolved` those left at the finest
-    resolution; `wall_s` [s].
+    resolution; `wall_s` [s]. On a plant with an actuator model (`lqrl.verify.augmented`) V is
+    the augmented candidate's, the extents are those of the set's projection onto (z, v_r),
+    `share` is that projection's, and `extent_actuator` gives the half-widths in
+    (a, u_{k-1}, ..., u_{k-L}) [m/s^2] (empty on the ideal plant).
     """
 
     condition: str
@@ -138,10 +156,13 @@ class Certificate:
     depth: int
     wall_s: float
     counterexamples: tuple[Counterexample, ...] = field(default=())
+    extent_actuator: tuple[float, ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
         out = asdict(self)
-        out["counterexamples"] = [asdict(c) for c in self.counterexamples]
+        out["counterexamples"] = [c.as_dict() for c in self.counterexamples]
+        if not self.extent_actuator:
+            del out["extent_actuator"]
         return out
 
 
@@ -157,12 +178,7 @@ that thin proves nothing worth the refinement it takes to pin rho down (claiming
 always sound)."""
 
 
-def _level_extent(condition: Condition, rho: float) -> tuple[float, float]:
-    inverse = torch.linalg.inv(torch.as_tensor(condition.p, dtype=F64))
-    return math.sqrt(rho * float(inverse[0, 0])), math.sqrt(rho * float(inverse[1, 1]))
-
-
-def _largest_level(condition: Condition, box: Box) -> float:
+def _largest_level(condition: Condition | AugmentedCondition, box: Box) -> float:
     """The least V on the boundary of the box's (z, v_r) rectangle."""
     (z_lo, z_hi), (v_lo, v_hi) = box.z, box.v_r
     lo = torch.tensor([[z_lo, v_lo], [z_hi, v_lo], [z_lo, v_lo], [z_lo, v_hi]], dtype=F64)
@@ -172,7 +188,7 @@ def _largest_level(condition: Condition, box: Box) -> float:
 
 def certify(
     loop: ClosedLoop,
-    condition: Condition,
+    condition: Condition | AugmentedCondition,
     box: Box = DEFAULT_BOX,
     core: float | None = None,
     depth: int = DEFAULT_DEPTH,
@@ -183,23 +199,29 @@ def certify(
 
     Args:
         loop: the closed loop's control, exact at a state and enclosed over a box.
-        condition: the decrease condition, with its disturbance bound.
+        condition: the decrease condition, with its disturbance bound: on (z, v_r)
+            (`Condition`), or on the actuator's augmented state (`AugmentedCondition`, whose
+            cells are cylinders over every actuator state).
         box: the states considered; v_e spans its range in every cell.
         core: rho_core, the excluded level around the equilibrium (> 0); None:
-            `Condition.default_core`.
+            `Condition.default_core` (where that does not fit the box, nothing is proved:
+            the certificate is empty, limited by the box).
         depth: splits of a starting cell before it counts as unresolved.
         max_cells: cells examined in all before the rest count as unresolved.
         keep: counterexamples to report.
     """
     start = time.perf_counter()
+    given = core is not None
     core = condition.default_core if core is None else core
     rho_box = _largest_level(condition, box)
+    if not given and core >= rho_box:
+        return _certificate(condition, box, core, core, rho_box, "box", 0, 0, 0, depth, start, [])
     if not 0 < core < rho_box:
         raise InputError(
             f"--core {core:g}: must lie in (0, {rho_box:.4g}), the largest level inside the box"
         )
     rho, limited = rho_box, "box"
-    ext_z, ext_v = _level_extent(condition, rho_box)
+    ext_z, ext_v = condition.extent(rho_box)[:2]
     box_lo, box_hi = box.bounds()
     edges = [
         torch.linspace(max(-ext_z, box.z[0]), min(ext_z, box.z[1]), 5, dtype=F64),
@@ -227,41 +249,79 @@ def certify(
             break
         cells += lo.shape[0]
         u_lo, u_hi = loop(lo, hi)
-        proved = condition.upper(lo[:, :2], hi[:, :2], u_lo, u_hi) <= 0
+        proved = condition.bound(lo[:, :2], hi[:, :2], u_lo, u_hi, core, rho) <= 0
         verified += int(proved.sum())
         rest = ~proved
         lo, hi, levels, v_min = lo[rest], hi[rest], levels[rest], v_min[rest]
+        u_lo, u_hi = u_lo[rest], u_hi[rest]
         if not lo.shape[0]:
             break
         mid = 0.5 * (lo + hi)
         u_mid = loop.point(mid)
-        f_mid = condition.value(mid[:, :2], u_mid)
-        v_mid = condition.level(mid[:, :2], mid[:, :2])[0]
-        bad = (f_mid > ROUND_OFF * condition.size(mid[:, :2], u_mid)) & (v_mid >= core)
+        witness = condition.witness(mid, u_mid, core, rho)
+        bad = witness.bad
         if bad.any():
             for i in bad.nonzero()[:, 0].tolist():
-                z, v_r, v_e = mid[i].tolist()
+                z, v_r, v_e, *actuator = witness.state[i].tolist()
                 found.append(
-                    Counterexample(z, v_r, v_e, float(u_mid[i]), float(f_mid[i]), float(v_mid[i]))
+                    Counterexample(
+                        z,
+                        v_r,
+                        v_e,
+                        float(u_mid[i]),
+                        float(witness.f[i]),
+                        float(witness.v[i]),
+                        tuple(actuator),
+                    )
                 )
-            lowest = float(v_mid[bad].min())
+            lowest = float(witness.v[bad].min())
             if lowest < rho:
                 rho, limited = lowest, "counterexample"
         final = (levels >= depth) & ~bad
         if final.any():
             unresolved += int(final.sum())
-            floor = float(torch.clamp(v_min[final], min=core).min())
+            sub = (lo[final, :2], hi[final, :2], u_lo[final], u_hi[final])
+            floor = float(condition.proved_level(*sub, v_min[final], core, rho).min())
             if floor < rho:
                 rho, limited = floor, "resolution"
         go = levels < depth
-        lo, hi, levels = _split(loop, condition, lo[go], hi[go], levels[go], widths)
+        lo, hi, levels = _split(loop, condition.splitting, lo[go], hi[go], levels[go], widths)
     if rho < (1.0 + THIN) * core:
         rho = core
     found.sort(key=lambda c: c.V)
-    ext_z, ext_v = _level_extent(condition, rho)
-    det = float(torch.linalg.det(torch.as_tensor(condition.p, dtype=F64)))
-    area = math.pi * max(rho - core, 0.0) / math.sqrt(det)
-    share = area / float(widths[0] * widths[1])
+    return _certificate(
+        condition,
+        box,
+        core,
+        rho,
+        rho_box,
+        limited,
+        cells,
+        verified,
+        unresolved,
+        depth,
+        start,
+        found[:keep],
+    )
+
+
+def _certificate(
+    condition: Condition | AugmentedCondition,
+    box: Box,
+    core: float,
+    rho: float,
+    rho_box: float,
+    limited: str,
+    cells: int,
+    verified: int,
+    unresolved: int,
+    depth: int,
+    start: float,
+    found: list[Counterexample],
+) -> Certificate:
+    extent = condition.extent(rho)
+    (z_lo, z_hi), (v_lo, v_hi) = box.z, box.v_r
+    share = condition.area(rho, core) / float((z_hi - z_lo) * (v_hi - v_lo))
     return Certificate(
         condition=condition.kind,
         a_max=condition.a_max,
@@ -270,15 +330,16 @@ def certify(
         rho=rho,
         rho_box=rho_box,
         limited_by=limited,
-        extent_z=ext_z,
-        extent_v_r=ext_v,
+        extent_z=extent[0],
+        extent_v_r=extent[1],
         share=share,
         cells=cells,
         verified=verified,
         unresolved=unresolved,
         depth=depth,
         wall_s=time.perf_counter() - start,
-        counterexamples=tuple(found[:keep]),
+        counterexamples=tuple(found),
+        extent_actuator=tuple(extent[2:]),
     )
 
 
