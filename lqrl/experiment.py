@@ -441,7 +441,9 @@ class Experiment:
             )
         loop = self.closed_loop(controller, shield)
         return {
-            kind: certify(loop, self.certificate_condition(a_max, kind), box, core, depth, max_cells)
+            kind: certify(
+                loop, self.certificate_condition(a_max, kind), box, core, depth, max_cells
+            )
             for kind in kinds
         }
 
