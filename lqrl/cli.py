@@ -575,13 +575,24 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         contenders.append((args.controller, experiment.controller(args.controller)))
     if args.controller != "lqr":
         contenders.append(("LQR", experiment.controller("lqr")))
-    settings = dict(shield=args.shield, a_max=args.a_l_max, box=box, core=args.core, depth=depth)
+    if args.a_l_max is None:
+        a_l_max = experiment.lead_acceleration_bound()
+        source = (
+            f"the largest |a_l| the evaluation episodes' leads reach "
+            f"(scenario {cfg.scenario.name}), rounded up to 0.1"
+        )
+    else:
+        a_l_max, source = args.a_l_max, "--a-l-max"
+    print(f"verify: |a_l| <= {a_l_max:g} m/s^2 ({source})", file=sys.stderr)
+    settings = dict(shield=args.shield, a_max=a_l_max, box=box, core=args.core, depth=depth)
     rows = [
         Verified(label, experiment.certify(controller, **settings))
         for label, controller in contenders
     ]
     report = {
         "box": box.text(),
+        "a_l_max": {"value": a_l_max, "source": source},
+        "plant": "ideal" if experiment.actuator.ideal else "augmented",
         "shield": args.shield,
         "rows": [
             {"controller": row.label, **{k: c.as_dict() for k, c in row.certificates.items()}}
@@ -603,7 +614,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
             z = np.linspace(max(box.z[0], -3 * reach), min(box.z[1], 3 * reach), 241)
             v_r = np.linspace(max(box.v_r[0], -6 * reach), min(box.v_r[1], 6 * reach), 161)
             speeds = np.linspace(*box.v_e, 3).tolist()
-            condition = experiment.certificate_condition(args.a_l_max, "continuous")
+            condition = experiment.certificate_condition(a_l_max, "continuous")
             panels = [
                 (
                     row.label,
@@ -1106,9 +1117,10 @@ def build_parser() -> argparse.ArgumentParser:
     ver.add_argument(
         "--a-l-max",
         type=_bounded(float, 0),
-        default=0.0,
+        default=None,
         metavar="A",
-        help="the lead's acceleration bound |a_l| <= A [m/s^2] (default 0)",
+        help="the lead's acceleration bound |a_l| <= A [m/s^2] (default: the largest the "
+        "evaluation episodes' leads reach, rounded up to 0.1; 1.3 for the paper's lead)",
     )
     ver.add_argument(
         "--box",

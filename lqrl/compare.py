@@ -332,16 +332,19 @@ def _verified(
     condition at a_l = 0 on the default box, with the shield where the row has it), 0.0 where
     nothing outside the core is verified; None for a controller with memory (PID), for a
     circuit run under noise or shots (the certificate is of the exact circuit's expectation),
-    on a plant with an actuator model and behind the robust shield (neither is a closed loop
-    of (z, v_r, v_e) alone)."""
+    and behind the robust shield (not a closed loop of (z, v_r, v_e) alone). On a plant with
+    an actuator model the certificate is the augmented one, which the augmented model's LQR
+    (memory: the actuator's state) has too."""
     out: dict[tuple[str, bool], float | None] = {}
     for contender in contenders:
         controller = experiment.executed(contender.controller)
         vqc = getattr(controller, "vqc", None)
         device_like = vqc is not None and (vqc.noise is not None or vqc.sampled)
         for on in settings:
-            uncovered = not experiment.actuator.ideal or (on and experiment.shield.robust)
-            if device_like or uncovered or not isinstance(controller, MemorylessController):
+            uncovered = on and (experiment.shield.robust or not experiment.actuator.ideal)
+            vehicle = isinstance(controller, VehicleLQRController)
+            memoryless = isinstance(controller, MemorylessController)
+            if device_like or uncovered or not (memoryless or vehicle):
                 out[contender.label, on] = None
                 continue
             cert = experiment.certify(controller, shield=on, kinds=("continuous",))

@@ -18,6 +18,7 @@ from dataclasses import replace
 from functools import cached_property
 from typing import Literal
 
+import numpy as np
 import torch
 
 from lqrl.config import (
@@ -439,10 +440,46 @@ class Experiment:
                 "unshielded loop (the shield for it is the robust one, which keeps a memory of "
                 "its commands); verify without --shield"
             )
+        if isinstance(controller, VehicleLQRController) and not self.actuator.ideal:
+            return self._certify_vehicle_lqr(controller, a_max, box, core, depth, max_cells, kinds)
         loop = self.closed_loop(controller, shield)
         return {
             kind: certify(
                 loop, self.certificate_condition(a_max, kind), box, core, depth, max_cells
+            )
+            for kind in kinds
+        }
+
+    def _certify_vehicle_lqr(
+        self,
+        controller: VehicleLQRController,
+        a_max: float,
+        box: Box,
+        core: float | None,
+        depth: int,
+        max_cells: int,
+        kinds: Sequence[Literal["continuous", "discrete"]],
+    ) -> dict[str, Certificate]:
+        """`certify` for the augmented model's LQR, u = K xi: its memory is the actuator's
+        state on the nominal plant, so K xi folds into the condition (`AugmentedCondition.of`
+        with `feedback`) and the residual law is u' = 0, up to the level where |K xi| reaches
+        the nearer of u_min, u_max (rho_sat = u_lim^2 / K P^-1 K^T; above it the clipped law
+        is not linear in the actuator's state, which the cells span)."""
+        plant = self.config.plant
+        gain = controller.lqr.gain[0]
+        p = self.augmented_candidate.p
+        reach = min(-plant.u_min, plant.u_max)
+        ceiling = reach**2 / float(gain @ np.linalg.solve(p, gain))
+        loop = self.closed_loop(ZeroController(), False)
+        return {
+            kind: certify(
+                loop,
+                AugmentedCondition.of(self.augmented_candidate, a_max, kind, feedback=gain),
+                box,
+                core,
+                depth,
+                max_cells,
+                ceiling=ceiling,
             )
             for kind in kinds
         }
@@ -453,8 +490,10 @@ class Experiment:
         """The largest |a_l| bound A [m/s^2] (to `top` / 2^steps) for which `controller` has a
         verified set under both conditions (`certify`; on a plant with an actuator model, the
         augmented certificate), by bisection over [0, top]; None where it has none even at 0
-        or for a controller with memory."""
-        if not isinstance(controller, MemorylessController):
+        or for a controller with memory (but the augmented model's LQR, whose memory is the
+        actuator's state)."""
+        vehicle = isinstance(controller, VehicleLQRController) and not self.actuator.ideal
+        if not vehicle and not isinstance(controller, MemorylessController):
             return None
 
         def holds(a_max: float) -> bool:

@@ -45,6 +45,7 @@ from lqrl.envs.vehicle import Actuator
 from lqrl.errors import InputError
 
 __all__ = [
+    "SIGMA_SLACK",
     "AugmentedCandidate",
     "Candidate",
     "CertifiedCandidate",
@@ -225,6 +226,10 @@ class CertifiedCandidate(Candidate):
         return self.sigma * a_l**2
 
 
+SIGMA_SLACK = 2.0
+"""sigma of `AugmentedCandidate` over the reference law's exact worst case (its docstring)."""
+
+
 def static_gain(
     a: np.ndarray, b: np.ndarray, e: np.ndarray, q: np.ndarray, r: float, starts: list[np.ndarray]
 ) -> np.ndarray:
@@ -298,8 +303,14 @@ class AugmentedCandidate:
 
         V_dot + c V <= sigma a_l^2,   sigma = w^T (Q_L - c P)^-1 w,   w = P E,
 
-    at every state, for c below the smallest eigenvalue of P^-1 Q_L. Units: V [m^2 * P's
-    scale], sigma [s^2 * same].
+    at every state, for c below the smallest eigenvalue of P^-1 Q_L; the same bound plus
+    E_d^T P E_d / dt is the exact worst case of the plant's one-step decrease. Both are met
+    with equality along a ray xi = a_l x* whose V reaches tens of a_l^2 (the actuator's
+    directions are weakly charged), so a law other than the reference would fail there far
+    from the equilibrium, which no excluded core covers: the certificate asks for
+    sigma = `SIGMA_SLACK` times that worst case, an ISS gain twice the reference's, which
+    leaves the reference strict slack everywhere. Units: V [m^2 * P's scale], sigma
+    [s^2 * same].
     """
 
     a: np.ndarray
@@ -360,7 +371,8 @@ class AugmentedCandidate:
                 f"< {c_max:.4g} 1/s (the reference loop's decay rate measured by V = xi^T P xi)"
             )
         w = closed.T @ p @ e_d / dt
-        sigma = float((w.T @ np.linalg.solve(q_l - c * p, w))[0, 0] + (e_d.T @ p @ e_d)[0, 0] / dt)
+        tight = float((w.T @ np.linalg.solve(q_l - c * p, w))[0, 0] + (e_d.T @ p @ e_d)[0, 0] / dt)
+        sigma = SIGMA_SLACK * tight
         return cls(
             a=(a_d - np.eye(n)) / dt,
             b=b_d / dt,

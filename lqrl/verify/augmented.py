@@ -120,8 +120,12 @@ class AugmentedCondition:
         candidate: AugmentedCandidate,
         a_max: float = 0.0,
         kind: Literal["continuous", "discrete"] = "continuous",
+        feedback: np.ndarray | None = None,
     ) -> AugmentedCondition:
-        """The condition of `candidate` for |a_l| <= a_max [m/s^2]."""
+        """The condition of `candidate` for |a_l| <= a_max [m/s^2]. With `feedback`, a law
+        u = K xi + u' on the whole augmented state (K [n], e.g. `VehicleLQR`'s), K xi is
+        folded into the form (S + sym(b K) + g K^T K, r + s K, b + 2 g K) and F is that of the
+        residual u'; the law's own gain is then 0."""
         a, b, e, p, dt = candidate.a, candidate.b, candidate.e, candidate.p, candidate.dt
         n = p.shape[0]
         w = p @ e
@@ -137,7 +141,14 @@ class AugmentedCondition:
             k = candidate.sigma - dt * float((e.T @ p @ e)[0, 0])
         s = 0.5 * (s + s.T)
         beta, r = beta[:, 0], r[:, 0]
-        tight = _tight(p, s, beta, g, r, s_u, k, candidate.gain)
+        gain = candidate.gain.copy()
+        if feedback is not None:
+            s = s + 0.5 * (np.outer(beta, feedback) + np.outer(feedback, beta))
+            s = s + g * np.outer(feedback, feedback)
+            r = r + s_u * feedback
+            beta = beta + 2.0 * g * feedback
+            gain = np.zeros(n)
+        tight = _tight(p, s, beta, g, r, s_u, k, gain)
         form = Condition(kind, p, s, beta, g, r, s_u, k, float(a_max), tight)
         projection = p[:2, :2] - p[:2, 2:] @ np.linalg.solve(p[2:, 2:], p[2:, :2])
         projection = 0.5 * (projection + projection.T)
@@ -151,7 +162,7 @@ class AugmentedCondition:
             tu=vectors.T @ (0.5 * beta[2:]),
             ta=vectors.T @ (0.5 * r[2:]),
         )
-        return cls(kind, form, shadow, spectrum, candidate.gain.copy(), tight)
+        return cls(kind, form, shadow, spectrum, gain, tight)
 
     @property
     def a_max(self) -> float:

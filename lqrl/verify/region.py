@@ -194,6 +194,7 @@ def certify(
     depth: int = DEFAULT_DEPTH,
     max_cells: int = MAX_CELLS,
     keep: int = 5,
+    ceiling: float | None = None,
 ) -> Certificate:
     """The largest verified level rho of `condition` under `loop` in `box` (module docstring).
 
@@ -209,6 +210,9 @@ def certify(
         depth: splits of a starting cell before it counts as unresolved.
         max_cells: cells examined in all before the rest count as unresolved.
         keep: counterexamples to report.
+        ceiling: a level the set may not pass (limited by "saturation"): where the
+            condition holds the law's saturation folded in as linear (`AugmentedCondition.of`
+            with `feedback`), the level up to which the law stays unsaturated.
     """
     start = time.perf_counter()
     given = core is not None
@@ -221,7 +225,9 @@ def certify(
             f"--core {core:g}: must lie in (0, {rho_box:.4g}), the largest level inside the box"
         )
     rho, limited = rho_box, "box"
-    ext_z, ext_v = condition.extent(rho_box)[:2]
+    if ceiling is not None and ceiling < rho_box:
+        rho, limited = ceiling, "saturation"
+    ext_z, ext_v = condition.extent(rho)[:2]
     box_lo, box_hi = box.bounds()
     edges = [
         torch.linspace(max(-ext_z, box.z[0]), min(ext_z, box.z[1]), 5, dtype=F64),
