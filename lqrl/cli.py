@@ -583,12 +583,13 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         )
     else:
         a_l_max, source = args.a_l_max, "--a-l-max"
-    print(f"verify: |a_l| <= {a_l_max:g} m/s^2 ({source})", file=sys.stderr)
     settings = dict(shield=args.shield, a_max=a_l_max, box=box, core=args.core, depth=depth)
     rows = [
         Verified(label, experiment.certify(controller, **settings))
         for label, controller in contenders
     ]
+    # After the certificates, so that refused input stays one line.
+    print(f"verify: |a_l| <= {a_l_max:g} m/s^2 ({source})", file=sys.stderr)
     report = {
         "box": box.text(),
         "a_l_max": {"value": a_l_max, "source": source},
