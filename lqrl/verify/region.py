@@ -41,7 +41,7 @@ from torch import Tensor
 
 from lqrl.errors import InputError
 from lqrl.verify.augmented import AugmentedCondition
-from lqrl.verify.condition import Condition
+from lqrl.verify.condition import DEFAULT_CORE, Condition
 from lqrl.verify.enclosure import ClosedLoop
 
 __all__ = ["DEFAULT_BOX", "Box", "Certificate", "Counterexample", "certify"]
@@ -84,6 +84,8 @@ class Box:
                 raise InputError(
                     f"--box {part!r}: expected AXIS=LO:HI with AXIS one of z, v_r, v_e"
                 )
+            if name.strip() in given:
+                raise InputError(f"--box {name.strip()}: given twice; give each axis once")
             try:
                 given[name.strip()] = (float(lo), float(hi))
             except ValueError:
@@ -215,11 +217,18 @@ def certify(
             with `feedback`), the level up to which the law stays unsaturated.
     """
     start = time.perf_counter()
-    given = core is not None
-    core = condition.default_core if core is None else core
     rho_box = _largest_level(condition, box)
-    if not given and core >= rho_box:
-        return _certificate(condition, box, core, core, rho_box, "box", 0, 0, 0, depth, start, [])
+    if core is None and not condition.default_core < rho_box:
+        # The default core grows with the disturbance bound: name what was given.
+        grown = condition.default_core > DEFAULT_CORE
+        given = f"--a-l-max {condition.a_max:g}" if grown else f"--box {box.text()}"
+        raise InputError(
+            f"{given}: the level left out around the equilibrium (rho_core = "
+            f"{condition.default_core:.4g}{', grown with --a-l-max' if grown else ''}) reaches "
+            f"past the largest level inside the box ({rho_box:.4g}); give "
+            f"{'a smaller --a-l-max, ' if grown else ''}a larger --box or a --core below it"
+        )
+    core = condition.default_core if core is None else core
     if not 0 < core < rho_box:
         raise InputError(
             f"--core {core:g}: must lie in (0, {rho_box:.4g}), the largest level inside the box"
