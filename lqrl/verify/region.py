@@ -219,8 +219,9 @@ def certify(
     start = time.perf_counter()
     rho_box = _largest_level(condition, box)
     if core is None and not condition.default_core < rho_box:
-        # The default core grows with the disturbance bound: name what was given.
-        grown = condition.default_core > DEFAULT_CORE
+        # The default core grows with the disturbance bound: name it where the ungrown core
+        # would fit the box, else the box.
+        grown = DEFAULT_CORE < rho_box
         given = f"--a-l-max {condition.a_max:g}" if grown else f"--box {box.text()}"
         raise InputError(
             f"{given}: the level left out around the equilibrium (rho_core = "
