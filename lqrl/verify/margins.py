@@ -61,7 +61,7 @@ def _equilibrium_z(step: Callable[[Tensor], Tensor], v_e: float, span: float = 5
     lo, hi = -span, span
 
     def u(z: float) -> float:
-        return float(step(torch.tensor([[z, 0.0, v_e]], dtype=F64))[0])
+        return float(step(torch.tensor([[z, 0.0, v_e]], dtype=F64))[0].detach())
 
     if u(0.0) == 0.0 or u(lo) * u(hi) > 0:
         return 0.0
@@ -77,8 +77,11 @@ def _equilibrium_z(step: Callable[[Tensor], Tensor], v_e: float, span: float = 5
 def linearise(controller: Any, v_e: float) -> LinearController:
     """The controller linearised at its equilibrium of following at v_e [m/s] (module
     docstring), in float64: a memoryless one (no memory) at the z* where it commands 0, one
-    with memory at z* = 0 and zero memory (its equilibrium for the linear laws lqrl has)."""
-    x0 = torch.tensor([[0.0, 0.0, v_e]], dtype=F64)
+    with memory at z* = 0 and zero memory (its equilibrium for the linear laws lqrl has); a
+    controller that states its own (`equilibrium_z(v_e)`, the IDM) there, with the memory it
+    starts from in that state."""
+    own = getattr(controller, "equilibrium_z", None)
+    x0 = torch.tensor([[0.0 if own is None else own(v_e), 0.0, v_e]], dtype=F64)
     memory = controller.initial_memory(x0).to(F64)
     width = memory.shape[-1]
 
@@ -86,7 +89,10 @@ def linearise(controller: Any, v_e: float) -> LinearController:
         with torch.enable_grad():
             return controller.step(x, memory if m is None else m)
 
-    z_eq = _equilibrium_z(lambda x: step(x)[0], v_e) if width == 0 else 0.0
+    if own is not None:
+        z_eq = float(x0[0, 0])
+    else:
+        z_eq = _equilibrium_z(lambda x: step(x)[0], v_e) if width == 0 else 0.0
     x_eq = torch.tensor([[z_eq, 0.0, v_e]], dtype=F64)
 
     if width == 0:
