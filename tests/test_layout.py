@@ -17,6 +17,7 @@ LAYERS = (
     ("lqrl.shield",),
     ("lqrl.policies",),
     ("lqrl.verify",),
+    ("lqrl.traffic",),
     ("lqrl.results",),
     ("lqrl.experiment",),
     ("lqrl.agents",),

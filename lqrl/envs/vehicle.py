@@ -134,12 +134,16 @@ class Sensors:
             self.clip * s + abs(b) for s, b in zip(self.sigma, self.bias, strict=True)
         )
 
-    def draw(self, steps: int, batch: int, gen: torch.Generator) -> Tensor:
+    def draw(
+        self, steps: int, batch: int, gen: torch.Generator, sigma: Tensor | None = None
+    ) -> Tensor:
         """The errors [T, B, 3] of (d, v_r, v_e) over `steps` steps of `batch` episodes, float64
-        on the CPU (drawn so, the same seed gives the same errors on any device)."""
+        on the CPU (drawn so, the same seed gives the same errors on any device); `sigma`
+        [B, 3] gives each episode its own sigmas (None: `sigma` for every one)."""
         normal = torch.randn(steps, batch, 3, generator=gen, dtype=torch.float64)
-        sigma = torch.tensor(self.sigma, dtype=torch.float64)
-        noise = torch.clamp(normal, -self.clip, self.clip) * sigma
+        if sigma is None:
+            sigma = torch.tensor(self.sigma, dtype=torch.float64)
+        noise = torch.clamp(normal, -self.clip, self.clip) * sigma.to(torch.float64)
         return noise + torch.tensor(self.bias, dtype=torch.float64)
 
 
