@@ -2,8 +2,10 @@
 
 `Renderer.draw(row)` paints one instant from the quantities a log or the Gymnasium env has:
 t, the gap d, the speeds, u, V_dot, the ego's distance travelled x_e and the flags. The video
-writer (`lqrl.sim.video`) and `ACCEnv.render` both draw with it. Pygame draws on an off-screen
-Surface: no window, no display (the SDL video driver defaults to `dummy`).
+writer (`lqrl.sim.video`) and `ACCEnv.render` both draw with it. `PlatoonRenderer` draws strings
+of vehicles the same way, one lane per string, each vehicle in its controller's colour (the
+platoon video of `lqrl platoon`). Pygame draws on an off-screen Surface: no window, no display
+(the SDL video driver defaults to `dummy`).
 """
 
 from __future__ import annotations
@@ -19,7 +21,15 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 import pygame
 
-__all__ = ["CAR_LENGTH", "EGO_COLOR", "LEAD_COLOR", "MIN_SPAN", "Renderer"]
+__all__ = [
+    "CAR_LENGTH",
+    "CONTROLLER_COLORS",
+    "EGO_COLOR",
+    "LEAD_COLOR",
+    "MIN_SPAN",
+    "PlatoonRenderer",
+    "Renderer",
+]
 
 EGO_COLOR = (30, 90, 230)
 """The ego car's RGB colour (blue)."""
@@ -116,5 +126,111 @@ class Renderer:
         y = self.height - self.line_height // 2 - 2
         pygame.draw.line(surface, TEXT, (pad, y), (pad + bar * s, y), 2)
         self._text(f"{bar:g} m", round(pad + bar * s) + 4, y - self.line_height // 2)
+        pixels = pygame.image.tobytes(surface, "RGB")
+        return np.frombuffer(pixels, np.uint8).reshape(self.height, self.width, 3)
+
+
+CONTROLLER_COLORS = (
+    EGO_COLOR,
+    (230, 130, 20),
+    (150, 70, 190),
+    (140, 90, 50),
+    (220, 90, 160),
+    (120, 130, 30),
+)
+"""The colours of a platoon's controllers, in the order of its legend (the leader is green)."""
+
+
+class PlatoonRenderer:
+    """Strings of vehicles on parallel lanes, one lane per string, to one scale: `span` [m] of
+    road across the frame, the camera at `right` [m] (the frame's right edge, in road
+    coordinates) given per frame. Each vehicle is drawn at its front position in its
+    controller's colour (`legend`: label per colour index, `CONTROLLER_COLORS`), the leader in
+    green, its index above it and its speed below where the scale leaves room; a red outline
+    when its shield acts, a red fill when it brakes beyond the comfort limit, a black cross
+    when it has collided."""
+
+    def __init__(
+        self, width: int, height: int, span: float, legend: list[str], titles: list[str]
+    ) -> None:
+        if width < 64 or height < 48 * len(titles):
+            raise ValueError(f"frame {width}x{height} px is too small for {len(titles)} lane(s)")
+        pygame.font.init()
+        self.width, self.height = width, height
+        self.surface = pygame.Surface((width, height))
+        self.font = pygame.font.Font(None, 16)
+        self.legend, self.titles = legend, titles
+        self.scale = width / max(span, MIN_SPAN)
+        self.line_height = self.font.get_linesize()
+        header = self.line_height + 6
+        self.lane_height = (height - header) / len(titles)
+        self.header = header
+        self.car_px = (
+            max(3, round(CAR_LENGTH * self.scale)),
+            max(5, round(min(CAR_WIDTH * self.scale, self.lane_height / 4))),
+        )
+
+    def _text(self, text: str, x: float, y: float, color: tuple[int, int, int] = TEXT) -> int:
+        image = self.font.render(text, True, color)
+        self.surface.blit(image, (round(x), round(y)))
+        return round(x) + image.get_width()
+
+    def draw(
+        self,
+        t: float,
+        right: float,
+        fronts: np.ndarray,
+        speeds: np.ndarray,
+        kinds: np.ndarray,
+        flags: np.ndarray,
+    ) -> np.ndarray:
+        """The frame [height, width, 3] uint8 at time t [s] with the frame's right edge at
+        `right` [m]: per lane and vehicle (leader first) the front position [m] (NaN: none
+        there), the speed [m/s], the colour index (`legend`; -1 for the leader) and the flags
+        (shield acts, brakes beyond u_min, collided), arrays [lanes, V] ([lanes, V, 3] for the
+        flags)."""
+        surface, s = self.surface, self.scale
+        surface.fill(BACKGROUND)
+        x = self._text(f"t {t:6.2f} s", 4, 3)
+        x = self._text("   leader", x, 3, LEAD_COLOR)
+        for i, label in enumerate(self.legend):
+            x = self._text(f"   {label}", x, 3, CONTROLLER_COLORS[i % len(CONTROLLER_COLORS)])
+        length, width = self.car_px
+        left = right - self.width / s
+        for lane, title in enumerate(self.titles):
+            top = self.header + lane * self.lane_height
+            road = top + self.lane_height * 0.3
+            road_px = self.lane_height * 0.45
+            pygame.draw.rect(surface, ROAD, pygame.Rect(0, round(road), self.width, round(road_px)))
+            first = math.floor(left / DASH_PERIOD) * DASH_PERIOD
+            middle = round(road + road_px / 2)
+            for start in np.arange(first, right, DASH_PERIOD):
+                x0 = (start - left) * s
+                pygame.draw.line(surface, (110, 110, 114), (x0, middle), (x0 + DASH * s, middle), 1)
+            self._text(title, 4, top + 1)
+            car_top = road + (road_px - width) / 2
+            for j in range(fronts.shape[1]):
+                if not math.isfinite(fronts[lane, j]):
+                    continue
+                rear_px = (fronts[lane, j] - CAR_LENGTH - left) * s
+                if rear_px > self.width or rear_px + length < 0:
+                    continue
+                kind = int(kinds[lane, j])
+                color = LEAD_COLOR if kind < 0 else CONTROLLER_COLORS[kind % len(CONTROLLER_COLORS)]
+                active, emergency, collided = (bool(f) for f in flags[lane, j])
+                rect = pygame.Rect(round(rear_px), round(car_top), length, width)
+                pygame.draw.rect(surface, ALERT if emergency else color, rect, border_radius=2)
+                if active and not emergency:
+                    pygame.draw.rect(surface, ALERT, rect, width=2, border_radius=2)
+                if collided:
+                    pygame.draw.line(surface, TEXT, rect.topleft, rect.bottomright, 2)
+                    pygame.draw.line(surface, TEXT, rect.bottomleft, rect.topright, 2)
+                if length >= 18:
+                    self._text(str(j), rear_px, road - self.line_height + 2)
+                    self._text(f"{speeds[lane, j]:.1f}", rear_px, road + road_px)
+        bar = 10.0 if 10.0 * s >= 20 else 50.0 if 50.0 * s >= 20 else 200.0
+        y = self.height - 4
+        pygame.draw.line(surface, TEXT, (4, y), (4 + bar * s, y), 2)
+        self._text(f"{bar:g} m", 8 + bar * s, y - self.line_height + 2)
         pixels = pygame.image.tobytes(surface, "RGB")
         return np.frombuffer(pixels, np.uint8).reshape(self.height, self.width, 3)

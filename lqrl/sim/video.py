@@ -15,7 +15,7 @@ bundled ffmpeg.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +26,7 @@ from lqrl.envs.render import Renderer
 from lqrl.files import atomic_path
 from lqrl.sim.log import check_log, time_step
 
-__all__ = ["frame_times", "render_frames", "resample", "write_video"]
+__all__ = ["frame_times", "render_frames", "resample", "write_frames", "write_video"]
 
 
 def frame_times(log: pd.DataFrame, fps: int) -> np.ndarray:
@@ -79,14 +79,25 @@ def write_video(
     `width` and `height` [px] must be multiples of 16 (H.264 macroblocks, so ffmpeg need not
     resize); `progress` shows a tqdm bar on stderr.
     """
-    import imageio.v2 as imageio
-
     if fps < 1:
         raise ValueError(f"fps must be >= 1, got {fps}")
     if width % 16 or height % 16:
         raise ValueError(f"frame {width}x{height} px: width and height must be multiples of 16")
     log = check_log(log)
     total = len(frame_times(log, fps))
+    write_frames(render_frames(log, fps, width, height), total, path, fps, progress)
+    return total
+
+
+def write_frames(
+    frames: Iterable[np.ndarray], total: int, path: str | Path, fps: int, progress: bool = True
+) -> None:
+    """Write `total` RGB frames [height, width, 3] uint8 (sides multiples of 16) as an MP4 at
+    `path` (atomically, H.264 from imageio-ffmpeg's bundled ffmpeg), played at `fps`."""
+    import imageio.v2 as imageio
+
+    if fps < 1:
+        raise ValueError(f"fps must be >= 1, got {fps}")
     with atomic_path(path) as tmp:
         writer = imageio.get_writer(
             tmp,
@@ -100,9 +111,7 @@ def write_video(
             ffmpeg_log_level="error",
         )
         with writer:
-            frames = render_frames(log, fps, width, height)
             for frame in tqdm(
                 frames, total=total, desc="rendering", unit="frame", disable=not progress
             ):
                 writer.append_data(frame)
-    return total
