@@ -627,7 +627,13 @@ def _cmd_margins(args: argparse.Namespace) -> int:
     from lqrl.config import apply_overrides, load_config
     from lqrl.experiment import Experiment
     from lqrl.files import open_run, write_json
-    from lqrl.results.margins import margin_curves, margin_rows, margins_table, plot_margins
+    from lqrl.results.margins import (
+        margin_curves,
+        margin_rows,
+        margins_table,
+        plot_margins,
+        string_table,
+    )
 
     out = args.out
     if out is not None:
@@ -664,7 +670,8 @@ def _cmd_margins(args: argparse.Namespace) -> int:
         "v_e": args.v_e,
         "rows": [row.as_dict() for row in rows],
     }
-    sys.stdout.write(json.dumps(report, indent=2) + "\n" if args.json else margins_table(rows))
+    text = margins_table(rows) + "\nString stability (sup |Gamma| <= 1):\n\n" + string_table(rows)
+    sys.stdout.write(json.dumps(report, indent=2) + "\n" if args.json else text)
     if out is None:
         return 0
     curves = margin_curves(contenders, plant.dynamics, plant.dt, plant.actuator, args.v_e)
@@ -676,6 +683,53 @@ def _cmd_margins(args: argparse.Namespace) -> int:
         write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
     names = ("margins.json", "margins.csv", "margins.png", "config.json")
     print("wrote " + ", ".join(str(Path(out) / name) for name in names), file=sys.stderr)
+    return 0
+
+
+def _cmd_platoon(args: argparse.Namespace) -> int:
+    from lqrl.agents import check_same_plant
+    from lqrl.config import load_config
+    from lqrl.experiment import Experiment
+    from lqrl.sim.platoon import PlatoonSetup, run_platoon
+    from lqrl.traffic.spec import parse_ranges, parse_spec
+
+    specs = tuple(parse_spec(text) for text in args.controllers or ["lqr"])
+    mismatch = parse_ranges(args.mismatch) if args.mismatch else None
+    check_outside(args.out, [args.config, *args.agent, _csv(args.leader)])
+    overrides = [*args.set, *([f"scenario.seed={args.seed}"] if args.seed is not None else [])]
+    cfg = load_config(args.config, overrides)
+    experiment = Experiment(cfg)
+    agents = []
+    if args.agent:
+        from lqrl.compare import load_contenders
+
+        for path in args.agent:
+            (agent,) = load_contenders([path])
+            if agent.trained is not None:
+                check_same_plant(f"--agent {path}", agent.trained, cfg, "platoon")
+            agents.append((agent.label, experiment.executed(agent.controller)))
+    setup = PlatoonSetup(
+        specs=specs,
+        followers=args.followers,
+        platoons=args.platoons,
+        leader=args.leader,
+        shield=args.shield,
+        mismatch=mismatch,
+        duration=args.duration,
+        seed=0 if args.seed is None else args.seed,
+    )
+    result = run_platoon(
+        experiment,
+        setup,
+        agents,
+        args.out,
+        overwrite=args.overwrite,
+        video=not args.no_video,
+        fps=args.fps,
+        video_vehicles=args.video_vehicles,
+    )
+    print(result.paths["table"].read_text(encoding="utf-8"), end="")
+    print("wrote " + ", ".join(str(path) for path in result.paths.values()), file=sys.stderr)
     return 0
 
 
@@ -1116,6 +1170,62 @@ def build_parser() -> argparse.ArgumentParser:
     mar.add_argument("--config", help="JSON config file (default: the agent's own, else embedded)")
     mar.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     mar.set_defaults(func=_cmd_margins)
+
+    pl = sub.add_parser(
+        "platoon",
+        help="strings of vehicles behind a leader: string stability, time-space diagram, video",
+    )
+    pl.add_argument(
+        "--followers", type=_bounded(int, 1, 10_000), default=8, help="followers per platoon"
+    )
+    pl.add_argument(
+        "--controllers",
+        action="append",
+        metavar="SPEC",
+        help="who drives which follower, e.g. lqr, agent,idm (alternating), agent,idm,idm, "
+        "lqr=0.7,idm=0.3 (shares), idm[reaction=0.6], lqr[tau=0.5]; names zero, pid, cth, lqr, "
+        "idm, agent, agent2...; repeat for several strings in one run (default: lqr)",
+    )
+    pl.add_argument(
+        "--agent",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="a trained agent (DIR or DIR/agent.pt, or an SB3 baseline run): agent, then agent2...",
+    )
+    pl.add_argument(
+        "--leader",
+        default="paper",
+        help="the leaders' profile: a scenario (paper, hard-brake, stop-and-go, random, "
+        "emergency, ngsim[:ID], a CSV), step:DV:RATE[:T0] or sine:OMEGA[:AMP] (default: paper)",
+    )
+    pl.add_argument(
+        "--platoons", type=_bounded(int, 1, 10_000), default=1, help="platoons per string"
+    )
+    pl.add_argument("--shield", action="store_true", help="every vehicle behind its shield")
+    pl.add_argument(
+        "--mismatch",
+        metavar="AXIS=LO:HI,...",
+        help="each follower draws these vehicle settings uniformly, e.g. tau=0.2:0.5,delay=0:0.2 "
+        "(axes: tau, delay, drive_gain, brake_gain, gap, v_r, v_e)",
+    )
+    pl.add_argument("--duration", type=_positive_float, default=60.0, help="seconds (default 60)")
+    pl.add_argument("--seed", type=_seed, help="seed of the vehicles' draws and the scenario")
+    pl.add_argument("--out", default="runs/platoon", help="output folder (default: runs/platoon)")
+    pl.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
+    pl.add_argument("--no-video", action="store_true", help="skip platoon.mp4")
+    pl.add_argument(
+        "--fps", type=_fps, default=20, help=f"video frame rate, 1..{MAX_FPS} (default 20)"
+    )
+    pl.add_argument(
+        "--video-vehicles",
+        type=_bounded(int, 1, 100),
+        default=16,
+        help="followers the video shows per string (default 16)",
+    )
+    pl.add_argument("--config", help="JSON config file (default: the embedded default)")
+    pl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    pl.set_defaults(func=_cmd_platoon)
 
     bl = sub.add_parser(
         "baseline", help="train a Stable-Baselines3 agent (SAC, TD3, PPO) on lqrl/ACC-v0"

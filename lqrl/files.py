@@ -72,6 +72,17 @@ KNOWN_FILES = {
     "policy-map": ("policy_map.png", "policy_map.csv", "config.json"),
     "verify": ("certificate.json", "certificate.png", "config.json"),
     "margins": ("margins.json", "margins.csv", "margins.png", "config.json"),
+    "platoon": (
+        "platoon.md",
+        "platoon.json",
+        "pairs.csv",
+        "vehicles.csv",
+        "time_space.png",
+        "spacing.png",
+        "gamma.png",
+        "platoon.mp4",
+        "config.json",
+    ),
     "robustness": (
         "robustness.csv",
         "robustness.md",
