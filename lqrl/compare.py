@@ -24,7 +24,8 @@ from lqrl.files import atomic_path, open_run
 from lqrl.policies import LearnedPolicy, MLPPolicy
 from lqrl.results import frame, markdown, measure, plot_comparison
 from lqrl.results.statistics import interval_text, iqm_interval
-from lqrl.verify.margins import margins
+from lqrl.verify.margins import linearise, margins
+from lqrl.verify.string import ROUND_OFF, peak
 
 __all__ = [
     "COLUMNS",
@@ -69,6 +70,7 @@ COLUMNS = (
     "verified_rho",
     "delay_margin",
     "lag_margin",
+    "string_stable",
 )
 """The comparison's columns, in order (`lqrl.results.tables.column`)."""
 
@@ -365,10 +367,11 @@ def designed_on(actuator: Actuator, mismatch: MismatchRanges | None = None) -> s
 
 
 def _margins(contenders: Sequence[Contender], experiment: Experiment) -> dict[str, dict[str, Any]]:
-    """Each contender's "designed_on" and its delay and lag margins on the experiment's plant
+    """Each contender's "designed_on", its delay and lag margins on the experiment's plant
     (`lqrl.verify.margins`, beyond the plant's own; inf where the loop keeps its stability
-    over the whole scan, to `DELAY_LIMIT`; None where the controller cannot be linearised,
-    an SB3 network evaluated without autograd)."""
+    over the whole scan, to `DELAY_LIMIT`) and whether a string of it is string-stable there
+    ("yes" or "no": sup |Gamma| <= 1, `lqrl.verify.string`); None where the controller cannot
+    be linearised, an SB3 network evaluated without autograd."""
     plant = experiment.plant_with(False)
     out: dict[str, dict[str, Any]] = {}
     for contender in contenders:
@@ -383,9 +386,17 @@ def _margins(contenders: Sequence[Contender], experiment: Experiment) -> dict[st
             found = margins(contender.controller, plant.dynamics, plant.dt, plant.actuator)
             delay = math.inf if found.delay_margin is None else found.delay_margin
             lag = math.inf if found.lag_margin is None else found.lag_margin
+            loop = linearise(contender.controller, found.v_e)
+            top, _ = peak(loop, plant.dynamics, plant.dt, plant.actuator)
+            string = "yes" if top <= 1.0 + ROUND_OFF else "no"
         except RuntimeError:
-            delay = lag = None
-        out[contender.label] = {"designed_on": model, "delay_margin": delay, "lag_margin": lag}
+            delay = lag = string = None
+        out[contender.label] = {
+            "designed_on": model,
+            "delay_margin": delay,
+            "lag_margin": lag,
+            "string_stable": string,
+        }
     return out
 
 

@@ -40,13 +40,15 @@ _OTHER = {
     "designed_on": Column("designed_on", "designed on", "{}"),
     "delay_margin": Column("delay_margin", "delay margin [s]", "{:.3f}", "> 1"),
     "lag_margin": Column("lag_margin", "lag margin [s]", "{:.3f}", "> 1"),
+    # A string of the controller damps what its leader does (`lqrl.verify.string`).
+    "string_stable": Column("string_stable", "string-stable", "{}"),
 }
 
 
 def column(key: str) -> Column:
     """The column of a metric (`METRICS`), of a label ("scenario", "controller", "designed_on")
-    or of the controller's certificate and margins ("verified_rho", "delay_margin",
-    "lag_margin")."""
+    or of the controller's certificate, margins and string stability ("verified_rho",
+    "delay_margin", "lag_margin", "string_stable")."""
     if key in _OTHER:
         return _OTHER[key]
     metric = METRICS[key]
