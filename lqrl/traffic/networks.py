@@ -36,9 +36,11 @@ from lqrl.traffic.ring import RING_IDM, Ring
 __all__ = [
     "HUMAN",
     "Scenario",
+    "check_loads",
     "file_scenario",
     "merge_scenario",
     "ring_scenario",
+    "road_scenario",
     "sumo_binary",
 ]
 
@@ -177,6 +179,40 @@ def ring_scenario(
     return Scenario(net, routes, tuple(ids), ring, tuple(positions.tolist()))
 
 
+def road_scenario(
+    folder: Path,
+    fronts: list[float],
+    speeds: list[float],
+    length: float = 5.0,
+    road: float = 5000.0,
+    speed_limit: float = 50.0,
+    params: IDMParameters = RING_IDM,
+) -> Scenario:
+    """A straight single-lane road of `road` [m] in `folder` with vehicles (ids v00, v01, ...,
+    the first at the front) departing at once with their fronts at `fronts` [m] and `speeds`
+    [m/s]: a platoon in SUMO."""
+    nodes = (
+        f'<nodes>\n  <node id="a" x="0" y="0"/>\n  <node id="b" x="{road!r}" y="0"/>\n</nodes>\n'
+    )
+    edges = (
+        f'<edges>\n  <edge id="road" from="a" to="b" numLanes="1" speed="{speed_limit!r}"/>\n'
+        "</edges>\n"
+    )
+    net = _netconvert(folder, nodes, edges, [])
+    lines = ["<routes>", "  " + _vtype(HUMAN, params, length), '  <route id="r" edges="road"/>']
+    ids = []
+    for i, (front, speed) in enumerate(zip(fronts, speeds, strict=True)):
+        ids.append(f"v{i:02d}")
+        lines.append(
+            f'  <vehicle id="v{i:02d}" type="{HUMAN}" depart="0" route="r" '
+            f'departPos="{front!r}" departSpeed="{speed!r}" insertionChecks="none"/>'
+        )
+    lines.append("</routes>")
+    routes = folder / "routes.rou.xml"
+    routes.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return Scenario(net, routes, tuple(ids))
+
+
 def merge_scenario(
     folder: Path,
     duration: float,
@@ -243,12 +279,41 @@ def file_scenario(net: str | Path, routes: str | Path) -> Scenario:
     (`<vehicle id=...>`, in file order; flows' vehicles cannot be named before SUMO runs)."""
     import xml.etree.ElementTree as ElementTree
 
+    trees = []
     for path, what in ((net, "network"), (routes, "route file")):
         if not Path(path).is_file():
             raise InputError(f"{shorten(str(path))}: no such {what}")
-    try:
-        tree = ElementTree.parse(routes)
-    except ElementTree.ParseError as err:
-        raise InputError(f"{shorten(str(routes))}: not a SUMO route file ({err})") from None
-    ids = tuple(v.get("id", "") for v in tree.getroot().iter("vehicle"))
-    return Scenario(Path(net), Path(routes), ids)
+        try:
+            trees.append(ElementTree.parse(path))
+        except ElementTree.ParseError as err:
+            raise InputError(f"{shorten(str(path))}: not a SUMO {what} ({err})") from None
+    ids = tuple(v.get("id", "") for v in trees[1].getroot().iter("vehicle"))
+    scenario = Scenario(Path(net), Path(routes), ids)
+    check_loads(scenario)
+    return scenario
+
+
+def check_loads(scenario: Scenario) -> None:
+    """An `InputError` naming SUMO's first error where SUMO does not load the scenario's
+    files, found by SUMO's own binary in a process of its own: libsumo 1.28 crashes its host
+    process on a malformed network instead of raising."""
+    command = [
+        sumo_binary("sumo"),
+        "--net-file",
+        str(scenario.net),
+        "--route-files",
+        str(scenario.routes),
+        "--end",
+        "0",
+        "--no-step-log",
+        "true",
+        "--duration-log.disable",
+        "true",
+    ]
+    done = subprocess.run(command, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        lines = (done.stderr + done.stdout).splitlines()
+        errors = [line for line in lines if line.startswith("Error")]
+        crashed = f"SUMO crashed reading it (signal {-done.returncode})"
+        message = errors[0] if errors else crashed if done.returncode < 0 else "".join(lines[-1:])
+        raise InputError(f"SUMO does not load the network: {shorten(message)}")

@@ -137,8 +137,7 @@ def sumo_session(
     try:
         sumo.start(command)
     except sumo.TraCIException:
-        with contextlib.suppress(Exception):
-            sumo.close()
+        # A start that failed holds nothing to close (closing it crashes libsumo 1.28).
         raise InputError(f"SUMO does not load the network: {shorten(_first_error(log))}") from None
     try:
         yield sumo

@@ -1,0 +1,174 @@
+"""SUMO co-simulation: an lqrl-controlled car behind a scripted leader in SUMO against lqrl's own
+platoon rollout of that leader (to 1e-6 m), SUMO's IDM human against lqrl's IDM stepped by hand
+on SUMO's update, the ring in SUMO against lqrl's ring, and SUMO closed however a run ends."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import Tensor, nn
+
+from lqrl.control import IDM
+from lqrl.envs import LeadProfile, Plant
+from lqrl.envs.vehicle import EgoDraw
+from lqrl.errors import InputError
+from lqrl.experiment import Experiment
+from lqrl.traffic import Group, Leader, Platoons, simulate
+from lqrl.traffic.networks import road_scenario
+from lqrl.traffic.ring import RING_IDM
+from lqrl.traffic.sumo import Driven, cosimulate, libsumo_module
+from tests.helpers import IDEAL
+
+libsumo = pytest.importorskip("libsumo")
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+F64 = torch.float64
+DT = 0.05
+LENGTH = 5.0
+
+
+class Replay(nn.Module):
+    """Commands the accelerations a [T] [m/s^2] in turn, whatever it sees: a scripted leader."""
+
+    def __init__(self, a: Tensor) -> None:
+        super().__init__()
+        self.a = a
+
+    def initial_memory(self, x0: Tensor) -> Tensor:
+        return x0.new_zeros(x0.shape[0], 1)
+
+    def step(self, x: Tensor, memory: Tensor) -> tuple[Tensor, Tensor]:
+        k = int(memory[0, 0])
+        return self.a[k].expand(x.shape[0]).to(x), memory + 1
+
+
+def _schedule(steps: int) -> Tensor:
+    """A leader braking, holding and accelerating within +-2 m/s^2."""
+    t = torch.arange(steps, dtype=F64) * DT
+    return 1.5 * torch.sin(0.6 * t) - 0.5 * (t > 8).to(F64) * (t < 11).to(F64)
+
+
+def test_an_lqrl_car_in_sumo_goes_through_lqrls_own_rollout(tmp_path: Path) -> None:
+    # The configured car with a 0.3 s lag and a 0.1 s delay behind its LQR, in both simulators.
+    cfg = IDEAL.model_copy(deep=True)
+    experiment = Experiment(cfg)
+    plant = experiment.plant_with(False)
+    lqr = experiment.controller("lqr")
+    steps, v0 = 400, 15.0
+    a = _schedule(steps)
+    lead = Leader.of(plant, torch.full((1,), v0, dtype=F64), _profile(plant, a))
+    follower = EgoDraw(*(torch.tensor([x], dtype=F64) for x in (0.3, 0.1, 1.0, 1.0)))
+    ours = simulate(Platoons(plant, (Group("lqr", lqr, torch.tensor([0])),), 1, 1, follower), lead)
+    d0 = float(ours.d[0, 0])
+    assert math.isclose(d0, cfg.plant.d0 + cfg.plant.h * v0, abs_tol=1e-9)
+    # SUMO: the leader's front at 100 m, the follower d0 (+ dt (v_l - v_e) = 0) behind its rear.
+    scenario = road_scenario(tmp_path, [100.0, 100.0 - LENGTH - d0], [v0, v0], LENGTH)
+    both = EgoDraw(
+        *(torch.tensor([0.0, x], dtype=F64) for x in (0.3, 0.1)), *(torch.ones(2, dtype=F64),) * 2
+    )
+    driven = Driven(
+        scenario.vehicles,
+        (Group("leader", Replay(a), torch.tensor([0])), Group("lqr", lqr, torch.tensor([1]))),
+        plant,
+        both,
+    )
+    trace = cosimulate(scenario, driven, steps, tmp_path / "sumo.log")
+    columns = trace.columns()
+    speed = columns["speed"].reshape(steps + 1, 2)
+    distance = columns["distance"].reshape(steps + 1, 2)
+    assert trace.names == ["v00", "v01"]
+    gap_sumo = (100.0 + distance[:, 0]) - (100.0 - LENGTH - d0 + distance[:, 1]) - LENGTH
+    # SUMO's gap is the plant's one Euler step on: d = gap_SUMO - dt (v_l - v_e).
+    d_plant = gap_sumo - DT * (speed[:, 0] - speed[:, 1])
+    np.testing.assert_allclose(speed[:, 0], ours.leader.v[:, 0].numpy(), atol=1e-9)
+    np.testing.assert_allclose(speed[:-1, 1], ours.v_e[:, 0].numpy(), atol=1e-9)
+    np.testing.assert_allclose(d_plant[:-1], ours.d[:, 0].numpy(), rtol=0, atol=1e-6)
+    # The leader's braking makes the follower's gap move by metres: the match is not trivial.
+    assert float(ours.d.max() - ours.d.min()) > 3.0
+    assert not trace.collisions
+
+
+def _profile(plant: Plant, a: Tensor) -> LeadProfile:
+    valid = torch.ones(a.shape[0], 1, dtype=torch.bool)
+    return LeadProfile(dt=plant.dt, a_l=a[:, None], v_l=None, valid=valid, names=("scripted",))
+
+
+def test_sumos_idm_human_is_lqrls_idm_on_sumos_update(tmp_path: Path) -> None:
+    # SUMO's IDM human behind the scripted leader; lqrl's IDM (RING_IDM) stepped by hand on
+    # SUMO's update: v' = max(0, v + dt a_IDM(gap, v, v - v_l)), x' = x + dt v'.
+    experiment = Experiment(IDEAL)
+    plant = experiment.plant_with(False)
+    steps, v0 = 300, 10.0
+    a = _schedule(steps)
+    idm = IDM(plant.dynamics, RING_IDM)
+    gap0 = 25.0
+    scenario = road_scenario(tmp_path, [100.0, 100.0 - LENGTH - gap0], [v0, v0], LENGTH)
+    driven = Driven(
+        scenario.vehicles[:1],
+        (Group("leader", Replay(a), torch.tensor([0])),),
+        plant,
+    )
+    trace = cosimulate(scenario, driven, steps, tmp_path / "sumo.log")
+    columns = trace.columns()
+    speed = columns["speed"].reshape(steps + 1, 2)
+    x_lead = 100.0 + columns["distance"].reshape(steps + 1, 2)[:, 0]
+    x, v = 100.0 - LENGTH - gap0, v0
+    xs, vs = [x], [v]
+    for k in range(steps):
+        s = torch.tensor([x_lead[k] - x - LENGTH], dtype=F64)
+        acc = idm.acceleration(s, torch.tensor([v], dtype=F64), torch.tensor([v - speed[k, 0]]))
+        v = max(0.0, v + DT * float(acc))
+        x = x + DT * v
+        xs.append(x)
+        vs.append(v)
+    np.testing.assert_allclose(speed[:, 1], vs, rtol=0, atol=1e-9)
+    follower = 100.0 - LENGTH - gap0 + columns["distance"].reshape(steps + 1, 2)[:, 1]
+    np.testing.assert_allclose(follower, xs, rtol=0, atol=1e-6)
+    assert float(np.ptp(speed[:, 1])) > 2.0
+
+
+def test_a_network_sumo_cannot_load_is_one_line_and_sumo_is_closed(tmp_path: Path) -> None:
+    from lqrl.traffic.networks import file_scenario
+
+    net = tmp_path / "bad.net.xml"
+    net.write_text("<net><edge id='x'", encoding="utf-8")
+    routes = tmp_path / "r.rou.xml"
+    routes.write_text("<routes/>", encoding="utf-8")
+    with pytest.raises(InputError, match=r"bad.net.xml: not a SUMO network \(unclosed token"):
+        file_scenario(net, routes)
+    # Well-formed XML that is no network: SUMO's own error, or its crash, in a process of its own.
+    lane = '<lane id="x_0" index="0" speed="1" length="10" shape="0,0 10,0"/>'
+    where = '<location netOffset="0,0" convBoundary="0,0,1,1" origBoundary="0,0,1,1"/>'
+    edge = f'<edge id="x" from="a" to="b">{lane}</edge>'
+    net.write_text(f'<net version="1.20">{where}{edge}</net>', encoding="utf-8")
+    with pytest.raises(
+        InputError, match="load the network: Error: Attribute 'projParameter' is missing"
+    ):
+        file_scenario(net, routes)
+    net.write_text("<net><edge id='x'/></net>", encoding="utf-8")
+    with pytest.raises(InputError, match="load the network: SUMO crashed reading it"):
+        file_scenario(net, routes)
+    assert not libsumo_module().simulation.isLoaded()
+
+
+def test_sumo_is_closed_when_the_run_is_interrupted(tmp_path: Path) -> None:
+    plant = Experiment(IDEAL).plant_with(False)
+    scenario = road_scenario(tmp_path, [100.0, 80.0], [10.0, 10.0], LENGTH)
+
+    class Stop(nn.Module):
+        def initial_memory(self, x0: Tensor) -> Tensor:
+            return x0.new_zeros(x0.shape[0], 1)
+
+        def step(self, x: Tensor, memory: Tensor) -> tuple[Tensor, Tensor]:
+            if int(memory[0, 0]) == 5:
+                raise KeyboardInterrupt
+            return torch.zeros_like(x[..., 0]), memory + 1
+
+    driven = Driven(scenario.vehicles[:1], (Group("stop", Stop(), torch.tensor([0])),), plant)
+    with pytest.raises(KeyboardInterrupt):
+        cosimulate(scenario, driven, 50, tmp_path / "sumo.log")
+    assert not libsumo_module().simulation.isLoaded()
