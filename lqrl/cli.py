@@ -733,6 +733,56 @@ def _cmd_platoon(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_traffic(args: argparse.Namespace) -> int:
+    from lqrl.agents import check_same_plant
+    from lqrl.config import load_config
+    from lqrl.experiment import Experiment
+    from lqrl.sim.traffic import TrafficSetup, run_traffic
+    from lqrl.traffic.ring import Ring
+    from lqrl.train import parse_seeds
+
+    seeds = tuple(parse_seeds(args.seeds))
+    files = [args.config, *args.agent]
+    if args.network not in ("ring", "merge"):
+        files += [args.network, args.routes]
+    check_outside(args.out, files)
+    cfg = load_config(args.config, args.set)
+    experiment = Experiment(cfg)
+    agents = []
+    if args.agent:
+        from lqrl.compare import load_contenders
+
+        for path in args.agent:
+            (agent,) = load_contenders([path])
+            if agent.trained is not None:
+                check_same_plant(f"--agent {path}", agent.trained, cfg, "traffic")
+            agents.append((agent.label, experiment.executed(agent.controller)))
+    try:
+        ring = Ring(args.ring_length, args.ring_vehicles, perturbation=args.perturbation)
+    except ValueError as err:
+        raise InputError(f"--ring-length/--ring-vehicles: {err}") from None
+    if args.warmup is not None and args.warmup >= args.duration:
+        raise InputError(f"--warmup {args.warmup:g} must be shorter than --duration")
+    setup = TrafficSetup(
+        network=args.network,
+        routes=args.routes,
+        controlled=args.controlled,
+        duration=args.duration,
+        warmup=args.warmup,
+        seeds=seeds,
+        ring=ring,
+        main_flow=args.main_flow,
+        ramp_flow=args.ramp_flow,
+        engine=args.engine,
+        shield=args.shield,
+        every=args.record_every,
+    )
+    result = run_traffic(experiment, setup, agents, args.out, overwrite=args.overwrite)
+    print(result.paths["table"].read_text(encoding="utf-8"), end="")
+    print("wrote " + ", ".join(str(path) for path in result.paths.values()), file=sys.stderr)
+    return 0
+
+
 def _cmd_baseline(args: argparse.Namespace) -> int:
     from lqrl.baselines.train import train_baseline
     from lqrl.config import load_config
@@ -1226,6 +1276,73 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--config", help="JSON config file (default: the embedded default)")
     pl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     pl.set_defaults(func=_cmd_platoon)
+
+    tf = sub.add_parser(
+        "traffic",
+        help="traffic in SUMO (ring, on-ramp merge, your network) with vehicles lqrl controls",
+    )
+    tf.add_argument(
+        "--network",
+        default="ring",
+        help="ring (Sugiyama's ring road), merge (a highway with an on-ramp) or a .net.xml "
+        "(with --routes)",
+    )
+    tf.add_argument("--routes", help="the route file of a --network FILE")
+    tf.add_argument(
+        "--controlled",
+        metavar="SPEC",
+        help="who lqrl drives: DRIVER[:COUNT|=SHARE|@ID+ID],... e.g. agent (one vehicle), "
+        "lqr:4, pi=0.1 (a penetration rate), followerstopper[U=4]@v03 (default: none, all "
+        "human)",
+    )
+    tf.add_argument(
+        "--agent",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="a trained agent (DIR or DIR/agent.pt, or an SB3 baseline run): agent, then agent2...",
+    )
+    tf.add_argument("--duration", type=_positive_float, default=300.0, help="seconds (default 300)")
+    tf.add_argument(
+        "--warmup",
+        type=_bounded(float, 0),
+        help="seconds of transient left out of the figures (default: half the run)",
+    )
+    tf.add_argument("--seeds", default="0", metavar="A:B|K,L,...", help="seeds (default 0)")
+    tf.add_argument(
+        "--engine",
+        choices=("sumo", "lqrl"),
+        default="sumo",
+        help="run in SUMO or, for the ring, in lqrl's own simulator (default sumo)",
+    )
+    tf.add_argument(
+        "--ring-length", type=_positive_float, default=230.0, help="ring [m] (default 230)"
+    )
+    tf.add_argument("--ring-vehicles", type=_bounded(int, 2, 10_000), default=22, help="default 22")
+    tf.add_argument(
+        "--perturbation",
+        type=_bounded(float, 0),
+        default=1.0,
+        help="each ring vehicle's start moved by up to this [m] (default 1)",
+    )
+    tf.add_argument(
+        "--main-flow", type=_bounded(float, 0, 10_000), default=1800.0, help="merge: veh/h"
+    )
+    tf.add_argument(
+        "--ramp-flow", type=_bounded(float, 0, 5_000), default=300.0, help="merge: ramp veh/h"
+    )
+    tf.add_argument("--shield", action="store_true", help="lqrl's vehicles behind their shield")
+    tf.add_argument(
+        "--record-every",
+        type=_bounded(int, 1, 10_000),
+        default=1,
+        help="record vehicles every N steps (braking events need 1)",
+    )
+    tf.add_argument("--out", default="runs/traffic", help="output folder (default: runs/traffic)")
+    tf.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
+    tf.add_argument("--config", help="JSON config file (default: the embedded default)")
+    tf.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    tf.set_defaults(func=_cmd_traffic)
 
     bl = sub.add_parser(
         "baseline", help="train a Stable-Baselines3 agent (SAC, TD3, PPO) on lqrl/ACC-v0"

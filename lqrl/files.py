@@ -83,6 +83,14 @@ KNOWN_FILES = {
         "platoon.mp4",
         "config.json",
     ),
+    "traffic": (
+        "traffic.md",
+        "traffic.json",
+        "trajectories.csv",
+        "time_space.png",
+        "sumo.log",
+        "config.json",
+    ),
     "robustness": (
         "robustness.csv",
         "robustness.md",

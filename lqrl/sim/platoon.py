@@ -35,6 +35,7 @@ import torch
 from lqrl.config import resolved_bounds, update_config
 from lqrl.config.schema import MAX_DELAY_STEPS
 from lqrl.control import IDM, IDMParameters
+from lqrl.control.wave import FollowerStopper, PISaturation
 from lqrl.envs import Controller
 from lqrl.envs.vehicle import EgoDraw
 from lqrl.errors import InputError
@@ -50,7 +51,7 @@ from lqrl.results.platoon import (
 from lqrl.traffic import Group, Leader, Platoons, PlatoonTrajectory, simulate
 from lqrl.traffic.leaders import parse_leader, profile
 from lqrl.traffic.metrics import GAINS, pair_gains, per_vehicle, summary
-from lqrl.traffic.spec import CLASSICAL, Driver, Spec
+from lqrl.traffic.spec import CLASSICAL, LITERATURE, Driver, Spec
 from lqrl.verify.margins import linearise
 from lqrl.verify.string import string_stability
 
@@ -146,12 +147,21 @@ def _controller(experiment: Experiment, driver: Driver, agents: Sequence[tuple[s
         except ValueError as err:
             raise InputError(f"--controllers {driver.label}: {err}") from None
         return IDM(experiment.dynamics, params, reaction, experiment.config.plant.dt)
+    if driver.name in LITERATURE:
+        dt = experiment.config.plant.dt
+        if driver.name == "pi":
+            return PISaturation(experiment.dynamics, dt)
+        return FollowerStopper(experiment.dynamics, dt, **_desired(driver.controller_settings()))
     index = driver.agent
     assert index is not None
     if index >= len(agents):
         given = f"{len(agents)} --agent given" if agents else "no --agent given"
         raise InputError(f"--controllers: {driver.name} names agent number {index + 1}; {given}")
     return agents[index][1]
+
+
+def _desired(settings: dict[str, float]) -> dict[str, float]:
+    return {"desired": settings["U"]} if "U" in settings else {}
 
 
 def _vehicles(

@@ -13,7 +13,9 @@ brackets and an optional share:
   `lqr=0.7,idm=0.3` (30% human drivers).
 
 Names: zero, pid, cth, lqr (the classical controllers), idm (a human driver,
-`lqrl.control.IDM`), agent, agent2, ... (the agents given with --agent, in order). Settings of
+`lqrl.control.IDM`), followerstopper and pi (Stern et al. 2018's wave dampers,
+`lqrl.control.wave`; followerstopper[U=...] sets its desired speed), agent, agent2, ... (the
+agents given with --agent, in order). Settings of
 any driver's vehicle (`lqrl.envs.vehicle`): tau [s], delay [s], drive_gain, brake_gain (the
 actuator), gap [m], v_r, v_e [m/s] (the sensors' noise sigma); of an IDM driver also its
 reaction delay `reaction` [s] and its parameters v0 [m/s], T [s], a, b [m/s^2], delta, s0 [m]
@@ -35,6 +37,7 @@ __all__ = [
     "CLASSICAL",
     "CONTROLLER_SETTINGS",
     "IDM_SETTINGS",
+    "LITERATURE",
     "VEHICLE_SETTINGS",
     "Driver",
     "Spec",
@@ -66,7 +69,13 @@ IDM_SETTINGS = {
 }
 """An IDM driver's settings and their allowed ranges."""
 
-CONTROLLER_SETTINGS = {"idm": IDM_SETTINGS}
+LITERATURE = ("followerstopper", "pi")
+"""The wave-damping controllers of Stern et al. 2018 (`lqrl.control.wave`)."""
+
+FOLLOWERSTOPPER_SETTINGS = {"U": (0.1, 60.0)}
+"""The FollowerStopper's desired speed U [m/s]."""
+
+CONTROLLER_SETTINGS = {"idm": IDM_SETTINGS, "followerstopper": FOLLOWERSTOPPER_SETTINGS}
 """The settings that change a controller (not its vehicle), by controller name."""
 
 _AGENT = re.compile(r"agent(\d*)$")
@@ -184,10 +193,10 @@ def _driver(part: str, spec: str) -> Driver:
             f"--controllers {spec!r}: expected NAME[KEY=VALUE,...][=SHARE], got {item!r}"
         )
     name, inside, share_text = found.groups()
-    if name not in (*CLASSICAL, "idm") and _AGENT.match(name) is None:
+    if name not in (*CLASSICAL, "idm", *LITERATURE) and _AGENT.match(name) is None:
         raise InputError(
             f"--controllers {spec!r}: unknown controller {name!r} (choose from "
-            f"{', '.join(CLASSICAL)}, idm, agent, agent2, ...)"
+            f"{', '.join((*CLASSICAL, 'idm', *LITERATURE))}, agent, agent2, ...)"
         )
     allowed = {**VEHICLE_SETTINGS, **CONTROLLER_SETTINGS.get(name, {})}
     settings: dict[str, float] = {}
