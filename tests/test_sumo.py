@@ -4,10 +4,12 @@ on SUMO's update, the ring in SUMO against lqrl's ring, and SUMO closed however 
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 from torch import Tensor, nn
@@ -18,10 +20,10 @@ from lqrl.envs.vehicle import EgoDraw
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.traffic import Group, Leader, Platoons, simulate
-from lqrl.traffic.networks import road_scenario
-from lqrl.traffic.ring import RING_IDM
+from lqrl.traffic.networks import ring_scenario, road_scenario
+from lqrl.traffic.ring import RING_IDM, Ring
 from lqrl.traffic.sumo import Driven, cosimulate, libsumo_module
-from tests.helpers import IDEAL
+from tests.helpers import IDEAL, IDEAL_PATH
 
 libsumo = pytest.importorskip("libsumo")
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -171,4 +173,109 @@ def test_sumo_is_closed_when_the_run_is_interrupted(tmp_path: Path) -> None:
     driven = Driven(scenario.vehicles[:1], (Group("stop", Stop(), torch.tensor([0])),), plant)
     with pytest.raises(KeyboardInterrupt):
         cosimulate(scenario, driven, 50, tmp_path / "sumo.log")
+    assert not libsumo_module().simulation.isLoaded()
+
+
+def test_the_20_s_ring_in_sumo_and_in_lqrl(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    # 22 IDM humans, one PI-with-saturation car: SUMO and lqrl's ring from the same start.
+    from lqrl.cli import main
+
+    args = ["traffic", "--duration", "20", "--controlled", "pi", "--config", IDEAL_PATH]
+    assert main([*args, "--out", str(tmp_path / "sumo")]) == 0
+    assert main([*args, "--engine", "lqrl", "--out", str(tmp_path / "lqrl")]) == 0
+    capsys.readouterr()
+    sumo = json.loads((tmp_path / "sumo" / "traffic.json").read_text())["rows"][0]
+    ours = json.loads((tmp_path / "lqrl" / "traffic.json").read_text())["rows"][0]
+    # The start: 22 cars evenly 230 / 22 m apart (+-1 m), at the IDM's steady speed there.
+    table = pd.read_csv(tmp_path / "sumo" / "trajectories.csv")
+    start = table[table["t"] == 0]
+    assert len(start) == 22 and len(table) == 22 * 401
+    assert np.allclose(start["speed"], Ring().steady_speed(), atol=1e-12)
+    assert start[start["vehicle"] == "v00"]["controller"].item() == "pi"
+    # A steady speed that s_e(v) = (2 + v) / sqrt(1 - (v / 30)^4) = 230 / 22 - 5 makes.
+    v = Ring().steady_speed()
+    assert math.isclose((2 + v) / math.sqrt(1 - (v / 30) ** 4), 230 / 22 - 5, rel_tol=1e-12)
+    for row in (sumo, ours):
+        assert row["collisions"] == 0 and row["braking_events"] == 0
+        assert abs(row["mean_speed"] - v) < 0.05
+        assert 4.5 < row["min_gap"] < 230 / 22 - 5
+        assert math.isclose(row["throughput"], 3600 * 22 / 230 * row["mean_speed"])
+    # Both simulators: the same speeds to a few mm/s after 20 s from the same perturbed start.
+    final = table[np.isclose(table["t"], 20.0)].sort_values("vehicle")["speed"].to_numpy()
+    native = pd.read_csv(tmp_path / "lqrl" / "trajectories.csv")
+    theirs = native[np.isclose(native["t"], 20.0)].sort_values("vehicle")["speed"].to_numpy()
+    assert np.abs(final - theirs).max() < 0.02
+    assert np.abs(final - v).max() > 1e-3
+    assert (tmp_path / "sumo" / "time_space.png").stat().st_size > 10_000
+    assert "Simulation version 1.28" in (tmp_path / "sumo" / "sumo.log").read_text()
+    assert not libsumo_module().simulation.isLoaded()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--controlled", "lqr:30"], "lqr: 30 vehicles asked, 22 free"),
+        (["--controlled", "warp"], "unknown controller 'warp'"),
+        (["--controlled", "pi@v99"], "there is no vehicle 'v99' in the routes"),
+        (["--network", "nowhere.net.xml", "--routes", "r.rou.xml"], "no such network"),
+        (["--engine", "lqrl", "--network", "merge"], "--engine lqrl runs the ring only"),
+        (["--ring-vehicles", "60"], "do not fit on a 230 m ring"),
+    ],
+)
+def test_bad_traffic_input_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture, args: list[str], message: str
+) -> None:
+    from lqrl.cli import main
+
+    out = tmp_path / "run"
+    assert main(["traffic", "--duration", "1", *args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and message in err, err
+    assert not out.exists()
+
+
+def test_a_ring_vehicle_that_leaves_is_one_line(tmp_path: Path) -> None:
+    # Its route ends after one lap: on a closed network that is an error, not an arrival.
+    plant = Experiment(IDEAL).plant_with(False)
+    ring = Ring()
+    positions, speeds = ring.start(1, torch.Generator().manual_seed(0))
+    scenario = ring_scenario(tmp_path, ring, positions, float(speeds[0]), 0.0)
+    routes = scenario.routes.read_text().replace('repeat="2"', 'repeat="0"')
+    scenario.routes.write_text(routes)
+    driven = Driven(scenario.vehicles[:1], (Group("pi", _pi(plant), torch.tensor([0])),), plant)
+    with pytest.raises(InputError, match=r"vehicle v\d\d left the closed network"):
+        cosimulate(scenario, driven, 2000, tmp_path / "sumo.log", closed=True)
+    assert not libsumo_module().simulation.isLoaded()
+
+
+def _pi(plant: Plant) -> nn.Module:
+    from lqrl.control.wave import PISaturation
+
+    return PISaturation(plant.dynamics, plant.dt)
+
+
+def test_ctrl_c_keeps_the_folders_earlier_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    from lqrl.cli import main
+    from lqrl.traffic import sumo as module
+
+    out = tmp_path / "run"
+    assert main(["traffic", "--duration", "2", "--out", str(out)]) == 0
+    before = (out / "traffic.json").read_bytes()
+    calls = {"n": 0}
+    real = module._apply
+
+    def interrupted(*args: object) -> None:
+        calls["n"] += 1
+        if calls["n"] == 10:
+            raise KeyboardInterrupt
+        real(*args)
+
+    monkeypatch.setattr(module, "_apply", interrupted)
+    again = ["traffic", "--duration", "5", "--controlled", "pi", "--out", str(out), "--overwrite"]
+    assert main(again) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert (out / "traffic.json").read_bytes() == before
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".lqrl-")) == []
     assert not libsumo_module().simulation.isLoaded()

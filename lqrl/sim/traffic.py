@@ -430,6 +430,12 @@ def _lqrl_seeds(
     return rows, pd.concat(tables, ignore_index=True), first
 
 
+def _mean(values: list[float]) -> float:
+    """The mean of the values that are not NaN (NaN if none is)."""
+    kept = [v for v in values if not math.isnan(v)]
+    return sum(kept) / len(kept) if kept else math.nan
+
+
 def _warmup(setup: TrafficSetup) -> float:
     return setup.duration / 2 if setup.warmup is None else setup.warmup
 
@@ -504,7 +510,7 @@ def run_traffic(
                 tables.append(table)
                 first = first or grids
             table = pd.concat(tables, ignore_index=True)
-        means = {name: float(np.nanmean([r[name] for r in rows])) for name in FIGURES}
+        means = {name: _mean([r[name] for r in rows]) for name in FIGURES}
         report = {
             "network": setup.network,
             "engine": setup.engine,

@@ -231,9 +231,10 @@ class _Controls:
         n = len(driven.ids)
         self.running = torch.zeros(n, dtype=torch.bool)
         self.done = torch.zeros(n, dtype=torch.bool)
-        zeros = torch.zeros(n, dtype=dtype)
+        zeros = torch.zeros(max(n, 1), dtype=dtype)
         x0 = driven.plant.dynamics.observe(torch.full_like(zeros, 10.0), zeros, zeros)
         vehicles = None if driven.vehicles is None else driven.vehicles.to(dtype, "cpu")
+        # A run without controlled vehicles keeps one idle row: the plant needs a batch.
         self.start_state = driven.plant.initial(x0, vehicles)
         self.state = self.start_state
         self.controllers = [_bound(g.controller) for g in driven.groups]
