@@ -12,6 +12,7 @@ from lqrl.quantum import DiffMethod, circuit
 from lqrl.quantum import gradients as gradients_module
 from lqrl.train import Objective, gradient
 from lqrl.train.objective import RegionPenalty
+from lqrl.train.string_term import string_penalty
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -158,9 +159,13 @@ def test_fd_is_one_batched_rollout_and_spsa_points_uphill() -> None:
     assert float(torch.nn.functional.cosine_similarity(spsa, ref, dim=0)) > 0.5
 
 
+@pytest.mark.parametrize("platoon", [False, True], ids=["J", "J-with-platoon-term"])
 @pytest.mark.parametrize("method", ["autograd", "param-shift", "fd"])
-def test_circuit_evaluations_are_counted(method, monkeypatch) -> None:
+def test_circuit_evaluations_are_counted(method, platoon, monkeypatch) -> None:
     objective, policy, x0, lead = _setup(steps=10, batch=3)
+    if platoon:
+        cfg = apply_overrides(Config(), ["train.platoon.delay=0.3", "train.platoon.points=16"])
+        objective = dataclasses.replace(objective, platoon=string_penalty(cfg))
     rows = []
     # Every fused evaluation builds its encoding states [*k, 2^n, B] (one per circuit), the
     # gate path not; the closed form evaluates one circuit per output; the shifted weights

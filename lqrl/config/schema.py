@@ -57,6 +57,7 @@ __all__ = [
     "ShieldBounds",
     "ShieldConfig",
     "StopAndGoConfig",
+    "StringTermConfig",
     "TrainConfig",
     "resolved_bounds",
     "sensor_errors",
@@ -558,6 +559,26 @@ class RegionConfig(_Section):
         return self
 
 
+class StringTermConfig(_Section):
+    """String stability asked of the policy while it trains (`lqrl.train.string_term`): each
+    update subtracts from J `weight` times max(0, sup over omega of |Gamma(exp(j omega dt))| - 1),
+    Gamma the transfer of a predecessor's speed to its follower's through the policy linearised
+    at its equilibrium of following at `v_e` (`lqrl.verify.string`), on the plant's actuator
+    with its input delay and lag replaced by `delay` and `tau` where given: the term designs
+    for a slower car than the one the episodes drive, so that the string holds up to that
+    delay. `points` angular frequencies, log-spaced up to pi / dt, carry the supremum."""
+
+    weight: StrictFloat = Field(10.0, gt=0.0, le=1e9, description="weight of the term in J")
+    v_e: StrictFloat = Field(20.0, gt=0.0, le=100.0, description="the equilibrium's speed [m/s]")
+    delay: StrictFloat | None = Field(
+        None, ge=0.0, le=MAX_DELAY, description="input delay designed for [s] (None: plant's)"
+    )
+    tau: StrictFloat | None = Field(
+        None, ge=0.0, le=5.0, description="actuator lag designed for [s] (None: plant's)"
+    )
+    points: StrictInt = Field(240, ge=8, le=4096, description="frequencies of the supremum")
+
+
 class MismatchRanges(_Section):
     """Domain randomisation of training episodes (`lqrl.envs.vehicle.EgoModel`): each episode
     draws its actuator lag, input delay and drive and brake gains uniformly from these ranges
@@ -585,10 +606,11 @@ class TrainConfig(_Section):
     their initial states drawn from `init` (the evaluation keeps `plant.init`). With `mixture`
     the batch mixes scenarios, each its share of `batch` (recorded ones cut into windows of
     `duration`); without, every episode is the `scenario`'s. `barrier` weighs a collision-barrier
-    term in J (`lqrl.train.objective`) and `region` asks the Lyapunov condition of states sampled
-    off the rollouts (`RegionConfig`). Table III's values (lr 0.02, 60 episodes, finite
-    differences, plain gradient steps, eq. 16) are in configs/paper.json; these defaults are what
-    reaching the LQR's return, and braking when the gap demands it, needs.
+    term in J (`lqrl.train.objective`), `region` asks the Lyapunov condition of states sampled
+    off the rollouts (`RegionConfig`) and `platoon` string stability (`StringTermConfig`).
+    Table III's values (lr 0.02, 60 episodes, finite differences, plain gradient steps, eq. 16)
+    are in configs/paper.json; these defaults are what reaching the LQR's return, and braking
+    when the gap demands it, needs.
     """
 
     grad: GradMethod = Field(GradMethod.AUTOGRAD, description="gradient estimator of dJ/dtheta")
@@ -627,6 +649,9 @@ class TrainConfig(_Section):
     region: RegionConfig | None = Field(
         RegionConfig(),
         description="the Lyapunov condition on sampled states (None: along rollouts only)",
+    )
+    platoon: StringTermConfig | None = Field(
+        None, description="string stability asked of the policy in J (None: not asked)"
     )
     dtype: Literal["float32", "float64"] = "float64"
     seed: StrictInt = Field(

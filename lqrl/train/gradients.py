@@ -151,7 +151,8 @@ def _backprop(
         finally:
             policy.vqc.diff_method = previous
         sampled = 0 if objective.region is None else objective.region.states.shape[-2]
-        evals = steps * batch * (2 if adjoint else 1) + sampled
+        platoon = (0, 0, 0) if objective.platoon is None else objective.platoon.evaluations
+        evals = steps * batch * (2 if adjoint else 1) + sampled + platoon[0]
         if method == GradMethod.PARAM_SHIFT:
             k_w, k_phi = policy.vqc.weights.numel(), policy.vqc.n_qubits
             # Every step shifts each weight twice per episode, and each encoding angle: the
@@ -160,6 +161,8 @@ def _backprop(
             # Sampled states need no input gradient.
             phi_steps = steps if adjoint else steps - 1
             evals += batch * 2 * (steps * k_w + phi_steps * k_phi) + sampled * 2 * k_w
+            # The platoon term's linearisation: one state fixed, six moving with theta.
+            evals += 2 * (platoon[1] * k_w + platoon[2] * (k_w + k_phi))
     elif method == GradMethod.PARAM_SHIFT:
         raise InputError("--grad param-shift differentiates a circuit; the mlp policy has none")
     else:
@@ -214,6 +217,8 @@ def _finite_differences(
     # (Delta_s has +-1 entries, so 1/Delta = Delta).
     grad = slopes if mode == "central" else (slopes[..., None] * directions).mean(1)
     sampled = 0 if objective.region is None else objective.region.states.shape[-2]
+    if objective.platoon is not None:
+        sampled += objective.platoon.evaluations[0]
     evals = r * (batch * lead.steps + sampled) if isinstance(policy, QuantumPolicy) else 0
     centres = (torch.arange(k)[:, None] * r * batch + torch.arange(batch)).reshape(-1)
     return RowGradients(

@@ -9,9 +9,11 @@ below what braking can still save, and gives the gradient a signal before a coll
 alone freezes an episode and teaches nothing. The last, the `RegionPenalty`, asks the Lyapunov
 condition of states off the rollouts: F is the certified candidate's decrease condition at its
 worst lead acceleration (`lqrl.verify.Condition`, > 0 where it fails), on states drawn from a
-level set of V, so that the set `lqrl verify` can prove grows. mu = lambda = 0 is the paper's
-J. The episode terms come from one batched rollout (`lqrl.envs.rollout`), the region term from
-one batched policy call, so J is differentiable in theta whenever the controller is. Training
+level set of V, so that the set `lqrl verify` can prove grows. A `StringPenalty`
+(`lqrl.train.string_term`) subtracts the platoon term, the string stability of the policy's
+linearisation. mu = lambda = 0 without a platoon term is the paper's J. The episode terms come
+from one batched rollout (`lqrl.envs.rollout`), the region and platoon terms from batched
+policy calls, so J is differentiable in theta whenever the controller is. Training
 differentiates the unshielded plant.
 """
 
@@ -25,6 +27,7 @@ from torch import Tensor
 from lqrl.envs import Controller, LeadProfile, Plant, Trajectory, rollout
 from lqrl.envs.rollout import Bindable, over_steps
 from lqrl.shield import Barrier
+from lqrl.train.string_term import StringPenalty
 from lqrl.verify import Condition
 
 __all__ = ["Objective", "RegionPenalty", "episode_objective"]
@@ -65,18 +68,26 @@ class RegionPenalty:
 @dataclass(frozen=True)
 class Objective:
     """J (eq. 10) on `plant`, with the collision-barrier term of weight `barrier_weight`
-    [1/m^2] when `barrier` is given and the `region` term when given (module docstring)."""
+    [1/m^2] when `barrier` is given, the `region` term and the `platoon` term when given
+    (module docstring)."""
 
     plant: Plant
     barrier: Barrier | None = None
     barrier_weight: float = 0.0
     region: RegionPenalty | None = None
+    platoon: StringPenalty | None = None
 
     def region_term(self, controller: Controller, rows: int = 1) -> Tensor:
         """The region term [rows] (zeros without one)."""
         if self.region is None:
             return torch.zeros(rows, dtype=torch.float64)
         return self.region(controller, rows)
+
+    def platoon_term(self, controller: Controller, rows: int = 1) -> Tensor:
+        """The platoon term [rows] (zeros without one)."""
+        if self.platoon is None:
+            return torch.zeros(rows, dtype=torch.float64)
+        return self.platoon(controller, rows)
 
     def barrier_term(self, traj: Trajectory) -> Tensor:
         """mu sum_t max(0, -H(x_t))^2 over counted steps, per episode [B]."""
@@ -98,16 +109,16 @@ class Objective:
     ) -> tuple[Tensor, Trajectory, Tensor]:
         """(J [rows], trajectory, region term [rows]) of a controller of `rows` parameter rows
         (`RowBatched`) over x0 [rows * B, 3], row-major: each row's J over its own B episodes,
-        less its region term (zeros without one)."""
+        less its region and platoon terms (zeros without them)."""
         traj = self.rollout(controller, x0, lead)
         J = self.per_episode(traj).reshape(rows, -1).mean(1)
         region = self.region_term(controller, rows).to(J)
-        return J - region, traj, region
+        return J - region - self.platoon_term(controller, rows).to(J), traj, region
 
     def __call__(
         self, controller: Controller, x0: Tensor, lead: LeadProfile
     ) -> tuple[Tensor, Trajectory]:
         """(J, trajectory): J the mean of `per_episode` over the batch x0 [B, 3], less the
-        region term; `rows` of one row."""
+        region and platoon terms; `rows` of one row."""
         J, traj, _ = self.rows(controller, x0, lead, 1)
         return J[0], traj

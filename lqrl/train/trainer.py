@@ -70,6 +70,7 @@ from lqrl.results.statistics import interval_text, iqm_columns
 from lqrl.train.gradients import row_gradients
 from lqrl.train.lockstep import Step, can_fork, run_in_lockstep, usable_cpus
 from lqrl.train.objective import Objective, RegionPenalty
+from lqrl.train.string_term import string_penalty
 
 __all__ = [
     "LOG_COLUMNS",
@@ -297,6 +298,7 @@ class _Training:
             self.experiment.plant_with(shield=False),
             self.experiment.training_barrier,
             tc.barrier,
+            platoon=string_penalty(cfg),
         )
         self.episodes = self.experiment.training
         self.condition = (

@@ -44,8 +44,11 @@ from lqrl.verify.margins import DELAY_LIMIT, LinearController, first_loss, linea
 
 __all__ = [
     "ROUND_OFF",
+    "Follower",
     "StringStability",
+    "follower",
     "gamma",
+    "omega_grid",
     "peak",
     "string_matrices",
     "string_stability",
@@ -58,16 +61,25 @@ LOWEST = 1e-4
 """The lowest angular frequency [rad/s] of the scan (Gamma is 1 at 0)."""
 
 
-def string_matrices(
-    loop: LinearController,
-    dynamics: ErrorDynamics,
-    dt: float,
-    actuator: Actuator,
-    gain: float | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(A [n, n], B [n], C [n]) of one follower's closed loop X' = A X + B w, v_e = C X, with
-    X = (d, v_e, a, u_{k-1}, ..., u_{k-L}, m) the deviations from following at a constant speed
-    (module docstring) and w the predecessor's speed; `gain` the actuator's as in
+@dataclass(frozen=True)
+class Follower:
+    """One follower's open loop around following at a constant speed (module docstring), the
+    parts that do not depend on its controller: X' = `plant` X + `by_u` u + `by_w` w and
+    y = `c_y` X + `f_y` w, with X = (d, v_e, a, u_{k-1}, ..., u_{k-L}) the deviations [n] and w
+    the predecessor's speed [m/s]; a memoryless law u = D y closes it as
+    A = plant + by_u D c_y, B = by_w + by_u D f_y, v_e = X[1]."""
+
+    plant: np.ndarray
+    by_u: np.ndarray
+    by_w: np.ndarray
+    c_y: np.ndarray
+    f_y: np.ndarray
+
+
+def follower(
+    dynamics: ErrorDynamics, dt: float, actuator: Actuator, gain: float | None = None
+) -> Follower:
+    """The `Follower` on the plant of `actuator` at step dt [s]; `gain` the actuator's as in
     `vehicle_matrices`."""
     a_p, b_p, _ = vehicle_matrices(dynamics, dt, actuator, gain)
     size = a_p.shape[0]
@@ -85,17 +97,32 @@ def string_matrices(
     by_u = np.concatenate(([0.0, dt * a_bar_u], b_p[2:, 0]))
     by_w = np.zeros(size)
     by_w[0] = dt
-    # y = Cy X + Fy w.
     c_y = np.zeros((3, size))
     c_y[0, 0], c_y[0, 1] = 1.0, -dynamics.h
     c_y[1, 1], c_y[2, 1] = -1.0, 1.0
     f_y = np.array([0.0, 1.0, 0.0])
+    return Follower(plant, by_u, by_w, c_y, f_y)
+
+
+def string_matrices(
+    loop: LinearController,
+    dynamics: ErrorDynamics,
+    dt: float,
+    actuator: Actuator,
+    gain: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A [n, n], B [n], C [n]) of one follower's closed loop X' = A X + B w, v_e = C X, with
+    X = (d, v_e, a, u_{k-1}, ..., u_{k-L}, m) the deviations from following at a constant speed
+    (module docstring) and w the predecessor's speed; `gain` the actuator's as in
+    `vehicle_matrices`."""
+    f = follower(dynamics, dt, actuator, gain)
+    size = f.plant.shape[0]
     d_c, c_c = loop.d.reshape(1, 3), loop.c
     width = loop.a.shape[0]
-    top = np.hstack((plant + by_u[:, None] @ d_c @ c_y, by_u[:, None] @ c_c))
-    bottom = np.hstack((loop.b @ c_y, loop.a))
+    top = np.hstack((f.plant + f.by_u[:, None] @ d_c @ f.c_y, f.by_u[:, None] @ c_c))
+    bottom = np.hstack((loop.b @ f.c_y, loop.a))
     a_cl = np.vstack((top, bottom)) if width else top
-    b_cl = np.concatenate((by_w + by_u * float((d_c @ f_y)[0]), loop.b @ f_y))
+    b_cl = np.concatenate((f.by_w + f.by_u * float((d_c @ f.f_y)[0]), loop.b @ f.f_y))
     c_cl = np.zeros(size + width)
     c_cl[1] = 1.0
     return a_cl, b_cl, c_cl
@@ -115,7 +142,8 @@ def gamma(
     return np.linalg.solve(systems, np.broadcast_to(b, (len(q), len(b)))[..., None])[..., 0] @ c
 
 
-def _grid(dt: float, points: int = 240) -> np.ndarray:
+def omega_grid(dt: float, points: int = 240) -> np.ndarray:
+    """`points` log-spaced angular frequencies [rad/s] from `LOWEST` to pi / dt, the scan's."""
     return np.geomspace(LOWEST, math.pi / dt, points)
 
 
@@ -128,7 +156,7 @@ def peak(
     a, _, _ = string_matrices(loop, dynamics, dt, actuator)
     if np.max(np.abs(np.linalg.eigvals(a))) >= 1.0:
         return math.inf, math.nan
-    omega = _grid(dt)
+    omega = omega_grid(dt)
     for _ in range(3):
         magnitude = np.abs(gamma(loop, dynamics, dt, actuator, omega))
         best = int(np.argmax(magnitude))
