@@ -3,6 +3,7 @@ peak the linear test's over the same frequencies, and its gradient the same by a
 methods."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -13,13 +14,18 @@ from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.policies.base import RowBatched
 from lqrl.train import Objective, gradient
-from lqrl.train.string_term import string_penalty
+from lqrl.train.string_term import UNSTABLE, string_penalty
 from lqrl.verify.margins import linearise
-from lqrl.verify.string import gamma, omega_grid
+from lqrl.verify.string import gamma, omega_grid, peak
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
-DESIGN = ["train.platoon.delay=0.3", "train.platoon.weight=2.0", "train.platoon.points=60"]
+DESIGN = [
+    "train.platoon.delay=0.3",
+    "train.platoon.rungs=5",
+    "train.platoon.weight=2.0",
+    "train.platoon.points=60",
+]
 
 
 def _setup(kind: str = "quantum"):
@@ -34,7 +40,7 @@ def _setup(kind: str = "quantum"):
     return cfg, experiment, objective, policy, x0, lead
 
 
-def test_the_term_is_the_linear_test_at_the_design_delay() -> None:
+def test_the_term_is_the_linear_test_along_the_ladder() -> None:
     cfg, experiment, objective, policy, _, _ = _setup()
     term = objective.platoon
     with torch.no_grad():
@@ -42,21 +48,28 @@ def test_the_term_is_the_linear_test_at_the_design_delay() -> None:
     loop = linearise(policy, 20.0)
     assert float(z_eq[0]) == pytest.approx(loop.z_eq, abs=1e-9)
     np.testing.assert_allclose(gains.numpy(), loop.d, rtol=1e-6, atol=1e-9)
-    design = dataclasses.replace(experiment.actuator, delay=0.3)
     omega = omega_grid(cfg.plant.dt, 60)
-    expected = np.abs(gamma(loop, experiment.dynamics, cfg.plant.dt, design, omega)).max()
-    assert expected > 1.05  # the term is exercised
+    excess = []
+    for delay in (0.1, 0.15, 0.2, 0.25, 0.3):
+        design = dataclasses.replace(experiment.actuator, delay=delay)
+        if math.isinf(peak(loop, experiment.dynamics, cfg.plant.dt, design)[0]):
+            excess.append(UNSTABLE)
+        else:
+            response = gamma(loop, experiment.dynamics, cfg.plant.dt, design, omega)
+            excess.append(max(np.abs(response).max() - 1.0, 0.0))
+    # The initial policy: string-unstable at its own delay, its loop unstable at the last two.
+    assert excess[0] > 0.1 and excess[-2:] == [UNSTABLE, UNSTABLE]
     with torch.no_grad():
         value = objective.platoon_term(policy)
         rows = objective.platoon_term(RowBatched(policy, policy.theta().repeat(3, 1)), 3)
-    assert float(value[0]) == pytest.approx(2.0 * (expected - 1.0), rel=1e-6)
+    assert float(value[0]) == pytest.approx(2.0 * sum(excess), rel=1e-6)
     torch.testing.assert_close(rows, value.repeat(3))
 
 
-@pytest.mark.parametrize("kind", ["quantum", "mlp"])
-def test_three_methods_agree_with_the_platoon_term(kind: str) -> None:
-    _, _, objective, policy, x0, lead = _setup(kind)
-    methods = ("autograd", "param-shift", "fd") if kind == "quantum" else ("autograd", "fd")
+def test_three_methods_agree_with_the_platoon_term() -> None:
+    # The initial MLP's loop is unstable at every rung (k_vr < 0): its term is a constant.
+    _, _, objective, policy, x0, lead = _setup()
+    methods = ("autograd", "param-shift", "fd")
     grads = {m: gradient(m, policy, objective, x0, lead, fd_step=1e-5) for m in methods}
     ref = grads["autograd"]
     plain = dataclasses.replace(objective, platoon=None)
@@ -71,8 +84,7 @@ def test_three_methods_agree_with_the_platoon_term(kind: str) -> None:
     # on it (fd differentiates the bisection, the others the Newton step).
     alone = {m: g.grad - without.grad for m, g in grads.items()}
     assert float(alone["autograd"].abs().max()) > 1e-3 * float(without.grad.abs().max())
-    if kind == "quantum":
-        assert _rel(alone["param-shift"], alone["autograd"]) < 1e-8
+    assert _rel(alone["param-shift"], alone["autograd"]) < 1e-8
     assert _rel(alone["fd"], alone["autograd"]) < 1e-4
 
 

@@ -564,9 +564,11 @@ class StringTermConfig(_Section):
     update subtracts from J `weight` times max(0, sup over omega of |Gamma(exp(j omega dt))| - 1),
     Gamma the transfer of a predecessor's speed to its follower's through the policy linearised
     at its equilibrium of following at `v_e` (`lqrl.verify.string`), on the plant's actuator
-    with its input delay and lag replaced by `delay` and `tau` where given: the term designs
-    for a slower car than the one the episodes drive, so that the string holds up to that
-    delay. `points` angular frequencies, log-spaced up to pi / dt, carry the supremum."""
+    with its lag replaced by `tau` where given, at `rungs` input delays evenly from the plant's
+    to `delay`: the term designs for a slower car than the one the episodes drive, so that the
+    string holds up to that delay, each rung counting while the loop is stable there and a
+    constant beyond. `points` angular frequencies, log-spaced up to pi / dt, carry the
+    supremum."""
 
     weight: StrictFloat = Field(10.0, gt=0.0, le=1e9, description="weight of the term in J")
     v_e: StrictFloat = Field(20.0, gt=0.0, le=100.0, description="the equilibrium's speed [m/s]")
@@ -577,6 +579,9 @@ class StringTermConfig(_Section):
         None, ge=0.0, le=5.0, description="actuator lag designed for [s] (None: plant's)"
     )
     points: StrictInt = Field(240, ge=8, le=4096, description="frequencies of the supremum")
+    rungs: StrictInt = Field(
+        4, ge=1, le=64, description="delays tested, evenly from the plant's to `delay`"
+    )
 
 
 class MismatchRanges(_Section):

@@ -1,13 +1,20 @@
 """The platoon term of J: string stability asked of the policy while it trains.
 
-    J -= w max(0, max over omega in Omega of |Gamma_theta(exp(j omega dt))| - 1),
+    J -= w sum over d in D of max(0, max over omega in Omega of |Gamma_d(exp(j omega dt))| - 1),
 
-Gamma_theta the transfer of a predecessor's speed to its follower's (`lqrl.verify.string`,
+Gamma_d the transfer of a predecessor's speed to its follower's (`lqrl.verify.string`,
 Ploeg, van de Wouw and Nijmeijer 2014) through the policy linearised at its equilibrium of
-following at v* (u = D y, y = (z - z*, v_r, v_e - v*)), on the plant's actuator with a design
-delay and lag, and Omega the linear test's log-spaced frequencies up to pi / dt. Zero when the
-string amplifies nothing, the term grows with the peak: the linearised H-infinity norm of the
-string, penalised above 1.
+following at v* (u = D y, y = (z - z*, v_r, v_e - v*)), on the plant's actuator (a design lag
+where given) with input delay d, D a ladder of delays from the plant's to a design delay, and
+Omega the linear test's log-spaced frequencies up to pi / dt. Zero when no rung's string
+amplifies anything, the term grows with the peaks: the linearised H-infinity norm of the
+string, penalised above 1, up to the design delay.
+
+A frequency response says nothing of a loop that is unstable on its own, and its peak can
+fall as the loop moves further out: a rung whose loop is unstable (spectral radius >= 1, by
+the detached closed loop's eigenvalues) counts a constant `UNSTABLE` instead, so the gradient
+comes from the stable rungs below it, whose peaks grow towards the edge. The ladder is the
+continuation that takes a policy from its own delay out to the design's.
 
 Every piece is a torch op of the policy's outputs, so the term is differentiable in theta
 wherever the policy is and the three gradient methods see one and the same J:
@@ -17,16 +24,18 @@ wherever the policy is and the three gradient methods see one and the same J:
 - D by central differences of the policy's output over each input at (z*, 0, v*), half-width
   `STEP` (what `lqrl.verify.margins.linearise` gets by autograd, to O(STEP^2));
 - Gamma = C (qI - A)^-1 B with A, B the closed loop of `lqrl.verify.string.Follower` and D,
-  one complex solve per frequency.
+  one complex solve per frequency and rung.
 fd perturbs theta and sees the bisection move; autograd and param-shift see the Newton step,
-which moves it by the same first-order amount. The test assumes the follower's loop stable
-on its own (the rollouts and the region term keep it so); `lqrl margins` checks it.
+which moves it by the same first-order amount. A rung crossing into instability is a jump in
+J, which finite differences straddling it see as a large slope.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -36,13 +45,16 @@ from lqrl.envs.rollout import Bindable
 from lqrl.envs.vehicle import Actuator
 from lqrl.errors import InputError
 from lqrl.traffic import equilibrium_z
-from lqrl.verify.string import follower, omega_grid
+from lqrl.verify.string import Follower, follower, omega_grid
 
 __all__ = ["STEP", "StringPenalty", "string_penalty"]
 
 STEP = {torch.float64: 1e-4, torch.float32: 3e-2}
 """Half-width of the central differences of u over each input [m, m/s, m/s], by the policy's
 dtype: round-off and truncation balanced (eps^(1/3) times the inputs' scale)."""
+
+UNSTABLE = 2.0
+"""What a rung whose loop is unstable adds to the sum of excesses (as a peak of 3 would)."""
 
 BISECTION = 63
 """Policy evaluations per row of `equilibrium_z`'s bisection (60 halvings, 3 brackets)."""
@@ -59,19 +71,15 @@ def _dtype(controller: Controller) -> torch.dtype:
 
 @dataclass(frozen=True)
 class StringPenalty:
-    """w max(0, peak |Gamma| - 1) per parameter row (module docstring) of the follower loop
-    whose controller-free parts are `plant` [n, n], `by_u`, `by_w` [n], `c_y` [3, n], `f_y` [3]
-    (`lqrl.verify.string.Follower`), linearised at speed `v_e` [m/s], over the angular
-    frequencies `omega` [K] [rad/s] at step `dt` [s]."""
+    """w sum over the `rungs` of max(0, peak |Gamma| - 1) per parameter row (module docstring),
+    each rung a follower's controller-free loop (`lqrl.verify.string.Follower`) at one delay of
+    the ladder from the plant's to the design's, linearised at speed `v_e` [m/s], over the
+    angular frequencies `omega` [K] [rad/s] at step `dt` [s]."""
 
     weight: float
     v_e: float
     dt: float
-    plant: Tensor
-    by_u: Tensor
-    by_w: Tensor
-    c_y: Tensor
-    f_y: Tensor
+    rungs: tuple[Follower, ...]
     omega: Tensor
 
     @classmethod
@@ -85,24 +93,15 @@ class StringPenalty:
         delay: float | None = None,
         tau: float | None = None,
         points: int = 240,
+        rungs: int = 4,
     ) -> StringPenalty:
-        """The term on `actuator` with its delay and lag [s] replaced where given."""
-        design = replace(
-            actuator,
-            delay=actuator.delay if delay is None else delay,
-            tau=actuator.tau if tau is None else tau,
-        )
-        f = follower(dynamics, dt, design)
-        t = {name: torch.from_numpy(getattr(f, name)) for name in ("plant", "by_u", "by_w")}
-        return cls(
-            weight=weight,
-            v_e=v_e,
-            dt=dt,
-            c_y=torch.from_numpy(f.c_y),
-            f_y=torch.from_numpy(f.f_y),
-            omega=torch.from_numpy(omega_grid(dt, points)),
-            **t,
-        )
+        """The term on `actuator` with its lag [s] replaced where given, at `rungs` delays
+        evenly from its own to `delay` [s] (its own alone where not given)."""
+        design = actuator if tau is None else replace(actuator, tau=tau)
+        top = actuator.delay if delay is None else delay
+        ladder = np.linspace(actuator.delay, top, rungs if top != actuator.delay else 1)
+        followers = tuple(follower(dynamics, dt, replace(design, delay=float(d))) for d in ladder)
+        return cls(weight, v_e, dt, followers, torch.from_numpy(omega_grid(dt, points)))
 
     @property
     def evaluations(self) -> tuple[int, int, int]:
@@ -139,23 +138,34 @@ class StringPenalty:
         out = u(states[..., 0], states[..., 1], states[..., 2])
         return z_eq, (out[:, :3] - out[:, 3:]) / (2 * h)
 
-    def peak(self, gains: Tensor) -> Tensor:
-        """max over `omega` of |Gamma| [rows] for the linear laws u = D y, gains D [rows, 3]."""
-        d_c = gains @ self.c_y
-        a = self.plant + self.by_u[:, None] * d_c[:, None, :]
-        b = self.by_w + self.by_u * (gains @ self.f_y)[:, None]
-        n = a.shape[-1]
+    def peaks(self, gains: Tensor) -> Tensor:
+        """max over `omega` of |Gamma| [rows, rungs] for the linear laws u = D y, gains D
+        [rows, 3]; inf for a rung whose loop is not stable on its own."""
         q = torch.exp(1j * self.omega * self.dt)
-        systems = q[:, None, None] * torch.eye(n, dtype=torch.complex128) - a[:, None].to(q.dtype)
-        rhs = b[:, None, :, None].to(q.dtype).expand(-1, len(q), -1, -1)
-        # v_e is X's second entry.
-        response = torch.linalg.solve(systems, rhs)[..., 1, 0]
-        return response.abs().amax(-1)
+        out = []
+        for rung in self.rungs:
+            plant, by_u, by_w, c_y, f_y = (
+                torch.from_numpy(getattr(rung, name))
+                for name in ("plant", "by_u", "by_w", "c_y", "f_y")
+            )
+            a = plant + by_u[:, None] * (gains @ c_y)[:, None, :]
+            b = by_w + by_u * (gains @ f_y)[:, None]
+            n = a.shape[-1]
+            systems = q[:, None, None] * torch.eye(n, dtype=q.dtype) - a[:, None].to(q.dtype)
+            rhs = b[:, None, :, None].to(q.dtype).expand(-1, len(q), -1, -1)
+            # v_e is X's second entry.
+            top = torch.linalg.solve(systems, rhs)[..., 1, 0].abs().amax(-1)
+            radius = torch.linalg.eigvals(a.detach()).abs().amax(-1)
+            out.append(torch.where(radius < 1.0, top, torch.full_like(top, math.inf)))
+        return torch.stack(out, -1)
 
     def __call__(self, controller: Controller, rows: int = 1) -> Tensor:
-        """The term [rows] (float64)."""
+        """The term [rows] (float64): a rung whose loop is unstable counts `UNSTABLE`, a
+        constant, so that the gradient comes from the rungs below it (module docstring)."""
         _, gains = self.linearise(controller, rows)
-        return self.weight * torch.relu(self.peak(gains) - 1.0)
+        excess = torch.relu(self.peaks(gains) - 1.0)
+        excess = torch.where(torch.isfinite(excess), excess, torch.full_like(excess, UNSTABLE))
+        return self.weight * excess.sum(-1)
 
 
 def string_penalty(cfg: Config) -> StringPenalty | None:
@@ -179,4 +189,5 @@ def string_penalty(cfg: Config) -> StringPenalty | None:
         section.delay,
         section.tau,
         section.points,
+        section.rungs,
     )
