@@ -780,6 +780,7 @@ def _cmd_traffic(args: argparse.Namespace) -> int:
     result = run_traffic(experiment, setup, agents, args.out, overwrite=args.overwrite)
     print(result.paths["table"].read_text(encoding="utf-8"), end="")
     print("wrote " + ", ".join(str(path) for path in result.paths.values()), file=sys.stderr)
+    return 0
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
