@@ -14,7 +14,8 @@
 - `emergency`: shielded platoons of 8 and 100 on `emergency` (4 platoons each), every
   controller and IDM humans behind and in front of automated vehicles: collisions.
 - `mixed`: every third follower automated, the rest IDM with a 0.6 s reaction delay, against
-  IDM alone: the speed deviation's amplification from the first to the last follower.
+  IDM alone: the speed deviation's amplification from the first to the last follower, and
+  collisions (a collided vehicle is frozen, so its string's amplification stops there).
 
 Without `--agent`, the embedded default's agent is trained first (seed 0, about a minute).
 """
@@ -127,12 +128,14 @@ def strings(cfg: Config, agent: Any) -> None:
     for label, plant_cfg in plants.items():
         for leader in LEADERS:
             rows, _ = _run(plant_cfg, agent, specs, leader, 8)
-            gains = " | ".join(f"{r['spacing_l2_max']:.3f}" for r in rows)
+            gains = " | ".join(f"{r['l2_z_max']:.3f}" for r in rows)
             print(f"| {label} | {leader} | {gains} |")
 
 
 def emergency(cfg: Config, agent: Any) -> None:
-    specs = ["agent", "lqr", "cth", "idm", "agent,idm", "idm,agent", "idm[reaction=0.6],agent"]
+    # The emergency leader starts up to 35 m/s: humans wishing for 40 m/s (IDM's v0).
+    human, slow = "idm[v0=40]", "idm[v0=40,reaction=0.6]"
+    specs = ["agent", "lqr", "cth", human, f"agent,{human}", f"{human},agent", f"{slow},agent"]
     print("\nShielded platoons on `emergency` (4 platoons each): collisions, AEB share\n")
     print("| followers | " + " | ".join(specs) + " |")
     print("|---:|" + "---:|" * len(specs))
@@ -145,12 +148,13 @@ def emergency(cfg: Config, agent: Any) -> None:
 def mixed(cfg: Config, agent: Any) -> None:
     human = "idm[reaction=0.6]"
     specs = [human, f"{human},{human},agent", f"{human},{human},lqr"]
-    print("\nSpeed deviation amplification, last / first follower (30 followers, 60 s):\n")
+    print("\nSpeed deviation amplification, last / first follower (collisions), 30 x 120 s:\n")
     print("| leader | " + " | ".join(specs) + " |")
     print("|---|" + "---:|" * len(specs))
     for leader in ("step:-5:-2", "sine:1"):
-        rows, _ = _run(cfg, agent, specs, leader, 30)
-        print(f"| {leader} | " + " | ".join(f"{r['amplification']:.3f}" for r in rows) + " |")
+        rows, _ = _run(cfg, agent, specs, leader, 30, duration=120.0)
+        cells = " | ".join(f"{r['amplification']:.3f} ({r['collisions']})" for r in rows)
+        print(f"| {leader} | {cells} |")
 
 
 def main() -> None:
