@@ -174,7 +174,7 @@ def test_a_write_failure_mid_training_keeps_the_last_complete_set(tmp_path, monk
             return real(folder, wrapped)
         return real(folder, writers)
 
-    monkeypatch.setattr("lqrl.train.trainer.write_together", full_disk)
+    monkeypatch.setattr("lqrl.train.checkpoints.write_together", full_disk)
     cfg = apply_overrides(Config(), ["train.episodes=5", *TINY[1::2]])
     out = tmp_path / "run"
     with pytest.raises(Exception, match=r"No space left on device\); stopped, .* episode 2$"):
@@ -215,7 +215,7 @@ def test_sigkill_during_a_checkpoint_write_then_resume_is_the_uninterrupted_run(
     script = textwrap.dedent(
         f"""
         import os, signal
-        import lqrl.files, lqrl.train.trainer
+        import lqrl.files, lqrl.train.checkpoints
         from lqrl.cli import main
         real, calls = lqrl.files.write_together, []
 
@@ -223,11 +223,11 @@ def test_sigkill_during_a_checkpoint_write_then_resume_is_the_uninterrupted_run(
             calls.append(1)
             if len(calls) == 3:
                 for name, write in writers.items():
-                    write(folder / (lqrl.files.TEMP_PREFIX + name + ".tmp"))
+                    write(lqrl.files._temporary(folder, os.path.splitext(name)[1]))
                 os.kill(os.getpid(), signal.SIGKILL)
             return real(folder, writers)
 
-        lqrl.train.trainer.write_together = dying
+        lqrl.train.checkpoints.write_together = dying
         main({[*argv, "--out", str(cut)]!r})
         """
     )
@@ -306,17 +306,13 @@ def test_a_damaged_checkpoint_is_one_line_everywhere(damage, agent, tmp_path, ca
     assert _snapshot(run) == before and not out.exists()
 
 
-def test_a_raw_pickle_is_refused_without_a_warning(tmp_path):
+def test_a_raw_pickle_is_refused_without_a_warning(tmp_path, capfd):
     bad = tmp_path / "agent.pt"
     bad.write_bytes(b"\x80\x04K\x01.")  # pickle of the integer 1
-    done = subprocess.run(
-        [sys.executable, "-m", "lqrl", "simulate", "--agent", str(bad), "--no-video",
-         "--out", str(tmp_path / "out")],
-        capture_output=True,
-        text=True,
-    )  # fmt: skip
-    assert done.returncode == 2
-    assert done.stderr.count("\n") == 1 and "not a readable lqrl checkpoint" in done.stderr
+    code = main(["simulate", "--agent", str(bad), "--no-video", "--out", str(tmp_path / "out")])
+    err = capfd.readouterr().err  # the file descriptor's, a warning's too
+    assert code == 2
+    assert err.count("\n") == 1 and "not a readable lqrl checkpoint" in err
 
 
 @pytest.mark.parametrize(
@@ -324,7 +320,7 @@ def test_a_raw_pickle_is_refused_without_a_warning(tmp_path):
     [
         (b"\xff\xfe\x00\x01binary", "not UTF-8 text"),
         (b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
-        (b" " * 1_000_001, "a config is at most 1,000,000 bytes"),
+        (b" " * 1_000_001, "more than the 1,000,000 a config may have"),
         (b'{"train": {"episodes": true}}', "train.episodes: Input should be a valid integer"),
         (b'{"train": {"episodes": "1"}}', "train.episodes: Input should be a valid integer"),
         (b'{"plant": {"dt": "0.1"}}', "plant.dt: Input should be a valid number"),
