@@ -1,29 +1,36 @@
 """The `lqrl` command line: one subcommand per job, each a thin layer over the Python API.
 
 `main` is the one error boundary: bad input anywhere (arguments, config, CSV, checkpoints, a
-path that cannot be read or written) ends in one line of at most `MAX_MESSAGE` characters on
-stderr and exit code 2, with nothing half-written; Ctrl-C stops the whole command with exit code
-130, leaving the previous complete result in place; anything else is a bug and keeps its
-traceback.
+path that cannot be read or written) and faults outside lqrl (a worker killed, a Ray cluster
+that cannot be started or joined) end in one line of at most `MAX_MESSAGE` characters on stderr
+and exit code 2, with nothing half-written (`lqrl.errors.user_message`); Ctrl-C stops the whole
+command with exit code 130 and SIGTERM with 143, leaving the previous complete result in place;
+anything else is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import re
+import signal
 import sys
-from collections.abc import Callable, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from lqrl import __version__
-from lqrl.errors import InputError, shorten
+from lqrl.errors import InputError, raise_terminated, shorten, user_message
 from lqrl.files import atomic_path, check_outside
 
 if TYPE_CHECKING:
     from lqrl.config import Config
+    from lqrl.envs import Controller
+    from lqrl.experiment import Experiment
+    from lqrl.results import Verified
     from lqrl.verify import Box
 
 MAX_MESSAGE = 300
@@ -76,6 +83,9 @@ def _workers(text: str) -> int | None:
     """--workers: "auto" (None: one per usable CPU) or an integer >= 1."""
     return None if text == "auto" else _bounded(int, 1)(text)  # type: ignore[return-value]
 
+
+MAX_LEAD_ACCELERATION = 100.0
+"""The largest --a-l-max [m/s^2] (10 g; a car brakes at about 1 g)."""
 
 # What `lqrl qasm` writes grows as qubits x layers; these keep it to a few thousand lines.
 MAX_QUBITS, MAX_LAYERS = 64, 1024
@@ -284,6 +294,9 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     from lqrl.results import ANALYZE, check_candidate, measure, text_view, write_plots
     from lqrl.sim import log_trajectory, read_log
 
+    path = _plots_path(args.log)
+    if args.plots and (path.exists() or path.is_symlink()) and not args.overwrite:
+        raise InputError(f"{path}: exists; pass --overwrite to replace it with the log's plots")
     # The config the log was simulated with: --config, else the config.json `simulate` wrote
     # beside it, else the embedded default.
     traj = log_trajectory(read_log(args.log))
@@ -294,7 +307,6 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     check_candidate(traj, experiment.candidate, source=args.log)
     values = measure(traj, ANALYZE, experiment.judges)
     if args.plots:
-        path = _plots_path(args.log)
         try:
             write_plots(traj, path)
         except OSError as err:
@@ -349,16 +361,22 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
-def _range(text: str) -> tuple[float, float]:
-    """'LO:HI' -> (LO, HI), LO < HI, both finite."""
-    low, sep, high = text.partition(":")
-    try:
-        bounds = (float(low), float(high))
-    except ValueError:
-        bounds = (math.nan, math.nan)
-    if not sep or not all(math.isfinite(b) for b in bounds) or bounds[0] >= bounds[1]:
-        raise argparse.ArgumentTypeError(f"expected LO:HI with LO < HI, got {text!r}")
-    return bounds
+def _range(limit: float, unit: str) -> Callable[[str], tuple[float, float]]:
+    """An argparse type: 'LO:HI' -> (LO, HI), LO < HI, both within +-`limit` [`unit`]."""
+
+    def parse(text: str) -> tuple[float, float]:
+        low, sep, high = text.partition(":")
+        try:
+            bounds = (float(low), float(high))
+        except ValueError:
+            bounds = (math.nan, math.nan)
+        if not sep or not all(abs(b) <= limit for b in bounds) or bounds[0] >= bounds[1]:
+            raise argparse.ArgumentTypeError(
+                f"expected LO:HI with LO < HI, both within +-{limit:g} {unit}, got {text!r}"
+            )
+        return bounds
+
+    return parse
 
 
 def _speeds(text: str) -> list[float]:
@@ -401,16 +419,16 @@ def _cmd_policy_map(args: argparse.Namespace) -> int:
     if controller is None:
         controller = experiment.controller(args.controller)
     plant = experiment.plant
-    frame = policy_map(
-        controller,
-        experiment.controller("lqr"),
-        experiment.judges.certified,
-        (plant.u_min, plant.u_max),
-        args.v_e,
-        map_grid(args.z, args.v_r),
-        dtype,
-    )
     with open_run(args.out, "policy-map", overwrite=args.overwrite) as run, run.staged() as stage:
+        frame = policy_map(
+            controller,
+            experiment.controller("lqr"),
+            experiment.judges.certified,
+            (plant.u_min, plant.u_max),
+            args.v_e,
+            map_grid(args.z, args.v_r),
+            dtype,
+        )
         plot_policy_map(frame, stage.path / "policy_map.png", (label, "LQR"))
         with atomic_path(stage.path / "policy_map.csv") as tmp:
             frame.to_csv(tmp, index=False)
@@ -444,7 +462,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     def report(line: str) -> None:
         print(f"lqrl sweep: {line}", file=sys.stderr)
 
-    result = run_sweep(args.spec, args.out, address=args.address, report=report)
+    result = run_sweep(
+        args.spec, args.out, address=args.address, overwrite=args.overwrite, report=report
+    )
     print(markdown(result.spec, result.ranked), end="")
     print(f"ran {result.ran} trial(s), skipped {result.skipped} finished")
     return 0
@@ -461,6 +481,7 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     from lqrl.mismatch import FIGURES as VEHICLE_FIGURES
     from lqrl.mismatch import mismatch_sweep, parse_mismatch
     from lqrl.robustness import (
+        check_size,
         doubling,
         parse_noise_sweep,
         parse_shots,
@@ -473,6 +494,7 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     sweeps += [parse_noise_sweep(args.noise_sweep, args.points)] if args.noise_sweep else []
     if not sweeps and not args.mismatch:
         raise InputError("robustness: give --shots, --noise-sweep, --mismatch or several")
+    check_size(sweeps, args.seeds)
     check_outside(args.out, [args.config, args.agent])
     if args.agent is not None:
         if not Path(args.agent).exists():
@@ -540,13 +562,11 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
 def _cmd_verify(args: argparse.Namespace) -> int:
     import json
 
-    import numpy as np
-
     from lqrl.agents import check_same_plant
     from lqrl.config import apply_overrides, load_config
     from lqrl.experiment import Experiment
     from lqrl.files import open_run, write_json
-    from lqrl.results import Verified, certificate_table, condition_map, plot_certificates
+    from lqrl.results import Verified, certificate_table
     from lqrl.verify import DEFAULT_BOX
     from lqrl.verify.region import DEFAULT_DEPTH
 
@@ -576,48 +596,75 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     if args.controller != "lqr":
         contenders.append(("LQR", experiment.controller("lqr")))
     settings = dict(shield=args.shield, a_max=args.a_l_max, box=box, core=args.core, depth=depth)
-    rows = [
-        Verified(label, experiment.certify(controller, **settings))
-        for label, controller in contenders
-    ]
-    report = {
-        "box": box.text(),
-        "shield": args.shield,
-        "rows": [
-            {"controller": row.label, **{k: c.as_dict() for k, c in row.certificates.items()}}
-            for row in rows
-        ],
-    }
-    sys.stdout.write(json.dumps(report, indent=2) + "\n" if args.json else certificate_table(rows))
-    if out is None:
-        return 0
-    with open_run(out, "verify", overwrite=args.overwrite) as run, run.staged() as stage:
-        write_json(report, stage.path / "certificate.json")
-        write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
-        if args.plot:
-            # A window around the largest set drawn, so an ellipse a few metres wide is not a
-            # sliver of a 60 m box.
-            reach = max(
-                max(c.extent_z, c.extent_v_r / 2) for r in rows for c in r.certificates.values()
-            )
-            z = np.linspace(max(box.z[0], -3 * reach), min(box.z[1], 3 * reach), 241)
-            v_r = np.linspace(max(box.v_r[0], -6 * reach), min(box.v_r[1], 6 * reach), 161)
-            speeds = np.linspace(*box.v_e, 3).tolist()
-            condition = experiment.condition(args.a_l_max, "continuous")
-            panels = [
-                (
-                    row.label,
-                    condition_map(
-                        experiment.closed_loop(controller, args.shield), condition, speeds, z, v_r
-                    ),
-                    row.certificates["continuous"],
-                )
-                for row, (_, controller) in zip(rows, contenders, strict=True)
-            ]
-            plot_certificates(panels, stage.path / "certificate.png")
+    # The folder is checked (and locked) before anything is certified.
+    folder = (
+        contextlib.nullcontext()
+        if out is None
+        else open_run(out, "verify", overwrite=args.overwrite)
+    )
+    with folder as run:
+        rows = [
+            Verified(label, experiment.certify(controller, **settings))
+            for label, controller in contenders
+        ]
+        report = {
+            "box": box.text(),
+            "shield": args.shield,
+            "rows": [
+                {"controller": row.label, **{k: c.as_dict() for k, c in row.certificates.items()}}
+                for row in rows
+            ],
+        }
+        text = json.dumps(report, indent=2) + "\n" if args.json else certificate_table(rows)
+        if run is None:
+            sys.stdout.write(text)
+            return 0
+        with run.staged() as stage:
+            write_json(report, stage.path / "certificate.json")
+            write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
+            if args.plot:
+                _certificate_plot(args, experiment, box, rows, contenders, stage.path)
+    sys.stdout.write(text)
     names = ["certificate.json", "config.json"] + (["certificate.png"] if args.plot else [])
     print("wrote " + ", ".join(str(Path(out) / name) for name in names), file=sys.stderr)
     return 0
+
+
+def _certificate_plot(
+    args: argparse.Namespace,
+    experiment: Experiment,
+    box: Box,
+    rows: list[Verified],
+    contenders: list[tuple[str, Controller]],
+    folder: Path,
+) -> None:
+    """certificate.png: each controller's decrease condition around its largest set."""
+    import numpy as np
+
+    from lqrl.results import condition_map, plot_certificates
+
+    # A window around the largest set drawn, so an ellipse a few metres wide is not a sliver of
+    # a 60 m box.
+    reach = max(max(c.extent_z, c.extent_v_r / 2) for r in rows for c in r.certificates.values())
+    z = np.linspace(max(box.z[0], -3 * reach), min(box.z[1], 3 * reach), 241)
+    v_r = np.linspace(max(box.v_r[0], -6 * reach), min(box.v_r[1], 6 * reach), 161)
+    speeds = np.linspace(*box.v_e, 3).tolist()
+    condition = experiment.condition(args.a_l_max, "continuous")
+    panels = [
+        (
+            row.label,
+            condition_map(
+                experiment.closed_loop(controller, args.shield),
+                condition,
+                speeds,
+                z,
+                v_r,
+            ),
+            row.certificates["continuous"],
+        )
+        for row, (_, controller) in zip(rows, contenders, strict=True)
+    ]
+    plot_certificates(panels, folder / "certificate.png")
 
 
 def _cmd_margins(args: argparse.Namespace) -> int:
@@ -934,7 +981,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _train_population(args: argparse.Namespace, cfg: Config, seeds: list[int]) -> int:
     from lqrl.train import StopReason, train_population
-    from lqrl.train.trainer import summary_markdown
+    from lqrl.train.population import summary_markdown
 
     result = train_population(
         cfg,
@@ -1083,6 +1130,9 @@ def build_parser() -> argparse.ArgumentParser:
     ana.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     ana.add_argument("--plots", action="store_true", help="write the Fig. 4 plots beside the log")
     ana.add_argument(
+        "--overwrite", action="store_true", help="with --plots: replace a plots file there"
+    )
+    ana.add_argument(
         "--config", help="the run's config (default: config.json beside the log, if any)"
     )
     ana.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
@@ -1130,10 +1180,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--v-e", type=_speeds, default=[10.0, 20.0, 30.0], help="speeds [m/s] (default: 10,20,30)"
     )
     pm.add_argument(
-        "--z", type=_range, default=(-30.0, 30.0), help="z range LO:HI [m] (default: -30:30)"
+        "--z",
+        type=_range(1000.0, "m"),
+        default=(-30.0, 30.0),
+        help="z range LO:HI [m] (default: -30:30)",
     )
     pm.add_argument(
-        "--v-r", type=_range, default=(-10.0, 10.0), help="v_r range LO:HI [m/s] (default: -10:10)"
+        "--v-r",
+        type=_range(100.0, "m/s"),
+        default=(-10.0, 10.0),
+        help="v_r range LO:HI [m/s] (default: -10:10)",
     )
     pm.add_argument(
         "--out", default="runs/policy-map", help="output folder (default: runs/policy-map)"
@@ -1197,6 +1253,11 @@ def build_parser() -> argparse.ArgumentParser:
         "with this machine's CPUs, on loopback)",
     )
     sw.add_argument("--out", help="sweep folder (default: runs/sweeps/NAME); reruns skip finished")
+    sw.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the sweep of another spec --out holds (the trials both share are kept)",
+    )
     sw.set_defaults(func=_cmd_sweep)
 
     ver = sub.add_parser(
@@ -1209,7 +1270,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ver.add_argument(
         "--a-l-max",
-        type=_bounded(float, 0),
+        type=_bounded(float, 0, MAX_LEAD_ACCELERATION),
         default=0.0,
         metavar="A",
         help="the lead's acceleration bound |a_l| <= A [m/s^2] (default 0)",
@@ -1476,20 +1537,41 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
     prefix = f"lqrl {args.command}"
+    with _sigterm() as terminated:
+        try:
+            code = func(args)
+        except KeyboardInterrupt:
+            how = "terminated" if terminated.is_set() else "interrupted"
+            print(f"{prefix}: {how}; earlier results are as they were", file=sys.stderr)
+            code = 130
+        except Exception as err:
+            message = user_message(err)
+            if message is None:
+                raise
+            return _refuse(prefix, message)
+        # A command that handled the interrupt itself (training keeps its checkpoint) returns
+        # 130 too.
+        return 143 if code == 130 and terminated.is_set() else code
+
+
+@contextlib.contextmanager
+def _sigterm() -> Iterator[threading.Event]:
+    """SIGTERM as Ctrl-C while the command runs (`lqrl.errors.Terminated`, the interrupt
+    paths), noted in the event yielded; the handler before is put back after."""
+    noted = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield noted
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        noted.set()
+        raise_terminated(signum, frame)
+
+    previous = signal.signal(signal.SIGTERM, handler)
     try:
-        return func(args)
-    except InputError as err:
-        return _refuse(prefix, str(err))
-    except OSError as err:
-        # A path the user gave that the system will not read or write (too long, no
-        # permission, a full disk): input, not a bug.
-        where = f"{err.filename}: " if err.filename else ""
-        return _refuse(prefix, f"{where}{err.strerror or err}")
-    except MemoryError:
-        return _refuse(prefix, "out of memory; use fewer episodes or steps")
-    except KeyboardInterrupt:
-        print(f"{prefix}: interrupted; earlier results are as they were", file=sys.stderr)
-        return 130
+        yield noted
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _refuse(prefix: str, message: str) -> int:
