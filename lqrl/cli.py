@@ -687,7 +687,13 @@ def _cmd_margins(args: argparse.Namespace) -> int:
     from lqrl.config import apply_overrides, load_config
     from lqrl.experiment import Experiment
     from lqrl.files import open_run, write_json
-    from lqrl.results.margins import margin_curves, margin_rows, margins_table, plot_margins
+    from lqrl.results.margins import (
+        margin_curves,
+        margin_rows,
+        margins_table,
+        plot_margins,
+        string_table,
+    )
 
     out = args.out
     if out is not None:
@@ -724,7 +730,8 @@ def _cmd_margins(args: argparse.Namespace) -> int:
         "v_e": args.v_e,
         "rows": [row.as_dict() for row in rows],
     }
-    sys.stdout.write(json.dumps(report, indent=2) + "\n" if args.json else margins_table(rows))
+    text = margins_table(rows) + "\nString stability (sup |Gamma| <= 1):\n\n" + string_table(rows)
+    sys.stdout.write(json.dumps(report, indent=2) + "\n" if args.json else text)
     if out is None:
         return 0
     curves = margin_curves(contenders, plant.dynamics, plant.dt, plant.actuator, args.v_e)
@@ -736,6 +743,103 @@ def _cmd_margins(args: argparse.Namespace) -> int:
         write_json(cfg.model_dump(mode="json"), stage.path / "config.json")
     names = ("margins.json", "margins.csv", "margins.png", "config.json")
     print("wrote " + ", ".join(str(Path(out) / name) for name in names), file=sys.stderr)
+    return 0
+
+
+def _cmd_platoon(args: argparse.Namespace) -> int:
+    from lqrl.agents import check_same_plant
+    from lqrl.config import load_config
+    from lqrl.experiment import Experiment
+    from lqrl.sim.platoon import PlatoonSetup, run_platoon
+    from lqrl.traffic.spec import parse_ranges, parse_spec
+
+    specs = tuple(parse_spec(text) for text in args.controllers or ["lqr"])
+    mismatch = parse_ranges(args.mismatch) if args.mismatch else None
+    check_outside(args.out, [args.config, *args.agent, _csv(args.leader)])
+    overrides = [*args.set, *([f"scenario.seed={args.seed}"] if args.seed is not None else [])]
+    cfg = load_config(args.config, overrides)
+    experiment = Experiment(cfg)
+    agents = []
+    if args.agent:
+        from lqrl.compare import load_contenders
+
+        for path in args.agent:
+            (agent,) = load_contenders([path])
+            if agent.trained is not None:
+                check_same_plant(f"--agent {path}", agent.trained, cfg, "platoon")
+            agents.append((agent.label, experiment.executed(agent.controller)))
+    setup = PlatoonSetup(
+        specs=specs,
+        followers=args.followers,
+        platoons=args.platoons,
+        leader=args.leader,
+        shield=args.shield,
+        mismatch=mismatch,
+        duration=args.duration,
+        seed=0 if args.seed is None else args.seed,
+    )
+    result = run_platoon(
+        experiment,
+        setup,
+        agents,
+        args.out,
+        overwrite=args.overwrite,
+        video=not args.no_video,
+        fps=args.fps,
+        video_vehicles=args.video_vehicles,
+    )
+    print(result.paths["table"].read_text(encoding="utf-8"), end="")
+    print("wrote " + ", ".join(str(path) for path in result.paths.values()), file=sys.stderr)
+    return 0
+
+
+def _cmd_traffic(args: argparse.Namespace) -> int:
+    from lqrl.agents import check_same_plant
+    from lqrl.config import load_config
+    from lqrl.experiment import Experiment
+    from lqrl.sim.traffic import TrafficSetup, run_traffic
+    from lqrl.traffic.ring import Ring
+    from lqrl.train import parse_seeds
+
+    seeds = tuple(parse_seeds(args.seeds))
+    files = [args.config, *args.agent]
+    if args.network not in ("ring", "merge"):
+        files += [args.network, args.routes]
+    check_outside(args.out, files)
+    cfg = load_config(args.config, args.set)
+    experiment = Experiment(cfg)
+    agents = []
+    if args.agent:
+        from lqrl.compare import load_contenders
+
+        for path in args.agent:
+            (agent,) = load_contenders([path])
+            if agent.trained is not None:
+                check_same_plant(f"--agent {path}", agent.trained, cfg, "traffic")
+            agents.append((agent.label, experiment.executed(agent.controller)))
+    try:
+        ring = Ring(args.ring_length, args.ring_vehicles, perturbation=args.perturbation)
+    except ValueError as err:
+        raise InputError(f"--ring-length/--ring-vehicles: {err}") from None
+    if args.warmup is not None and args.warmup >= args.duration:
+        raise InputError(f"--warmup {args.warmup:g} must be shorter than --duration")
+    setup = TrafficSetup(
+        network=args.network,
+        routes=args.routes,
+        controlled=args.controlled,
+        duration=args.duration,
+        warmup=args.warmup,
+        seeds=seeds,
+        ring=ring,
+        main_flow=args.main_flow,
+        ramp_flow=args.ramp_flow,
+        engine=args.engine,
+        shield=args.shield,
+        every=args.record_every,
+    )
+    result = run_traffic(experiment, setup, agents, args.out, overwrite=args.overwrite)
+    print(result.paths["table"].read_text(encoding="utf-8"), end="")
+    print("wrote " + ", ".join(str(path) for path in result.paths.values()), file=sys.stderr)
     return 0
 
 
@@ -1241,6 +1345,129 @@ def build_parser() -> argparse.ArgumentParser:
     mar.add_argument("--config", help="JSON config file (default: the agent's own, else embedded)")
     mar.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
     mar.set_defaults(func=_cmd_margins)
+
+    pl = sub.add_parser(
+        "platoon",
+        help="strings of vehicles behind a leader: string stability, time-space diagram, video",
+    )
+    pl.add_argument(
+        "--followers", type=_bounded(int, 1, 10_000), default=8, help="followers per platoon"
+    )
+    pl.add_argument(
+        "--controllers",
+        action="append",
+        metavar="SPEC",
+        help="who drives which follower, e.g. lqr, agent,idm (alternating), agent,idm,idm, "
+        "lqr=0.7,idm=0.3 (shares), idm[reaction=0.6], lqr[tau=0.5]; names zero, pid, cth, lqr, "
+        "idm, agent, agent2...; repeat for several strings in one run (default: lqr)",
+    )
+    pl.add_argument(
+        "--agent",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="a trained agent (DIR or DIR/agent.pt, or an SB3 baseline run): agent, then agent2...",
+    )
+    pl.add_argument(
+        "--leader",
+        default="paper",
+        help="the leaders' profile: a scenario (paper, hard-brake, stop-and-go, random, "
+        "emergency, ngsim[:ID], a CSV), step:DV:RATE[:T0] or sine:OMEGA[:AMP] (default: paper)",
+    )
+    pl.add_argument(
+        "--platoons", type=_bounded(int, 1, 10_000), default=1, help="platoons per string"
+    )
+    pl.add_argument("--shield", action="store_true", help="every vehicle behind its shield")
+    pl.add_argument(
+        "--mismatch",
+        metavar="AXIS=LO:HI,...",
+        help="each follower draws these vehicle settings uniformly, e.g. tau=0.2:0.5,delay=0:0.2 "
+        "(axes: tau, delay, drive_gain, brake_gain, gap, v_r, v_e)",
+    )
+    pl.add_argument("--duration", type=_positive_float, default=60.0, help="seconds (default 60)")
+    pl.add_argument("--seed", type=_seed, help="seed of the vehicles' draws and the scenario")
+    pl.add_argument("--out", default="runs/platoon", help="output folder (default: runs/platoon)")
+    pl.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
+    pl.add_argument("--no-video", action="store_true", help="skip platoon.mp4")
+    pl.add_argument(
+        "--fps", type=_fps, default=20, help=f"video frame rate, 1..{MAX_FPS} (default 20)"
+    )
+    pl.add_argument(
+        "--video-vehicles",
+        type=_bounded(int, 1, 100),
+        default=16,
+        help="followers the video shows per string (default 16)",
+    )
+    pl.add_argument("--config", help="JSON config file (default: the embedded default)")
+    pl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    pl.set_defaults(func=_cmd_platoon)
+
+    tf = sub.add_parser(
+        "traffic",
+        help="traffic in SUMO (ring, on-ramp merge, your network) with vehicles lqrl controls",
+    )
+    tf.add_argument(
+        "--network",
+        default="ring",
+        help="ring (Sugiyama's ring road), merge (a highway with an on-ramp) or a .net.xml "
+        "(with --routes)",
+    )
+    tf.add_argument("--routes", help="the route file of a --network FILE")
+    tf.add_argument(
+        "--controlled",
+        metavar="SPEC",
+        help="who lqrl drives: DRIVER[:COUNT|=SHARE|@ID+ID],... e.g. agent (one vehicle), "
+        "lqr:4, pi=0.1 (a penetration rate), followerstopper[U=4]@v03 (default: none, all "
+        "human)",
+    )
+    tf.add_argument(
+        "--agent",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="a trained agent (DIR or DIR/agent.pt, or an SB3 baseline run): agent, then agent2...",
+    )
+    tf.add_argument("--duration", type=_positive_float, default=300.0, help="seconds (default 300)")
+    tf.add_argument(
+        "--warmup",
+        type=_bounded(float, 0),
+        help="seconds of transient left out of the figures (default: half the run)",
+    )
+    tf.add_argument("--seeds", default="0", metavar="A:B|K,L,...", help="seeds (default 0)")
+    tf.add_argument(
+        "--engine",
+        choices=("sumo", "lqrl"),
+        default="sumo",
+        help="run in SUMO or, for the ring, in lqrl's own simulator (default sumo)",
+    )
+    tf.add_argument(
+        "--ring-length", type=_positive_float, default=230.0, help="ring [m] (default 230)"
+    )
+    tf.add_argument("--ring-vehicles", type=_bounded(int, 2, 10_000), default=22, help="default 22")
+    tf.add_argument(
+        "--perturbation",
+        type=_bounded(float, 0),
+        default=1.0,
+        help="each ring vehicle's start moved by up to this [m] (default 1)",
+    )
+    tf.add_argument(
+        "--main-flow", type=_bounded(float, 0, 10_000), default=1800.0, help="merge: veh/h"
+    )
+    tf.add_argument(
+        "--ramp-flow", type=_bounded(float, 0, 5_000), default=300.0, help="merge: ramp veh/h"
+    )
+    tf.add_argument("--shield", action="store_true", help="lqrl's vehicles behind their shield")
+    tf.add_argument(
+        "--record-every",
+        type=_bounded(int, 1, 10_000),
+        default=1,
+        help="record vehicles every N steps (braking events need 1)",
+    )
+    tf.add_argument("--out", default="runs/traffic", help="output folder (default: runs/traffic)")
+    tf.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
+    tf.add_argument("--config", help="JSON config file (default: the embedded default)")
+    tf.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    tf.set_defaults(func=_cmd_traffic)
 
     bl = sub.add_parser(
         "baseline", help="train a Stable-Baselines3 agent (SAC, TD3, PPO) on lqrl/ACC-v0"

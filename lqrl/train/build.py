@@ -7,7 +7,7 @@ with each member's seed) and the update's `Problem` (`lqrl.train.update`).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -21,6 +21,7 @@ from lqrl.policies import LearnedPolicy, QuantumPolicy
 from lqrl.quantum import DiffMethod
 from lqrl.quantum.shots import Shots
 from lqrl.train.objective import Objective, RegionPenalty
+from lqrl.train.string_term import string_penalty
 from lqrl.train.update import Optimizer, Problem
 from lqrl.verify import Condition
 
@@ -114,7 +115,10 @@ class Setup:
             raise InputError(f"train.batch / scenario: {err}") from None
         condition = None
         objective = Objective(
-            experiment.plant_with(shield=False), experiment.training_barrier, tc.barrier
+            experiment.plant_with(shield=False),
+            experiment.training_barrier,
+            tc.barrier,
+            platoon=string_penalty(cfg),
         )
         if tc.region is not None:
             condition = experiment.condition(tc.region.a_max, "continuous")
@@ -122,7 +126,7 @@ class Setup:
             penalty = RegionPenalty(
                 condition, tc.region.weight, empty, cfg.plant.u_min, cfg.plant.u_max
             )
-            objective = Objective(objective.plant, objective.barrier, tc.barrier, penalty)
+            objective = replace(objective, region=penalty)
         problem = Problem(
             tc.grad,
             policy,
