@@ -27,6 +27,7 @@ from lqrl.errors import InputError, raise_terminated, shorten, user_message
 from lqrl.files import atomic_path, check_outside
 
 if TYPE_CHECKING:
+    from lqrl.compare import Contender
     from lqrl.config import Config
     from lqrl.envs import Controller
     from lqrl.experiment import Experiment
@@ -37,17 +38,134 @@ MAX_MESSAGE = 300
 """The longest error line the command prints (a longer one is cut in the middle)."""
 
 
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Examples (the epilog) kept as written; every option's default shown where its help does
+    not already say it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            "default" in text
+            or not action.option_strings
+            or default in (None, False, [], argparse.SUPPRESS)
+        ):
+            return text
+        shown = ",".join(map(str, default)) if isinstance(default, list | tuple) else default
+        return f"{text} (default: {str(shown).replace('%', '%%')})"
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line (not usage text plus a line), exit code 2, and
-    a negative number in scientific notation (`--x -1e3 0 0`) is a value, not an option."""
+    """argparse, but a usage error is one line (not usage text plus a line) with a "did you
+    mean" for a near miss of a subcommand, option or choice, exit code 2, and a negative number
+    in scientific notation (`--x -1e3 0 0`) is a value, not an option."""
 
     def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        kwargs.setdefault("formatter_class", _Formatter)
         super().__init__(*args, **kwargs)
         # argparse's own pattern (before Python 3.13) misses exponents.
         self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+        self.argv: list[str] = []
+
+    def parse_known_args(self, args=None, namespace=None):  # type: ignore[no-untyped-def]
+        self.argv = list(sys.argv[1:] if args is None else args)
+        return super().parse_known_args(args, namespace)
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {shorten(message, MAX_MESSAGE)}\n")
+        hint = _did_you_mean(self, message)
+        self.exit(2, f"{self.prog}: error: {shorten(message + hint, MAX_MESSAGE)}\n")
+
+
+def _options(parser: argparse.ArgumentParser) -> list[str]:
+    return [o for a in parser._actions for o in a.option_strings if a.help != argparse.SUPPRESS]
+
+
+def _did_you_mean(parser: _Parser, message: str) -> str:
+    """A "; did you mean ...?" for a mistyped subcommand, choice, option or --set, else ""."""
+    import difflib
+
+    choice = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+    if choice:
+        options = re.findall(r"'([^']*)'", choice.group(2))
+        near = difflib.get_close_matches(choice.group(1), options, n=1, cutoff=0.5)
+        return f"; did you mean {near[0]!r}?" if near else ""
+    given = re.search(r"argument --set: expected KEY=VALUE, got '([^']*)'", message)
+    if given:
+        argv = parser.argv
+        after = [argv[i + 1] for i in range(len(argv) - 1) if argv[i] == given.group(1)]
+        value = after[0] if after and not after[0].startswith("--") else "VALUE"
+        return f"; did you mean --set {given.group(1)}={value}?"
+    # An option of no parser here: the top parser reports what a subcommand left over, so look
+    # in that subcommand's options.
+    sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+    where: argparse.ArgumentParser = parser
+    if sub is not None:
+        name = next((t for t in parser.argv if t in sub.choices), None)
+        where = sub.choices[name] if name is not None else parser
+    known = _options(where)
+    hints = []
+    for token in parser.argv:
+        flag = token.split("=")[0]
+        if flag.startswith("--") and flag not in known and not _is_deprecated(where, flag):
+            near = difflib.get_close_matches(flag, known, n=1)
+            if near:
+                hints.append(f"{flag} -> {near[0]}")
+    return f"; did you mean {', '.join(hints)}?" if hints else ""
+
+
+def _is_deprecated(parser: argparse.ArgumentParser, flag: str) -> bool:
+    return any(flag in a.option_strings for a in parser._actions)
+
+
+class _Deprecated(argparse.Action):
+    """An old spelling kept working: it extends (or sets) the new option's value and says once,
+    on stderr, which spelling replaces it."""
+
+    def __init__(self, *args, new: str, split: bool = False, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        self.new, self.split = new, split
+        super().__init__(*args, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):  # type: ignore[no-untyped-def]
+        print(f"{parser.prog}: {option_string} is deprecated; use {self.new}", file=sys.stderr)
+        if self.nargs in ("+", "*"):
+            items = [v.strip() for v in values for v in (v.split(",") if self.split else [v])]
+            setattr(namespace, self.dest, [*(getattr(namespace, self.dest) or []), *items])
+        else:
+            setattr(namespace, self.dest, values)
+
+
+def _set_item(text: str) -> str:
+    """--set: KEY=VALUE (the key is checked against the schema when the config is built)."""
+    if "=" not in text or text.startswith("="):
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    return text
+
+
+SHIELD_HELP = (
+    "the safety shield (`lqrl.shield`: the collision barrier and the emergency layer, robust to "
+    "lyapunov.shield.bounds; the same as --set lyapunov.shield.enabled=true)"
+)
+
+AGENT_HELP = (
+    "an agent: DIR/agent.pt, the run folder of `lqrl train` or `lqrl baseline`, or a population "
+    "folder of `lqrl train --seeds` (every member); repeatable"
+)
+
+
+def _add_config(parser: argparse.ArgumentParser, default: str = "the embedded default") -> None:
+    parser.add_argument("--config", metavar="FILE", help=f"JSON config file (default: {default})")
+    parser.add_argument(
+        "--set",
+        action="append",
+        type=_set_item,
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config key, repeatable (every key: lqrl config keys)",
+    )
+
+
+def _add_agent(parser: argparse.ArgumentParser | argparse._ActionsContainer, **kwargs) -> None:  # type: ignore[no-untyped-def]
+    parser.add_argument("--agent", action="append", metavar="PATH", help=AGENT_HELP, **kwargs)
 
 
 def _bounded(
@@ -108,6 +226,48 @@ SHOTS_HELP = (
 _OVERWRITE = "replace the run --out holds, once the new one is complete"
 
 
+def _agents(args: argparse.Namespace) -> list[str]:
+    """The agents --agent names (`lqrl.compare.expand_agents`: a population folder stands for
+    its members), checked, as strings."""
+    from lqrl.compare import expand_agents
+
+    return [str(a) for a in expand_agents(getattr(args, "agent", None) or [])]
+
+
+def _member_names(agents: Sequence[str]) -> list[str]:
+    """A folder name per agent: its run folder's name (seed-K for a population's members),
+    numbered where two clash."""
+    names = [Path(a).parent.name if Path(a).is_file() else Path(a).resolve().name for a in agents]
+    return [n if names.count(n) == 1 else f"{n}-{i}" for i, n in enumerate(names)]
+
+
+def _per_agent(
+    command: Callable[[argparse.Namespace], int],
+    into: Callable[[argparse.Namespace, str], str] | None = None,
+) -> Callable[[argparse.Namespace], int]:
+    """`command` for each agent --agent names: one agent runs as given; several (a repeated
+    --agent, a population folder) run one after the other, each into --out/NAME
+    (`_member_names`; `into` maps (args, NAME) to the --out of a command that writes a file)."""
+
+    def run(args: argparse.Namespace) -> int:
+        agents = _agents(args)
+        if len(agents) <= 1:
+            return command(argparse.Namespace(**{**vars(args), "agent": (agents or [None])[0]}))
+        codes = []
+        for agent, name in zip(agents, _member_names(agents), strict=True):
+            one = argparse.Namespace(**{**vars(args), "agent": agent})
+            out = getattr(args, "out", None)
+            if into is not None:
+                one.out = into(args, name)
+            elif out is not None:
+                one.out = str(Path(out) / name)
+            print(f"lqrl {args.command}: --agent {agent}", file=sys.stderr, flush=True)
+            codes.append(command(one))
+        return max(codes)
+
+    return run
+
+
 # Frames past the plant's 20 steps per second only interpolate the log; this bounds their cost.
 MAX_FPS = 120
 _fps = _bounded(int, 1, MAX_FPS)
@@ -119,11 +279,79 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     run_demo(
         seed=args.seed,
         out=args.out,
+        config=args.config,
+        overrides=args.set,
         episodes=args.episodes,
         duration=args.duration,
         video=not args.no_video,
         overwrite=args.overwrite,
     )
+    return 0
+
+
+def _cmd_config(args: argparse.Namespace) -> int:
+    import json
+
+    from lqrl.config import apply_overrides, load_config
+    from lqrl.config.keys import close_keys, config_keys
+
+    if args.action == "keys":
+        if args.agent is not None or args.config is not None or args.set:
+            raise InputError(
+                "config keys lists the schema; --agent, --config and --set are for show"
+            )
+        keys = config_keys()
+        if args.prefix is not None:
+            keys = [
+                k for k in keys if k.path == args.prefix or k.path.startswith(args.prefix + ".")
+            ]
+            if not keys:
+                near = close_keys(args.prefix)
+                hint = f"; did you mean {' or '.join(near)}?" if near else ""
+                raise InputError(f"config keys {args.prefix}: no such section or key{hint}")
+        if args.json:
+            rows = [
+                {
+                    "key": k.path,
+                    "type": k.type,
+                    "default": json.loads(k.default)
+                    if k.default not in ("{...}", "(required)")
+                    else k.default,
+                    "doc": k.doc,
+                }
+                for k in keys
+            ]
+            print(json.dumps(rows, indent=2))
+            return 0
+        width = max(len(k.path) for k in keys)
+        kind = max(len(k.type) for k in keys if not k.section)
+        for k in keys:
+            if k.section:
+                print(f"{k.path:<{width}}  {'section':<{kind}}  {k.default:<10}  {k.doc}")
+            else:
+                print(f"{k.path:<{width}}  {k.type:<{kind}}  {k.default:<10}  {k.doc}")
+        return 0
+    if args.prefix is not None:
+        raise InputError("config show prints the whole resolved config; give no section")
+    if args.agent is not None and args.config is not None:
+        raise InputError(
+            "config show: --agent shows the agent's config, --config a file's: not both"
+        )
+    if args.agent is not None:
+        from lqrl.compare import load_contenders
+
+        agents = _agents(argparse.Namespace(agent=[args.agent]))
+        if len(agents) > 1:
+            raise InputError(
+                f"--agent {args.agent}: a population of {len(agents)} agents; show one of them, "
+                f"e.g. --agent {agents[0]}"
+            )
+        (agent,) = load_contenders(agents)
+        assert agent.trained is not None
+        cfg = apply_overrides(agent.trained, args.set)
+    else:
+        cfg = load_config(args.config, args.set)
+    print(json.dumps(cfg.model_dump(mode="json"), indent=2))
     return 0
 
 
@@ -336,18 +564,20 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
     # Everything that can be refused (config, agents, scenarios, the folder) is checked before
     # a rollout.
-    scenarios = parse_scenarios(args.scenarios)
-    check_outside(args.out, [args.config, *args.agents, *map(_csv, scenarios)])
+    scenarios = parse_scenarios(",".join(args.scenario or [DEFAULT_SCENARIOS["compare"]]))
+    agents = args.agent or []
+    check_outside(args.out, [args.config, *agents, *map(_csv, scenarios)])
     cfg = load_config(args.config, [*args.set, *_execution(args)])
-    contenders = [*classical_contenders(Experiment(cfg)), *load_contenders(args.agents)]
+    contenders = [*classical_contenders(Experiment(cfg)), *load_contenders(agents)]
     with open_run(args.out, "compare", overwrite=args.overwrite) as run:
         rows = compare(
             contenders,
             scenarios,
             cfg,
             shield=args.shield,
-            episodes=args.episodes,
+            episodes=args.eval_episodes,
             duration=args.duration,
+            progress=True,
         )
         seed_rows = seed_statistics(rows, seed_groups(contenders))
         with run.staged() as stage:
@@ -463,7 +693,13 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         print(f"lqrl sweep: {line}", file=sys.stderr)
 
     result = run_sweep(
-        args.spec, args.out, address=args.address, overwrite=args.overwrite, report=report
+        args.spec,
+        args.out,
+        address=args.address,
+        overwrite=args.overwrite,
+        report=report,
+        config=args.config,
+        overrides=args.set,
     )
     print(markdown(result.spec, result.ranked), end="")
     print(f"ran {result.ran} trial(s), skipped {result.skipped} finished")
@@ -490,19 +726,18 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     )
     from lqrl.robustness import robustness as sweep
 
-    sweeps = [parse_shots(args.shots)] if args.shots else []
+    sweeps = [parse_shots(args.shots_sweep)] if args.shots_sweep else []
     sweeps += [parse_noise_sweep(args.noise_sweep, args.points)] if args.noise_sweep else []
     if not sweeps and not args.mismatch:
-        raise InputError("robustness: give --shots, --noise-sweep, --mismatch or several")
-    check_size(sweeps, args.seeds)
+        raise InputError("robustness: give --shots-sweep, --noise-sweep, --mismatch or several")
+    check_size(sweeps, args.shot_seeds)
     check_outside(args.out, [args.config, args.agent])
     if args.agent is not None:
-        if not Path(args.agent).exists():
-            raise InputError(f"--agent {args.agent}: no such run directory or agent.pt")
         (agent,) = load_contenders([args.agent])
         if sweeps and not hasattr(agent.controller, "vqc"):
             raise InputError(
-                f"--agent {args.agent}: --shots and --noise-sweep sweep a circuit; this agent "
+                f"--agent {args.agent}: --shots-sweep and --noise-sweep sweep a circuit; this "
+                "agent "
                 "has none (--mismatch sweeps any controller)"
             )
         assert agent.trained is not None
@@ -516,23 +751,24 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     else:
         if sweeps:
             raise InputError(
-                "--shots and --noise-sweep sweep a trained circuit: give --agent (a classical "
+                "--shots-sweep and --noise-sweep sweep a trained circuit: give --agent (a "
+                "classical "
                 "--controller takes --mismatch)"
             )
         cfg = load_config(args.config, args.set)
         controller = Experiment(cfg).controller(args.controller)
     axes = parse_mismatch(args.mismatch, args.points, cfg.plant.dt) if args.mismatch else []
-    scenarios = parse_scenarios(args.scenarios)
+    scenarios = parse_scenarios(",".join(args.scenario or [DEFAULT_SCENARIOS["robustness"]]))
     with open_run(args.out, "robustness", overwrite=args.overwrite) as run:
         parts, texts, notes = [], [], []
         if sweeps:
-            device = sweep(agent, cfg, sweeps, args.seeds, args.duration)
+            device = sweep(agent, cfg, sweeps, args.shot_seeds, args.duration)
             parts.append(device)
             texts.append(robustness_markdown(device))
             notes += [f"{s.axis}: paper's RMSE_z {doubling(device, s.axis)}" for s in sweeps]
         if axes:
             vehicle = mismatch_sweep(
-                controller, cfg, axes, args.seeds, args.duration, scenarios=scenarios
+                controller, cfg, axes, args.shot_seeds, args.duration, scenarios=scenarios
             )
             parts.append(vehicle)
             texts.append(robustness_markdown(vehicle, scenarios, VEHICLE_FIGURES))
@@ -559,11 +795,38 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     return 0
 
 
+def _loaded_agents(args: argparse.Namespace) -> list[Contender]:
+    """The agents of --agent (every member of a population) for a command that tables them."""
+    from lqrl.compare import load_contenders
+
+    return load_contenders(_agents(args))
+
+
+def _agents_config(args: argparse.Namespace, agents: Sequence[Contender], command: str) -> Config:
+    """The config of a command on `agents`: --config, else the first agent's own; --set on top;
+    every agent checked to be trained on its plant."""
+    from lqrl.agents import check_same_plant
+    from lqrl.config import apply_overrides, load_config
+
+    first = agents[0].trained
+    assert first is not None
+    cfg = (
+        apply_overrides(first, args.set)
+        if args.config is None
+        else load_config(args.config, args.set)
+    )
+    for agent in agents:
+        assert agent.trained is not None
+        check_same_plant(f"--agent {agent.label}", agent.trained, cfg, command)
+    return cfg
+
+
 def _cmd_verify(args: argparse.Namespace) -> int:
     import json
 
-    from lqrl.agents import check_same_plant
-    from lqrl.config import apply_overrides, load_config
+    from tqdm import tqdm
+
+    from lqrl.config import load_config
     from lqrl.experiment import Experiment
     from lqrl.files import open_run, write_json
     from lqrl.results import Verified, certificate_table
@@ -574,24 +837,16 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     depth = DEFAULT_DEPTH if args.depth is None else args.depth
     out = args.out if args.out is not None else ("runs/verify" if args.plot else None)
     if out is not None:
-        check_outside(out, [args.config, args.agent])
-    if args.agent is not None:
-        from lqrl.compare import load_contenders
-
-        (agent,) = load_contenders([args.agent])
-        assert agent.trained is not None
-        cfg = (
-            apply_overrides(agent.trained, args.set)
-            if args.config is None
-            else load_config(args.config, args.set)
-        )
-        check_same_plant(f"--agent {args.agent}", agent.trained, cfg, "verify")
-        contenders = [(agent.label, Experiment(cfg).executed(agent.controller))]
+        check_outside(out, [args.config, *(args.agent or [])])
+    if args.agent:
+        agents = _loaded_agents(args)
+        cfg = _agents_config(args, agents, "verify")
+        contenders = [(a.label, Experiment(cfg).executed(a.controller)) for a in agents]
     else:
         cfg = load_config(args.config, args.set)
         contenders = []
     experiment = Experiment(cfg)
-    if args.agent is None:
+    if not args.agent:
         contenders.append((args.controller, experiment.controller(args.controller)))
     if args.controller != "lqr":
         contenders.append(("LQR", experiment.controller("lqr")))
@@ -605,7 +860,9 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     with folder as run:
         rows = [
             Verified(label, experiment.certify(controller, **settings))
-            for label, controller in contenders
+            for label, controller in tqdm(
+                contenders, desc="verify", unit="controller", disable=None, leave=False
+            )
         ]
         report = {
             "box": box.text(),
@@ -670,32 +927,23 @@ def _certificate_plot(
 def _cmd_margins(args: argparse.Namespace) -> int:
     import json
 
-    from lqrl.agents import check_same_plant
-    from lqrl.config import apply_overrides, load_config
+    from lqrl.config import load_config
     from lqrl.experiment import Experiment
     from lqrl.files import open_run, write_json
     from lqrl.results.margins import margin_curves, margin_rows, margins_table, plot_margins
 
     out = args.out
     if out is not None:
-        check_outside(out, [args.config, args.agent])
-    if args.agent is not None:
-        from lqrl.compare import load_contenders
-
-        (agent,) = load_contenders([args.agent])
-        assert agent.trained is not None
-        cfg = (
-            apply_overrides(agent.trained, args.set)
-            if args.config is None
-            else load_config(args.config, args.set)
-        )
-        check_same_plant(f"--agent {args.agent}", agent.trained, cfg, "margins")
-        contenders = [(agent.label, agent.controller)]
+        check_outside(out, [args.config, *(args.agent or [])])
+    if args.agent:
+        agents = _loaded_agents(args)
+        cfg = _agents_config(args, agents, "margins")
+        contenders = [(a.label, a.controller) for a in agents]
     else:
         cfg = load_config(args.config, args.set)
         contenders = []
     experiment = Experiment(cfg)
-    if args.agent is None:
+    if not args.agent:
         contenders.append((args.controller, experiment.controller(args.controller)))
     if args.controller != "lqr":
         contenders.append(("LQR", experiment.controller("lqr")))
@@ -777,11 +1025,21 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_baseline(args: argparse.Namespace) -> int:
-    from lqrl.baselines.train import train_baseline
+    import time
+
+    from lqrl.baselines.train import schedule, settings, train_baseline
     from lqrl.config import load_config
 
+    began = time.perf_counter()
     check_outside(args.out, [args.config])
     cfg = load_config(args.config, args.set)
+    plan = schedule(args.algo, settings(args.algo, args.n_envs), args.steps, args.eval_every)
+    if plan["steps"] != args.steps:
+        print(
+            f"lqrl baseline: --steps {args.steps:,} runs {plan['steps']:,} env steps: SB3 learns "
+            f"in whole rollouts of {plan['unit']:,} env steps",
+            file=sys.stderr,
+        )
     result = train_baseline(
         cfg,
         args.algo,
@@ -795,7 +1053,8 @@ def _cmd_baseline(args: argparse.Namespace) -> int:
     last = result.curve.iloc[-1]
     print(
         f"{args.algo.upper()} after {int(last['env_steps']):,} env steps "
-        f"({last['wall_s']:.0f} s): return {last['return']:.6g}, RMSE_z {last['rmse_z']:.4g} m, "
+        f"({time.perf_counter() - began:.0f} s in all, {last['wall_s']:.0f} s of it training): "
+        f"return {last['return']:.6g}, RMSE_z {last['rmse_z']:.4g} m, "
         f"hard-brake collisions {int(last['collisions'])}"
     )
     names = ("model.zip", "obs_norm.json", "learning_curve.csv", "baseline.json", "config.json")
@@ -806,13 +1065,10 @@ def _cmd_baseline(args: argparse.Namespace) -> int:
 def _training_setup(args: argparse.Namespace, extra: list[str]) -> Config:
     """The resolved config of `train`/`gradcheck`: the file, else the run being resumed, else
     the embedded default; then --set and the command's own flags."""
-    import torch
 
     from lqrl.agents import load_checkpoint
     from lqrl.config import Config, apply_overrides, config_from_dict, load_config
 
-    # Tiny tensors: intra-op threads only add contention on a 2-core machine (10x slower).
-    torch.set_num_threads(1)
     overrides = [*args.set, *extra]
     if args.config is not None:
         return load_config(args.config, overrides)
@@ -916,7 +1172,7 @@ def _cmd_gradcheck(args: argparse.Namespace) -> int:
         )
     # The training episodes, cut to --steps.
     short = update_config(
-        cfg, {"train": {"duration": args.steps * cfg.plant.dt}}, source="gradcheck --steps"
+        cfg, {"train": {"duration": args.horizon * cfg.plant.dt}}, source="gradcheck --horizon"
     )
     experiment = Experiment(short)
     generator = torch.Generator().manual_seed(cfg.train.seed)
@@ -942,16 +1198,103 @@ def _cmd_gradcheck(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="lqrl", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"lqrl {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+DEFAULT_SCENARIOS = {
+    "compare": "paper,hard-brake,ngsim",
+    "robustness": "paper,hard-brake,emergency",
+}
+"""The scenarios of `compare` and `robustness --mismatch` when no --scenario is given."""
 
-    demo = sub.add_parser(
-        "demo", help="the README's main job: train, simulate and compare, into runs/demo"
+EXAMPLES = {
+    "demo": ["lqrl demo", "lqrl demo --episodes 5 --duration 10 --no-video --out runs/quick"],
+    "config": ["lqrl config keys", "lqrl config keys train", "lqrl config show --set train.lr=0.3"],
+    "qasm": ["lqrl qasm --x 0.1 -0.2 0.3", "lqrl qasm --agent runs/train --x 0 0 20 --measure"],
+    "controllers": ["lqrl controllers", "lqrl controllers --scenario hard-brake --shield"],
+    "simulate": [
+        "lqrl simulate --controller lqr --scenario hard-brake",
+        "lqrl simulate --agent runs/train --out runs/sim",
+        "lqrl simulate --agent runs/seeds --no-video   # every member, into runs/sim/seed-K",
+    ],
+    "analyze": ["lqrl analyze runs/sim/simulation_log.csv --plots"],
+    "compare": [
+        "lqrl compare --agent runs/train",
+        "lqrl compare --agent runs/seeds --agent runs/baseline --scenario paper --scenario ngsim",
+    ],
+    "policy-map": ["lqrl policy-map --agent runs/train", "lqrl policy-map --controller lqr"],
+    "robustness": [
+        "lqrl robustness --agent runs/train --shots-sweep 10,100,1000,exact",
+        "lqrl robustness --controller lqr --mismatch tau=0:0.5 --scenario hard-brake",
+    ],
+    "sweep": ["lqrl sweep configs/sweeps/encoding-lr-grad.json"],
+    "verify": ["lqrl verify --controller lqr", "lqrl verify --agent runs/train --shield --plot"],
+    "margins": ["lqrl margins --controller lqr", "lqrl margins --agent runs/train --no-verify"],
+    "baseline": ["lqrl baseline --algo sac --steps 20000 --out runs/sac"],
+    "train": [
+        "lqrl train --episodes 20 --out runs/train",
+        "lqrl train --seeds 0:10 --out runs/seeds",
+        "lqrl train --config configs/paper.json --grad fd --out runs/paper",
+    ],
+    "gradcheck": ["lqrl gradcheck", "lqrl gradcheck --horizon 100 --batch 8"],
+    "export": ["lqrl export --agent runs/train --format onnx --out policy.onnx"],
+}
+"""Short examples per subcommand, shown at the end of its --help."""
+
+THREADS_HELP = (
+    "torch's intra-op threads (default: $LQRL_THREADS, else 1: lqrl's small tensors run 3-4x "
+    "faster on one thread than on two; `lqrl.threads`)"
+)
+
+
+def _subcommand(sub: argparse._SubParsersAction, name: str, text: str) -> argparse.ArgumentParser:
+    """A subcommand with its one-line help, its examples as the epilog and --threads."""
+    epilog = "examples:\n" + "\n".join(f"  {line}" for line in EXAMPLES[name])
+    parser = sub.add_parser(name, help=text, description=text, epilog=epilog)
+    parser.add_argument("--threads", type=_bounded(int, 1, 1024), metavar="N", help=THREADS_HELP)
+    return parser
+
+
+def _add_scenarios(parser: argparse.ArgumentParser, command: str) -> None:
+    parser.add_argument(
+        "--scenario",
+        action="append",
+        metavar="NAME",
+        help="a scenario: a name (paper, hard-brake, stop-and-go, random, emergency, cut-in), "
+        "ngsim[:ID] or a CSV path; repeatable, or comma-separated (default: "
+        f"{DEFAULT_SCENARIOS[command]})",
+    )
+    parser.add_argument(
+        "--scenarios",
+        nargs="+",
+        dest="scenario",
+        action=_Deprecated,
+        new="--scenario NAME (repeatable)",
+        split=True,
+        help=argparse.SUPPRESS,
+    )
+
+
+def _add_who(parser: argparse.ArgumentParser, controllers: Sequence[str]) -> None:
+    who = parser.add_mutually_exclusive_group(required=True)
+    _add_agent(who)
+    who.add_argument("--controller", choices=controllers, help="a classical controller")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="lqrl",
+        description=__doc__.splitlines()[0],
+        epilog="every subcommand: lqrl SUBCOMMAND --help (with examples); every config key: "
+        "lqrl config keys",
+    )
+    parser.add_argument("--version", action="version", version=f"lqrl {__version__}")
+    sub = parser.add_subparsers(
+        dest="command", required=True, parser_class=_Parser, metavar="SUBCOMMAND"
+    )
+
+    demo = _subcommand(
+        sub, "demo", "the README's main job: train, simulate and compare, into runs/demo"
     )
     demo.add_argument("--seed", type=_seed, default=0, help="seed of every run")
-    demo.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
+    demo.add_argument("--out", default="runs/demo", help="output folder")
     demo.add_argument(
         "--episodes", type=_positive_int, help="training episodes of every run (default: each's)"
     )
@@ -960,9 +1303,29 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--no-video", action="store_true", help="skip the simulation videos")
     demo.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
+    _add_config(demo, "the embedded default; it replaces the default and MLP runs' config")
     demo.set_defaults(func=_cmd_demo)
 
-    qasm = sub.add_parser("qasm", help="OpenQASM 2.0 of the policy circuit bound to one input")
+    cfg = _subcommand(sub, "config", "every config key (type, default, doc) or the resolved config")
+    cfg.add_argument(
+        "action",
+        choices=("keys", "show"),
+        help="keys: list the keys; show: print the resolved config as JSON",
+    )
+    cfg.add_argument(
+        "prefix", nargs="?", help="keys: only those under this section, e.g. train (default: all)"
+    )
+    cfg.add_argument(
+        "--agent",
+        metavar="PATH",
+        help="show: the config of this agent (run folder or agent.pt) instead of the "
+        "embedded default",
+    )
+    _add_config(cfg)
+    cfg.add_argument("--json", action="store_true", help="keys: as JSON")
+    cfg.set_defaults(func=_cmd_config)
+
+    qasm = _subcommand(sub, "qasm", "OpenQASM 2.0 of the policy circuit bound to one input")
     qasm.add_argument(
         "--x",
         type=float,
@@ -970,9 +1333,13 @@ def build_parser() -> argparse.ArgumentParser:
         required=True,
         help="inputs, one per qubit (with --agent the state z, v_r, v_e [m, m/s, m/s])",
     )
-    qasm.add_argument("--agent", help="a trained run (DIR or DIR/agent.pt): its circuit")
-    qasm.add_argument("--qubits", type=_bounded(int, 1, MAX_QUBITS), default=3)
-    qasm.add_argument("--layers", type=_bounded(int, 1, MAX_LAYERS), default=2)
+    _add_agent(qasm)
+    qasm.add_argument(
+        "--qubits", type=_bounded(int, 1, MAX_QUBITS), default=3, help="qubits of a random circuit"
+    )
+    qasm.add_argument(
+        "--layers", type=_bounded(int, 1, MAX_LAYERS), default=2, help="layers of a random circuit"
+    )
     qasm.add_argument("--seed", type=_seed, default=0, help="seed of the random weights")
     qasm.add_argument("--measure", action="store_true", help="append a readout measurement")
     qasm.add_argument(
@@ -984,94 +1351,96 @@ def build_parser() -> argparse.ArgumentParser:
         "--optimization-level",
         type=_bounded(int, 0, 3),
         default=3,
-        help="qiskit's transpiler optimization level (default 3)",
+        help="qiskit's transpiler optimization level",
     )
-    qasm.set_defaults(func=_cmd_qasm)
+    qasm.set_defaults(func=_per_agent(_cmd_qasm))
 
-    ctl = sub.add_parser("controllers", help="the classical controllers' table on a scenario")
+    ctl = _subcommand(sub, "controllers", "the classical controllers' table on a scenario")
     ctl.add_argument("--scenario", help="scenario name, ngsim[:ID] or CSV path (default: paper)")
-    ctl.add_argument("--profile", help="profile_id to pick from a CSV")
-    ctl.add_argument("--config", help="JSON config file (default: the embedded default)")
-    ctl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
-    ctl.add_argument("--shield", action="store_true", help="switch the Lyapunov shield on")
+    ctl.add_argument("--profile", help="profile_id to pick from a CSV or ngsim (default: all)")
+    _add_config(ctl)
+    ctl.add_argument("--shield", action="store_true", help=SHIELD_HELP)
     ctl.add_argument("--json", action="store_true", help="print the rows as JSON")
     ctl.set_defaults(func=_cmd_controllers)
 
-    sim = sub.add_parser("simulate", help="one run: log, plots, metrics and video of a controller")
-    who = sim.add_mutually_exclusive_group(required=True)
-    who.add_argument("--agent", help="a trained agent: DIR/agent.pt (or DIR) from `lqrl train`")
-    who.add_argument("--controller", choices=("zero", "pid", "cth", "lqr"))
+    sim = _subcommand(sub, "simulate", "one run: log, plots, metrics and video of a controller")
+    _add_who(sim, ("zero", "pid", "cth", "lqr"))
     sim.add_argument("--scenario", help="scenario name, ngsim[:ID] or CSV path (default: paper)")
-    sim.add_argument("--profile", help="profile_id to pick from a CSV or ngsim")
-    sim.add_argument("--duration", type=_positive_float, help="seconds (synthetic scenarios)")
-    sim.add_argument("--shield", action="store_true", help="switch the Lyapunov shield on")
-    sim.add_argument("--seed", type=_seed, help="scenario seed (random scenarios and init)")
-    sim.add_argument("--out", default="runs/sim", help="output folder (default: runs/sim)")
+    sim.add_argument("--profile", help="profile_id to pick from a CSV or ngsim (default: all)")
+    sim.add_argument(
+        "--duration",
+        type=_positive_float,
+        help="seconds of the episode (default: the config's plant.duration)",
+    )
+    sim.add_argument("--shield", action="store_true", help=SHIELD_HELP)
+    sim.add_argument(
+        "--seed", type=_seed, help="seed of what the scenario draws (default: scenario.seed)"
+    )
+    sim.add_argument(
+        "--out", default="runs/sim", help="output folder (several agents: one folder each inside)"
+    )
     sim.add_argument("--no-video", action="store_true", help="skip simulation_run.mp4")
     sim.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
-    sim.add_argument(
-        "--fps", type=_fps, default=20, help=f"video frame rate, 1..{MAX_FPS} (default 20)"
-    )
-    sim.add_argument(
-        "--config", help="JSON config file (default: the agent's own, else the embedded default)"
-    )
-    sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
-    sim.add_argument("--noise", type=_noise, metavar="SPEC", help=NOISE_HELP)
-    sim.add_argument("--shots", type=_shots, metavar="N", help=SHOTS_HELP)
-    sim.add_argument("--backend", choices=("lqrl", "aer"), help=BACKEND_HELP)
-    sim.set_defaults(func=_cmd_simulate)
+    sim.add_argument("--fps", type=_fps, default=20, help=f"video frame rate, 1..{MAX_FPS}")
+    _add_config(sim, "the agent's own, else the embedded default")
+    _add_execution(sim)
+    sim.set_defaults(func=_per_agent(_cmd_simulate))
 
-    ana = sub.add_parser("analyze", help="Table I metrics of a simulation_log.csv")
+    ana = _subcommand(sub, "analyze", "Table I metrics of a simulation_log.csv")
     ana.add_argument("log", metavar="LOG.csv", help="a log written by `lqrl simulate`")
     ana.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     ana.add_argument("--plots", action="store_true", help="write the Fig. 4 plots beside the log")
     ana.add_argument(
         "--overwrite", action="store_true", help="with --plots: replace a plots file there"
     )
-    ana.add_argument(
-        "--config", help="the run's config (default: config.json beside the log, if any)"
-    )
-    ana.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    _add_config(ana, "config.json beside the log, if any, else the embedded default")
     ana.set_defaults(func=_cmd_analyze)
 
-    cmp = sub.add_parser("compare", help="Table II: classical, DRL and LQRL agents side by side")
+    cmp = _subcommand(sub, "compare", "Table II: classical, DRL and LQRL agents side by side")
+    _add_agent(cmp)
     cmp.add_argument(
-        "--agents", nargs="*", default=[], metavar="DIR", help="trained runs (DIR or DIR/agent.pt)"
+        "--agents",
+        nargs="+",
+        dest="agent",
+        action=_Deprecated,
+        new="--agent PATH (repeatable)",
+        help=argparse.SUPPRESS,
     )
-    cmp.add_argument(
-        "--scenarios",
-        default="paper,hard-brake,ngsim",
-        help="comma-separated scenario names, ngsim[:ID] or CSV paths (default: "
-        "paper,hard-brake,ngsim)",
-    )
-    cmp.add_argument("--out", default="runs/compare", help="output folder (default: runs/compare)")
+    _add_scenarios(cmp, "compare")
+    cmp.add_argument("--out", default="runs/compare", help="output folder")
     cmp.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
     cmp.add_argument(
         "--shield",
         choices=("both", "off", "on"),
         default="both",
-        help="rows without the shield, with it, or both (default)",
+        help="rows without the safety shield, with it, or both (the shield: `lqrl.shield`)",
+    )
+    cmp.add_argument(
+        "--eval-episodes",
+        type=_positive_int,
+        metavar="N",
+        help="seeded evaluation episodes per synthetic scenario that draws any (default: each "
+        "scenario's `episodes`: 8 for hard-brake and random, 16 for emergency and cut-in)",
     )
     cmp.add_argument(
         "--episodes",
+        dest="eval_episodes",
         type=_positive_int,
-        help="seeded episodes per synthetic scenario that draws any (default: each scenario's "
-        "`episodes`: 8 for hard-brake and random, 16 for emergency and cut-in)",
+        action=_Deprecated,
+        new="--eval-episodes (--episodes means training episodes in train and demo)",
+        help=argparse.SUPPRESS,
     )
-    cmp.add_argument("--duration", type=_positive_float, help="seconds (synthetic scenarios)")
-    cmp.add_argument("--config", help="JSON config file (default: the embedded default)")
-    cmp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
-    cmp.add_argument("--noise", type=_noise, metavar="SPEC", help=NOISE_HELP)
-    cmp.add_argument("--shots", type=_shots, metavar="N", help=SHOTS_HELP)
-    cmp.add_argument("--backend", choices=("lqrl", "aer"), help=BACKEND_HELP)
+    cmp.add_argument(
+        "--duration",
+        type=_positive_float,
+        help="seconds of every synthetic episode (default: each scenario's)",
+    )
+    _add_config(cmp)
+    _add_execution(cmp)
     cmp.set_defaults(func=_cmd_compare)
 
-    pm = sub.add_parser("policy-map", help="u over (z, v_r) at slices of v_e, beside the LQR's")
-    who = pm.add_mutually_exclusive_group(required=True)
-    who.add_argument("--agent", help="a trained agent: DIR/agent.pt (or DIR)")
-    who.add_argument(
-        "--controller", choices=("zero", "cth", "lqr"), help="a memoryless classical controller"
-    )
+    pm = _subcommand(sub, "policy-map", "u over (z, v_r) at slices of v_e, beside the LQR's")
+    _add_who(pm, ("zero", "cth", "lqr"))
     pm.add_argument(
         "--v-e", type=_speeds, default=[10.0, 20.0, 30.0], help="speeds [m/s] (default: 10,20,30)"
     )
@@ -1088,59 +1457,78 @@ def build_parser() -> argparse.ArgumentParser:
         help="v_r range LO:HI [m/s] (default: -10:10)",
     )
     pm.add_argument(
-        "--out", default="runs/policy-map", help="output folder (default: runs/policy-map)"
+        "--out",
+        default="runs/policy-map",
+        help="output folder (several agents: one folder each inside)",
     )
     pm.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
-    pm.add_argument("--config", help="JSON config file (default: the agent's own, else embedded)")
-    pm.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
-    pm.set_defaults(func=_cmd_policy_map)
+    _add_config(pm, "the agent's own, else the embedded default")
+    pm.set_defaults(func=_per_agent(_cmd_policy_map))
 
-    rob = sub.add_parser(
-        "robustness", help="an agent's closed loop against shots and noise, over seeds"
+    rob = _subcommand(
+        sub,
+        "robustness",
+        "an agent's closed loop against shots, noise and vehicle mismatch, over seeds",
     )
-    who = rob.add_mutually_exclusive_group(required=True)
-    who.add_argument("--agent", help="a trained agent: DIR/agent.pt (or DIR)")
-    who.add_argument(
-        "--controller", choices=("zero", "pid", "cth", "lqr"), help="a classical controller"
-    )
+    _add_who(rob, ("zero", "pid", "cth", "lqr"))
     rob.add_argument(
         "--mismatch",
         metavar="AXIS=LO:HI,...",
         help="vehicle parameters to sweep one at a time, --points values each, e.g. "
         "tau=0:0.5,delay=0:0.2,brake_gain=0.8:1.0 (axes: tau, delay, drive_gain, brake_gain, "
-        "gap, v_r, v_e: the last three noise sigmas)",
+        "gap, v_r, v_e: the last three noise sigmas; default: none)",
+    )
+    _add_scenarios(rob, "robustness")
+    rob.add_argument(
+        "--shots-sweep",
+        metavar="N,N,...",
+        help="shot counts to sweep, e.g. 10,100,1000,10000,exact (default: none)",
     )
     rob.add_argument(
-        "--scenarios",
-        default="paper,hard-brake,emergency",
-        help="--mismatch: comma-separated scenarios (default: paper,hard-brake,emergency)",
-    )
-    rob.add_argument(
-        "--shots", metavar="N,N,...", help="shot counts to sweep, e.g. 10,100,1000,10000,exact"
+        "--shots",
+        dest="shots_sweep",
+        action=_Deprecated,
+        new="--shots-sweep (--shots N sets one shot count elsewhere)",
+        help=argparse.SUPPRESS,
     )
     rob.add_argument(
         "--noise-sweep",
         metavar="CHANNEL=LO:HI",
         help="one channel's strengths, e.g. depolarizing=0:0.1 (--points of them) or "
-        "depolarizing=0,0.01,0.05",
+        "depolarizing=0,0.01,0.05 (default: none)",
     )
     rob.add_argument(
-        "--points", type=_bounded(int, 2, 50), default=6, help="strengths of LO:HI (default 6)"
+        "--points", type=_bounded(int, 2, 50), default=6, help="values of each LO:HI range"
     )
     rob.add_argument(
-        "--seeds", type=_bounded(int, 1, 100), default=3, help="shot seeds per setting (default 3)"
+        "--shot-seeds",
+        type=_bounded(int, 1, 100),
+        default=3,
+        metavar="N",
+        help="seeds per setting (shots and sensor noise)",
+    )
+    rob.add_argument(
+        "--seeds",
+        dest="shot_seeds",
+        type=_bounded(int, 1, 100),
+        action=_Deprecated,
+        new="--shot-seeds N (--seeds A:B names a population in train)",
+        help=argparse.SUPPRESS,
     )
     rob.add_argument(
         "--duration", type=_positive_float, help="seconds of every episode (default: each's)"
     )
-    rob.add_argument("--out", default="runs/robustness", help="output folder")
+    rob.add_argument(
+        "--out",
+        default="runs/robustness",
+        help="output folder (several agents: one folder each inside)",
+    )
     rob.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
-    rob.add_argument("--config", help="JSON config file (default: the agent's)")
-    rob.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
-    rob.set_defaults(func=_cmd_robustness)
+    _add_config(rob, "the agent's own, else the embedded default")
+    rob.set_defaults(func=_per_agent(_cmd_robustness))
 
-    sw = sub.add_parser(
-        "sweep", help="config fields x seed populations on Ray: sweep.csv, sweep.md, sweep.png"
+    sw = _subcommand(
+        sub, "sweep", "config fields x seed populations on Ray: sweep.csv, sweep.md, sweep.png"
     )
     sw.add_argument("spec", help="the sweep spec (JSON; e.g. configs/sweeps/*.json)")
     sw.add_argument(
@@ -1154,16 +1542,15 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="replace the sweep of another spec --out holds (the trials both share are kept)",
     )
+    _add_config(
+        sw, "the spec's `config`, else the embedded default; --set comes after the spec's `set`"
+    )
     sw.set_defaults(func=_cmd_sweep)
 
-    ver = sub.add_parser(
-        "verify", help="a sound certificate: the largest sublevel set where V's decrease holds"
+    ver = _subcommand(
+        sub, "verify", "a sound certificate: the largest sublevel set where V's decrease holds"
     )
-    who = ver.add_mutually_exclusive_group(required=True)
-    who.add_argument("--agent", help="a trained agent: DIR/agent.pt (or DIR)")
-    who.add_argument(
-        "--controller", choices=("zero", "cth", "lqr"), help="a memoryless classical controller"
-    )
+    _add_who(ver, ("zero", "cth", "lqr"))
     ver.add_argument(
         "--a-l-max",
         type=_bounded(float, 0, MAX_LEAD_ACCELERATION),
@@ -1189,25 +1576,26 @@ def build_parser() -> argparse.ArgumentParser:
         help="splits of a cell before it counts as unresolved (default: "
         "lqrl.verify.region.DEFAULT_DEPTH, 36)",
     )
-    ver.add_argument("--shield", action="store_true", help="verify behind the barrier shield")
+    ver.add_argument("--shield", action="store_true", help="verify behind " + SHIELD_HELP)
     ver.add_argument("--json", action="store_true", help="print the certificates as JSON")
     ver.add_argument(
         "--plot", action="store_true", help="draw certificate.png (into --out, default runs/verify)"
     )
-    ver.add_argument("--out", help="write certificate.json, config.json (and the plot) here")
+    ver.add_argument(
+        "--out",
+        help="write certificate.json, config.json (and the plot) here (default: print only)",
+    )
     ver.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
-    ver.add_argument("--config", help="JSON config file (default: the agent's own, else embedded)")
-    ver.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    _add_config(ver, "the agent's own, else the embedded default")
     ver.set_defaults(func=_cmd_verify)
 
-    mar = sub.add_parser(
+    mar = _subcommand(
+        sub,
         "margins",
-        help="delay, lag and gain margins of a closed loop by linear analysis, checked by "
+        "delay, lag and gain margins of a closed loop by linear analysis, checked by "
         "simulation, beside the LQR's",
     )
-    who = mar.add_mutually_exclusive_group(required=True)
-    who.add_argument("--agent", help="a trained agent: DIR/agent.pt (or DIR)")
-    who.add_argument("--controller", choices=("zero", "pid", "cth", "lqr"))
+    _add_who(mar, ("zero", "pid", "cth", "lqr"))
     mar.add_argument(
         "--v-e",
         type=_bounded(float, 0.5, 100.0),
@@ -1221,19 +1609,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     mar.add_argument("--json", action="store_true", help="print the margins as JSON")
     mar.add_argument(
-        "--out", help="write margins.json, margins.csv, margins.png and config.json here"
+        "--out",
+        help="write margins.json, margins.csv, margins.png and config.json here (default: "
+        "print only)",
     )
     mar.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
-    mar.add_argument("--config", help="JSON config file (default: the agent's own, else embedded)")
-    mar.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    _add_config(mar, "the agent's own, else the embedded default")
     mar.set_defaults(func=_cmd_margins)
 
-    bl = sub.add_parser(
-        "baseline", help="train a Stable-Baselines3 agent (SAC, TD3, PPO) on lqrl/ACC-v0"
+    bl = _subcommand(
+        sub, "baseline", "train a Stable-Baselines3 agent (SAC, TD3, PPO) on lqrl/ACC-v0"
     )
-    bl.add_argument("--algo", choices=("sac", "td3", "ppo"), required=True)
+    bl.add_argument("--algo", choices=("sac", "td3", "ppo"), required=True, help="the algorithm")
     bl.add_argument(
-        "--steps", type=_bounded(int, 1, 100_000_000), default=200_000, help="env steps"
+        "--steps",
+        type=_bounded(int, 1, 100_000_000),
+        default=200_000,
+        help="env steps, rounded up to whole rollouts of --n-envs episodes (PPO: of n_steps "
+        "x n_envs)",
     )
     bl.add_argument("--seed", type=_seed, default=0, help="seed of the agent and its episodes")
     bl.add_argument(
@@ -1242,25 +1635,38 @@ def build_parser() -> argparse.ArgumentParser:
         help="episodes stepped together (default: the shipped settings')",
     )
     bl.add_argument(
-        "--eval-every", type=_positive_int, help="env steps between evaluations (default: 5%%)"
+        "--eval-every",
+        type=_positive_int,
+        help="env steps between evaluations (default: 5%% of --steps)",
     )
-    bl.add_argument("--out", default="runs/baseline", help="run folder (default: runs/baseline)")
+    bl.add_argument("--out", default="runs/baseline", help="run folder")
     bl.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
-    bl.add_argument("--config", help="JSON config file (default: the embedded default)")
-    bl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
+    _add_config(bl)
     bl.set_defaults(func=_cmd_baseline)
 
-    tr = sub.add_parser("train", help="train the policy: agent.npy, agent.pt, training_log.csv")
-    tr.add_argument("--config", help="JSON config file (default: the embedded default)")
-    tr.add_argument("--grad", choices=("fd", "param-shift", "autograd"), help="gradient method")
-    tr.add_argument("--fd-mode", choices=("central", "spsa"), help="fd: all coordinates or SPSA")
-    tr.add_argument("--episodes", type=_positive_int, help="training episodes (updates)")
-    tr.add_argument("--seed", type=_seed, help="seed of the run")
+    tr = _subcommand(sub, "train", "train the policy: agent.npy, agent.pt, training_log.csv")
+    _add_config(tr, "the embedded default; with --resume, the run's own")
+    tr.add_argument(
+        "--grad",
+        choices=("fd", "param-shift", "autograd"),
+        help="gradient method (default: train.grad, autograd)",
+    )
+    tr.add_argument(
+        "--fd-mode",
+        choices=("central", "spsa"),
+        help="fd: all coordinates or SPSA (default: train.fd_mode, central)",
+    )
+    tr.add_argument(
+        "--episodes",
+        type=_positive_int,
+        help="training episodes, one update each (default: train.episodes, 60)",
+    )
+    tr.add_argument("--seed", type=_seed, help="seed of the run (default: train.seed, 0)")
     tr.add_argument(
         "--seeds",
         metavar="A:B|K,L,...",
         help="train a population in one batched run, one member per seed (A:B: A to B-1); "
-        "--out then holds seed-K/ per member, population.csv and population.md",
+        "--out then holds seed-K/ per member, population.csv and population.md (default: one run)",
     )
     tr.add_argument(
         "--checkpoint-every",
@@ -1276,33 +1682,79 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --seeds: processes that share the members, the same results with any "
         "number (default auto: one per usable CPU; one on cuda)",
     )
-    tr.add_argument("--out", default="runs/train", help="run directory (default: runs/train)")
-    tr.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    tr.add_argument("--out", default="runs/train", help="run folder")
+    tr.add_argument(
+        "--device", choices=("cpu", "cuda"), default="cpu", help="where the rollouts run"
+    )
     tr.add_argument("--resume", action="store_true", help="continue the run in --out")
     tr.add_argument("--overwrite", action="store_true", help=_OVERWRITE)
-    tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
-    tr.add_argument("--noise", type=_noise, metavar="SPEC", help=NOISE_HELP)
-    tr.add_argument("--shots", type=_shots, metavar="N", help=SHOTS_HELP)
+    _add_execution(tr, backend=False)
     tr.set_defaults(func=_cmd_train)
 
-    gc = sub.add_parser("gradcheck", help="dJ/dtheta by autograd, param-shift and fd side by side")
-    gc.add_argument("--config", help="JSON config file (default: the embedded default)")
-    gc.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override")
-    gc.add_argument("--steps", type=_positive_int, default=40, help="horizon in steps")
+    gc = _subcommand(sub, "gradcheck", "dJ/dtheta by autograd, param-shift and fd side by side")
+    _add_config(gc)
+    gc.add_argument(
+        "--horizon",
+        type=_positive_int,
+        default=40,
+        metavar="STEPS",
+        help="episode length in plant steps",
+    )
+    gc.add_argument(
+        "--steps",
+        dest="horizon",
+        type=_positive_int,
+        action=_Deprecated,
+        new="--horizon (--steps counts env steps in baseline)",
+        help=argparse.SUPPRESS,
+    )
     gc.add_argument("--batch", type=_positive_int, default=4, help="episodes")
-    gc.add_argument("--seed", type=_seed, help="seed of theta and the episodes")
+    gc.add_argument(
+        "--seed", type=_seed, help="seed of theta and the episodes (default: train.seed, 0)"
+    )
     gc.add_argument("--json", action="store_true", help="print the rows as JSON")
     gc.set_defaults(func=_cmd_gradcheck)
 
-    ex = sub.add_parser(
-        "export", help="the trained policy as ONNX, one C file or JSON coefficients (no shield)"
+    ex = _subcommand(
+        sub, "export", "the trained policy as ONNX, one C file or JSON coefficients (no shield)"
     )
-    ex.add_argument("--agent", required=True, help="a trained run (DIR or DIR/agent.pt)")
-    ex.add_argument("--format", required=True, choices=("onnx", "c", "json"))
-    ex.add_argument("--out", help="file to write (default: policy.onnx, policy.c or policy.json)")
+    _add_agent(ex, required=True)
+    ex.add_argument("--format", required=True, choices=("onnx", "c", "json"), help="what to write")
+    ex.add_argument(
+        "--out",
+        help="file to write (default: policy.onnx, policy.c or policy.json; several agents: "
+        "policy-NAME.EXT)",
+    )
     ex.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
-    ex.set_defaults(func=_cmd_export)
+    ex.set_defaults(func=_per_agent(_cmd_export, _export_name))
     return parser
+
+
+def _export_name(args: argparse.Namespace, name: str) -> str:
+    """The file of one of several agents `export` writes: --out (default policy.EXT) with
+    -NAME after its stem."""
+    from lqrl.export import FORMATS
+
+    out = Path(args.out if args.out is not None else f"policy{FORMATS[args.format]}")
+    return str(out.with_stem(f"{out.stem}-{name}"))
+
+
+def _add_execution(parser: argparse.ArgumentParser, backend: bool = True) -> None:
+    parser.add_argument(
+        "--noise",
+        type=_noise,
+        metavar="SPEC",
+        help=NOISE_HELP + " (default: execution.noise, exact)",
+    )
+    parser.add_argument(
+        "--shots", type=_shots, metavar="N", help=SHOTS_HELP + " (default: execution.shots, exact)"
+    )
+    if backend:
+        parser.add_argument(
+            "--backend",
+            choices=("lqrl", "aer"),
+            help=BACKEND_HELP + " (default: execution.backend, lqrl)",
+        )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1312,7 +1764,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     prefix = f"lqrl {args.command}"
     with _sigterm() as terminated:
         try:
-            code = func(args)
+            from lqrl.threads import threads
+
+            with threads(args.threads):
+                code = func(args)
         except KeyboardInterrupt:
             how = "terminated" if terminated.is_set() else "interrupted"
             print(f"{prefix}: {how}; earlier results are as they were", file=sys.stderr)

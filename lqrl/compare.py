@@ -35,6 +35,7 @@ __all__ = [
     "classical_contenders",
     "compare",
     "designed_on",
+    "expand_agents",
     "human_follower_row",
     "load_contenders",
     "parse_scenarios",
@@ -110,25 +111,65 @@ def classical_contenders(experiment: Experiment) -> list[Contender]:
     return [Contender(names[key], ctl) for key, ctl in experiment.controllers().items()]
 
 
-def _expand_populations(paths: Iterable[str | Path]) -> list[str | Path]:
-    """Each population folder (`lqrl train --seeds`) as its members' run folders, in seed
-    order, so that its members form one seed group: the `seed-K` entries its manifest names
-    (`lqrl.files.read_manifest`; anything else in the folder is not a member). The same run
-    given twice (itself or through its population) is refused before anything runs."""
+def _agents_inside(folder: Path) -> list[str]:
+    """Run folders up to two levels below `folder` that hold an agent (agent.pt or a baseline
+    run), for the hint of a folder that is not an agent itself."""
+    found = []
+    for depth in ("*", "*/*"):
+        for child in sorted(folder.glob(depth)):
+            if child.is_dir() and any((child / n).is_file() for n in ("agent.pt", "baseline.json")):
+                found.append(str(child))
+    return found
+
+
+def _check_agent_path(given: str | Path) -> None:
+    """Refuse, in one line, a --agent that names no agent: missing, theta alone (agent.npy),
+    or a folder lqrl wrote that holds none itself (naming the agents inside, if any)."""
+    path = Path(given)
+    if not path.exists():
+        raise InputError(f"--agent {given}: no such run folder or agent.pt")
+    if path.is_file():
+        if path.suffix == ".npy":
+            raise InputError(
+                f"--agent {given}: theta alone, without the config that rebuilds its policy; "
+                f"give its run folder ({path.parent}) or agent.pt"
+            )
+        return
+    if any((path / n).is_file() for n in ("agent.pt", "baseline.json", "population.csv")):
+        return
+    inside = _agents_inside(path)
+    if inside:
+        shown = ", ".join(inside[:4]) + (f" and {len(inside) - 4} more" if len(inside) > 4 else "")
+        raise InputError(f"--agent {given}: holds no agent itself; its agents: {shown}")
+    raise InputError(
+        f"--agent {given}: holds no agent (an agent.pt, a `lqrl baseline` run or a population "
+        "of `lqrl train --seeds`)"
+    )
+
+
+def expand_agents(paths: Iterable[str | Path]) -> list[str | Path]:
+    """The agents that --agent values name: an agent.pt, a run folder of `lqrl train` or
+    `lqrl baseline`, or a population folder (`lqrl train --seeds`), which stands for its
+    members' run folders in seed order, so that they form one seed group: the `seed-K` entries
+    its manifest names (`lqrl.files.read_manifest`; anything else in the folder is not a
+    member). Anything else (missing, theta alone, a folder without an agent) and the same run
+    given twice (itself or through its population) is refused in one line before anything
+    runs."""
     from lqrl.files import MANIFEST, MEMBER, read_manifest
 
     out: list[str | Path] = []
     for given in paths:
+        _check_agent_path(given)
         path = Path(given)
         if path.is_dir() and (path / "population.csv").is_file():
             try:
                 entries = read_manifest(path).entries if (path / MANIFEST).exists() else []
             except InputError as err:
-                raise InputError(f"--agents {given}: {err}") from None
+                raise InputError(f"--agent {given}: {err}") from None
             members = [path / e for e in entries if MEMBER.fullmatch(e)]
             members = [m for m in members if (m / "agent.pt").is_file()]
             if not members:
-                raise InputError(f"--agents {given}: a population folder without members")
+                raise InputError(f"--agent {given}: a population folder without members")
             out += sorted(members, key=lambda m: int(m.name.removeprefix("seed-")))
         else:
             out.append(given)
@@ -137,7 +178,7 @@ def _expand_populations(paths: Iterable[str | Path]) -> list[str | Path]:
         run = Path(given).parent if Path(given).is_file() else Path(given)
         if run.resolve() in seen:
             raise InputError(
-                f"--agents: {given} is given twice (as {seen[run.resolve()]}); each agent once"
+                f"--agent: {given} is given twice (as {seen[run.resolve()]}); each agent once"
             )
         seen[run.resolve()] = given
     return out
@@ -152,10 +193,8 @@ def load_contenders(paths: Iterable[str | Path]) -> list[Contender]:
     certified V; the order given within each. A missing or foreign checkpoint is an
     `InputError`."""
     loaded: list[tuple[Path, Any, Config, str | None]] = []
-    for given in _expand_populations(paths):
+    for given in expand_agents(paths):
         path = Path(given)
-        if not path.exists():
-            raise InputError(f"--agents {given}: no such run directory or agent.pt")
         run = path if path.is_dir() else path.parent
         if (run / "baseline.json").exists() and path.suffix != ".pt":
             from lqrl.baselines import load_baseline

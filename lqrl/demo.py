@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +29,29 @@ from lqrl.errors import InputError
 from lqrl.files import open_run
 from lqrl.quantum import DIFF_METHODS, VQC
 
-__all__ = ["PAPER_CONFIG", "circuit_report", "demo_configs", "run_demo"]
+__all__ = [
+    "DEMO_COLUMNS",
+    "PAPER_CONFIG",
+    "circuit_report",
+    "demo_configs",
+    "demo_table",
+    "run_demo",
+]
+
+DEMO_COLUMNS = (
+    "controller",
+    "rmse_z",
+    "mean_abs_u",
+    "min_gap",
+    "collisions",
+    "return",
+    "decrease_certified",
+    "shield_share",
+)
+"""The columns the demo prints (comparison.md holds all of `lqrl.compare.COLUMNS`)."""
+
+WIDTH = 120
+"""The widest line the demo prints; a wider table is printed one row per block."""
 
 PAPER_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "paper.json"
 """The paper's configuration (Table III) in a clone of the repository."""
@@ -63,23 +86,28 @@ def circuit_report(seed: int = 0, batch: int = 64) -> str:
 
 
 def demo_configs(
-    seed: int = 0, episodes: int | None = None, duration: float | None = None
+    seed: int = 0,
+    episodes: int | None = None,
+    duration: float | None = None,
+    base: Config | None = None,
 ) -> dict[str, tuple[str, Config]]:
     """The three training runs by folder name: (description, resolved config).
 
     `episodes` replaces every run's training episodes; `duration` [s] every episode's length
-    (training, simulation and comparison), both for a quick run.
+    (training, simulation and comparison), both for a quick run; `base` replaces the embedded
+    default of the default and MLP runs (`lqrl demo --config`).
     """
     if not PAPER_CONFIG.is_file():
         raise InputError(
             f"{PAPER_CONFIG}: not found; the demo trains the paper's configuration from a clone "
             "of the repository (make demo)"
         )
-    default = Config()
+    default = Config() if base is None else base
+    where = "embedded default" if base is None else "--config"
     runs = {
         "paper": ("the paper's configuration (configs/paper.json)", load_config(PAPER_CONFIG)),
-        "default": ("the embedded default", default),
-        "mlp": ("the classical MLP policy (embedded default)", default),
+        "default": (f"the {where}", default),
+        "mlp": (f"the classical MLP policy ({where})", default),
     }
     resolved = {}
     for name, (text, cfg) in runs.items():
@@ -98,6 +126,24 @@ def demo_configs(
     return resolved
 
 
+def demo_table(rows: Sequence[Mapping[str, Any]], width: int = WIDTH) -> str:
+    """The comparison's `DEMO_COLUMNS` as a Markdown table, or, where a line of it would be
+    wider than `width` characters, as one block per row (the controller, then its figures)."""
+    from lqrl.results import markdown
+
+    table = markdown(rows, DEMO_COLUMNS)
+    if max(map(len, table.splitlines())) <= width:
+        return table
+    table_lines = table.splitlines()
+    heads = [h.strip() for h in table_lines[0].strip("|").split("|")]
+    blocks = []
+    for line in table_lines[2:]:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        figures = ", ".join(f"{h} {c}" for h, c in zip(heads[1:], cells[1:], strict=True))
+        blocks.append(f"{cells[0]}\n  {figures}")
+    return "\n".join(blocks)
+
+
 def run_demo(
     seed: int = 0,
     out: str | Path = "runs/demo",
@@ -106,66 +152,67 @@ def run_demo(
     duration: float | None = None,
     video: bool = True,
     overwrite: bool = False,
+    config: str | Path | None = None,
+    overrides: Sequence[str] = (),
 ) -> None:
     """Run the demo (module docstring) into the run folder `out`, printing each stage and the
     final table. Everything is made in a staging folder inside `out` and replaces an earlier
     demo there (`overwrite`) only once all of it is complete: Ctrl-C (or a failure) at any stage
-    stops the whole demo and leaves `out` as it was."""
+    stops the whole demo and leaves `out` as it was. `config` (a JSON file) and `overrides`
+    (`--set` items) make the config of the default and MLP runs and of the comparison's
+    classical rows, in place of the embedded default."""
     from lqrl.agents import load_agent
     from lqrl.compare import (
-        COLUMNS,
         classical_contenders,
         compare,
         load_contenders,
         write_comparison,
     )
     from lqrl.experiment import Experiment
-    from lqrl.results import markdown
     from lqrl.sim.run import simulate
     from lqrl.train import StopReason, train
 
     began = time.perf_counter()
     out = Path(out)
-    runs = demo_configs(seed, episodes, duration)
-    threads = torch.get_num_threads()
-    # Tiny tensors: intra-op threads only add contention on a 2-core machine.
-    torch.set_num_threads(1)
-    try:
-        with open_run(out, "demo", overwrite=overwrite) as run, run.staged() as stage:
-            print(circuit_report(seed))
-            for i, (name, (text, cfg)) in enumerate(runs.items(), 1):
-                print(f"\n[{i}/5] training {text} -> {out / name}", flush=True)
-                result = train(cfg, stage.path / name)
-                if result.stop is StopReason.INTERRUPTED:
-                    raise KeyboardInterrupt
-                last = result.log.iloc[-1]
-                summary = f"final J {last['J']:.6g}, {last['wall_s']:.1f} s"
-                print(f"  {summary}" + (f" ({result.note})" if result.note else ""), flush=True)
-            for name in ("paper", "default"):
-                print(f"\n[4/5] simulating the {name} agent on the paper scenario", flush=True)
-                policy, cfg = load_agent(stage.path / name)
-                sim_cfg = update_config(cfg, {"scenario": {"name": "paper"}})
-                sim = simulate(
-                    policy,
-                    Experiment(sim_cfg),
-                    stage.path / f"sim-{name}",
-                    video=video,
-                    progress=sys.stderr.isatty(),
-                    dtype=policy.dtype,
-                )
-                shown = ", ".join(path.name for path in sim.paths.values())
-                rmse = sim.metrics["rmse_z"]
-                print(f"  RMSE_z {rmse:.4g} m; wrote {out / f'sim-{name}'}: {shown}")
-            print("\n[5/5] comparing on the paper scenario (Table II)", flush=True)
-            base = Config()  # the plant, reward and the classical rows' (certified) candidate
-            contenders = [
-                *classical_contenders(Experiment(base)),
-                *load_contenders(stage.path / n for n in runs),
-            ]
-            rows = compare(contenders, ["paper"], base, duration=duration)
-            names = [p.name for p in write_comparison(rows, stage.path).values()]
-    finally:
-        torch.set_num_threads(threads)
-    print(markdown(rows, COLUMNS))
+    base = load_config(config, overrides)
+    runs = demo_configs(seed, episodes, duration, base)
+    stages = len(runs) + 3  # the runs, two simulations, the comparison
+    with open_run(out, "demo", overwrite=overwrite) as run, run.staged() as stage:
+        print(circuit_report(seed))
+        for i, (name, (text, cfg)) in enumerate(runs.items(), 1):
+            print(f"\n[{i}/{stages}] training {text} -> {out / name}", flush=True)
+            result = train(cfg, stage.path / name)
+            if result.stop is StopReason.INTERRUPTED:
+                raise KeyboardInterrupt
+            last = result.log.iloc[-1]
+            summary = f"final J {last['J']:.6g}, {last['wall_s']:.1f} s"
+            print(f"  {summary}" + (f" ({result.note})" if result.note else ""), flush=True)
+        for i, name in enumerate(("paper", "default"), len(runs) + 1):
+            print(
+                f"\n[{i}/{stages}] simulating the {name} agent on the paper scenario",
+                flush=True,
+            )
+            policy, cfg = load_agent(stage.path / name)
+            sim_cfg = update_config(cfg, {"scenario": {"name": "paper"}})
+            sim = simulate(
+                policy,
+                Experiment(sim_cfg),
+                stage.path / f"sim-{name}",
+                video=video,
+                progress=sys.stderr.isatty(),
+                dtype=policy.dtype,
+            )
+            shown = ", ".join(path.name for path in sim.paths.values())
+            rmse = sim.metrics["rmse_z"]
+            print(f"  RMSE_z {rmse:.4g} m; wrote {out / f'sim-{name}'}: {shown}")
+        print(f"\n[{stages}/{stages}] comparing on the paper scenario (Table II)", flush=True)
+        # base: the plant, reward and the classical rows' (certified) candidate
+        contenders = [
+            *classical_contenders(Experiment(base)),
+            *load_contenders(stage.path / n for n in runs),
+        ]
+        rows = compare(contenders, ["paper"], base, duration=duration)
+        names = [p.name for p in write_comparison(rows, stage.path).values()]
+    print(demo_table(rows))
     print(f"wrote {', '.join(str(out / name) for name in names)}")
     print(f"demo took {time.perf_counter() - began:.0f} s")

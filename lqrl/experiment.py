@@ -12,10 +12,11 @@ profile is refused before anything runs.
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from functools import cached_property
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
 
 import torch
 
@@ -407,13 +408,58 @@ class Experiment:
         return ACCVectorEnv(self.plant, self.training if training else self.evaluation, num_envs)
 
 
-def make_env(config: Config | None = None, render_mode: str | None = None) -> ACCEnv:
-    """The entry point of `gymnasium.make("lqrl/ACC-v0", config=...)`: the env of `config`
-    (default: the embedded default)."""
-    return Experiment(config if config is not None else Config()).env(render_mode)
+def env_config(
+    config: Config | Mapping[str, Any] | str | Path | None = None,
+    scenario: str | None = None,
+    shield: bool | None = None,
+) -> Config:
+    """The config of `make_env`'s kwargs: a `Config`, a dict of one (validated), a JSON file
+    or None (the embedded default), then the scenario's name and the shield's switch where
+    given; anything invalid is an `InputError` of one line."""
+    from lqrl.config import config_from_dict, load_config, update_config
+
+    if config is None:
+        cfg = Config()
+    elif isinstance(config, Config):
+        cfg = config
+    elif isinstance(config, Mapping):
+        cfg = config_from_dict(dict(config))
+    else:
+        cfg = load_config(config)
+    changes: dict[str, Any] = {}
+    if scenario is not None:
+        changes["scenario"] = {"name": scenario, "profile": None}
+    if shield is not None:
+        changes["lyapunov"] = {"shield": {"enabled": bool(shield)}}
+    return update_config(cfg, changes, source="gymnasium.make") if changes else cfg
 
 
-def make_vector_env(num_envs: int = 1, config: Config | None = None) -> ACCVectorEnv:
+def make_env(
+    config: Config | Mapping[str, Any] | str | Path | None = None,
+    render_mode: str | None = None,
+    *,
+    scenario: str | None = None,
+    training: bool = False,
+    shield: bool | None = None,
+) -> ACCEnv:
+    """The entry point of `gymnasium.make("lqrl/ACC-v0", ...)`: the env of `config` (a
+    `Config`, a dict, a JSON file; default the embedded default) on `scenario` (a name,
+    ngsim[:ID] or a CSV path; default the config's), its evaluation episodes or, with
+    `training`, the training distribution (`Experiment.training`: the mixture of scenarios,
+    initial states and vehicles drawn per episode), behind the safety shield if `shield`."""
+    return Experiment(env_config(config, scenario, shield)).env(render_mode, training=training)
+
+
+def make_vector_env(
+    num_envs: int = 1,
+    config: Config | Mapping[str, Any] | str | Path | None = None,
+    *,
+    scenario: str | None = None,
+    training: bool = False,
+    shield: bool | None = None,
+) -> ACCVectorEnv:
     """The entry point of `gymnasium.make_vec("lqrl/ACC-v0", num_envs=K,
-    vectorization_mode="vector_entry_point", config=...)`: the native vector env."""
-    return Experiment(config if config is not None else Config()).vector_env(num_envs)
+    vectorization_mode="vector_entry_point", ...)`: the native vector env, kwargs as
+    `make_env`."""
+    cfg = env_config(config, scenario, shield)
+    return Experiment(cfg).vector_env(num_envs, training=training)

@@ -530,15 +530,24 @@ def run_sweep(
     address: str | None = None,
     overwrite: bool = False,
     report: Callable[[str], None] | None = None,
+    config: str | Path | None = None,
+    overrides: Sequence[str] = (),
 ) -> SweepResult:
     """Run the sweep of the spec at `spec_path` into `out` (default runs/sweeps/NAME): the
     trials not finished there, on Ray, then the tables and plot (module docstring).
     `address` joins an existing Ray cluster ("auto" or "ray://HOST:PORT"); None starts a
     local one and shuts it down at the end. A folder holding the sweep of another spec is
     refused unless `overwrite`: then the trials the two share are kept and the others removed
-    once this sweep is complete. `report` receives one line per trial event."""
+    once this sweep is complete. `report` receives one line per trial event. `config` (a JSON
+    file) replaces the spec's base config and `overrides` (`--set` items) follow the spec's
+    `set` (`lqrl sweep --config --set`); the spec kept with the sweep records both."""
     check_address(address)
     spec, root = load_spec(spec_path)
+    if config is not None or overrides:
+        changes: dict[str, Any] = {"set": [*spec.set, *overrides]}
+        if config is not None:
+            changes["config"] = str(Path(config).resolve())
+        spec = spec.model_copy(update=changes)
     label = shorten(str(spec_path))
     trials = plan(spec, root, label)
     out = Path(out) if out is not None else Path("runs/sweeps") / spec.name

@@ -103,7 +103,7 @@ def test_human_follower_row_on_ngsim_is_the_recording(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--agents", "{tmp}/nowhere"], "no such run directory or agent.pt"),
+        (["--agents", "{tmp}/nowhere"], "no such run folder or agent.pt"),
         (["--agents", "{tmp}/notes.txt"], "not a readable lqrl checkpoint"),
         (["--scenarios", "paper,bogus"], "--scenarios bogus: scenario.name: unknown scenario"),
         (["--scenarios", "ngsim:i80_0"], "unknown NGSIM profile 'i80_0'"),

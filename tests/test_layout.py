@@ -9,7 +9,15 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "lqrl"
 
 LAYERS = (
-    ("lqrl.errors", "lqrl.limits", "lqrl.inputs", "lqrl.files", "lqrl.config"),
+    (
+        "lqrl.errors",
+        "lqrl.registration",
+        "lqrl.threads",
+        "lqrl.limits",
+        "lqrl.inputs",
+        "lqrl.files",
+        "lqrl.config",
+    ),
     ("lqrl.quantum",),
     ("lqrl.envs",),
     ("lqrl.control",),

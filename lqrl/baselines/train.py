@@ -118,6 +118,20 @@ def _model(algo: str, venv: Any, spec: dict[str, Any], seed: int) -> Any:
     return cls("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **kwargs)
 
 
+def schedule(algo: str, spec: dict[str, Any], steps: int, eval_every: int | None) -> dict[str, int]:
+    """What a run of `steps` env steps does: SB3 learns in whole rollouts (PPO: n_steps x
+    n_envs env steps; SAC, TD3: one step of the n_envs episodes), so `steps` runs rounded up
+    to a whole number of them ("steps"); it evaluates every "every" env steps (`eval_every`,
+    default a twentieth of the run, at least one rollout), from "start" on (after the first
+    PPO update, or once SAC and TD3 begin learning at learning_starts), and once at the end."""
+    k = int(spec["n_envs"])
+    unit = k * int(spec.get("n_steps", 2048)) if algo == "ppo" else k
+    rounded = -(-steps // unit) * unit
+    every = max(eval_every or rounded // 20, unit)
+    start = unit if algo == "ppo" else max(int(spec.get("learning_starts", 100)), k)
+    return {"steps": rounded, "unit": unit, "every": every, "start": start}
+
+
 def _train(
     algo: str,
     steps: int,
@@ -134,7 +148,8 @@ def _train(
     from stable_baselines3.common.vec_env import VecNormalize
 
     k = int(spec["n_envs"])
-    every = max(eval_every or steps // 20, k)
+    plan = schedule(algo, spec, steps, eval_every)
+    every, start, steps = plan["every"], plan["start"], plan["steps"]
     plant = experiment.plant_with(shield=False)
     venv: Any = SB3VecEnv(ACCVectorEnv(plant, experiment.training, k))
     norm = spec.get("normalize")
@@ -168,7 +183,8 @@ def _train(
     class Progress(BaseCallback):
         def _on_step(self) -> bool:
             bar.update(k)
-            if self.num_timesteps // every > (self.num_timesteps - k) // every:
+            crossed = self.num_timesteps // every > (self.num_timesteps - k) // every
+            if crossed and self.num_timesteps >= start:
                 evaluate(self.num_timesteps)
                 bar.set_postfix(ret=f"{rows[-1]['return']:.4g}", rmse=f"{rows[-1]['rmse_z']:.3g}")
             return True
@@ -209,7 +225,8 @@ def train_baseline(
     changes: dict[str, Any] | None = None,
 ) -> BaselineResult:
     """Train `algo` for `steps` env steps (module docstring); write the run folder `out` if
-    given. `eval_every`: env steps between evaluations (default: a twentieth of `steps`);
+    given; `steps` is rounded up to whole rollouts and `eval_every` (env steps between
+    evaluations) sets the evaluations as `schedule` says;
     `changes`: settings that replace the shipped ones (`settings`). The networks are sized
     (`lqrl.baselines.policy.check_networks`) and the run folder opened before training."""
     spec = settings(algo, n_envs, changes)

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
+from lqrl.config.keys import close_keys, known_key
 from lqrl.config.schema import Config
 from lqrl.config.validation import validated
 from lqrl.errors import InputError, shorten
@@ -23,7 +24,14 @@ __all__ = ["apply_overrides"]
 def _parse(item: str) -> tuple[list[str], Any]:
     key, sep, raw = item.partition("=")
     if not sep or not key:
-        raise InputError(f"--set {item!r}: expected section.field=value")
+        raise InputError(
+            f"--set {item!r}: expected section.field=value, e.g. --set train.lr=0.1 "
+            "(every key: lqrl config keys)"
+        )
+    if not known_key(key):
+        near = close_keys(key)
+        hint = f"did you mean {' or '.join(near)}?" if near else "no key is near it;"
+        raise InputError(f"--set {shorten(key)}: unknown key; {hint} (every key: lqrl config keys)")
     value = parse_json_value(raw, f"--set {shorten(key)}")
     return key.split("."), raw if value is NOT_JSON else value
 

@@ -387,7 +387,7 @@ class ShieldConfig(_Section):
     `lead_decel` = 5, `decrease` = true.
     """
 
-    enabled: StrictBool = False
+    enabled: StrictBool = Field(False, description="switch the shield on (--shield)")
     d_min: StrictFloat = Field(2.0, gt=0.0, le=100.0, description="gap the barrier keeps [m]")
     lead_decel: StrictFloat = Field(
         9.0, gt=0.0, le=15.0, description="hardest lead braking the barrier assumes [m/s^2]"
@@ -395,7 +395,9 @@ class ShieldConfig(_Section):
     ego_decel: StrictFloat = Field(
         10.0, gt=0.0, le=15.0, description="the ego's emergency braking command [m/s^2]"
     )
-    decrease: StrictBool = False
+    decrease: StrictBool = Field(
+        False, description="also enforce the Lyapunov decrease condition (overrides the policy)"
+    )
     bounds: ShieldBounds | None = Field(
         ROBUST_BOUNDS,
         description="the plants the shield holds for (None: exactly the configured plant)",
@@ -412,7 +414,9 @@ class LyapunovConfig(_Section):
     penalty only adds where a policy departs from stable tracking.
     """
 
-    candidate: Literal["paper", "certified"] = "certified"
+    candidate: Literal["paper", "certified"] = Field(
+        "certified", description="V: the paper's (eq. 5) or the certified e^T P e"
+    )
     beta: StrictFloat = Field(0.6, gt=0.0, le=100.0, description="weight of v_r^2 in V (eq. 5)")
     gamma: StrictFloat = Field(0.05, gt=0.0, le=100.0, description="weight of v_e^2 in V (eq. 5)")
     lam: StrictFloat = Field(2.0, ge=0.0, le=1e6, description="penalty strength lambda (eq. 8)")
@@ -486,14 +490,18 @@ class PolicyConfig(_Section):
     and is certified (README, "Stability region"); `head_overshoot` resolves the default.
     """
 
-    kind: Literal["quantum", "mlp"] = "quantum"
+    kind: Literal["quantum", "mlp"] = Field(
+        "quantum", description="the VQC policy (eq. 14-15) or the classical MLP"
+    )
     input_scale: tuple[
         Annotated[StrictFloat, Field(gt=0.0, le=1e4)],
         Annotated[StrictFloat, Field(gt=0.0, le=1e4)],
         Annotated[StrictFloat, Field(gt=0.0, le=1e4)],
     ] = Field((8.0, 8.0, 100.0), description="scales of (z, v_r, v_e) [m, m/s, m/s]")
     n_layers: StrictInt = Field(2, ge=1, le=16, description="variational layers")
-    entangler: Literal["ring", "linear", "none"] = "ring"
+    entangler: Literal["ring", "linear", "none"] = Field(
+        "ring", description="CNOTs of each layer: a ring, a line or none"
+    )
     encoding_scale: StrictFloat = Field(
         math.pi / 2, gt=0.0, le=2.0 * math.pi, description="tanh amplitude of the angles [rad]"
     )
@@ -594,7 +602,9 @@ class TrainConfig(_Section):
     grad: GradMethod = Field(GradMethod.AUTOGRAD, description="gradient estimator of dJ/dtheta")
     episodes: StrictInt = Field(60, ge=1, le=1_000_000, description="training episodes (updates)")
     batch: StrictInt = Field(32, ge=1, le=65_536, description="rollouts per update")
-    optimizer: Literal["adam", "sgd"] = "adam"
+    optimizer: Literal["adam", "sgd"] = Field(
+        "adam", description="Adam, or plain gradient steps (the paper's eq. 16)"
+    )
     lr: StrictFloat = Field(0.1, gt=0.0, le=100.0, description="learning rate alpha (eq. 16)")
     clip: StrictFloat | None = Field(
         100.0, gt=0.0, le=1e12, description="largest gradient norm (None: no clipping)"
@@ -628,7 +638,9 @@ class TrainConfig(_Section):
         RegionConfig(),
         description="the Lyapunov condition on sampled states (None: along rollouts only)",
     )
-    dtype: Literal["float32", "float64"] = "float64"
+    dtype: Literal["float32", "float64"] = Field(
+        "float64", description="floating type of the policy and its rollouts"
+    )
     seed: StrictInt = Field(
         0, ge=0, le=2**63 - 1, description="seed of initial weights and episodes"
     )

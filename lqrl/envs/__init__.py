@@ -5,8 +5,6 @@ and native vector.
 Importing this package registers the Gymnasium environment `lqrl/ACC-v0`.
 """
 
-import gymnasium
-
 from lqrl.envs.dynamics import ErrorDynamics
 from lqrl.envs.gym_env import ACCEnv
 from lqrl.envs.plant import Plant, PlantState, StepLog
@@ -27,15 +25,9 @@ from lqrl.envs.scenarios import (
     time_grid,
 )
 from lqrl.envs.vector_env import ACCVectorEnv
+from lqrl.registration import ENV_ID, register_envs
 
-ENV_ID = "lqrl/ACC-v0"
-
-if ENV_ID not in gymnasium.registry:
-    gymnasium.register(
-        id=ENV_ID,
-        entry_point="lqrl.experiment:make_env",
-        vector_entry_point="lqrl.experiment:make_vector_env",
-    )
+register_envs()
 
 __all__ = [
     "ENV_ID",
