@@ -48,7 +48,10 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
         if (
             "default" in text
             or not action.option_strings
-            or default in (None, False, [], argparse.SUPPRESS)
+            or default is None
+            or default is False
+            or default == []
+            or default == argparse.SUPPRESS
         ):
             return text
         shown = ",".join(map(str, default)) if isinstance(default, list | tuple) else default
@@ -340,11 +343,10 @@ def _cmd_config(args: argparse.Namespace) -> int:
     if args.agent is not None:
         from lqrl.compare import load_contenders
 
-        agents = _agents(argparse.Namespace(agent=[args.agent]))
+        agents = _agents(args)
         if len(agents) > 1:
             raise InputError(
-                f"--agent {args.agent}: a population of {len(agents)} agents; show one of them, "
-                f"e.g. --agent {agents[0]}"
+                f"--agent: {len(agents)} agents; show one of them, e.g. --agent {agents[0]}"
             )
         (agent,) = load_contenders(agents)
         assert agent.trained is not None
@@ -1317,9 +1319,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cfg.add_argument(
         "--agent",
+        action="append",
         metavar="PATH",
-        help="show: the config of this agent (run folder or agent.pt) instead of the "
-        "embedded default",
+        help="show: the config of this agent (run folder or agent.pt), not the embedded default",
     )
     _add_config(cfg)
     cfg.add_argument("--json", action="store_true", help="keys: as JSON")
