@@ -17,6 +17,7 @@ only once the new demo is complete.
 from __future__ import annotations
 
 import sys
+import textwrap
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -140,7 +141,8 @@ def demo_table(rows: Sequence[Mapping[str, Any]], width: int = WIDTH) -> str:
     for line in table_lines[2:]:
         cells = [c.strip() for c in line.strip("|").split("|")]
         figures = ", ".join(f"{h} {c}" for h, c in zip(heads[1:], cells[1:], strict=True))
-        blocks.append(f"{cells[0]}\n  {figures}")
+        pad = {"initial_indent": "  ", "subsequent_indent": "  ", "width": width}
+        blocks.append(textwrap.fill(cells[0], width) + "\n" + textwrap.fill(figures, **pad))
     return "\n".join(blocks)
 
 

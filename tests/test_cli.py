@@ -1,5 +1,6 @@
 """The command line: outputs that parse, and bad input as one line with exit code 2."""
 
+import re
 import subprocess
 import sys
 
@@ -61,8 +62,13 @@ def test_demo_reports_agreeing_gradients(tmp_path, capsys):
     for run in ("sim-paper", "sim-default"):
         assert (out / run / "simulation_log.csv").is_file()
         assert not (out / run / "simulation_run.mp4").exists()
-    table = [line for line in lines if line.startswith("| paper |")]
-    assert len(table) == 14  # zero, PID, CTH, LQR and the three agents, without and with shield
-    assert any("LQRL quantum, paper V, fd (paper)" in line for line in table)
-    assert any("LQRL quantum, certified V, autograd (default)" in line for line in table)
+    # The printed table fits 120 columns (comparison.md holds every column).
+    start = next(i for i, line in enumerate(lines) if line.startswith("[6/6]"))
+    table = lines[start + 1 : next(i for i, line in enumerate(lines) if line.startswith("wrote"))]
+    assert table and max(map(len, table)) <= 120
+    assert any("LQRL quantum, paper V, fd (paper)" in line for line in lines)
+    assert any("LQRL quantum, certified V, autograd (default)" in line for line in lines)
+    # zero, PID, CTH, LQR and the three agents, without and with shield
     assert (out / "comparison.md").read_text().count("| paper |") == 14
+    stages = [line for line in lines if re.match(r"\[\d/6\] ", line)]
+    assert [line[:5] for line in stages] == [f"[{i}/6]" for i in range(1, 7)]

@@ -43,11 +43,7 @@ def test_override_values_parse_as_json_else_string() -> None:
     ("override", "expected"),
     [
         ("plant.dt=-1", "plant.dt: Input should be greater than 0 (got -1)"),
-        (
-            "plant.dtt=1",
-            "plant.dtt: unknown field (allowed: dt, h, d0, u_min, u_max, duration, init, "
-            "actuator, sensors)",
-        ),
+        ("plant.dtt=1", "--set plant.dtt: unknown key; did you mean plant.dt"),
         ("plant.u_max=50", "plant.u_max: Input should be less than or equal to 20"),
         ("lyapunov.candidate=mine", "lyapunov.candidate: Input should be 'paper' or 'certified'"),
         ("lyapunov.c=abc", "lyapunov.c: Input should be a valid number"),
@@ -60,7 +56,7 @@ def test_override_values_parse_as_json_else_string() -> None:
         ("lyapunov.shield.ego_decel=2", "ego_decel 2.0 must be >= -plant.u_min 3.0"),
         ("controllers.pid.kd=0.9", "controllers.pid.kd 0.9 must be < 1 / plant.h"),
         ("plant.duration=0.01", "duration 0.01 s is shorter than one step"),
-        ("nope.x=1", "unknown field nope"),
+        ("nope.x=1", "--set nope.x: unknown key"),
         ("plant.dt.x=1", "plant.dt is not a section"),
         ("plant.dt", "expected section.field=value"),
     ],
@@ -108,6 +104,6 @@ def test_training_episodes_are_checked_like_the_plant_s() -> None:
 
 
 def test_gradcheck_steps_past_the_duration_limit_are_refused(capsys) -> None:
-    assert main(["gradcheck", "--steps", "100000"]) == 2
+    assert main(["gradcheck", "--horizon", "100000"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "gradcheck --steps: train.duration" in err
+    assert err.count("\n") == 1 and "gradcheck --horizon: train.duration" in err

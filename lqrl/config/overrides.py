@@ -12,13 +12,18 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
-from lqrl.config.keys import close_keys, known_key
+from lqrl.config.keys import close_keys, config_keys, known_key
 from lqrl.config.schema import Config
 from lqrl.config.validation import validated
 from lqrl.errors import InputError, shorten
 from lqrl.inputs import NOT_JSON, parse_json_value
 
 __all__ = ["apply_overrides"]
+
+
+def _prefixes(key: str) -> list[str]:
+    parts = key.split(".")
+    return [".".join(parts[:i]) for i in range(1, len(parts))]
 
 
 def _parse(item: str) -> tuple[list[str], Any]:
@@ -28,7 +33,9 @@ def _parse(item: str) -> tuple[list[str], Any]:
             f"--set {item!r}: expected section.field=value, e.g. --set train.lr=0.1 "
             "(every key: lqrl config keys)"
         )
-    if not known_key(key):
+    # A field used as a section is refused below, naming the field.
+    leaves = {k.path for k in config_keys() if not k.section}
+    if not known_key(key) and not any(p in leaves for p in _prefixes(key)):
         near = close_keys(key)
         hint = f"did you mean {' or '.join(near)}?" if near else "no key is near it;"
         raise InputError(f"--set {shorten(key)}: unknown key; {hint} (every key: lqrl config keys)")
