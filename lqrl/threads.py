@@ -2,8 +2,8 @@
 
 lqrl's tensors are small (a batch of a few thousand states of 3 to 8 numbers, a circuit of a few
 qubits), so torch's intra-op threads cost more in hand-over than they save in work. Measured on
-two vCPUs (`benchmarks/bench_cli.py`): `lqrl verify` and `lqrl compare` run 3 to 4 times
-faster on one thread than on torch's default two, and a batch-4096 circuit forward 28x faster.
+two shared vCPUs (issue 26): `lqrl verify` took 41.5 s on torch's default two threads and 10.8 s
+on one, `lqrl compare` 43 s and 13.6 s, and a batch-4096 circuit forward 14.7 ms and 0.53 ms.
 The rule every `lqrl` command follows: `--threads N`, else `LQRL_THREADS` in the environment, else
 one thread. Library users call `use_threads` (or the context manager `threads`) once; the results
 do not depend on it, only the wall time.
