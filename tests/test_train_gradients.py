@@ -78,6 +78,91 @@ def _with_region(objective, policy, weight=3.0):
     return dataclasses.replace(objective, region=region)
 
 
+def _with_augmented_region(objective, weight=3.0, equilibrium=50.0):
+    """The objective with the certificate's region term on the realistic default car: 256
+    errors of the projected shell 0.005 <= V <= 1.8 of the augmented candidate, at
+    |a_l| <= 1, discrete, core 0.01, and the equilibrium term."""
+    experiment = Experiment(apply_overrides(Config(), ["lyapunov.candidate=certified"]))
+    condition = experiment.certificate_condition(1.0, "discrete")
+    gen = torch.Generator().manual_seed(1)
+    states = condition.shadow.sample(0.005, 1.8, (5.0, 35.0), 256, gen)
+    plant = experiment.config.plant
+    region = RegionPenalty(
+        condition, weight, states, plant.u_min, plant.u_max, equilibrium, 0.01, 1.8
+    )
+    return dataclasses.replace(objective, region=region)
+
+
+@pytest.mark.parametrize("kind", ["quantum", "mlp"])
+def test_three_methods_agree_with_the_augmented_region_term(kind: str) -> None:
+    objective, policy, x0, lead = _setup(kind, steps=20)
+    objective = _with_augmented_region(objective)
+    region = objective.region
+    methods = ("autograd", "param-shift", "fd") if kind == "quantum" else ("autograd", "fd")
+    grads = {m: gradient(m, policy, objective, x0, lead, fd_step=1e-5) for m in methods}
+    ref = grads["autograd"]
+    if kind == "quantum":
+        assert _rel(grads["param-shift"].grad, ref.grad) < 1e-8
+    assert _rel(grads["fd"].grad, ref.grad) < 1e-4
+    # Both parts are exercised and each moves the gradient.
+    for part in (
+        dataclasses.replace(region, equilibrium=0.0),
+        dataclasses.replace(region, weight=0.0),
+    ):
+        with torch.no_grad():
+            assert float(part(policy)[0]) > 0
+        alone = dataclasses.replace(objective, region=part)
+        assert _rel(ref.grad, gradient("autograd", policy, alone, x0, lead).grad) > 1e-4
+
+
+def test_the_augmented_region_term_bounds_every_actuator_state() -> None:
+    """The term's F at an error bounds the discrete condition (written out here from the
+    plant's step) at every actuator state y of the shell over it: never below the worst of
+    4000 sampled y and 41 lead accelerations, so where it is <= 0 none of them fails."""
+    objective, policy, _, _ = _setup(steps=5)
+    objective = _with_augmented_region(objective, weight=2.0, equilibrium=7.0)
+    region, cond = objective.region, objective.region.condition
+    # Errors whose projected V leaves the actuator's state room inside the shell.
+    e_all = region.states[:, :2]
+    shadow = torch.as_tensor(cond.shadow.p, dtype=e_all.dtype)
+    x = region.states[torch.einsum("ni,ij,nj->n", e_all, shadow, e_all) < 1.0][:64]
+    assert len(x) == 64
+    cand = Experiment(Config()).augmented_candidate
+    a, b, e, p = (torch.as_tensor(m, dtype=x.dtype) for m in (cand.a, cand.b, cand.e, cand.p))
+    with torch.no_grad():
+        u = torch.clamp(policy(x), region.u_min, region.u_max)
+        relaxed = cond.relaxed(x[:, :2], u, 0.01, 1.8, cond.multipliers())
+    # Many actuator states per error inside the shell, and the worst a_l on a fine grid.
+    y = torch.randn(64, 4000, 3, generator=torch.Generator().manual_seed(2), dtype=x.dtype)
+    y = 1.5 * y
+    xi = torch.cat((x[:, None, :2].expand(64, 4000, 2), y), -1)
+    v = torch.einsum("nki,ij,nkj->nk", xi, p, xi)
+    inside = (v >= 0.01) & (v < 1.8)
+    worst = torch.full_like(v, -torch.inf)
+    for a_l in torch.linspace(-1.0, 1.0, 41, dtype=x.dtype):
+        step = xi @ a.T + u[:, None, None] * b[:, 0] + a_l * e[:, 0]
+        nxt = xi + cand.dt * step
+        v_next = torch.einsum("nki,ij,nkj->nk", nxt, p, nxt)
+        f = (v_next - v) / cand.dt + cand.c * v - cand.sigma * a_l**2
+        worst = torch.maximum(worst, f)
+    worst = torch.where(inside, worst, -torch.inf).max(1).values
+    assert bool(inside.sum(1).min() > 100)
+    assert bool((worst <= relaxed + 1e-9).all())  # a bound: never below the sampled worst
+    assert 0 < int((relaxed > 0).sum()) < 64  # the initial policy fails at some errors only
+    with torch.no_grad():
+        term = objective.region_term(policy)
+        rest = torch.cat(
+            (torch.zeros(len(region.states), 2, dtype=x.dtype), region.states[:, 2:]), -1
+        )
+        u_rest = torch.clamp(policy(rest), region.u_min, region.u_max)
+        u_all = torch.clamp(policy(region.states), region.u_min, region.u_max)
+        f_all = cond.relaxed(region.states[:, :2], u_all, 0.01, 1.8, cond.multipliers())
+        rows = objective.region_term(RowBatched(policy, policy.theta().repeat(3, 1)), 3)
+    expected = 2.0 * torch.relu(f_all).mean() + 7.0 * (u_rest**2).mean()
+    torch.testing.assert_close(term[0], expected)
+    torch.testing.assert_close(rows, term.repeat(3))
+
+
 @pytest.mark.parametrize("kind", ["quantum", "mlp"])
 def test_three_methods_agree_with_the_region_term(kind: str) -> None:
     objective, policy, x0, lead = _setup(kind, steps=20)

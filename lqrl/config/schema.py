@@ -537,7 +537,13 @@ class RegionConfig(_Section):
     the Lyapunov-risk losses of neural Lyapunov control. The default shell V <= 1.8 reaches just
     past the LQR's verified level on the default box (1.73): no controller within the plant's
     limits is certified much further, so asking more only trades tracking. With `policy.overshoot`
-    it takes the default agent's set to the LQR's (README, "Stability region")."""
+    it takes the default agent's set to the LQR's (README, "Stability region"). `model`
+    "certificate" asks instead the condition `lqrl verify` proves on this plant
+    (`Experiment.certificate_condition`: on a lagging, delaying actuator the augmented
+    candidate's, states drawn over its level sets with the actuator's state, `levels` in its V's
+    units), of time model `kind`; `equilibrium` adds that weight times the mean of
+    u(0, 0, v_e)^2 over the sampled speeds, the offset at the equilibrium that the excluded core
+    must cover (README, "On the realistic car")."""
 
     weight: StrictFloat = Field(3.0, gt=0.0, le=1e9, description="weight of the term in J")
     samples: StrictInt = Field(1024, ge=1, le=65_536, description="states drawn per update")
@@ -547,6 +553,20 @@ class RegionConfig(_Section):
     v_e: _bounded(0.0, 100.0) = Field((5.0, 35.0), description="ego speeds sampled [m/s]")
     a_max: StrictFloat = Field(
         0.0, ge=0.0, le=20.0, description="lead acceleration bound |a_l| <= a_max [m/s^2]"
+    )
+    model: Literal["ideal", "certificate"] = Field(
+        "ideal",
+        description="the condition asked: the ideal plant's on (z, v_r), or the certificate's "
+        "on the plant trained for (augmented with the actuator's state where it lags or delays)",
+    )
+    kind: Literal["continuous", "discrete"] = Field(
+        "continuous", description="the condition's time model (discrete asks more)"
+    )
+    equilibrium: StrictFloat = Field(
+        0.0,
+        ge=0.0,
+        le=1e9,
+        description="weight of mean u(0, 0, v_e)^2 over the sampled speeds [s^4/m^2]",
     )
 
     @model_validator(mode="after")

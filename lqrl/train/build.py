@@ -23,6 +23,7 @@ from lqrl.quantum.shots import Shots
 from lqrl.train.objective import Objective, RegionPenalty
 from lqrl.train.update import Optimizer, Problem
 from lqrl.verify import Condition
+from lqrl.verify.augmented import AugmentedCondition
 
 __all__ = ["Setup", "check_population", "refuse"]
 
@@ -85,7 +86,7 @@ class Setup:
     policy: LearnedPolicy
     theta: Tensor
     problem: Problem
-    condition: Condition | None
+    condition: Condition | AugmentedCondition | None
     shots: Shots | None
 
     @classmethod
@@ -117,10 +118,21 @@ class Setup:
             experiment.plant_with(shield=False), experiment.training_barrier, tc.barrier
         )
         if tc.region is not None:
-            condition = experiment.condition(tc.region.a_max, "continuous")
+            region = tc.region
+            if region.model == "certificate":
+                condition = experiment.certificate_condition(region.a_max, region.kind)
+            else:
+                condition = experiment.condition(region.a_max, region.kind)
             empty = torch.zeros(len(seeds), 0, 3, dtype=dtype)
             penalty = RegionPenalty(
-                condition, tc.region.weight, empty, cfg.plant.u_min, cfg.plant.u_max
+                condition,
+                region.weight,
+                empty,
+                cfg.plant.u_min,
+                cfg.plant.u_max,
+                region.equilibrium,
+                condition.default_core,
+                region.levels[1],
             )
             objective = Objective(objective.plant, objective.barrier, tc.barrier, penalty)
         problem = Problem(

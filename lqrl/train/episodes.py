@@ -26,6 +26,7 @@ from torch import Tensor
 from lqrl.config import RegionConfig
 from lqrl.envs import Episodes, LeadProfile
 from lqrl.verify import Condition
+from lqrl.verify.augmented import AugmentedCondition
 
 __all__ = ["Stream", "draw_episodes", "draw_region", "update_generator", "update_generators"]
 
@@ -70,7 +71,7 @@ def draw_episodes(
 
 
 def draw_region(
-    condition: Condition,
+    condition: Condition | AugmentedCondition,
     region: RegionConfig,
     seeds: Sequence[int],
     episode: int,
@@ -78,7 +79,10 @@ def draw_region(
     device: str,
 ) -> Tensor:
     """Update `episode`'s region states of the members `seeds` [P, M, 3], from level sets of
-    the certified candidate (`lqrl.verify.Condition.sample`)."""
+    the condition's candidate (`lqrl.verify.Condition.sample`; on the augmented state, of its
+    projection onto (z, v_r), `AugmentedCondition.shadow`)."""
+    if isinstance(condition, AugmentedCondition):
+        condition = condition.shadow
     states = [
         condition.sample(*region.levels, region.v_e, region.samples, gen)
         for gen in update_generators(seeds, episode, "region")

@@ -7,10 +7,18 @@ eq. 8 of the plant's candidate and, when a `Barrier` is given, a collision-barri
 the safe distance left [m] (`lqrl.shield.Barrier`), so the term grows smoothly as the gap falls
 below what braking can still save, and gives the gradient a signal before a collision, which
 alone freezes an episode and teaches nothing. The last, the `RegionPenalty`, asks the Lyapunov
-condition of states off the rollouts: F is the certified candidate's decrease condition at its
-worst lead acceleration (`lqrl.verify.Condition`, > 0 where it fails), on states drawn from a
-level set of V, so that the set `lqrl verify` can prove grows. mu = lambda = 0 is the paper's
-J. The episode terms come from one batched rollout (`lqrl.envs.rollout`), the region term from
+condition of states off the rollouts: F is a decrease condition at its worst lead acceleration
+(> 0 where it fails), on states drawn from a level set of V, so that the set `lqrl verify` can
+prove grows: the ideal plant's on (z, v_r) (`lqrl.verify.Condition`), or the certificate's own
+on the plant trained for (on a lagging, delaying actuator the augmented state's,
+`lqrl.verify.augmented.AugmentedCondition`, asked as `lqrl verify` bounds it: at each sampled
+error, for every actuator state (a, u_{k-1}, ...) of the level set at once, by the
+S-procedure; uniform draws of the actuator's state almost never reach the worst one).
+With an `equilibrium` weight it adds
+eta mean u(0, 0, v_e)^2 over the sampled speeds: a learned u that is not zero at the
+equilibrium breaks the decrease in a neighbourhood of it as wide as that offset, which states
+drawn uniformly over a level set almost never reach. mu = lambda = 0 is the paper's J.
+The episode terms come from one batched rollout (`lqrl.envs.rollout`), the region term from
 one batched policy call, so J is differentiable in theta whenever the controller is. Training
 differentiates the unshielded plant.
 """
@@ -26,6 +34,7 @@ from lqrl.envs import Controller, LeadProfile, Plant, Trajectory, rollout
 from lqrl.envs.rollout import Bindable, over_steps
 from lqrl.shield import Barrier
 from lqrl.verify import Condition
+from lqrl.verify.augmented import AugmentedCondition
 
 __all__ = ["Objective", "RegionPenalty", "episode_objective"]
 
@@ -37,14 +46,22 @@ def episode_objective(traj: Trajectory) -> Tensor:
 
 @dataclass(frozen=True)
 class RegionPenalty:
-    """lambda mean_x max(0, F(x, clip(u(x)))) over `states` [M, 3], or [K, M, 3] for K
-    members (module docstring)."""
+    """lambda mean_x max(0, F(x, clip(u(x)))) + eta mean_x clip(u(0, 0, v_e(x)))^2 over
+    `states` [M, 3], or [K, M, 3] for K members (module docstring). For an
+    `AugmentedCondition` F at the errors e = (z, v_r) is the certificate's own bound over every
+    actuator state y with `core` <= V(e, y) < `level` (`AugmentedCondition.relaxed` on the
+    multipliers `AugmentedCondition.multipliers`), and the states are drawn over the
+    projection's level sets. `weight` is lambda, `equilibrium` eta [s^4/m^2], both in J's
+    units."""
 
-    condition: Condition
+    condition: Condition | AugmentedCondition
     weight: float
     states: Tensor
     u_min: float
     u_max: float
+    equilibrium: float = 0.0
+    core: float = 0.0
+    level: float = 0.0
 
     def __call__(self, controller: Controller, rows: int = 1) -> Tensor:
         """The term [rows] for a controller of `rows` parameter rows (`RowBatched`). States
@@ -57,9 +74,24 @@ class RegionPenalty:
         else:
             k, m = self.states.shape[:2]
             x = self.states[:, None].expand(k, rows // k, m, 3).reshape(-1, 3)
-        u = torch.clamp(controller(x), self.u_min, self.u_max)
-        f = self.condition.value(x[:, :2], u.to(x.dtype)).reshape(rows, -1)
-        return self.weight * torch.relu(f).mean(1)
+        seen = x
+        if self.equilibrium:
+            # One policy call: every state, then its speed at the equilibrium.
+            rest = torch.cat((torch.zeros_like(x[:, :2]), x[:, 2:]), -1)
+            seen = torch.cat((x.reshape(rows, -1, 3), rest.reshape(rows, -1, 3)), 1)
+        u = torch.clamp(controller(seen.reshape(-1, 3)), self.u_min, self.u_max).to(x.dtype)
+        if self.equilibrium:
+            u, u_rest = u.reshape(rows, 2, -1).unbind(1)
+            u = u.reshape(-1)
+        if isinstance(self.condition, AugmentedCondition):
+            nus = self.condition.multipliers()
+            f = self.condition.relaxed(x[:, :2], u, self.core, self.level, nus)
+        else:
+            f = self.condition.value(x[:, :2], u)
+        term = self.weight * torch.relu(f.reshape(rows, -1)).mean(1)
+        if self.equilibrium:
+            term = term + self.equilibrium * (u_rest**2).mean(1)
+        return term
 
 
 @dataclass(frozen=True)

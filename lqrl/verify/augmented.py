@@ -184,7 +184,11 @@ class AugmentedCondition:
         """F_nu at nu = 0 (at nu_0 + |nu_0| where nu_0 >= 0), which `region`'s splitting rule
         reads."""
         nu_0 = self.spectrum.nu_0
-        nu = 0.0 if nu_0 < 0 else nu_0 + max(abs(nu_0), 1.0)
+        return self.reduced(0.0 if nu_0 < 0 else nu_0 + max(abs(nu_0), 1.0))
+
+    def reduced(self, nu: float) -> Condition:
+        """F_nu = sup_y F - nu V as a 2-D `Condition` on the errors e (nu > nu_0, module
+        docstring), V the projection's."""
         f = self.reduce(np.array([nu]))
         return Condition(
             self.kind,
@@ -198,6 +202,23 @@ class AugmentedCondition:
             self.a_max,
             self.tight,
         )
+
+    def multipliers(self, count: int = 8) -> np.ndarray:
+        """`count` multipliers nu spread log-evenly over `SEARCH`'s range."""
+        nu_0 = self.spectrum.nu_0
+        low, high, _ = SEARCH
+        steps = np.linspace(math.log(low), math.log(high), count)
+        return nu_0 + (abs(nu_0) if nu_0 != 0.0 else 1.0) * np.exp(steps)
+
+    def relaxed(self, e: Tensor, u: Tensor, core: float, rho: float, nus: np.ndarray) -> Tensor:
+        """min over the multipliers nus of F_nu(e, u) + kappa(nu) [N], at errors e [N, 2] and
+        controls u [N]: what `bound` asks of a cell, at a point and on a fixed grid of nu
+        (<= 0 there: F <= 0 at every actuator state y with core <= V(e, y) < rho);
+        differentiable in e and u."""
+        terms = [
+            self.reduced(float(nu)).value(e, u) + (nu * rho if nu >= 0 else nu * core) for nu in nus
+        ]
+        return torch.stack(terms).min(0).values
 
     def reduce(self, nu: np.ndarray) -> Reduced:
         """F_nu's coefficients for multipliers nu [N] > nu_0 (module docstring). The bounds
