@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test,baselines,scale,bench]'
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test,baselines,scale,bench,sumo]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -31,6 +31,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_noise.py
 	$(BIN)/python benchmarks/bench_shots.py
 	$(BIN)/python benchmarks/learning_curves.py
+	$(BIN)/python benchmarks/bench_platoon.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

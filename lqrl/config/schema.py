@@ -57,6 +57,7 @@ __all__ = [
     "ShieldBounds",
     "ShieldConfig",
     "StopAndGoConfig",
+    "StringTermConfig",
     "TrainConfig",
     "resolved_bounds",
     "sensor_errors",
@@ -387,7 +388,7 @@ class ShieldConfig(_Section):
     `lead_decel` = 5, `decrease` = true.
     """
 
-    enabled: StrictBool = False
+    enabled: StrictBool = Field(False, description="switch the shield on (--shield)")
     d_min: StrictFloat = Field(2.0, gt=0.0, le=100.0, description="gap the barrier keeps [m]")
     lead_decel: StrictFloat = Field(
         9.0, gt=0.0, le=15.0, description="hardest lead braking the barrier assumes [m/s^2]"
@@ -395,7 +396,9 @@ class ShieldConfig(_Section):
     ego_decel: StrictFloat = Field(
         10.0, gt=0.0, le=15.0, description="the ego's emergency braking command [m/s^2]"
     )
-    decrease: StrictBool = False
+    decrease: StrictBool = Field(
+        False, description="also enforce the Lyapunov decrease condition (overrides the policy)"
+    )
     bounds: ShieldBounds | None = Field(
         ROBUST_BOUNDS,
         description="the plants the shield holds for (None: exactly the configured plant)",
@@ -412,7 +415,9 @@ class LyapunovConfig(_Section):
     penalty only adds where a policy departs from stable tracking.
     """
 
-    candidate: Literal["paper", "certified"] = "certified"
+    candidate: Literal["paper", "certified"] = Field(
+        "certified", description="V: the paper's (eq. 5) or the certified e^T P e"
+    )
     beta: StrictFloat = Field(0.6, gt=0.0, le=100.0, description="weight of v_r^2 in V (eq. 5)")
     gamma: StrictFloat = Field(0.05, gt=0.0, le=100.0, description="weight of v_e^2 in V (eq. 5)")
     lam: StrictFloat = Field(2.0, ge=0.0, le=1e6, description="penalty strength lambda (eq. 8)")
@@ -486,14 +491,18 @@ class PolicyConfig(_Section):
     and is certified (README, "Stability region"); `head_overshoot` resolves the default.
     """
 
-    kind: Literal["quantum", "mlp"] = "quantum"
+    kind: Literal["quantum", "mlp"] = Field(
+        "quantum", description="the VQC policy (eq. 14-15) or the classical MLP"
+    )
     input_scale: tuple[
         Annotated[StrictFloat, Field(gt=0.0, le=1e4)],
         Annotated[StrictFloat, Field(gt=0.0, le=1e4)],
         Annotated[StrictFloat, Field(gt=0.0, le=1e4)],
     ] = Field((8.0, 8.0, 100.0), description="scales of (z, v_r, v_e) [m, m/s, m/s]")
     n_layers: StrictInt = Field(2, ge=1, le=16, description="variational layers")
-    entangler: Literal["ring", "linear", "none"] = "ring"
+    entangler: Literal["ring", "linear", "none"] = Field(
+        "ring", description="CNOTs of each layer: a ring, a line or none"
+    )
     encoding_scale: StrictFloat = Field(
         math.pi / 2, gt=0.0, le=2.0 * math.pi, description="tanh amplitude of the angles [rad]"
     )
@@ -537,7 +546,13 @@ class RegionConfig(_Section):
     the Lyapunov-risk losses of neural Lyapunov control. The default shell V <= 1.8 reaches just
     past the LQR's verified level on the default box (1.73): no controller within the plant's
     limits is certified much further, so asking more only trades tracking. With `policy.overshoot`
-    it takes the default agent's set to the LQR's (README, "Stability region")."""
+    it takes the default agent's set to the LQR's (README, "Stability region"). `model`
+    "certificate" asks instead the condition `lqrl verify` proves on this plant
+    (`Experiment.certificate_condition`: on a lagging, delaying actuator the augmented
+    candidate's, states drawn over its level sets with the actuator's state, `levels` in its V's
+    units), of time model `kind`; `equilibrium` adds that weight times the mean of
+    u(0, 0, v_e)^2 over the sampled speeds, the offset at the equilibrium that the excluded core
+    must cover (README, "On the realistic car")."""
 
     weight: StrictFloat = Field(3.0, gt=0.0, le=1e9, description="weight of the term in J")
     samples: StrictInt = Field(1024, ge=1, le=65_536, description="states drawn per update")
@@ -548,6 +563,20 @@ class RegionConfig(_Section):
     a_max: StrictFloat = Field(
         0.0, ge=0.0, le=20.0, description="lead acceleration bound |a_l| <= a_max [m/s^2]"
     )
+    model: Literal["ideal", "certificate"] = Field(
+        "ideal",
+        description="the condition asked: the ideal plant's on (z, v_r), or the certificate's "
+        "on the plant trained for (augmented with the actuator's state where it lags or delays)",
+    )
+    kind: Literal["continuous", "discrete"] = Field(
+        "continuous", description="the condition's time model (discrete asks more)"
+    )
+    equilibrium: StrictFloat = Field(
+        0.0,
+        ge=0.0,
+        le=1e9,
+        description="weight of mean u(0, 0, v_e)^2 over the sampled speeds [s^4/m^2]",
+    )
 
     @model_validator(mode="after")
     def _ordered(self) -> RegionConfig:
@@ -556,6 +585,31 @@ class RegionConfig(_Section):
         if self.levels[1] <= 0:
             raise ValueError("levels: the shell must reach above V = 0 (HI > 0)")
         return self
+
+
+class StringTermConfig(_Section):
+    """String stability asked of the policy while it trains (`lqrl.train.string_term`): each
+    update subtracts from J `weight` times max(0, sup over omega of |Gamma(exp(j omega dt))| - 1),
+    Gamma the transfer of a predecessor's speed to its follower's through the policy linearised
+    at its equilibrium of following at `v_e` (`lqrl.verify.string`), on the plant's actuator
+    with its lag replaced by `tau` where given, at `rungs` input delays evenly from the plant's
+    to `delay`: the term designs for a slower car than the one the episodes drive, so that the
+    string holds up to that delay, each rung counting while the loop is stable there and a
+    constant beyond. `points` angular frequencies, log-spaced up to pi / dt, carry the
+    supremum."""
+
+    weight: StrictFloat = Field(10.0, gt=0.0, le=1e9, description="weight of the term in J")
+    v_e: StrictFloat = Field(20.0, gt=0.0, le=100.0, description="the equilibrium's speed [m/s]")
+    delay: StrictFloat | None = Field(
+        None, ge=0.0, le=MAX_DELAY, description="input delay designed for [s] (None: plant's)"
+    )
+    tau: StrictFloat | None = Field(
+        None, ge=0.0, le=5.0, description="actuator lag designed for [s] (None: plant's)"
+    )
+    points: StrictInt = Field(240, ge=8, le=4096, description="frequencies of the supremum")
+    rungs: StrictInt = Field(
+        4, ge=1, le=64, description="delays tested, evenly from the plant's to `delay`"
+    )
 
 
 class MismatchRanges(_Section):
@@ -585,16 +639,19 @@ class TrainConfig(_Section):
     their initial states drawn from `init` (the evaluation keeps `plant.init`). With `mixture`
     the batch mixes scenarios, each its share of `batch` (recorded ones cut into windows of
     `duration`); without, every episode is the `scenario`'s. `barrier` weighs a collision-barrier
-    term in J (`lqrl.train.objective`) and `region` asks the Lyapunov condition of states sampled
-    off the rollouts (`RegionConfig`). Table III's values (lr 0.02, 60 episodes, finite
-    differences, plain gradient steps, eq. 16) are in configs/paper.json; these defaults are what
-    reaching the LQR's return, and braking when the gap demands it, needs.
+    term in J (`lqrl.train.objective`), `region` asks the Lyapunov condition of states sampled
+    off the rollouts (`RegionConfig`) and `platoon` string stability (`StringTermConfig`).
+    Table III's values (lr 0.02, 60 episodes, finite differences, plain gradient steps, eq. 16)
+    are in configs/paper.json; these defaults are what reaching the LQR's return, and braking
+    when the gap demands it, needs.
     """
 
     grad: GradMethod = Field(GradMethod.AUTOGRAD, description="gradient estimator of dJ/dtheta")
     episodes: StrictInt = Field(60, ge=1, le=1_000_000, description="training episodes (updates)")
     batch: StrictInt = Field(32, ge=1, le=65_536, description="rollouts per update")
-    optimizer: Literal["adam", "sgd"] = "adam"
+    optimizer: Literal["adam", "sgd"] = Field(
+        "adam", description="Adam, or plain gradient steps (the paper's eq. 16)"
+    )
     lr: StrictFloat = Field(0.1, gt=0.0, le=100.0, description="learning rate alpha (eq. 16)")
     clip: StrictFloat | None = Field(
         100.0, gt=0.0, le=1e12, description="largest gradient norm (None: no clipping)"
@@ -628,7 +685,12 @@ class TrainConfig(_Section):
         RegionConfig(),
         description="the Lyapunov condition on sampled states (None: along rollouts only)",
     )
-    dtype: Literal["float32", "float64"] = "float64"
+    platoon: StringTermConfig | None = Field(
+        None, description="string stability asked of the policy in J (None: not asked)"
+    )
+    dtype: Literal["float32", "float64"] = Field(
+        "float64", description="floating type of the policy and its rollouts"
+    )
     seed: StrictInt = Field(
         0, ge=0, le=2**63 - 1, description="seed of initial weights and episodes"
     )

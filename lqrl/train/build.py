@@ -7,7 +7,7 @@ with each member's seed) and the update's `Problem` (`lqrl.train.update`).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -21,8 +21,10 @@ from lqrl.policies import LearnedPolicy, QuantumPolicy
 from lqrl.quantum import DiffMethod
 from lqrl.quantum.shots import Shots
 from lqrl.train.objective import Objective, RegionPenalty
+from lqrl.train.string_term import string_penalty
 from lqrl.train.update import Optimizer, Problem
 from lqrl.verify import Condition
+from lqrl.verify.augmented import AugmentedCondition
 
 __all__ = ["Setup", "check_population", "refuse"]
 
@@ -85,7 +87,7 @@ class Setup:
     policy: LearnedPolicy
     theta: Tensor
     problem: Problem
-    condition: Condition | None
+    condition: Condition | AugmentedCondition | None
     shots: Shots | None
 
     @classmethod
@@ -114,15 +116,29 @@ class Setup:
             raise InputError(f"train.batch / scenario: {err}") from None
         condition = None
         objective = Objective(
-            experiment.plant_with(shield=False), experiment.training_barrier, tc.barrier
+            experiment.plant_with(shield=False),
+            experiment.training_barrier,
+            tc.barrier,
+            platoon=string_penalty(cfg),
         )
         if tc.region is not None:
-            condition = experiment.condition(tc.region.a_max, "continuous")
+            region = tc.region
+            if region.model == "certificate":
+                condition = experiment.certificate_condition(region.a_max, region.kind)
+            else:
+                condition = experiment.condition(region.a_max, region.kind)
             empty = torch.zeros(len(seeds), 0, 3, dtype=dtype)
             penalty = RegionPenalty(
-                condition, tc.region.weight, empty, cfg.plant.u_min, cfg.plant.u_max
+                condition,
+                region.weight,
+                empty,
+                cfg.plant.u_min,
+                cfg.plant.u_max,
+                region.equilibrium,
+                condition.default_core,
+                region.levels[1],
             )
-            objective = Objective(objective.plant, objective.barrier, tc.barrier, penalty)
+            objective = replace(objective, region=penalty)
         problem = Problem(
             tc.grad,
             policy,
