@@ -419,6 +419,18 @@ def targets(args: argparse.Namespace, ref: object) -> str:
     for label, module in (("new", new_ps), ("main", old_ps)):
         f, g = lqrl_case(module, one)
         cases[f"{label} ps grad 1"] = g
+    # The weights moved before every call (an update per call): the lean path rebuilds G.
+    values = (paper.weights, paper.weights + 1e-3)
+    for label, module in (("new", paper.lqrl()), ("main", paper.lqrl(ref))):
+        _, g = lqrl_case(module, one)
+
+        def moved(m: VQC = module, g: Case = g, flip: list[int] = [0]) -> None:  # noqa: B006
+            flip[0] ^= 1
+            with torch.no_grad():
+                m.weights.copy_(values[flip[0]])
+            g()
+
+        cases[f"{label} moved grad 1"] = moved
     try:
         q_fwd, q_grad = qulacs_case(paper, one)
         cases["qulacs fwd 1"], cases["qulacs grad 1"] = q_fwd, q_grad
@@ -468,6 +480,8 @@ def targets(args: argparse.Namespace, ref: object) -> str:
         f"{t['new ps grad 1'] * 1e3:.3f} ms (target <= 0.2 ms; main {t['main grad 1'] * 1e3:.3f} "
         f"and {t['main ps grad 1'] * 1e3:.3f} ms"
         + (f", qulacs {t['qulacs grad 1'] * 1e3:.3f} ms)" if "qulacs grad 1" in t else ")")
+        + f"; with the weights moved before every call {t['new moved grad 1'] * 1e3:.3f} ms "
+        f"(main {t['main moved grad 1'] * 1e3:.3f} ms)"
     )
     report(
         f"the default policy u = pi(x) at batch 1 in torch: {t['torch policy 1'] * us:.1f} us"

@@ -192,21 +192,22 @@ class _LeanFunction(torch.autograd.Function):
         if not need_w:
             values = [sum(map(operator.mul, b, form.value_row)) for b in basis]
             return _tensor(values, ctx.batch, weights.dtype)
-        # [B, 1 + P]: the value and every derivative, rounded once.
-        out = torch.from_numpy((np.array(basis) @ form.rows.T).astype(_NUMPY[weights.dtype]))
-        ctx.d_w = out[:, 1:]
-        z = out[:, 0]
+        # [B, 1 + P]: the value and every derivative, rounded once; sliced in numpy, where a
+        # view costs a fraction of torch's indexing.
+        out = (np.array(basis) @ form.rows.T).astype(_NUMPY[weights.dtype])
+        ctx.d_w = torch.from_numpy(out[:, 1:])
+        z = torch.from_numpy(out[:, 0])
         return z if len(ctx.batch) == 1 else z.reshape(ctx.batch)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):  # type: ignore[override]
-        g = grad_out.reshape(1, -1)
+        g = grad_out if grad_out.dim() == 1 else grad_out.reshape(-1)
         grad_x = grad_w = None
         if ctx.d_x is not None:
-            grad_x = (g.mT.to(ctx.d_x.dtype) * ctx.d_x).reshape(*ctx.batch, -1)
+            grad_x = (g[:, None].to(ctx.d_x.dtype) * ctx.d_x).reshape(*ctx.batch, -1)
         if ctx.d_w is not None:
-            grad_w = (g @ ctx.d_w).reshape(ctx.w_shape)
+            grad_w = torch.matmul(g, ctx.d_w).view(ctx.w_shape)
         return grad_x, grad_w, None, None
 
 
