@@ -5,7 +5,10 @@ The file defines
     double lqrl_policy(const double x[3]);                     // u [m/s^2] at (z, v_r, v_e)
     void lqrl_policy_batch(const double *x, double *u, long n); // n states, row-major [n][3]
 
-computing the form of `lqrl.export.form` in double precision, every coefficient written with
+and, with the robust shield (`lqrl.export.shield`), its memory `lqrl_shield_memory` (the last
+N commands, the acceleration bound), `lqrl_shield` (the shielded command and the next bound)
+and `lqrl_controller_step` (policy, shield, memory moved on), computing the form of
+`lqrl.export.form` in double precision, every coefficient written with
 17 significant digits (a float64 read back exactly). No allocation, no globals that change, no
 I/O: what an embedded controller's build can take as it is (`cc -O2 -c policy.c`, link -lm).
 """

@@ -87,7 +87,11 @@ class VQC(nn.Module):
             of `lqrl.quantum.fusion`, for the call's batch, where there is no re-uploading).
             All give the same numbers. Without a gradient the module's fused observable and
             closed form are kept while its weights do not change (compared by value at every
-            call), so inference at a small batch costs a handful of torch calls.
+            call), so inference at a small batch costs a handful of torch calls. Below the
+            measured `lqrl.quantum.lean.LEAN_MAX_WORK` (batch 1 without a gradient, up to 31
+            with one for the paper's circuit) every path but fuse=False takes the lean closed
+            form on the CPU: the value and its exact gradient as one product (autograd and
+            param-shift alike).
         fd_step: finite-difference step in rad; None picks 1e-2 in single precision and 1e-6
             in double.
         dtype: precision, complex64 (default) or complex128 (float32/float64 name the same).
