@@ -8,7 +8,7 @@ return beside the LQR designed on the same augmented model; the largest stable i
 whether the loop is stable at a 0.5 s lag (`lqrl.verify.margins`); unshielded collisions on
 `hard-brake` (8 episodes) beside the LQR's.
 
-    .venv/bin/python benchmarks/ablate_vehicle.py [--rows NAME,...]
+    .venv/bin/python benchmarks/ablate_vehicle.py [--rows "NAME;NAME..."]
 """
 
 from __future__ import annotations
@@ -58,10 +58,10 @@ def figures(controller, cfg) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rows", help="comma-separated row names (default: all)")
+    parser.add_argument("--rows", help="row names separated by semicolons (default: all)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    rows = ROWS if args.rows is None else {k: ROWS[k] for k in args.rows.split(",")}
+    rows = ROWS if args.rows is None else {k: ROWS[k] for k in args.rows.split(";")}
     base = Config()
     lqr = figures(Experiment(base).controller("lqr"), base)
     print(

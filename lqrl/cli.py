@@ -121,15 +121,20 @@ def _is_deprecated(parser: argparse.ArgumentParser, flag: str) -> bool:
 
 
 class _Deprecated(argparse.Action):
-    """An old spelling kept working: it extends (or sets) the new option's value and says once,
-    on stderr, which spelling replaces it."""
+    """An old spelling kept working: it extends (or sets) the new option's value and notes
+    which spelling replaces it; `main` prints the notes once the command has succeeded, so a
+    refusal stays one line."""
 
     def __init__(self, *args, new: str, split: bool = False, **kwargs) -> None:  # type: ignore[no-untyped-def]
         self.new, self.split = new, split
         super().__init__(*args, **kwargs)
 
     def __call__(self, parser, namespace, values, option_string=None):  # type: ignore[no-untyped-def]
-        print(f"{parser.prog}: {option_string} is deprecated; use {self.new}", file=sys.stderr)
+        notes = getattr(namespace, "deprecated", [])
+        namespace.deprecated = [
+            *notes,
+            f"{parser.prog}: {option_string} is deprecated; use {self.new}",
+        ]
         if self.nargs in ("+", "*"):
             items = [v.strip() for v in values for v in (v.split(",") if self.split else [v])]
             setattr(namespace, self.dest, [*(getattr(namespace, self.dest) or []), *items])
@@ -2049,6 +2054,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             if message is None:
                 raise
             return _refuse(prefix, message)
+        if code == 0:
+            for note in getattr(args, "deprecated", []):
+                print(note, file=sys.stderr)
         # A command that handled the interrupt itself (training keeps its checkpoint) returns
         # 130 too.
         return 143 if code == 130 and terminated.is_set() else code

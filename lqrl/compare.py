@@ -137,7 +137,8 @@ def _check_agent_path(given: str | Path) -> None:
                 f"give its run folder ({path.parent}) or agent.pt"
             )
         return
-    if any((path / n).is_file() for n in ("agent.pt", "baseline.json", "population.csv")):
+    # exists, not is_file: a FIFO or device named agent.pt is the reader's to refuse.
+    if any((path / n).exists() for n in ("agent.pt", "baseline.json", "population.csv")):
         return
     inside = _agents_inside(path)
     if inside:
@@ -234,7 +235,7 @@ def parse_scenarios(text: str) -> list[str]:
     """'paper,hard-brake,ngsim' -> the names, stripped, in order, without repeats."""
     names = list(dict.fromkeys(part.strip() for part in text.split(",") if part.strip()))
     if not names:
-        raise InputError(f"--scenarios {text!r}: expected a comma-separated list of scenarios")
+        raise InputError(f"--scenario {text!r}: expected a comma-separated list of scenarios")
     return names
 
 
@@ -244,11 +245,11 @@ def scenario_config(cfg: Config, name: str, duration: float | None = None) -> Co
     changes: dict[str, Any] = {"scenario": {"name": name, "profile": None}}
     if duration is not None:
         changes["plant"] = {"duration": duration}
-    scenario_cfg = update_config(cfg, changes, source=f"--scenarios {name}")
+    scenario_cfg = update_config(cfg, changes, source=f"--scenario {name}")
     try:
         Experiment(scenario_cfg)
     except InputError as err:
-        raise InputError(f"--scenarios {name}: {err}") from None
+        raise InputError(f"--scenario {name}: {err}") from None
     return scenario_cfg
 
 

@@ -238,6 +238,15 @@ def doubling(table: pd.DataFrame, axis: str) -> str:
     return f"does not double over the settings run (exact {base:.4g} m)"
 
 
+def _tick(value: str) -> str:
+    """A setting as a tick label: numbers to 4 significant digits (a linspace's 0.15 is
+    0.15000000000000002), anything else ("exact") as it is."""
+    try:
+        return f"{float(value):.4g}"
+    except ValueError:
+        return value
+
+
 def plot_robustness(
     table: pd.DataFrame,
     path: Path,
@@ -260,7 +269,7 @@ def plot_robustness(
                 x = [labels.index(str(v)) for v in rows.value]
                 err = [rows["mean"] - rows.lo, rows.hi - rows["mean"]]
                 ax.errorbar(x, rows["mean"], yerr=err, marker="o", capsize=3, label=scenario)
-            ax.set_xticks(range(len(labels)), labels, rotation=30, fontsize=8)
+            ax.set_xticks(range(len(labels)), [_tick(v) for v in labels], rotation=30, fontsize=8)
             ax.set_title(title, fontsize=9)
             ax.set_xlabel(axis, fontsize=8)
             if key == "rmse_z":

@@ -64,7 +64,10 @@ def test_config_keys_cover_the_schema_with_types_defaults_and_docs(capsys):
     assert [r["key"] for r in rows] == [k.path for k in keys]
     assert main(["config", "keys", "train.region"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines[0].startswith("train.region ") and len(lines) == 6
+    from lqrl.config.schema import RegionConfig
+
+    # The section's own line, then one per field.
+    assert lines[0].startswith("train.region ") and len(lines) == 1 + len(RegionConfig.model_fields)
 
 
 def test_config_show_is_the_resolved_config(capsys):
@@ -170,7 +173,7 @@ def test_population_folder_as_agent_in_every_command(population, tmp_path, capsy
     assert main(["simulate", "--agent", pop, *flags, "--out", str(sim)]) == 0
     assert all((sim / f"seed-{k}" / "simulation_log.csv").is_file() for k in (0, 1))
     capsys.readouterr()
-    small = ["--box", "z=-2:2,v_r=-1:1,v_e=18:22", "--depth", "8"]
+    small = ["--box", "z=-2:2,v_r=-1:1,v_e=18:22", "--depth", "8", "--a-l-max", "0"]
     assert main(["verify", "--agent", pop, *small, "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)["rows"]
     assert [r["controller"].rsplit("(", 1)[-1] for r in rows[:2]] == ["seed-0)", "seed-1)"]

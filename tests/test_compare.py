@@ -103,13 +103,13 @@ def test_human_follower_row_on_ngsim_is_the_recording(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--agents", "{tmp}/nowhere"], "no such run folder or agent.pt"),
-        (["--agents", "{tmp}/notes.txt"], "not a readable lqrl checkpoint"),
-        (["--scenarios", "paper,bogus"], "--scenarios bogus: scenario.name: unknown scenario"),
-        (["--scenarios", "ngsim:i80_0"], "unknown NGSIM profile 'i80_0'"),
-        (["--scenarios", " , "], "expected a comma-separated list of scenarios"),
-        (["--agents", "{agents}/quantum", "--set", "plant.h=1.5"], "trained with plant.h = 1.2"),
-        (["--agents", "{agents}/mlp", "--set", "reward.w_a=0.2"], "trained with another reward"),
+        (["--agent", "{tmp}/nowhere"], "no such run folder or agent.pt"),
+        (["--agent", "{tmp}/notes.txt"], "not a readable lqrl checkpoint"),
+        (["--scenario", "paper,bogus"], "--scenario bogus: scenario.name: unknown scenario"),
+        (["--scenario", "ngsim:i80_0"], "unknown NGSIM profile 'i80_0'"),
+        (["--scenario", " , "], "expected a comma-separated list of scenarios"),
+        (["--agent", "{agents}/quantum", "--set", "plant.h=1.5"], "trained with plant.h = 1.2"),
+        (["--agent", "{agents}/mlp", "--set", "reward.w_a=0.2"], "trained with another reward"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_nothing_written(argv, message, agents, tmp_path, capsys):

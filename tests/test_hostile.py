@@ -122,7 +122,7 @@ def test_a_model_zip_naming_an_env_module_imports_nothing(
     out = tmp_path / "out"
     for argv in (
         ["simulate", "--agent", str(forged), "--no-video", "--duration", "1", "--out", str(out)],
-        ["compare", "--agents", str(forged), "--scenarios", "paper", "--out", str(out)],
+        ["compare", "--agent", str(forged), "--scenario", "paper", "--out", str(out)],
         ["verify", "--agent", str(forged)],
     ):
         _refused(argv, capsys, "names an environment")
@@ -231,7 +231,7 @@ def test_ctrl_c_removes_only_what_the_command_made(command, tmp_path, monkeypatc
     new = tmp_path / "NEW"
     if command == "compare":
         monkeypatch.setattr(lqrl.compare, "compare", _meanwhile(new))
-        argv = ["compare", "--scenarios", "paper", "--out", str(new / "cmp")]
+        argv = ["compare", "--scenario", "paper", "--out", str(new / "cmp")]
     else:
         monkeypatch.setattr(lqrl.demo, "circuit_report", _meanwhile(new))
         argv = ["demo", "--episodes", "1", "--no-video", "--out", str(new / "cmp")]
@@ -566,7 +566,9 @@ def test_pipes_and_devices_are_refused_unread(agent, baseline, tmp_path, capsys)
 def test_a_robustness_run_past_its_bound_is_refused_before_the_agent_loads(tmp_path, capsys):
     """H5: `robustness --shots` took 2000 settings x 100 seeds (about 80 h)."""
     shots = ",".join(str(n) for n in range(1, 2001))
-    argv = ["robustness", "--agent", str(tmp_path / "none"), "--shots", shots, "--seeds", "100"]
+    agent = tmp_path / "agent.pt"
+    agent.write_bytes(b"never read")
+    argv = ["robustness", "--agent", str(agent), "--shots-sweep", shots, "--shot-seeds", "100"]
     _refused(argv, capsys, "2,000 settings x up to 100 seeds = 200,000", "more than the 1,000")
 
 
@@ -658,7 +660,7 @@ def test_arguments_out_of_bounds_are_one_line_naming_the_limit(
 
 
 def test_the_same_agent_twice_is_refused_before_any_rollout(agent, tmp_path, monkeypatch, capsys):
-    """C9: `compare --agents A A` failed on duplicate labels after all the rollouts."""
+    """C9: `compare --agent A --agent A` failed on duplicate labels after all the rollouts."""
     import lqrl.compare
 
     def no_rollout(*args, **kwargs):
@@ -666,8 +668,8 @@ def test_the_same_agent_twice_is_refused_before_any_rollout(agent, tmp_path, mon
 
     monkeypatch.setattr(lqrl.compare, "compare", no_rollout)
     out = tmp_path / "cmp"
-    argv = ["compare", "--scenarios", "paper", "--out", str(out), "--agents", str(agent)]
-    _refused([*argv, str(agent / "agent.pt")], capsys, "is given twice")
+    argv = ["compare", "--scenario", "paper", "--out", str(out), "--agent", str(agent)]
+    _refused([*argv, "--agent", str(agent / "agent.pt")], capsys, "is given twice")
     assert not out.exists()
 
 
