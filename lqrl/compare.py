@@ -21,6 +21,7 @@ from lqrl.envs.vehicle import Actuator
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.files import atomic_path, open_run
+from lqrl.limits import check_rollout
 from lqrl.policies import LearnedPolicy, MLPPolicy
 from lqrl.results import frame, markdown, measure, plot_comparison
 from lqrl.results.statistics import interval_text, iqm_interval
@@ -337,6 +338,13 @@ def compare(
     verified = _verified(contenders, Experiment(cfg), settings)
     found = _margins(contenders, Experiment(cfg))
     rows: list[dict[str, Any]] = []
+    # Every scenario drawn and its rollout sized before the bar starts, so a refusal is one line.
+    drawn = {}
+    for name, scenario_cfg in configs.items():
+        base = Experiment(scenario_cfg)
+        x0, lead = base.evaluation.draw(_batch(base, episodes), dtype=torch.float64)
+        check_rollout(x0.shape[0], lead.steps, False)
+        drawn[name] = base, x0, lead
     bar = tqdm(
         total=len(scenarios) * len(contenders) * len(settings),
         desc="compare",
@@ -344,9 +352,8 @@ def compare(
         disable=None if progress is None else not progress,
     )
     with bar:
-        for name, scenario_cfg in configs.items():
-            base = Experiment(scenario_cfg)
-            x0, lead = base.evaluation.draw(_batch(base, episodes), dtype=torch.float64)
+        for name, (base, x0, lead) in drawn.items():
+            scenario_cfg = configs[name]
             for contender in contenders:
                 own = base
                 if contender.lyapunov is not None:

@@ -113,7 +113,7 @@ def sac_run(tmp_path_factory):
     cfg = update_config(Config(), {"train": {"duration": 3.0}})
     threads = torch.get_num_threads()
     try:
-        result = train_baseline(cfg, "sac", 2400, out, seed=1, eval_every=1200, progress=False)
+        result = train_baseline(cfg, "sac", 2400, out, seed=1, eval_every=200, progress=False)
     finally:
         torch.set_num_threads(threads)
     return out, result, cfg
@@ -126,7 +126,9 @@ def test_short_sac_run_saves_reloads_and_acts_the_same(sac_run):
     names = {"model.zip", "obs_norm.json", "learning_curve.csv", "baseline.json", "config.json"}
     assert names <= {p.name for p in out.iterdir()}
     curve = result.curve
-    assert curve["env_steps"].tolist() == [1200, 2400]
+    # Evaluated at the first step (16 envs) past every 200 env steps once SAC begins learning
+    # (learning_starts 2000), and at the end.
+    assert curve["env_steps"].tolist() == [2000, 2208, 2400]
     assert (curve["wall_s"].diff().dropna() > 0).all()
     meta = json.loads((out / "baseline.json").read_text())
     assert meta["algo"] == "sac" and meta["env_steps"] == 2400 and meta["seed"] == 1

@@ -353,7 +353,7 @@ def test_a_path_longer_than_path_max_is_one_line(tmp_path, capsys):
         (["qasm", "--x", "0", "0", "0", "--layers", "1000000000000"], "--layers"),
         (["qasm", "--x", "0", "0", "0", "--qubits", "100000"], "--qubits"),
         (["gradcheck", "--steps", "1e13"], "--steps: expected an integer"),
-        (["gradcheck", "--steps", "1000000"], "gradcheck --steps: train.duration"),
+        (["gradcheck", "--horizon", "1000000"], "gradcheck --horizon: train.duration"),
         (["controllers", "--set", "plant.dt=5e-5"], "600,000 steps, more than the 100,000"),
         (["controllers", "--set", "plant.dt=1e-300"], "more than the 100,000"),
         (["train", "--set", "train.batch=65536", "--set", "train.duration=3600"], "GiB"),
