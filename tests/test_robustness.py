@@ -55,7 +55,14 @@ def test_robustness_command(default_agents, tmp_path, capsys):
     agent = str(default_agents["runs"] / "quantum")
     out = tmp_path / "rob"
     args = ["robustness", "--agent", agent, "--duration", "4", "--out", str(out)]
-    sweep = ["--shots", "50,exact", "--noise-sweep", "depolarizing=0,0.05", "--seeds", "3"]
+    sweep = [
+        "--shots-sweep",
+        "50,exact",
+        "--noise-sweep",
+        "depolarizing=0,0.05",
+        "--shot-seeds",
+        "3",
+    ]
     assert main([*args, *sweep]) == 0
     printed = capsys.readouterr().out
     assert "shots: paper's RMSE_z" in printed and "depolarizing: paper's RMSE_z" in printed
@@ -81,7 +88,7 @@ def test_robustness_command(default_agents, tmp_path, capsys):
     assert (out / "robustness.png").stat().st_size > 10_000
     capsys.readouterr()
     assert main([*args, "--overwrite"]) == 2
-    assert "give --shots, --noise-sweep, --mismatch or several" in capsys.readouterr().err
+    assert "give --shots-sweep, --noise-sweep, --mismatch or several" in capsys.readouterr().err
     assert main([*args, "--overwrite", "--noise-sweep", "bitflip=0:1"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--noise-sweep" in err and "\n" not in err

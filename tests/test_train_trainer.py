@@ -161,7 +161,10 @@ def _one_line_exit_2(argv, capsys) -> str:
 @pytest.mark.parametrize(
     ("args", "field"),
     [
-        (["--set", "train.optimiser=adam"], "train.optimiser: unknown field"),
+        (
+            ["--set", "train.optimiser=adam"],
+            "train.optimiser: unknown key; did you mean train.optimizer",
+        ),
         (["--set", "train.batch=many"], "train.batch"),
         (["--set", "plant.dt=-0.05"], "plant.dt"),
         (["--set", "plant.u_min=3.5"], "plant.u_min"),

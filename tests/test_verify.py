@@ -227,11 +227,12 @@ def test_quantum_agent_is_verified_nearly_as_far_as_the_lqr(
 
 def test_mlp_agent_is_verified_outside_its_offset(experiment, ideal_agents):
     """The MLP's u(0) is not 0, so its condition fails near the equilibrium: with the default
-    core there is no set; a core that covers its offset gives one, sound on 10^6 states."""
+    core there is no set; a core that covers its offset (V < 0.1 for the agent the fixture
+    trains) gives one, sound on 10^6 states."""
     policy, _ = ideal_agents["mlp"]
     loop = experiment.closed_loop(policy)
     condition = experiment.condition()
-    wide = certify(loop, condition, core=0.05)
+    wide = certify(loop, condition, core=0.1)
     assert wide.rho > wide.core
     assert _violations(loop, condition, _inside(condition, wide, 1_000_000, 12)) == 0
     offset = float(loop.point(torch.tensor([[0.0, 0.0, 20.0]], dtype=F64))[0])
@@ -303,7 +304,8 @@ def test_verify_command_writes_the_certificate_and_plot(tmp_path, capsys, ideal_
     assert (out / "certificate.png").stat().st_size > 10_000
     rho = report["rows"][0]["continuous"]["rho"]
     assert rho >= 0.8 * report["rows"][1]["continuous"]["rho"]
-    box = ["--box", "z=-5:5,v_r=-3:3,v_e=10:20", "--config", IDEAL_PATH]
+    # At |a_l| <= 0: the scenario's 1.3 grows the core past what this small box holds.
+    box = ["--box", "z=-5:5,v_r=-3:3,v_e=10:20", "--config", IDEAL_PATH, "--a-l-max", "0"]
     assert main(["verify", "--controller", "lqr", *box]) == 0
     table = capsys.readouterr().out
     assert table.count("| lqr |") == 2 and "n/a" in table
