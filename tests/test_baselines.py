@@ -104,6 +104,10 @@ def test_sb3_adapter_reports_terminal_observations():
     assert not np.array_equal(obs, infos[0]["terminal_observation"][None].repeat(3, 0))
 
 
+EVAL_EVERY = 200
+"""Env steps between the short SAC run's evaluations."""
+
+
 @pytest.fixture(scope="module")
 def sac_run(tmp_path_factory):
     """A short SAC run (2,400 env steps, 100 updates) written as `lqrl baseline` writes it."""
@@ -113,7 +117,9 @@ def sac_run(tmp_path_factory):
     cfg = update_config(Config(), {"train": {"duration": 3.0}})
     threads = torch.get_num_threads()
     try:
-        result = train_baseline(cfg, "sac", 2400, out, seed=1, eval_every=200, progress=False)
+        result = train_baseline(
+            cfg, "sac", 2400, out, seed=1, eval_every=EVAL_EVERY, progress=False
+        )
     finally:
         torch.set_num_threads(threads)
     return out, result, cfg
@@ -152,7 +158,7 @@ def test_same_seed_same_baseline(sac_run, tmp_path):
     from lqrl.baselines.train import train_baseline
 
     _, result, cfg = sac_run
-    again = train_baseline(cfg, "sac", 2400, None, seed=1, eval_every=1200, progress=False)
+    again = train_baseline(cfg, "sac", 2400, None, seed=1, eval_every=EVAL_EVERY, progress=False)
     columns = ["env_steps", "return", "rmse_z", "collisions"]
     assert again.curve[columns].equals(result.curve[columns])
     for a, b in zip(
