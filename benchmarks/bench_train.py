@@ -21,9 +21,10 @@ population alone in one process, are timed in `--rounds` rounds, one after the o
 after an untimed one-episode run; the tables give their medians and each round's ratios to one
 seed's wall, since this machine's speed drifts from minute to minute (its cores are a shared
 host's). Members 0, P/2 and P - 1 of the last round's populations (one process and workers) are
-compared with single runs of their seeds: the largest relative difference in theta and in every
-logged figure (wall times aside). One intra-op thread per process throughout (these tensors are
-tiny; more only add contention). Prints Markdown tables.
+compared with single runs of their seeds: the largest relative difference in every logged figure
+(wall times aside) and in theta (of its largest entry, and element by element). One intra-op
+thread per process throughout (these tensors are tiny; more only add contention). Prints
+Markdown tables.
 """
 
 from __future__ import annotations
@@ -194,23 +195,32 @@ def _relative(a, b) -> float:
     return float(np.max(np.where(scale > 0, diff / np.where(scale > 0, scale, 1), 0.0)))
 
 
-def _agreement(cfg, last: dict, population: int) -> tuple[list[int], float]:
+def _agreement(cfg, last: dict, population: int) -> tuple[list[int], dict[str, float]]:
     """Members 0, P/2 and P - 1 of the last round's populations against single runs of their
-    seeds: (the seeds, the largest relative difference in theta and in the logged figures)."""
+    seeds: (the seeds, the largest relative differences): "logs", element by element in every
+    logged figure; "theta", of theta relative to its largest entry; "theta_element", element
+    by element in theta (where the circuit's weights that commute with the readout, whose
+    gradient is round-off, are walked by Adam's normalised step from noise alone)."""
+    import numpy as np
+
     from lqrl.config import apply_overrides
     from lqrl.train import train
 
     seeds = sorted({0, population // 2, population - 1})
-    worst = 0.0
+    worst = {"logs": 0.0, "theta": 0.0, "theta_element": 0.0}
     for seed in seeds:
         single = last["single"] if seed == 0 else None
         if single is None:
             single = train(apply_overrides(cfg, [f"train.seed={seed}"]), progress=False)
         log = single.log.drop(columns="wall_s")
+        alone = np.asarray(single.policy.theta(), dtype=float)
         for pop in last["populations"]:
             member = pop.members[seed]
-            worst = max(worst, _relative(member.policy.theta(), single.policy.theta()))
-            worst = max(worst, _relative(member.log.drop(columns="wall_s"), log))
+            theta = np.asarray(member.policy.theta(), dtype=float)
+            largest = np.abs(theta - alone).max() / max(np.abs(alone).max(), 1e-300)
+            worst["theta"] = max(worst["theta"], float(largest))
+            worst["theta_element"] = max(worst["theta_element"], _relative(theta, alone))
+            worst["logs"] = max(worst["logs"], _relative(member.log.drop(columns="wall_s"), log))
     return seeds, worst
 
 
@@ -282,8 +292,10 @@ def _speed(
         f"\nMedian ratio {median([r['one_process'] / r['one'] for r in timed]):.2f}x in one "
         f"process, {median([r['workers'] / r['one'] for r in timed]):.2f}x in {workers} (one "
         f"per usable CPU). Members {', '.join(map(str, seeds))} against single runs of their "
-        f"seeds, in one process and in {workers}: largest relative difference {worst:.3g} in "
-        f"theta and the logged figures. Seed 0's last J {J:.10g}; {previous}'s "
+        f"seeds, in one process and in {workers}: largest relative difference "
+        f"{worst['logs']:.3g} in the logged figures, {worst['theta']:.3g} in theta (of its "
+        f"largest entry; element by element {worst['theta_element']:.3g}, in the weights "
+        f"the readout does not see). Seed 0's last J {J:.10g}; {previous}'s "
         f"{old[previous]['J']:.10g}, {baseline}'s {old[baseline]['J']:.10g}."
     )
 

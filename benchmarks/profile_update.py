@@ -11,9 +11,10 @@ at P seeds, and what each seed added costs. The parts:
 
 - loop: the rollout's steps (`lqrl.envs.rollout.rollout` less the two below);
 - slope: the policy's and the plant's derivative over every step and the closed loop's forward
-  (`rollout._differentiated`);
+  (`rollout._differentiated`, or `rollout._differentiated_vehicle` through the actuator);
 - booking: reward, V, V_dot and penalty over [T, B] (`Plant.book`);
-- backward: `torch.autograd.grad` of J, of which adjoint (`_ClosedLoop.backward`) and pullback
+- backward: `torch.autograd.grad` of J, of which adjoint (`_ClosedLoop.backward` or
+  `_VehicleLoop.backward`) and pullback
   (`_Pullback.backward`, the circuit parameters' share);
 - draws, region states: the members' episodes and region states (`lqrl.train.episodes`);
 - log rows: the log's figures of every member (`lqrl.results.measure_rows`) and their booking
@@ -72,10 +73,12 @@ def _instrument(totals: dict[str, float]) -> None:
     rollout = importlib.import_module("lqrl.envs.rollout")
     objective = importlib.import_module("lqrl.train.objective")
     _timed(rollout, "_differentiated", totals, "slope")
+    _timed(rollout, "_differentiated_vehicle", totals, "slope")
     _timed(Plant, "book", totals, "booking")
     _timed(objective, "rollout", totals, "rollout")
     _timed(torch.autograd, "grad", totals, "backward")
     _timed(rollout._ClosedLoop, "backward", totals, "adjoint")
+    _timed(rollout._VehicleLoop, "backward", totals, "adjoint")
     _timed(_Pullback, "backward", totals, "pullback")
     _timed(loop, "draw_episodes", totals, "draws")
     _timed(loop, "draw_region", totals, "region states")

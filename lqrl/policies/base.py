@@ -3,6 +3,9 @@ eq. 15, and evaluation of many theta rows at once."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
 from torch import Tensor, nn
 from torch.func import functional_call
@@ -191,3 +194,18 @@ def steps_first(y: Tensor, steps: int) -> Tensor:
     rows, n = y.shape[:2]
     split = y.reshape(rows, steps, n // steps, *y.shape[2:]).transpose(0, 1)
     return split.reshape(steps, rows * (n // steps), *y.shape[2:])
+
+
+@contextmanager
+def exact_circuit(policy: LearnedPolicy) -> Iterator[None]:
+    """The policy's circuit without `execution.shots` inside the block (a policy without a
+    circuit as it is): what a log or a summary reports is the exact circuit's."""
+    vqc = getattr(policy, "vqc", None)
+    shots = None if vqc is None else vqc.shots
+    if vqc is not None:
+        vqc.shots = None
+    try:
+        yield
+    finally:
+        if vqc is not None:
+            vqc.shots = shots

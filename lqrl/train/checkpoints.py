@@ -31,7 +31,14 @@ from lqrl.train.episodes import update_generator
 from lqrl.train.members import Member
 from lqrl.train.update import Optimizer, OptState
 
-__all__ = ["check_resumable", "git_commit", "member_checkpoint", "optimizer_rows", "write_member"]
+__all__ = [
+    "check_resumable",
+    "git_commit",
+    "member_checkpoint",
+    "optimizer_rows",
+    "save_member",
+    "write_member",
+]
 
 _MOMENTS = ("exp_avg", "exp_avg_sq")
 
@@ -171,3 +178,19 @@ def write_member(member: Member, checkpoint: Checkpoint) -> None:
             f"{max(member.written, 0)}"
         ) from None
     member.written = checkpoint.episode
+
+
+def save_member(
+    member: Member,
+    theta: Tensor,
+    optimizer: Optimizer,
+    policy: LearnedPolicy,
+    state: OptState,
+    k: int,
+    method: str,
+    commit: str | None,
+) -> None:
+    """Member k's files at its last complete episode: theta [n] its row of the run's theta,
+    its optimiser state row k of the run's `state` (`optimizer_dict`)."""
+    saved = optimizer_dict(optimizer, policy, state, k)
+    write_member(member, member_checkpoint(member, theta, saved, method, commit))

@@ -18,19 +18,40 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
 from torch import Tensor
 
-from lqrl.config import RegionConfig
+from lqrl.config import GradMethod, RegionConfig, TrainConfig
 from lqrl.envs import Episodes, LeadProfile
 from lqrl.verify import Condition
 from lqrl.verify.augmented import AugmentedCondition
 
-__all__ = ["Stream", "draw_episodes", "draw_region", "update_generator", "update_generators"]
+__all__ = [
+    "Batch",
+    "Stream",
+    "draw_batch",
+    "draw_episodes",
+    "draw_region",
+    "update_generator",
+    "update_generators",
+]
 
 Stream = Literal["episodes", "spsa", "region", "shots"]
+
+
+@dataclass(frozen=True)
+class Batch:
+    """An update's episodes: x0 [P * B, 3] member-major, their lead profiles, the region
+    states [P, M, 3] (None without the term) and SPSA's generators (None unless
+    train.fd_mode is spsa)."""
+
+    x0: Tensor
+    lead: LeadProfile
+    region: Tensor | None = None
+    spsa: Sequence[torch.Generator] | None = None
 
 
 def update_key(seed: int, episode: int, stream: Stream) -> int:
@@ -88,3 +109,24 @@ def draw_region(
         for gen in update_generators(seeds, episode, "region")
     ]
     return torch.stack(states).to(dtype).to(device)
+
+
+def draw_batch(
+    episodes: Episodes,
+    condition: Condition | AugmentedCondition | None,
+    train: TrainConfig,
+    seeds: Sequence[int],
+    episode: int,
+    dtype: torch.dtype,
+    device: str,
+) -> Batch:
+    """Everything update `episode` of the members `seeds` draws: their episodes, their region
+    states (with `condition` and train.region) and SPSA's generators."""
+    x0, lead = draw_episodes(episodes, seeds, episode, train.batch, dtype, device)
+    region = None
+    if condition is not None and train.region is not None:
+        region = draw_region(condition, train.region, seeds, episode, dtype, device)
+    spsa = None
+    if train.grad == GradMethod.FD and train.fd_mode == "spsa":
+        spsa = update_generators(seeds, episode, "spsa")
+    return Batch(x0, lead, region, spsa)

@@ -53,14 +53,15 @@ class Gradient:
 @dataclass(frozen=True)
 class RowGradients:
     """`row_gradients`: dJ_k/dtheta_k [K, P] (detached) and J_k [K] of K parameter rows, their
-    trajectory over K x B episodes (detached, row-major), each row's circuit evaluations and
-    the region term [K] inside each J_k (`Objective.rows`; zeros without one)."""
+    trajectory over K x B episodes (detached, row-major), each row's circuit evaluations, and
+    the region and barrier terms [K] inside each J_k (`Objective.rows`; zeros without them)."""
 
     grad: Tensor
     J: Tensor
     traj: Trajectory
     circuit_evals: int
     region: Tensor
+    barrier: Tensor
 
 
 def gradient(
@@ -146,7 +147,7 @@ def _backprop(
         # every step's states once more, all at once; recorded step by step it does not.
         adjoint = takes_adjoint(controller, objective.plant)
         try:
-            J, traj, region = objective.rows(controller, x0, lead, k)
+            J, traj, region, barrier = objective.rows(controller, x0, lead, k)
             (grad,) = torch.autograd.grad(J.sum(), [rows])
         finally:
             policy.vqc.diff_method = previous
@@ -166,10 +167,10 @@ def _backprop(
     elif method == GradMethod.PARAM_SHIFT:
         raise InputError("--grad param-shift differentiates a circuit; the mlp policy has none")
     else:
-        J, traj, region = objective.rows(RowBatched(policy, rows), x0, lead, k)
+        J, traj, region, barrier = objective.rows(RowBatched(policy, rows), x0, lead, k)
         (grad,) = torch.autograd.grad(J.sum(), [rows])
         evals = 0
-    return RowGradients(grad, J.detach(), traj.detach(), evals, region.detach())
+    return RowGradients(grad, J.detach(), traj.detach(), evals, region.detach(), barrier.detach())
 
 
 def _finite_differences(
@@ -207,7 +208,7 @@ def _finite_differences(
     episodes = episodes.reshape(-1)
     with torch.no_grad():
         batched = RowBatched(policy, rows.reshape(k * r, n))
-        per_row, traj, region = objective.rows(
+        per_row, traj, region, barrier = objective.rows(
             batched, x0[episodes.to(x0.device)], lead.select(episodes), k * r
         )
         per_row = per_row.reshape(k, r)
@@ -222,7 +223,12 @@ def _finite_differences(
     evals = r * (batch * lead.steps + sampled) if isinstance(policy, QuantumPolicy) else 0
     centres = (torch.arange(k)[:, None] * r * batch + torch.arange(batch)).reshape(-1)
     return RowGradients(
-        grad, per_row[:, 0], traj.select(centres), evals, region.reshape(k, r)[:, 0]
+        grad,
+        per_row[:, 0],
+        traj.select(centres),
+        evals,
+        region.reshape(k, r)[:, 0],
+        barrier.reshape(k, r)[:, 0],
     )
 
 

@@ -24,26 +24,25 @@ from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
+import pandas as pd
 import torch
 from torch import Tensor
 from tqdm import tqdm
 
 from lqrl.agents import load_checkpoint, policy_from_checkpoint
-from lqrl.config import Config, GradMethod, update_config
+from lqrl.config import Config, update_config
 from lqrl.errors import InputError
 from lqrl.train.build import Setup
 from lqrl.train.checkpoints import (
     check_resumable,
     git_commit,
-    member_checkpoint,
-    optimizer_dict,
     optimizer_rows,
-    write_member,
+    save_member,
 )
-from lqrl.train.episodes import draw_episodes, draw_region, update_generator, update_generators
+from lqrl.train.episodes import Batch, draw_batch, update_generator
 from lqrl.train.lockstep import Step, run_in_lockstep
 from lqrl.train.members import Member, StopReason, book
-from lqrl.train.update import Batch, OptState, update
+from lqrl.train.update import OptState, update
 
 __all__ = ["OnEpisode", "Run"]
 
@@ -68,6 +67,8 @@ class Run:
         self.params = params or _Params(setup.theta, optimizer.init(setup.theta))
         self.start = 0
         self.commit = git_commit()
+        self.summary: pd.DataFrame | None = None
+        """A population's summary once its run has settled (`lqrl.train.population`)."""
 
     @classmethod
     def of(cls, cfg: Config, device: str, seeds: Sequence[int] | None = None) -> Run:
@@ -129,10 +130,17 @@ class Run:
         member, setup = self.members[k], self.setup
         if member.folder is None:
             return
-        problem = setup.problem
-        state = optimizer_dict(problem.optimizer, problem.policy, self.params.state, k)
-        method = str(setup.cfg.train.grad)
-        write_member(member, member_checkpoint(member, self.theta[k], state, method, self.commit))
+        problem, method = setup.problem, str(setup.cfg.train.grad)
+        save_member(
+            member,
+            self.theta[k],
+            problem.optimizer,
+            problem.policy,
+            self.params.state,
+            k,
+            method,
+            self.commit,
+        )
 
     def write_behind(self) -> None:
         """The files of every member whose folder is behind its log."""
@@ -220,20 +228,12 @@ class Run:
 
     def batch(self, episode: int, live: Sequence[Member]) -> Batch:
         """Update `episode`'s draws of the members `live` (`lqrl.train.episodes`)."""
-        setup, tc = self.setup, self.setup.cfg.train
+        setup = self.setup
         seeds = [m.seed for m in live]
-        x0, lead = draw_episodes(
-            setup.experiment.training, seeds, episode, tc.batch, setup.dtype, setup.device
+        training = setup.experiment.training
+        return draw_batch(
+            training, setup.condition, setup.cfg.train, seeds, episode, setup.dtype, setup.device
         )
-        region = None
-        if setup.condition is not None and tc.region is not None:
-            region = draw_region(
-                setup.condition, tc.region, seeds, episode, setup.dtype, setup.device
-            )
-        spsa = None
-        if tc.grad == GradMethod.FD and tc.fd_mode == "spsa":
-            spsa = update_generators(seeds, episode, "spsa")
-        return Batch(x0, lead, region, spsa)
 
     def settle(self) -> None:
         """After an interrupt: every member's log back to the episodes its parameters hold (an

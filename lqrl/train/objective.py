@@ -138,19 +138,22 @@ class Objective:
 
     def rows(
         self, controller: Controller, x0: Tensor, lead: LeadProfile, rows: int
-    ) -> tuple[Tensor, Trajectory, Tensor]:
-        """(J [rows], trajectory, region term [rows]) of a controller of `rows` parameter rows
-        (`RowBatched`) over x0 [rows * B, 3], row-major: each row's J over its own B episodes,
-        less its region and platoon terms (zeros without them)."""
+    ) -> tuple[Tensor, Trajectory, Tensor, Tensor]:
+        """(J [rows], trajectory, region term [rows], barrier term [rows]) of a controller of
+        `rows` parameter rows (`RowBatched`) over x0 [rows * B, 3], row-major: each row's J
+        over its own B episodes, less its region and platoon terms (zeros without them); the
+        barrier term is the mean of `barrier_term` over each row's episodes (inside J)."""
         traj = self.rollout(controller, x0, lead)
-        J = self.per_episode(traj).reshape(rows, -1).mean(1)
+        barrier = self.barrier_term(traj)
+        J = (episode_objective(traj) - barrier).reshape(rows, -1).mean(1)
         region = self.region_term(controller, rows).to(J)
-        return J - region - self.platoon_term(controller, rows).to(J), traj, region
+        J = J - region - self.platoon_term(controller, rows).to(J)
+        return J, traj, region, barrier.reshape(rows, -1).mean(1)
 
     def __call__(
         self, controller: Controller, x0: Tensor, lead: LeadProfile
     ) -> tuple[Tensor, Trajectory]:
         """(J, trajectory): J the mean of `per_episode` over the batch x0 [B, 3], less the
         region and platoon terms; `rows` of one row."""
-        J, traj, _ = self.rows(controller, x0, lead, 1)
+        J, traj, _, _ = self.rows(controller, x0, lead, 1)
         return J[0], traj

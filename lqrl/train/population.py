@@ -18,12 +18,11 @@ from lqrl.errors import InputError, shorten
 from lqrl.files import write_together
 from lqrl.inputs import read_csv, validate
 from lqrl.limits import FILE_BYTES, MAX_SEEDS
-from lqrl.policies import RowBatched
+from lqrl.policies import RowBatched, exact_circuit
 from lqrl.results import evaluate, measure
 from lqrl.results.statistics import interval_text, iqm_columns
 from lqrl.train.loop import Run
 from lqrl.train.members import StopReason
-from lqrl.train.update import exact_circuit
 
 __all__ = [
     "SUMMARY_COLUMNS",
@@ -115,7 +114,7 @@ def population_summary(run: Run) -> pd.DataFrame:
     x0, lead = experiment.evaluation.draw(dtype=policy.dtype, device=run.setup.device)
     k, batch = len(run.members), x0.shape[0]
     with torch.no_grad(), exact_circuit(policy):
-        controller = RowBatched(policy, run.theta)
+        controller = RowBatched(policy, run.params.theta)
         episodes = torch.arange(k * batch) % batch
         traj = rollout(controller, experiment.plant, x0.repeat(k, 1), lead.select(episodes))
         lqr = evaluate(

@@ -201,7 +201,7 @@ def train_population(
 
     stop, note = _in_folder(run, out, "population", resume, overwrite, go)
     results = [_result(run, k) for k in range(len(seeds))]
-    return PopulationResult(results, population_summary(run), stop, note)
+    return PopulationResult(results, _summary(run), stop, note)
 
 
 Kind = Literal["train", "population"]
@@ -281,7 +281,7 @@ def _already_done(run: Run, base: Path, kind: Kind) -> str:
     episode but before its summary gets its summary."""
     if kind == "train":
         return f"the run is complete ({run.start} episodes); nothing to resume"
-    summary = population_summary(run)
+    summary = _summary(run)
     if summarised(base, summary):
         return f"the population is complete ({run.start} episodes); nothing to resume"
     write_summary(summary, base)
@@ -306,8 +306,15 @@ def _settled(
             f"(seeds {', '.join(map(str, stopped))}); each keeps its last good checkpoint"
         )
     if kind == "population" and base is not None and stop is not StopReason.INTERRUPTED:
-        write_summary(population_summary(run), base)
+        write_summary(_summary(run), base)
     return stop, note
+
+
+def _summary(run: Run) -> pd.DataFrame:
+    """The population's summary, evaluated once when its run has settled."""
+    if run.summary is None:
+        run.summary = population_summary(run)
+    return run.summary
 
 
 def _seed_list(entries: Sequence[str]) -> str:
@@ -331,6 +338,6 @@ def _result(run: Run, k: int) -> TrainResult:
         policy = copy.deepcopy(policy)
         if isinstance(policy, QuantumPolicy):
             policy.vqc.shots = None
-    policy.set_theta(run.theta[k])
+    policy.set_theta(run.params.theta[k])
     log = pd.DataFrame(member.rows, columns=list(LOG_COLUMNS))
     return TrainResult(policy, log, member.cfg, member.stop or StopReason.COMPLETED, member.note)

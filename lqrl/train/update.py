@@ -13,8 +13,6 @@ place, so an interrupt inside an update leaves the caller's state as it was.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -22,14 +20,14 @@ import torch
 from torch import Tensor
 
 from lqrl.config import GradMethod
-from lqrl.envs import LeadProfile
 from lqrl.lyapunov import Judges
-from lqrl.policies import LearnedPolicy, RowBatched
+from lqrl.policies import LearnedPolicy, RowBatched, exact_circuit
 from lqrl.results import measure_rows
+from lqrl.train.episodes import Batch
 from lqrl.train.gradients import row_gradients
 from lqrl.train.objective import Objective
 
-__all__ = ["Batch", "Figures", "OptState", "Optimizer", "Problem", "Update", "update"]
+__all__ = ["Figures", "OptState", "Optimizer", "Problem", "Update", "update"]
 
 MEASURED = ("return", "L_stab", "violation_share", "rmse_z")
 """The log's figures of each member's rollouts (`lqrl.results.ROW_METRICS`)."""
@@ -119,17 +117,6 @@ class Problem:
 
 
 @dataclass(frozen=True)
-class Batch:
-    """An update's episodes (`lqrl.train.episodes`): x0 [P * B, 3] member-major, their lead
-    profiles, the region states [P, M, 3] (None without the term) and SPSA's generators."""
-
-    x0: Tensor
-    lead: LeadProfile
-    region: Tensor | None = None
-    spsa: Sequence[torch.Generator] | None = None
-
-
-@dataclass(frozen=True)
 class Figures:
     """Each member's figures of one update, tensors [P]: the log's columns by name (J, the
     `MEASURED` figures, L_barrier, L_region, grad_norm), whether J and the gradient are finite,
@@ -180,7 +167,7 @@ def update(problem: Problem, theta: Tensor, state: OptState, batch: Batch) -> Up
     columns = {
         "J": est.J,
         **measure_rows(est.traj, MEASURED, problem.judges, members),
-        "L_barrier": objective.barrier_term(est.traj).reshape(members, -1).mean(1),
+        "L_barrier": est.barrier,
         "L_region": region,
         "grad_norm": norms,
     }
@@ -207,17 +194,3 @@ def grad_norms(policy: LearnedPolicy, grad: Tensor) -> Tensor:
     parts = [p.reshape(grad.shape[0], -1).contiguous() for p in policy.unflatten(grad)]
     per = torch.stack([torch.linalg.vector_norm(p, dim=1) for p in parts], dim=1)
     return torch.linalg.vector_norm(per, dim=1)
-
-
-@contextmanager
-def exact_circuit(policy: LearnedPolicy) -> Iterator[None]:
-    """The policy's circuit without `execution.shots` inside the block."""
-    vqc = getattr(policy, "vqc", None)
-    shots = None if vqc is None else vqc.shots
-    if vqc is not None:
-        vqc.shots = None
-    try:
-        yield
-    finally:
-        if vqc is not None:
-            vqc.shots = shots
