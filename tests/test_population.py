@@ -410,3 +410,22 @@ def _alive(group: int) -> bool:
     except ProcessLookupError:
         return False
     return True
+
+
+def test_a_bound_population_gives_each_row_the_bits_of_its_single_run() -> None:
+    # The closed form's coefficients row by row and one matrix product over every row's
+    # states: what keeps a member of the embedded default's batch (32 episodes) on its single
+    # run over 60 updates (`benchmarks/bench_train.py`: 1e-6 relative is the requirement).
+    from lqrl.experiment import Experiment
+    from lqrl.policies import RowBatched
+
+    generator = torch.Generator().manual_seed(0)
+    policy = Experiment(Config()).policy(dtype=torch.float64, generator=generator)
+    rows, batch = 8, 32
+    theta = policy.theta() + 0.3 * torch.randn(rows, policy.theta().numel(), generator=generator)
+    x = torch.randn(rows * batch, 3, dtype=torch.float64, generator=generator) * 4
+    with torch.no_grad():
+        many = RowBatched(policy, theta).bound()(x).reshape(rows, batch)
+        for k in range(rows):
+            one = RowBatched(policy, theta[k : k + 1]).bound()(x[k * batch : (k + 1) * batch])
+            assert torch.equal(many[k], one), k

@@ -159,9 +159,19 @@ class _FusedRollout(MemorylessController):
         amplitude [n, K], amplitudes and phases [K] or [rows, K]. What a step without a
         gradient evaluates: three torch calls for <Z> where the quadratic form takes a dozen."""
         vqc = self.policy.vqc
-        form = circuit.harmonics(vqc.spec, self.weights.detach().to(torch.float64))
-        frequencies = (vqc.encoding_scale * form.frequencies.T).to(self.real).contiguous()
-        return frequencies, form.amplitudes.to(self.real), form.phases.to(self.real)
+        weights = self.weights.detach().to(torch.float64)
+        # Row by row, as a single run computes its one row: the complex products and moduli
+        # of a batch of rows round differently in their last bit than one row alone.
+        forms = [
+            circuit.harmonics(vqc.spec, w)
+            for w in (weights[None] if self.rows is None else weights)
+        ]
+        frequencies = (vqc.encoding_scale * forms[0].frequencies.T).to(self.real).contiguous()
+        amplitudes = torch.stack([form.amplitudes for form in forms])
+        phases = torch.stack([form.phases for form in forms])
+        if self.rows is None:
+            amplitudes, phases = amplitudes[0], phases[0]
+        return frequencies, amplitudes.to(self.real), phases.to(self.real)
 
     def forward(self, x: Tensor) -> Tensor:
         if self.generic is not None and torch.is_grad_enabled():
