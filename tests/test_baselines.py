@@ -104,6 +104,10 @@ def test_sb3_adapter_reports_terminal_observations():
     assert not np.array_equal(obs, infos[0]["terminal_observation"][None].repeat(3, 0))
 
 
+EVAL_EVERY = 200
+"""Env steps between the short SAC run's evaluations."""
+
+
 @pytest.fixture(scope="module")
 def sac_run(tmp_path_factory):
     """A short SAC run (2,400 env steps, 100 updates) written as `lqrl baseline` writes it."""
@@ -113,7 +117,9 @@ def sac_run(tmp_path_factory):
     cfg = update_config(Config(), {"train": {"duration": 3.0}})
     threads = torch.get_num_threads()
     try:
-        result = train_baseline(cfg, "sac", 2400, out, seed=1, eval_every=1200, progress=False)
+        result = train_baseline(
+            cfg, "sac", 2400, out, seed=1, eval_every=EVAL_EVERY, progress=False
+        )
     finally:
         torch.set_num_threads(threads)
     return out, result, cfg
@@ -126,7 +132,9 @@ def test_short_sac_run_saves_reloads_and_acts_the_same(sac_run):
     names = {"model.zip", "obs_norm.json", "learning_curve.csv", "baseline.json", "config.json"}
     assert names <= {p.name for p in out.iterdir()}
     curve = result.curve
-    assert curve["env_steps"].tolist() == [1200, 2400]
+    # Evaluated at the first step (16 envs) past every 200 env steps once SAC begins learning
+    # (learning_starts 2000), and at the end.
+    assert curve["env_steps"].tolist() == [2000, 2208, 2400]
     assert (curve["wall_s"].diff().dropna() > 0).all()
     meta = json.loads((out / "baseline.json").read_text())
     assert meta["algo"] == "sac" and meta["env_steps"] == 2400 and meta["seed"] == 1
@@ -150,7 +158,7 @@ def test_same_seed_same_baseline(sac_run, tmp_path):
     from lqrl.baselines.train import train_baseline
 
     _, result, cfg = sac_run
-    again = train_baseline(cfg, "sac", 2400, None, seed=1, eval_every=1200, progress=False)
+    again = train_baseline(cfg, "sac", 2400, None, seed=1, eval_every=EVAL_EVERY, progress=False)
     columns = ["env_steps", "return", "rmse_z", "collisions"]
     assert again.curve[columns].equals(result.curve[columns])
     for a, b in zip(
