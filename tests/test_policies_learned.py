@@ -251,3 +251,35 @@ def test_policy_and_train_sections_refuse_bad_values(override, field) -> None:
     with pytest.raises(InputError, match=rf"{field}") as err:
         apply_overrides(Config(), [override])
     assert "\n" not in str(err.value)
+
+
+def test_the_weights_the_readout_does_not_see_change_no_output_and_training_leaves_them() -> None:
+    from lqrl.train import train
+
+    generator = torch.Generator().manual_seed(3)
+    policy = Experiment(Config()).policy(dtype=torch.float64, generator=generator)
+    unseen = policy.unseen()
+    assert unseen is not None
+    theta = policy.theta()
+    x = torch.randn(256, 3, dtype=torch.float64, generator=generator) * 5
+    with torch.no_grad():
+        base = policy(x)
+        for j in range(theta.numel()):
+            moved = theta.clone()
+            moved[j] += 0.7
+            policy.set_theta(moved)
+            change = (policy(x) - base).abs().max().item()
+            # Independently of the observable's derivative: an unseen weight moves no output.
+            assert (change < 1e-12) == bool(unseen[j]), (j, change)
+        policy.set_theta(theta)
+    # The paper's circuit: the last layer's CNOT ring carries the readout Z_0 back to Z_1 Z_2,
+    # which no rotation of qubit 0 in that layer changes and R_z on qubits 1 and 2 commutes
+    # with: weights [1, 0, :], [1, 1, 2] and [1, 2, 2].
+    assert unseen.nonzero().flatten().tolist() == [9, 10, 11, 14, 17]
+    cfg = apply_overrides(Config(), ["train.episodes=3", "train.batch=4", "train.duration=1.0"])
+    start = Experiment(cfg).policy(
+        dtype=torch.float64, generator=torch.Generator().manual_seed(cfg.train.seed)
+    )
+    trained = train(cfg, progress=False).policy.theta()
+    assert torch.equal(trained[unseen], start.theta()[unseen])
+    assert not torch.equal(trained[~unseen], start.theta()[~unseen])

@@ -82,6 +82,13 @@ class LearnedPolicy(MemorylessController):
             for name, shape in zip(self.parameter_names, self.parameter_shapes, strict=True)
         )
 
+    def unseen(self) -> Tensor | None:
+        """Which entries of theta no output of the policy depends on, by its structure [P]
+        (bool), or None where every entry counts: their gradient is round-off alone, which
+        training leaves out rather than let an optimiser's normalised step walk them on noise.
+        Default: None."""
+        return None
+
     def theta(self) -> Tensor:
         """The flat parameter vector [P] (a copy, detached)."""
         return parameters_to_vector([p for _, p in self.theta_parameters()]).detach().clone()

@@ -19,6 +19,14 @@ from lqrl.quantum.gates import complex_dtype
 __all__ = ["QuantumPolicy"]
 
 
+UNSEEN_DRAWS = 3
+"""Random weights at which `QuantumPolicy.unseen` asks the observable's derivative."""
+
+UNSEEN_TOLERANCE = 1e-9
+"""The summed |d<P, M>/dw| below which a weight is unseen: round-off is about 1e-15 there, a
+seen weight's derivative of order one."""
+
+
 class QuantumPolicy(LearnedPolicy):
     """u = rescale(tanh(s <Z>(x) + b)) (eq. 14-15).
 
@@ -93,6 +101,35 @@ class QuantumPolicy(LearnedPolicy):
     def theta_parameters(self) -> list[tuple[str, nn.Parameter]]:
         """theta = (circuit weights, s, b), the paper's order (appendix A)."""
         return [("vqc.weights", self.vqc.weights), ("s", self.s), ("b", self.b)]
+
+    def unseen(self) -> Tensor | None:
+        """The circuit's weights the readout does not see (`LearnedPolicy.unseen`): those the
+        fused observable M = U^H Z U does not depend on at any weights (in the paper's circuit,
+        the last layer's CNOT ring carries Z_0 back to Z_1 Z_2: its rotations of qubit 0 and
+        its R_z on qubits 1 and 2 are unseen). Found as the weights whose
+        derivative of <P, M> vanishes for random weights and random probes P (exactly zero or
+        round-off where unseen, of order one elsewhere); None under a noise model (its
+        channels are not part of M) or where every weight is seen."""
+        vqc = self.vqc
+        if vqc.noise is not None:
+            return None
+        generator = torch.Generator().manual_seed(0)
+        shape = vqc.spec.weight_shape
+        seen = torch.zeros(shape, dtype=torch.float64)
+        for _ in range(UNSEEN_DRAWS):
+            draw = torch.rand(shape, generator=generator, dtype=torch.float64)
+            weights = (2 * draw - 1) * math.pi
+            weights.requires_grad_()
+            m = circuit.fused_observable(vqc.spec, weights)
+            probe = torch.randn((2, *m.shape), generator=generator, dtype=torch.float64)
+            inner = (m.real * probe[0]).sum() + (m.imag * probe[1]).sum()
+            (slope,) = torch.autograd.grad(inner, weights)
+            seen = seen + slope.abs()
+        unseen = (seen < UNSEEN_TOLERANCE).reshape(-1)
+        if not unseen.any():
+            return None
+        # s and b are seen.
+        return torch.cat((unseen, torch.zeros(2, dtype=torch.bool)))
 
     @property
     def deterministic(self) -> bool:  # type: ignore[override]

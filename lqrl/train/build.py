@@ -150,6 +150,7 @@ class Setup:
             tc.fd_step,
             tc.spsa_samples,
             shots is not None,
+            None if (unseen := policy.unseen()) is None else unseen.to(device),
         )
         theta = torch.stack(thetas).to(device)
         return cls(cfg, device, dtype, experiment, policy, theta, problem, condition, shots)

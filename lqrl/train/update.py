@@ -102,7 +102,8 @@ class Optimizer:
 class Problem:
     """What every update of a run shares: the gradient estimator and its settings, the policy
     whose rows theta are, the objective (its region states are the batch's), the judges of the
-    logged decrease share, the optimiser and the clipping norm (None: none)."""
+    logged decrease share, the optimiser and the clipping norm (None: none); `unseen` [n] the
+    entries of theta no output depends on (`LearnedPolicy.unseen`), which no step moves."""
 
     method: GradMethod
     policy: LearnedPolicy
@@ -114,6 +115,7 @@ class Problem:
     fd_step: float = 1e-4
     spsa_samples: int = 8
     shots: bool = False
+    unseen: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -159,6 +161,8 @@ def update(problem: Problem, theta: Tensor, state: OptState, batch: Batch) -> Up
             region = objective.region_term(RowBatched(problem.policy, theta), members)
     # The optimiser descends -J, each row clipped as its own run would be.
     grad = -est.grad
+    if problem.unseen is not None:
+        grad = torch.where(problem.unseen, 0.0, grad)
     norms = grad_norms(problem.policy, grad)
     limit = math.inf if problem.clip is None else problem.clip
     grad = grad * torch.clamp(limit / (norms + 1e-6), max=1.0)[:, None]
