@@ -1100,10 +1100,26 @@ def _cmd_traffic(args: argparse.Namespace) -> int:
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from lqrl.agents import load_agent
-    from lqrl.export import FORMATS, check, evaluate, export, from_dict, policy_form
+    from lqrl.export import (
+        FORMATS,
+        check,
+        deployed_shield,
+        evaluate,
+        export,
+        from_dict,
+        policy_form,
+    )
 
     agent = Path(args.agent)
-    policy, _ = load_agent(agent)
+    policy, config = load_agent(agent)
+    shield = None
+    if args.shield:
+        shield = deployed_shield(config)
+        if shield is None:
+            raise InputError(
+                f"--shield: {args.agent}'s config deploys no shield (lyapunov.shield.enabled is "
+                "false); export without --shield, or train with the shield on"
+            )
     out = Path(args.out if args.out is not None else f"policy{FORMATS[args.format]}")
     folder = agent if agent.is_dir() else agent.parent
     if out.resolve().parent == folder.resolve():
@@ -1112,7 +1128,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
         )
     if out.exists() and not args.overwrite:
         raise InputError(f"--out {out}: exists; give --overwrite to replace it")
-    data = export(policy, args.format, source=str(args.agent))
+    data = export(policy, args.format, source=str(args.agent), shield=shield)
     with atomic_path(out) as tmp:
         tmp.write_bytes(data)
     if args.format == "onnx":
@@ -1144,7 +1160,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
             f"; evaluated {how}: max |u - policy| {gap:.1e} m/s^2 over 1e5 states of the "
             f"verifier's box, {outside:.1e} outside its enclosures"
         )
-    print(f"wrote {out} ({args.format}, {len(data):,} bytes; no shield){note}", file=sys.stderr)
+    carried = "no shield" if shield is None else "with the deployed robust shield"
+    print(f"wrote {out} ({args.format}, {len(data):,} bytes; {carried}){note}", file=sys.stderr)
     return 0
 
 
@@ -1993,7 +2010,10 @@ def build_parser() -> argparse.ArgumentParser:
     gc.set_defaults(func=_cmd_gradcheck)
 
     ex = _subcommand(
-        sub, "export", "the trained policy as ONNX, one C file or JSON coefficients (no shield)"
+        sub,
+        "export",
+        "the trained policy as ONNX, one C file or JSON coefficients (with --shield, the "
+        "deployed shield beside it in C and JSON)",
     )
     _add_agent(ex, required=True)
     ex.add_argument("--format", required=True, choices=("onnx", "c", "json"), help="what to write")
@@ -2003,6 +2023,12 @@ def build_parser() -> argparse.ArgumentParser:
         "policy-NAME.EXT)",
     )
     ex.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    ex.add_argument(
+        "--shield",
+        action="store_true",
+        help="export the shield the agent's config deploys beside the policy (C: lqrl_shield and "
+        "lqrl_controller_step; JSON: its constants; not in ONNX)",
+    )
     ex.set_defaults(func=_per_agent(_cmd_export, _export_name))
     return parser
 

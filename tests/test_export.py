@@ -116,6 +116,36 @@ def test_the_export_command(default_agents, tmp_path, capsys):
     assert main(["export", "--agent", str(tmp_path), "--format", "c"]) == 2
 
 
+def test_the_export_command_carries_the_shield_its_config_deploys(default_agents, tmp_path, capsys):
+    from lqrl.agents import load_checkpoint
+    from lqrl.config import Config, apply_overrides
+
+    run = default_agents["runs"] / "quantum"
+    out = tmp_path / "controller.json"
+    # The fixture trains the embedded default, whose shield is off: nothing to carry.
+    assert main(["export", "--agent", str(run), "--format", "json", "--shield"]) == 2
+    err = capsys.readouterr().err
+    assert "deploys no shield" in err and len(err.strip().splitlines()) == 1
+    checkpoint = load_checkpoint(run / "agent.pt")
+    shielded = apply_overrides(
+        Config.model_validate(checkpoint.config), ["lyapunov.shield.enabled=true"]
+    )
+    policy, _ = default_agents["quantum"]
+    agent = tmp_path / "shielded" / "agent.pt"
+    agent.parent.mkdir()
+    saved = checkpoint.model_copy(update={"config": shielded.model_dump(mode="json")})
+    torch.save(saved.model_dump(), agent)
+    argv = ["export", "--agent", str(agent), "--format", "json", "--shield", "--out", str(out)]
+    assert main(argv) == 0
+    assert "with the deployed robust shield" in capsys.readouterr().err
+    data = json.loads(out.read_text())
+    assert data["shield"] == json.loads(export(policy, "json", shield=_deployed_shield()))["shield"]
+    onnx = ["export", "--agent", str(agent), "--format", "onnx", "--shield"]
+    assert main([*onnx, "--out", str(tmp_path / "p.onnx")]) == 2
+    assert "C and JSON only" in capsys.readouterr().err
+    assert not (tmp_path / "p.onnx").exists()
+
+
 def test_what_cannot_be_exported_is_refused():
     noisy = QuantumPolicy(-3.0, 2.0, noise=NoiseModel(depolarizing=0.01))
     with pytest.raises(InputError, match="under noise"):
