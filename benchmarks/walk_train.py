@@ -1,7 +1,7 @@
 """The walk of `lqrl train`'s arguments through the trainer's modules, traced as it runs.
 
     .venv/bin/python benchmarks/walk_train.py                  # one seed, one episode
-    .venv/bin/python benchmarks/walk_train.py --seeds 0:4      # a population
+    .venv/bin/python benchmarks/walk_train.py --seeds 0:4      # a population, one process
 
 Runs `lqrl train` (one episode, autograd, into a temporary folder) under `sys.setprofile` and
 follows the run's data: the config, its sections and whatever a call given any of them returns
@@ -170,13 +170,16 @@ def walk(argv: list[str]) -> tuple[Counter, Counter, Counter]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default=None, help="a population's seeds, as lqrl train takes")
+    parser.add_argument(
+        "--workers", default="1", help="a population's worker processes (1: all traced here)"
+    )
     parser.add_argument("--most", type=int, default=2, help="entries a module may have")
     parser.add_argument("--lines", type=int, default=400, help="lines a trainer file may have")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         argv = ["train", "--grad", "autograd", "--set", "train.episodes=1", "--out", f"{tmp}/run"]
         if args.seeds:
-            argv += ["--seeds", args.seeds]
+            argv += ["--seeds", args.seeds, "--workers", args.workers]
         entries, returns, climbs = walk(argv)
     print(f"`lqrl {' '.join(argv[:-1])} DIR`, traced:\n")
     print("| module | entries | returns | climbs back up |")

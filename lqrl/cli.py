@@ -1274,7 +1274,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _train_population(args: argparse.Namespace, cfg: Config, seeds: list[int]) -> int:
     from lqrl.train import StopReason, train_population
-    from lqrl.train.population import summary_markdown
 
     result = train_population(
         cfg,
@@ -1288,7 +1287,7 @@ def _train_population(args: argparse.Namespace, cfg: Config, seeds: list[int]) -
     )
     if result.note is not None:
         print(f"lqrl train: {result.note}", file=sys.stderr)
-    print(summary_markdown(result.summary), end="")
+    print(result.markdown, end="")
     if result.stop is not StopReason.ALREADY_DONE:
         where = Path(args.out)
         print(f"wrote {where}/seed-K/ for {len(seeds)} seeds, {where}/population.csv and .md")

@@ -16,19 +16,32 @@ def _walk_module():
     return module
 
 
-def test_a_single_runs_data_enter_each_trainer_module_at_most_twice(tmp_path: Path) -> None:
-    walk = _walk_module().walk
-    small = ["train.episodes=1", "train.batch=2", "train.duration=1", "train.region.samples=8"]
-    argv = ["train", "--grad", "autograd", "--out", str(tmp_path / "run")]
-    for item in small:
+SMALL = ["train.episodes=1", "train.batch=2", "train.duration=1", "train.region.samples=8"]
+
+
+def _walk(argv: list[str]):
+    for item in SMALL:
         argv += ["--set", item]
-    entries, returns, climbs = walk(argv)
+    return _walk_module().walk(argv)
+
+
+def test_a_single_runs_data_enter_each_trainer_module_at_most_twice(tmp_path: Path) -> None:
+    entries, returns, climbs = _walk(["train", "--grad", "autograd", "--out", str(tmp_path / "r")])
     # The walk reaches every room an update needs, from the trainer down to the update.
     for room in ("trainer", "build", "loop", "episodes", "update", "gradients", "objective"):
         assert entries[f"lqrl.train.{room}"] >= 1, room
     assert max(entries.values()) <= 2, dict(entries)
     assert sum(climbs.values()) == 0, dict(climbs)
     assert all(returns[name] == entries[name] - 1 for name in entries)
+
+
+def test_a_populations_data_enter_each_trainer_module_at_most_twice(tmp_path: Path) -> None:
+    argv = ["train", "--grad", "autograd", "--seeds", "0:2", "--workers", "1"]
+    entries, _, climbs = _walk([*argv, "--out", str(tmp_path / "pop")])
+    for room in ("trainer", "loop", "update", "population"):
+        assert entries[f"lqrl.train.{room}"] >= 1, room
+    assert max(entries.values()) <= 2, dict(entries)
+    assert sum(climbs.values()) == 0, dict(climbs)
 
 
 def test_no_trainer_file_is_over_400_lines() -> None:

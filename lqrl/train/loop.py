@@ -22,9 +22,8 @@ from dataclasses import dataclass
 from functools import partial
 from itertools import pairwise
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import pandas as pd
 import torch
 from torch import Tensor
 from tqdm import tqdm
@@ -43,6 +42,9 @@ from lqrl.train.episodes import Batch, draw_batch, update_generator
 from lqrl.train.lockstep import Step, run_in_lockstep
 from lqrl.train.members import Member, StopReason, book
 from lqrl.train.update import OptState, update
+
+if TYPE_CHECKING:
+    from lqrl.train.population import Summary
 
 __all__ = ["OnEpisode", "Run"]
 
@@ -67,7 +69,7 @@ class Run:
         self.params = params or _Params(setup.theta, optimizer.init(setup.theta))
         self.start = 0
         self.commit = git_commit()
-        self.summary: pd.DataFrame | None = None
+        self.summary: Summary | None = None
         """A population's summary once its run has settled (`lqrl.train.population`)."""
 
     @classmethod

@@ -6,6 +6,7 @@ interquartile mean and its bootstrap interval over members), written and read ba
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -26,6 +27,7 @@ from lqrl.train.members import StopReason
 
 __all__ = [
     "SUMMARY_COLUMNS",
+    "Summary",
     "member_folder",
     "parse_seeds",
     "population_summary",
@@ -108,8 +110,18 @@ def stopped_members(folder: Path) -> dict[int, int]:
     return dict(zip(rows["seed"].tolist(), rows["episodes"].tolist(), strict=True))
 
 
-def population_summary(run: Run) -> pd.DataFrame:
-    """`SUMMARY_COLUMNS` per member: every member evaluated in one batched rollout."""
+@dataclass(frozen=True)
+class Summary:
+    """A population's summary: `SUMMARY_COLUMNS` per member (population.csv) and the text of
+    population.md (`summary_markdown`)."""
+
+    table: pd.DataFrame
+    markdown: str
+
+
+def population_summary(run: Run) -> Summary:
+    """`SUMMARY_COLUMNS` per member, every member evaluated in one batched rollout, and their
+    population.md."""
     experiment, policy = run.setup.experiment, run.setup.policy
     x0, lead = experiment.evaluation.draw(dtype=policy.dtype, device=run.setup.device)
     k, batch = len(run.members), x0.shape[0]
@@ -136,7 +148,8 @@ def population_summary(run: Run) -> pd.DataFrame:
                 "lqr_return": float(lqr["return"]),
             }
         )
-    return pd.DataFrame(rows, columns=list(SUMMARY_COLUMNS))
+    table = pd.DataFrame(rows, columns=list(SUMMARY_COLUMNS))
+    return Summary(table, summary_markdown(table))
 
 
 def summary_markdown(summary: pd.DataFrame) -> str:
@@ -187,10 +200,9 @@ def read_summary(path: Path) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=list(SUMMARY_COLUMNS))
 
 
-def write_summary(summary: pd.DataFrame, folder: Path) -> None:
+def write_summary(summary: Summary, folder: Path) -> None:
     """population.csv and population.md into `folder`, together."""
-    csv = summary.to_csv(index=False)
-    md = summary_markdown(summary)
+    csv, md = summary.table.to_csv(index=False), summary.markdown
     write_together(
         folder,
         {

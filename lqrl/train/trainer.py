@@ -50,6 +50,7 @@ from lqrl.train.lockstep import can_fork, usable_cpus
 from lqrl.train.loop import OnEpisode, Run
 from lqrl.train.members import StopReason
 from lqrl.train.population import (
+    Summary,
     member_folder,
     parse_seeds,
     population_summary,
@@ -97,6 +98,8 @@ class PopulationResult:
     summary: pd.DataFrame
     stop: StopReason
     note: str | None = None
+    markdown: str = ""
+    """population.md's text: the IQM of each figure with its interval, then the members."""
 
 
 def evaluate_policy(
@@ -201,7 +204,8 @@ def train_population(
 
     stop, note = _in_folder(run, out, "population", resume, overwrite, go)
     results = [_result(run, k) for k in range(len(seeds))]
-    return PopulationResult(results, _summary(run), stop, note)
+    summary = _summary(run)
+    return PopulationResult(results, summary.table, stop, note, summary.markdown)
 
 
 Kind = Literal["train", "population"]
@@ -282,7 +286,7 @@ def _already_done(run: Run, base: Path, kind: Kind) -> str:
     if kind == "train":
         return f"the run is complete ({run.start} episodes); nothing to resume"
     summary = _summary(run)
-    if summarised(base, summary):
+    if summarised(base, summary.table):
         return f"the population is complete ({run.start} episodes); nothing to resume"
     write_summary(summary, base)
     return f"the population is complete ({run.start} episodes); wrote its summary"
@@ -310,7 +314,7 @@ def _settled(
     return stop, note
 
 
-def _summary(run: Run) -> pd.DataFrame:
+def _summary(run: Run) -> Summary:
     """The population's summary, evaluated once when its run has settled."""
     if run.summary is None:
         run.summary = population_summary(run)
