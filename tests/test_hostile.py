@@ -349,7 +349,10 @@ def test_a_member_resumed_alone_does_not_freeze_the_others(tmp_path, capsys):
     )
     assert summary["episodes"] == [3, 3] and summary["stop"] == ["completed", "completed"]
     for seed in (0, 1):
-        assert torch.equal(_theta(population / f"seed-{seed}"), _single(seed, 3))
+        # A member is its single run to 1e-6 relative (the trainer's requirement): at this
+        # batch of 2 the matrix kernel of 2 rows' states rounds the last bit apart from one's.
+        theta, alone = _theta(population / f"seed-{seed}"), _single(seed, 3)
+        assert (theta - alone).abs().max() <= 1e-6 * alone.abs().max()
 
 
 def test_a_killed_worker_is_one_line_and_resume_catches_its_members_up(
