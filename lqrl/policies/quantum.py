@@ -220,7 +220,7 @@ class _FusedRollout(MemorylessController):
             psi = circuit.product_state(self.spec, self.half_scale * t)
             q = (psi * torch.matmul(psi, self.readout)).sum(-1)
         else:
-            q = circuit.harmonic_expval(t, *self.closed_form)
+            q = circuit.harmonic_rows(t, *self.closed_form)
         u = self.policy.squash(self.s * q + self.b)
         return u if self.rows is None else u.view(-1)
 

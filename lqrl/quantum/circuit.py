@@ -372,15 +372,28 @@ def harmonic_expval(
     angles: Tensor, frequencies: Tensor, amplitudes: Tensor, phases: Tensor
 ) -> Tensor:
     """<Z> = sum_j A_j cos(f_j . t + delta_j) [*b] for t [*b, n] (`harmonics` in the variables
-    t with phi = a t: the frequencies scaled by a): four torch calls for a batch [B, n], so a
+    t with phi = a t: the frequencies scaled by a): three torch calls for a batch [B, n], so a
     small batch costs little more than the calls themselves. frequencies [n, K]; amplitudes
-    and phases [K], or [k, K] for rows of parameters against t [k, B, n].
+    and phases [K], or [k, K] for rows of parameters against t [k, B, n] (`harmonic_rows`
+    where a row must give the bits it gives alone)."""
+    if amplitudes.dim() == 1:
+        flat = angles if angles.dim() == 2 else angles.reshape(-1, angles.shape[-1])
+        z = torch.addmm(phases, flat, frequencies).cos_().mv(amplitudes)
+        return z if angles.dim() == 2 else z.reshape(angles.shape[:-1])
+    waves = torch.baddbmm(phases[:, None, :], angles, frequencies.expand(len(phases), -1, -1))
+    return (waves.cos_() @ amplitudes[..., None])[..., 0]
 
-    Rows take the same calls as one row (one matrix product over every row's states, each
-    row's phases as its states' bias, a sum over each state's own harmonics), so that a
-    population's member computes the bits a single run of its seed does where the matrix
-    product's kernel treats a row of states alike at both sizes (the training batch of 32 in
-    float64; `tests/test_population.py`); a batched product per row would not."""
+
+def harmonic_rows(
+    angles: Tensor, frequencies: Tensor, amplitudes: Tensor, phases: Tensor
+) -> Tensor:
+    """`harmonic_expval` with the same calls for rows as for one row (one matrix product over
+    every row's states with each row's phases as bias, a sum over each state's own
+    harmonics), so that a population's member computes the bits a single run of its seed does
+    where the matrix product's kernel treats a row of states alike at both sizes (the training
+    batch of 32 in float64; `tests/test_population.py`): a batched product per row, or a
+    matrix-vector product for one, would not. One call more than `harmonic_expval`, which
+    inference keeps (about 20% at batch 4096, 8 us at batch 1)."""
     flat = angles if angles.dim() == 2 else angles.reshape(-1, angles.shape[-1])
     if amplitudes.dim() == 1:
         z = (torch.addmm(phases, flat, frequencies).cos_() * amplitudes).sum(-1)
