@@ -255,7 +255,7 @@ def test_circuit_evaluations_are_counted(method, platoon, monkeypatch) -> None:
     # Every fused evaluation builds its encoding states [*k, 2^n, B] (one per circuit), the
     # gate path not; the closed form evaluates one circuit per output; the shifted weights
     # are evaluated against the unshifted states, 2 K_w circuits per output, once per Function.
-    for name in ("product_amplitudes", "expval_gates", "harmonic_expval"):
+    for name in ("product_amplitudes", "expval_gates", "harmonic_expval", "harmonic_rows"):
         real = getattr(circuit, name)
 
         def counting(*args, real=real, name=name):

@@ -302,18 +302,17 @@ def test_harmonics_are_the_circuit(spec):
     form = circuit.harmonics(spec, w)
     assert form.amplitudes.shape == (3, (3**spec.n_qubits + 1) // 2)
     assert set(form.frequencies.unique().tolist()) <= {-1.0, 0.0, 1.0}
-    for k in range(3):
-        got = circuit.harmonic_expval(
-            phi[:, 0], form.frequencies.T, form.amplitudes[k], form.phases[k]
+    for evaluate in (circuit.harmonic_expval, circuit.harmonic_rows):
+        for k in range(3):
+            got = evaluate(phi[:, 0], form.frequencies.T, form.amplitudes[k], form.phases[k])
+            ref = circuit.expval_gates(spec, phi, w[k])
+            torch.testing.assert_close(got, ref, rtol=0, atol=1e-13)
+        rows = evaluate(
+            phi[:, 0].expand(3, -1, -1), form.frequencies.T, form.amplitudes, form.phases
         )
-        ref = circuit.expval_gates(spec, phi, w[k])
-        torch.testing.assert_close(got, ref, rtol=0, atol=1e-13)
-    rows = circuit.harmonic_expval(
-        phi[:, 0].expand(3, -1, -1), form.frequencies.T, form.amplitudes, form.phases
-    )
-    torch.testing.assert_close(
-        rows, circuit.expval_gates(spec, phi, w[:, None]), rtol=0, atol=1e-13
-    )
+        torch.testing.assert_close(
+            rows, circuit.expval_gates(spec, phi, w[:, None]), rtol=0, atol=1e-13
+        )
     assert abs(rows[0, 0].item() - _pennylane(spec, phi[0], w[0])[1]) < 1e-6
 
 
