@@ -128,8 +128,8 @@ def stopping_sum(v: Tensor, decel: float, dt: float) -> Tensor:
 class RobustBarrier:
     """The collision barrier for every plant within stated bounds (`lqrl.config.ShieldBounds`):
     an actuator lag up to `tau` [s], an input delay up to `delay` [s], a brake gain of at least
-    `brake_gain`, a drive gain of at most `drive_gain`, the actuator's reach [a_min, a_max]
-    [m/s^2], and measurement errors of at most `errors` (gap [m], v_r, v_e [m/s]).
+    `brake_gain`, a drive gain of at most `drive_gain`, the actuator's reach from a_min
+    to a_max [m/s^2], and measurement errors of at most `errors` (gap [m], v_r, v_e [m/s]).
 
     It asks, for a command c now: if the ego commands -`ego_decel` from the next step on, does
     it stop at least d_min [m] behind a lead braking at up to `lead_decel` from now, for every
@@ -213,7 +213,7 @@ class RobustBarrier:
 
     def situation(self, x: Tensor, queue: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """What the worst case needs of a step besides the command: the highest ego speed
-        [B], the least gap plus the lead's least stopping distance less d_min [B] [m], and
+        [B], the least gap plus the lead's least stopping distance less d_min [B] in m, and
         the largest targets of the queue's windows [N + 1, B] (the target is increasing in
         the command, so T(max(Q_j, c)) = max(T(Q_j), T(c)))."""
         model, dt = self.dynamics, self.dt

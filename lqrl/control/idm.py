@@ -119,7 +119,7 @@ class IDM(nn.Module):
         return x0.repeat(1, self.depth)
 
     def step(self, x: Tensor, memory: Tensor) -> tuple[Tensor, Tensor]:
-        """(u [B] [m/s^2], next memory) at state x [B, 3]: the IDM of the state T' ago,
+        """(u [B] in m/s^2, next memory) at state x [B, 3]: the IDM of the state T' ago,
         (1 - f) x_{k-n} + f x_{k-n-1} for T' = (n + f) dt."""
         if self.depth == 0:
             return self.command(x), memory

@@ -116,7 +116,7 @@ class PISaturation(nn.Module):
         return x0.new_zeros(x0.shape[0], self.samples + 2)
 
     def step(self, x: Tensor, memory: Tensor) -> tuple[Tensor, Tensor]:
-        """(u [B] [m/s^2], next memory) at state x [B, 3] (class docstring)."""
+        """(u [B] in m/s^2, next memory) at state x [B, 3] (class docstring)."""
         n = self.samples
         v_e, d, dv = x[..., 2], self.dynamics.gap(x), x[..., 1]
         speeds = torch.cat((v_e[:, None], memory[:, : n - 1]), dim=1)

@@ -63,7 +63,7 @@ def draw_episode(
 
 
 def action_to_u(plant: Plant, action: np.ndarray) -> np.ndarray:
-    """Actions in [-1, 1] (clipped there) rescaled linearly to u in [u_min, u_max] [m/s^2]."""
+    """Actions in [-1, 1] (clipped there) rescaled linearly to u in [u_min, u_max] in m/s^2."""
     a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
     return plant.u_min + 0.5 * (a + 1.0) * (plant.u_max - plant.u_min)
 

@@ -1,7 +1,7 @@
 """Lead-vehicle scenarios: a registry of synthetic profiles, recorded NGSIM traffic, user CSVs.
 
 A scenario becomes a `LeadProfile` on the step grid t_k = k dt: the lead's acceleration a_l
-[T, B] [m/s^2] and, for recorded traffic, the speeds v_l [T + 1, B] [m/s] to replay. Synthetic
+[T, B] in m/s^2 and, for recorded traffic, the speeds v_l [T + 1, B] in m/s to replay. Synthetic
 profiles give only a_l; the plant integrates v_l from the episode's initial state.
 
 A `Scenario` is the resolved `ScenarioConfig` (its recordings read and checked once); `Episodes`

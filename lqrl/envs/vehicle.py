@@ -74,7 +74,7 @@ def delay_steps(delay: float, dt: float) -> int:
 
 def delay_weights(delay: Tensor, dt: float, length: int) -> Tensor:
     """The weights [B, length + 1] of (u_k, u_{k-1}, ..., u_{k-length}) in the command applied
-    over step k for delays [B] [s]: 1 at n for delay = n dt, (1 - f, f) at (n, n + 1) for
+    over step k for delays [B] in s: 1 at n for delay = n dt, (1 - f, f) at (n, n + 1) for
     delay = (n + f) dt (module docstring)."""
     steps = delay / dt
     whole = torch.floor(steps + 1e-9)
@@ -89,7 +89,7 @@ def delay_weights(delay: Tensor, dt: float, length: int) -> Tensor:
 @dataclass(frozen=True)
 class Actuator:
     """The actuator between the command and the achieved acceleration (module docstring):
-    input delay [s], lag tau [s], drive and brake gains, and the reach [a_min, a_max] [m/s^2]."""
+    input delay [s], lag tau [s], drive and brake gains, and the reach [a_min, a_max] in m/s^2."""
 
     tau: float = 0.0
     delay: float = 0.0

@@ -49,7 +49,7 @@ class Head:
 
 @dataclass(frozen=True)
 class QuantumForm:
-    """The quantum policy (module docstring): input_scale [3], frequencies W [3][K] (rad, the
+    """The quantum policy (module docstring): input_scale [3], frequencies W [3, K] (rad, the
     encoding amplitude folded in), amplitudes A [K], phases delta [K] (rad), s, b."""
 
     input_scale: tuple[float, ...]
@@ -69,7 +69,7 @@ class QuantumForm:
 
 @dataclass(frozen=True)
 class MLPForm:
-    """The MLP policy (module docstring): input_scale [3], and per layer its weight [out][in]
+    """The MLP policy (module docstring): input_scale [3], and per layer its weight [out, in]
     and bias [out], tanh between layers."""
 
     input_scale: tuple[float, ...]

@@ -73,10 +73,10 @@ class VQC(nn.Module):
     The encoding angle of input x_i is phi_i = encoding_scale * tanh(x_i / input_scale_i) (rad),
     loaded by an R_y (or R_x) rotation on qubit i. Weights have shape [n_layers, n_qubits, 3]:
     the (x, y, z) rotation angles of each qubit in each layer, in rad. The output is
-    <Z_readout> in [-1, 1] (eq. 14) for each input row.
+    <Z_readout> in [-1, 1] (eq. 14) for each input row. `n_qubits`, `n_layers`, `entangler`,
+    `readout`, `encoding` and `reupload` are `CircuitSpec`'s fields.
 
     Args:
-        n_qubits, n_layers, entangler, readout, encoding, reupload: see `CircuitSpec`.
         input_scale: scale of each input (a float for all, or one per qubit), in the inputs' units.
         encoding_scale: the tanh's amplitude a, in rad (pi by default: phi spans (-pi, pi)).
         diff_method: a `DiffMethod`: "autograd" (backpropagation through the simulation),

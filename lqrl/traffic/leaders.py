@@ -37,7 +37,7 @@ class SpeedStep:
         return f"step:{self.dv:g}:{abs(self.rate):g}"
 
     def a_l(self, steps: int, dt: float) -> Tensor:
-        """a_l [T] [m/s^2] on the step grid (float64)."""
+        """a_l [T] in m/s^2 on the step grid (float64)."""
         a = torch.zeros(steps, dtype=torch.float64)
         start = math.ceil(self.onset / dt - 1e-9)
         per_step = abs(self.rate) * dt

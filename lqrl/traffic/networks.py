@@ -128,7 +128,7 @@ def ring_scenario(
     speed_limit: float = 30.0,
 ) -> Scenario:
     """The ring (module docstring) in `folder`: vehicle i (id v00, v01, ...) departing at
-    front position positions[i] [m] along the ring at `speed` [m/s], on a route of the four
+    front position positions[i] in m along the ring at `speed` [m/s], on a route of the four
     edges repeated for `duration` [s] at the speed limit [m/s] and more."""
     quarter = ring.length / RING_EDGES
     radius = ring.length / (2 * math.pi)

@@ -67,8 +67,8 @@ class Group:
 
 @dataclass(frozen=True)
 class Leader:
-    """The leaders of Q platoons on the step grid: speeds v [T + 1, Q] [m/s] and effective
-    accelerations a [T, Q] [m/s^2] (v_{k+1} = v_k + dt a_k), labelled by `names` [Q]."""
+    """The leaders of Q platoons on the step grid: speeds v [T + 1, Q] in m/s and effective
+    accelerations a [T, Q] in m/s^2 (v_{k+1} = v_k + dt a_k), labelled by `names` [Q]."""
 
     dt: float
     v: Tensor
@@ -85,7 +85,7 @@ class Leader:
 
     @classmethod
     def of(cls, plant: Plant, v0: Tensor, lead: LeadProfile) -> Leader:
-        """The leaders driving `lead`'s profiles from speeds v0 [Q] [m/s]: replayed speeds as
+        """The leaders driving `lead`'s profiles from speeds v0 [Q] in m/s: replayed speeds as
         recorded, or a_l integrated by the plant's lead step (stopped at 0, not reversing)."""
         if lead.v_l is not None:
             v = lead.v_l.to(v0)
@@ -154,7 +154,7 @@ def _memoryless(controller: Any, like: Tensor) -> bool:
 
 
 def equilibrium_z(controller: Any, v_e: Tensor, dtype: torch.dtype) -> Tensor:
-    """The spacing error z* [m] a controller holds following at speeds v_e [M] [m/s] (v_r = 0):
+    """The spacing error z* [m] a controller holds following at speeds v_e [M] in m/s (v_r = 0):
     its own (`equilibrium_z(v)`, the IDM's steady gap), the one where a memoryless controller
     commands 0 (by bisection over [-SPAN, SPAN], all speeds at once; 0 where u does not change
     sign there), and 0 for one with memory (the linear laws lqrl has, at zero memory)."""
@@ -223,13 +223,13 @@ class PlatoonTrajectory:
         return values.reshape(*values.shape[:-1], self.followers, self.platoons)
 
     def speeds(self) -> Tensor:
-        """Every vehicle's speed [T + 1, N + 1, Q] [m/s], the leader first, the final state
+        """Every vehicle's speed [T + 1, N + 1, Q] in m/s, the leader first, the final state
         last."""
         followers = torch.cat((self.v_e, self.v_e_final[None]))
         return torch.cat((self.leader.v[:, None], self.grid(followers)), dim=1)
 
     def positions(self, length: float = VEHICLE_LENGTH) -> Tensor:
-        """Every vehicle's front position [T + 1, N + 1, Q] [m]: the leader's Euler path from 0,
+        """Every vehicle's front position [T + 1, N + 1, Q] in m: the leader's Euler path from 0,
         each follower `length` plus its gap behind its predecessor's front."""
         v0 = self.leader.v
         lead = torch.cat((v0.new_zeros(1, v0.shape[1]), self.dt * torch.cumsum(v0[:-1], 0)))

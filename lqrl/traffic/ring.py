@@ -61,7 +61,7 @@ HUMAN_LIMITS = (-9.0, 4.0)
 
 
 class Clipped(nn.Module):
-    """A controller whose command is clipped to [u_min, u_max] [m/s^2] (its comfort limits)
+    """A controller whose command is clipped to [u_min, u_max] in m/s^2 (its comfort limits)
     before the ring's plant, whose own limits are the humans'."""
 
     def __init__(self, controller: Any, u_min: float, u_max: float) -> None:
@@ -84,7 +84,7 @@ class Ring:
     """A single-lane ring of circumference `length` [m] with `vehicles` cars of
     `vehicle_length` [m] (defaults: Sugiyama et al. 2008, Flow's 5 m cars), started evenly
     spaced at the humans' steady speed for that spacing, each front moved by a uniform draw
-    from [-perturbation, perturbation] [m] (the small perturbation a wave grows from)."""
+    from [-perturbation, perturbation] in m (the small perturbation a wave grows from)."""
 
     length: float = 230.0
     vehicles: int = 22
@@ -126,7 +126,7 @@ class Ring:
     def start(
         self, rings: int, generator: torch.Generator, params: IDMParameters = RING_IDM
     ) -> tuple[Tensor, Tensor]:
-        """(front positions [N Q] in [0, C), speeds [N Q] [m/s]) of `rings` rings (module
+        """(front positions [N Q] in [0, C), speeds [N Q] in m/s) of `rings` rings (module
         docstring's rows), float64: vehicle i at (N - 1 - i) C / N plus its perturbation."""
         n = self.vehicles
         even = (n - 1 - torch.arange(n, dtype=torch.float64)) * self.spacing
@@ -181,7 +181,7 @@ def simulate_ring(
     differentiable: bool = False,
 ) -> RingTrajectory:
     """`steps` steps of Q = len(positions) / N rings (module docstring) from front positions
-    [N Q] in [0, C) (vehicle i ahead of i + 1 on each ring) and speeds [N Q] [m/s]; each
+    [N Q] in [0, C) (vehicle i ahead of i + 1 on each ring) and speeds [N Q] in m/s; each
     group's controller drives its rows. Without `differentiable` the rollout runs under
     no_grad; with it, the trajectory carries the graph to the controllers' parameters."""
     n = ring.vehicles

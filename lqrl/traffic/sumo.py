@@ -285,7 +285,7 @@ class _Controls:
         self.running |= fresh
 
     def command(self, k: int, d: Tensor, v_l: Tensor, v_e: Tensor) -> Tensor:
-        """The next speeds [n] [m/s] of every row at plant gaps d, lead speeds v_l and own
+        """The next speeds [n] in m/s of every row at plant gaps d, lead speeds v_l and own
         speeds v_e (idle rows: anything; they do not move)."""
         plant = self.driven.plant
         state = replace(self.state, d=d, v_l=v_l, v_e=v_e)

@@ -74,7 +74,7 @@ class StringPenalty:
     """w sum over the `rungs` of max(0, peak |Gamma| - 1) per parameter row (module docstring),
     each rung a follower's controller-free loop (`lqrl.verify.string.Follower`) at one delay of
     the ladder from the plant's to the design's, linearised at speed `v_e` [m/s], over the
-    angular frequencies `omega` [K] [rad/s] at step `dt` [s]."""
+    angular frequencies `omega` [K] in rad/s at step `dt` [s]."""
 
     weight: float
     v_e: float
@@ -110,7 +110,7 @@ class StringPenalty:
         return BISECTION + 2 + 1 + 6, 1, 6
 
     def linearise(self, controller: Controller, rows: int = 1) -> tuple[Tensor, Tensor]:
-        """(z* [rows] [m], D [rows, 3]) of a controller of `rows` parameter rows
+        """(z* [rows] in m, D [rows, 3]) of a controller of `rows` parameter rows
         (`RowBatched`), in float64, differentiable in theta (module docstring)."""
         dtype = _dtype(controller)
         if isinstance(controller, Bindable):

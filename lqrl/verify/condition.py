@@ -223,7 +223,7 @@ class Condition:
         n: int,
         generator: torch.Generator | None = None,
     ) -> Tensor:
-        """n states [n, 3] uniform over {low <= V < high} x [v_e lo, v_e hi] [m/s]: with
+        """n states [n, 3] uniform over {low <= V < high} x [v_e lo, v_e hi] in m/s: with
         P = L L^T, V = |L^T e|^2, so e = L^-T r (cos t, sin t) with r^2 uniform in [low, high]
         and t uniform is uniform in area."""
         draw = torch.rand(n, 3, generator=generator, dtype=F64)

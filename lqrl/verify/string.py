@@ -135,7 +135,7 @@ def gamma(
     actuator: Actuator,
     omega: np.ndarray,
 ) -> np.ndarray:
-    """Gamma(exp(j omega dt)) [K] (complex) at angular frequencies omega [K] [rad/s]."""
+    """Gamma(exp(j omega dt)) [K] (complex) at angular frequencies omega [K] in rad/s."""
     a, b, c = string_matrices(loop, dynamics, dt, actuator)
     q = np.exp(1j * np.asarray(omega, dtype=np.float64) * dt)
     systems = q[:, None, None] * np.eye(a.shape[0]) - a
