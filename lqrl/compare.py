@@ -1,8 +1,11 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+import multiprocessing
+import signal
+from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import partial
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -25,6 +28,7 @@ from lqrl.limits import check_rollout
 from lqrl.policies import LearnedPolicy, MLPPolicy
 from lqrl.results import frame, markdown, measure, plot_comparison
 from lqrl.results.statistics import interval_text, iqm_interval
+from lqrl.train.lockstep import can_fork, usable_cpus
 from lqrl.verify.margins import linearise, margins
 from lqrl.verify.string import ROUND_OFF, peak
 
@@ -317,6 +321,7 @@ def compare(
     episodes: int | None = None,
     duration: float | None = None,
     progress: bool | None = None,
+    workers: int | None = None,
 ) -> list[dict[str, Any]]:
     """One row per (scenario, contender, shield setting), plus the human follower's on NGSIM
     scenarios; keys as `COLUMNS`.
@@ -327,7 +332,10 @@ def compare(
     recorded ones run each profile once);
     `duration` [s] replaces the synthetic scenarios' length. Every scenario is checked before
     any rollout runs.
-    `progress` shows a tqdm bar on stderr (None: when stderr is a terminal).
+    `progress` shows a tqdm bar on stderr (None: when stderr is a terminal) over every task:
+    each certificate, each contender's margins and each rollout.
+    `workers` forked processes share the tasks (None: one per usable CPU; 1: all here); each
+    task computes what it would here, so the rows do not depend on it.
     """
     if shield not in ("off", "on", "both"):
         raise InputError(f"shield must be 'off', 'on' or 'both', got {shield!r}")
@@ -335,9 +343,7 @@ def compare(
     for contender in contenders:
         _check_same_plant(contender, cfg)
     configs = {name: scenario_config(cfg, name, duration) for name in scenarios}
-    verified = _verified(contenders, Experiment(cfg), settings)
-    found = _margins(contenders, Experiment(cfg))
-    rows: list[dict[str, Any]] = []
+    experiment = Experiment(cfg)
     # Every scenario drawn and its rollout sized before the bar starts, so a refusal is one line.
     drawn = {}
     for name, scenario_cfg in configs.items():
@@ -345,78 +351,155 @@ def compare(
         x0, lead = base.evaluation.draw(_batch(base, episodes), dtype=torch.float64)
         check_rollout(x0.shape[0], lead.steps, False)
         drawn[name] = base, x0, lead
+    tasks: dict[Hashable, tuple[float, Callable[[], Any]]] = {}
+    for contender in contenders:
+        for on in settings:
+            tasks["rho", contender.label, on] = (
+                _CERTIFICATE_COST,
+                partial(_certificate, contender, experiment, on),
+            )
+        tasks["margins", contender.label] = (
+            _CERTIFICATE_COST,
+            partial(_contender_margins, contender, experiment),
+        )
+    for name, (base, x0, lead) in drawn.items():
+        for contender in contenders:
+            for on in settings:
+                cost = lead.steps * (_SHIELD_COST if on else 1.0)
+                run = partial(_row, name, configs[name], base, x0, lead, contender, on)
+                tasks["row", name, contender.label, on] = (cost, run)
     bar = tqdm(
-        total=len(scenarios) * len(contenders) * len(settings),
+        total=len(tasks),
         desc="compare",
-        unit="run",
+        unit="task",
         disable=None if progress is None else not progress,
     )
     with bar:
-        for name, (base, x0, lead) in drawn.items():
-            scenario_cfg = configs[name]
-            for contender in contenders:
-                own = base
-                if contender.lyapunov is not None:
-                    section = {"lyapunov": contender.lyapunov.model_dump()}
-                    own = Experiment(update_config(scenario_cfg, section))
-                controller = base.executed(contender.controller)
-                for on in settings:
-                    with torch.no_grad():
-                        traj = rollout(
-                            controller,
-                            own.plant_with(on),
-                            x0.to(contender.dtype),
-                            lead,
-                        )
-                    label = contender.label
-                    if controller is not contender.controller and base.execution_text:
-                        label += f" [{base.execution_text}]"
-                    if on:
-                        label += f" + shield ({own.config.lyapunov.candidate} V)"
-                    # Judged under the scenario's own candidates, the same for every row.
-                    measured = measure(traj, METRICS, base.judges)
-                    rows.append(
-                        {
-                            "scenario": name,
-                            "controller": label,
-                            **measured,
-                            "verified_rho": verified[contender.label, on],
-                            **found[contender.label],
-                        }
-                    )
-                    bar.update()
-            human = human_follower_row(scenario_cfg.scenario.name)
-            if human is not None:
-                rows.append({**human, "scenario": name})
+        done = _run_tasks(tasks, workers, bar)
+    rows: list[dict[str, Any]] = []
+    for name, scenario_cfg in configs.items():
+        for contender in contenders:
+            for on in settings:
+                rows.append(
+                    {
+                        **done["row", name, contender.label, on],
+                        "verified_rho": done["rho", contender.label, on],
+                        **done["margins", contender.label],
+                    }
+                )
+        human = human_follower_row(scenario_cfg.scenario.name)
+        if human is not None:
+            rows.append({**human, "scenario": name})
     return rows
+
+
+_CERTIFICATE_COST = 1e9
+"""A certificate's or a contender's margins' cost in `_run_tasks`'s order: more than any
+rollout's, so they start first."""
+
+_SHIELD_COST = 1.6
+"""A shielded rollout's cost per step against an unshielded one's (measured: a step's cost
+hardly depends on the episodes in it at compare's batches)."""
+
+
+def _row(
+    name: str,
+    scenario_cfg: Config,
+    base: Experiment,
+    x0: torch.Tensor,
+    lead: Any,
+    contender: Contender,
+    on: bool,
+) -> dict[str, Any]:
+    """The rollout of one contender on one scenario, without or with the shield, measured:
+    the row's scenario, label and metrics."""
+    own = base
+    if contender.lyapunov is not None:
+        section = {"lyapunov": contender.lyapunov.model_dump()}
+        own = Experiment(update_config(scenario_cfg, section))
+    controller = base.executed(contender.controller)
+    with torch.no_grad():
+        traj = rollout(controller, own.plant_with(on), x0.to(contender.dtype), lead)
+    label = contender.label
+    if controller is not contender.controller and base.execution_text:
+        label += f" [{base.execution_text}]"
+    if on:
+        label += f" + shield ({own.config.lyapunov.candidate} V)"
+    # Judged under the scenario's own candidates, the same for every row.
+    return {"scenario": name, "controller": label, **measure(traj, METRICS, base.judges)}
+
+
+_TASKS: list[Callable[[], Any]] = []
+"""The tasks of the `_run_tasks` call under way, which its forked workers inherit."""
+
+
+def _run_tasks(
+    tasks: Mapping[Hashable, tuple[float, Callable[[], Any]]], workers: int | None, bar: tqdm
+) -> dict[Hashable, Any]:
+    """Each task's result by its key, the bar advanced as each ends. The tasks run costliest
+    first (their (cost, task) pairs) on `workers` forked processes (None: the usable CPUs),
+    each taking the next as it ends one; here, in order, where one worker is all there is."""
+    keys = sorted(tasks, key=lambda key: -tasks[key][0])
+    count = min(len(keys), usable_cpus() if workers is None else workers)
+    out: dict[Hashable, Any] = {}
+    if count <= 1 or not can_fork():
+        for key in keys:
+            out[key] = tasks[key][1]()
+            bar.update()
+        return out
+    _TASKS[:] = [tasks[key][1] for key in keys]
+    try:
+        context = multiprocessing.get_context("fork")
+        with context.Pool(count, initializer=_worker_start, maxtasksperchild=None) as pool:
+            for index, result in pool.imap_unordered(_run_task, range(len(keys))):
+                out[keys[index]] = result
+                bar.update()
+    finally:
+        _TASKS.clear()
+    return out
+
+
+def _worker_start() -> None:
+    """A worker leaves Ctrl-C and SIGTERM to the caller, which ends the pool, and computes on
+    one intra-op thread."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    torch.set_num_threads(1)
+
+
+def _run_task(index: int) -> tuple[int, Any]:
+    return index, _TASKS[index]()
+
+
+def _certificate(contender: Contender, experiment: Experiment, on: bool) -> float | None:
+    """A memoryless contender's verified rho (`Experiment.certify`: the continuous condition at
+    a_l = 0 on the default box, with the shield where `on`), 0.0 where nothing outside the
+    core is verified; None for a controller with memory (PID), for a circuit run under noise
+    or shots (the certificate is of the exact circuit's expectation), and behind the robust
+    shield (not a closed loop of (z, v_r, v_e) alone). On a plant with an actuator model the
+    certificate is the augmented one, which the augmented model's LQR (memory: the actuator's
+    state) has too."""
+    controller = experiment.executed(contender.controller)
+    vqc = getattr(controller, "vqc", None)
+    device_like = vqc is not None and (vqc.noise is not None or vqc.sampled)
+    uncovered = on and (experiment.shield.robust or not experiment.actuator.ideal)
+    vehicle = isinstance(controller, VehicleLQRController)
+    memoryless = isinstance(controller, MemorylessController)
+    if device_like or uncovered or not (memoryless or vehicle):
+        return None
+    rho = experiment.certify(controller, shield=on, kinds=("continuous",))["continuous"]
+    return rho.rho if rho.rho > rho.core else 0.0
 
 
 def _verified(
     contenders: Sequence[Contender], experiment: Experiment, settings: Sequence[bool]
 ) -> dict[tuple[str, bool], float | None]:
-    """Each memoryless contender's verified rho (`Experiment.certify`: the continuous
-    condition at a_l = 0 on the default box, with the shield where the row has it), 0.0 where
-    nothing outside the core is verified; None for a controller with memory (PID), for a
-    circuit run under noise or shots (the certificate is of the exact circuit's expectation),
-    and behind the robust shield (not a closed loop of (z, v_r, v_e) alone). On a plant with
-    an actuator model the certificate is the augmented one, which the augmented model's LQR
-    (memory: the actuator's state) has too."""
-    out: dict[tuple[str, bool], float | None] = {}
-    for contender in contenders:
-        controller = experiment.executed(contender.controller)
-        vqc = getattr(controller, "vqc", None)
-        device_like = vqc is not None and (vqc.noise is not None or vqc.sampled)
-        for on in settings:
-            uncovered = on and (experiment.shield.robust or not experiment.actuator.ideal)
-            vehicle = isinstance(controller, VehicleLQRController)
-            memoryless = isinstance(controller, MemorylessController)
-            if device_like or uncovered or not (memoryless or vehicle):
-                out[contender.label, on] = None
-                continue
-            cert = experiment.certify(controller, shield=on, kinds=("continuous",))
-            rho = cert["continuous"]
-            out[contender.label, on] = rho.rho if rho.rho > rho.core else 0.0
-    return out
+    """`_certificate` of each contender and shield setting, by (label, setting)."""
+    return {
+        (contender.label, on): _certificate(contender, experiment, on)
+        for contender in contenders
+        for on in settings
+    }
 
 
 def designed_on(actuator: Actuator, mismatch: MismatchRanges | None = None) -> str:
@@ -433,38 +516,35 @@ def designed_on(actuator: Actuator, mismatch: MismatchRanges | None = None) -> s
     return text
 
 
-def _margins(contenders: Sequence[Contender], experiment: Experiment) -> dict[str, dict[str, Any]]:
-    """Each contender's "designed_on", its delay and lag margins on the experiment's plant
+def _contender_margins(contender: Contender, experiment: Experiment) -> dict[str, Any]:
+    """The contender's "designed_on", its delay and lag margins on the experiment's plant
     (`lqrl.verify.margins`, beyond the plant's own; inf where the loop keeps its stability
     over the whole scan, to `DELAY_LIMIT`) and whether a string of it is string-stable there
     ("yes" or "no": sup |Gamma| <= 1, `lqrl.verify.string`); None where the controller cannot
     be linearised, an SB3 network evaluated without autograd."""
     plant = experiment.plant_with(False)
-    out: dict[str, dict[str, Any]] = {}
-    for contender in contenders:
-        if contender.trained is not None:
-            trained = Experiment(contender.trained)
-            model = "trained: " + designed_on(trained.actuator, contender.trained.train.mismatch)
-        elif isinstance(contender.controller, VehicleLQRController):
-            model = designed_on(contender.controller.lqr.actuator)
-        else:
-            model = "ideal"
-        try:
-            found = margins(contender.controller, plant.dynamics, plant.dt, plant.actuator)
-            delay = math.inf if found.delay_margin is None else found.delay_margin
-            lag = math.inf if found.lag_margin is None else found.lag_margin
-            loop = linearise(contender.controller, found.v_e)
-            top, _ = peak(loop, plant.dynamics, plant.dt, plant.actuator)
-            string = "yes" if top <= 1.0 + ROUND_OFF else "no"
-        except RuntimeError:
-            delay = lag = string = None
-        out[contender.label] = {
-            "designed_on": model,
-            "delay_margin": delay,
-            "lag_margin": lag,
-            "string_stable": string,
-        }
-    return out
+    if contender.trained is not None:
+        trained = Experiment(contender.trained)
+        model = "trained: " + designed_on(trained.actuator, contender.trained.train.mismatch)
+    elif isinstance(contender.controller, VehicleLQRController):
+        model = designed_on(contender.controller.lqr.actuator)
+    else:
+        model = "ideal"
+    try:
+        found = margins(contender.controller, plant.dynamics, plant.dt, plant.actuator)
+        delay = math.inf if found.delay_margin is None else found.delay_margin
+        lag = math.inf if found.lag_margin is None else found.lag_margin
+        loop = linearise(contender.controller, found.v_e)
+        top, _ = peak(loop, plant.dynamics, plant.dt, plant.actuator)
+        string = "yes" if top <= 1.0 + ROUND_OFF else "no"
+    except RuntimeError:
+        delay = lag = string = None
+    return {
+        "designed_on": model,
+        "delay_margin": delay,
+        "lag_margin": lag,
+        "string_stable": string,
+    }
 
 
 OUTPUTS = {kind: f"comparison.{kind}" for kind in ("md", "csv", "png")}
