@@ -4,6 +4,7 @@ log is imported here, so reading logs never loads pygame.
 """
 
 from lqrl.sim.log import (
+    END_COLUMNS,
     FLAG_COLUMNS,
     LOG_COLUMNS,
     LOG_UNITS,
@@ -17,6 +18,7 @@ from lqrl.sim.log import (
 )
 
 __all__ = [
+    "END_COLUMNS",
     "FLAG_COLUMNS",
     "LOG_COLUMNS",
     "LOG_UNITS",

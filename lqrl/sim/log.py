@@ -10,13 +10,17 @@ Columns (SI units), as the paper's appendix C lists them plus the gap, lead spee
   per s; for the paper's V, m^2 and m^2/s);
 - `d` [m]: the gap, lead's rear to ego's front; `v_l` [m/s]: the lead's speed;
 - `collided`: 1 when the step ended in a collision (d <= 0 after it), else 0;
+- `d_end` [m]: the gap at the step's end, the next row's `d`; on the last row, the gap the
+  episode ended with, negative (or zero) where a collision ended it;
 - `shield_active`, `shield_emergency` (only when the shield is on): 1 when the shield changed
   the control, and when it braked beyond the comfort limit u_min (emergency braking);
 - `a_e` [m/s^2] (only for a vehicle with an actuator or sensor model, `lqrl.envs.vehicle`):
   the ego's mean acceleration over the step; without it, it is u.
 
-The log holds the steps that counted: a collision ends it (its last row has collided = 1) and a
-recorded profile's padding past its end is dropped. On disk it is a CSV with these headers,
+The log holds the steps that counted: a collision ends it (its last row has collided = 1 and
+the gap it ended with, d_end <= 0) and a recorded profile's padding past its end is dropped.
+So the log and the metrics of a run tell one story: its smallest gap is the least of `d` and
+`d_end`, and it lasts the last row's t plus dt. On disk it is a CSV with these headers,
 floats written to round-trip exactly and the flags as 0/1. `log_trajectory` reads a log back into
 a one-episode `Trajectory`, so a log is measured by the same metrics as a rollout
 (`lqrl.results.metrics`).
@@ -37,6 +41,7 @@ from lqrl.inputs import read_csv
 from lqrl.limits import FILE_BYTES
 
 __all__ = [
+    "END_COLUMNS",
     "FLAG_COLUMNS",
     "LOG_COLUMNS",
     "LOG_UNITS",
@@ -52,6 +57,10 @@ __all__ = [
 
 LOG_COLUMNS = ("t", "z", "v_r", "v_e", "u", "a_l", "V", "V_dot", "d", "v_l", "collided")
 """The columns every log has, in order; `SHIELD_COLUMNS` follow when the shield is on."""
+
+END_COLUMNS = ("d_end",)
+"""The state at each step's end, written after `LOG_COLUMNS` (a log without it is read too: the
+gap after its last step is then the Euler step from its last row)."""
 
 SHIELD_COLUMNS = ("shield_active", "shield_emergency")
 """The shield's columns."""
@@ -74,6 +83,7 @@ LOG_UNITS = {
     "d": "m",
     "v_l": "m/s",
     "collided": "0/1",
+    "d_end": "m",
     "shield_active": "0/1",
     "shield_emergency": "0/1",
     "a_e": "m/s^2",
@@ -101,7 +111,11 @@ def trajectory_log(
     for name in columns:
         values = getattr(traj, name)[:, episode].detach().cpu().numpy()[keep]
         data[name] = values.astype(bool if name in FLAG_COLUMNS else np.float64)
-    return pd.DataFrame(data)
+    # A step that does not count keeps the state, so the row after a counted step holds its end.
+    ends = torch.cat((traj.d[1:, episode], traj.d_final[episode, None]))
+    data["d_end"] = ends.detach().cpu().numpy()[keep].astype(np.float64)
+    order = (*LOG_COLUMNS, *END_COLUMNS, *columns[len(LOG_COLUMNS) :])
+    return pd.DataFrame(data)[list(order)]
 
 
 def write_log(log: pd.DataFrame, path: str | Path) -> Path:
@@ -159,7 +173,7 @@ def check_log(frame: pd.DataFrame, source: str = "log") -> pd.DataFrame:
     if len(frame) < 2:
         raise InputError(f"{source}: a log needs at least 2 rows (one per step), got {len(frame)}")
     out = frame.copy()
-    for name in (*LOG_COLUMNS, *SHIELD_COLUMNS, *VEHICLE_COLUMNS):
+    for name in (*LOG_COLUMNS, *END_COLUMNS, *SHIELD_COLUMNS, *VEHICLE_COLUMNS):
         if name in frame.columns:
             out[name] = _column(frame[name], name, source)
     steps = np.diff(out["t"].to_numpy())
@@ -193,8 +207,9 @@ def read_log(path: str | Path) -> pd.DataFrame:
 def log_trajectory(log: pd.DataFrame) -> Trajectory:
     """A validated log as a one-episode `Trajectory` [N, 1], every step counted.
 
-    The gap after the last step is the plant's Euler step from the last row, exact for a
-    float64 rollout; what a log does not record is NaN (reward, penalty, the state after the
+    The gap after the last step is the last row's `d_end` (in an older log without it, the
+    plant's Euler step from the last row, exact for a float64 rollout of the ideal plant
+    without cut-ins); what a log does not record is NaN (reward, penalty, the state after the
     last step) or False (shield feasibility).
     """
     log = check_log(log)
@@ -210,6 +225,10 @@ def log_trajectory(log: pd.DataFrame) -> Trajectory:
     values = {name: column(name) for name in ("t", "z", "v_r", "v_e", "d", "v_l", "u", "a_l")}
     values["a_e"] = column("a_e") if "a_e" in log.columns else values["u"]
     nan = torch.full_like(values["z"], float("nan"))
+    if "d_end" in log.columns:
+        d_final = torch.tensor(log["d_end"].to_numpy(np.float64)[-1:])
+    else:
+        d_final = ErrorDynamics.next_gap(values["d"][-1], values["v_l"][-1] - values["v_e"][-1], dt)
     return Trajectory(
         **values,
         V=column("V"),
@@ -222,7 +241,7 @@ def log_trajectory(log: pd.DataFrame) -> Trajectory:
         shield_feasible=torch.zeros_like(values["z"], dtype=torch.bool),
         shield_emergency=flag("shield_emergency"),
         x_final=torch.full((1, 3), float("nan"), dtype=torch.float64),
-        d_final=ErrorDynamics.next_gap(values["d"][-1], values["v_l"][-1] - values["v_e"][-1], dt),
+        d_final=d_final,
         dt=dt,
         names=("log",),
     )

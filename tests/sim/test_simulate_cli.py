@@ -36,7 +36,7 @@ def test_simulate_writes_the_log_plots_metrics_and_video(tmp_path, capsys):
 
     log = pd.read_csv(out / "simulation_log.csv")
     # The default car has an actuator model: its achieved acceleration is logged.
-    assert tuple(log.columns) == (*LOG_COLUMNS, "a_e")
+    assert tuple(log.columns) == (*LOG_COLUMNS, "d_end", "a_e")
     cfg, traj = run("cth", ["plant.duration=2", "lyapunov.candidate=certified"])
     for name in (*LOG_COLUMNS, "a_e"):
         np.testing.assert_array_equal(log[name].to_numpy(), getattr(traj, name)[:, 0].numpy())
@@ -67,7 +67,7 @@ def test_shielded_crash_run_without_video_replaces_an_earlier_run(tmp_path, caps
     assert main([*argv, *overrides, "--overwrite"]) == 0
     assert not (out / "simulation_run.mp4").exists()  # the first run's video is not kept
     log = pd.read_csv(out / "simulation_log.csv")
-    assert tuple(log.columns) == (*LOG_COLUMNS, "shield_active", "shield_emergency", "a_e")
+    assert tuple(log.columns) == (*LOG_COLUMNS, "d_end", "shield_active", "shield_emergency", "a_e")
     assert log["shield_active"].any() and not log["collided"].any()
     assert json.loads((out / "metrics.json").read_text())["duration"] == pytest.approx(5.0)
 
