@@ -636,6 +636,7 @@ def _cmd_policy_map(args: argparse.Namespace) -> int:
     from lqrl.experiment import Experiment
     from lqrl.files import open_run, write_json
     from lqrl.results import map_grid, plot_policy_map, policy_map
+    from lqrl.sim.stages import stages
 
     check_outside(args.out, [args.config, args.agent])
     if args.agent is not None:
@@ -656,16 +657,23 @@ def _cmd_policy_map(args: argparse.Namespace) -> int:
     if controller is None:
         controller = experiment.controller(args.controller)
     plant = experiment.plant
-    with open_run(args.out, "policy-map", overwrite=args.overwrite) as run, run.staged() as stage:
+    grid = map_grid(args.z, args.v_r)
+    with (
+        open_run(args.out, "policy-map", overwrite=args.overwrite) as run,
+        run.staged() as stage,
+        stages("policy-map", ["map", "plot"], progress=True) as stage_of,
+    ):
+        stage_of("map")
         frame = policy_map(
             controller,
             experiment.controller("lqr"),
             experiment.judges.certified,
             (plant.u_min, plant.u_max),
             args.v_e,
-            map_grid(args.z, args.v_r),
+            grid,
             dtype,
         )
+        stage_of("plot")
         plot_policy_map(frame, stage.path / "policy_map.png", (label, "LQR"))
         with atomic_path(stage.path / "policy_map.csv") as tmp:
             frame.to_csv(tmp, index=False)

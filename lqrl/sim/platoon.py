@@ -48,6 +48,7 @@ from lqrl.results.platoon import (
     plot_time_space,
     summary_table,
 )
+from lqrl.sim.stages import stages
 from lqrl.traffic import Group, Leader, Platoons, PlatoonTrajectory, simulate
 from lqrl.traffic.leaders import parse_leader, profile
 from lqrl.traffic.metrics import GAINS, pair_gains, per_vehicle, summary
@@ -373,10 +374,16 @@ def run_platoon(
     leader = Leader.concat([base] * len(setup.specs))
     string, described, outside, lead_decel = build(experiment, setup, agents, leader)
     out = Path(out)
-    with open_run(out, "platoon", overwrite=overwrite) as run:
+    names = ["rollout", "linear test", "tables", "plots", *(["video"] if video else [])]
+    with (
+        open_run(out, "platoon", overwrite=overwrite) as run,
+        stages("platoon", names, progress) as stage_of,
+    ):
+        stage_of("rollout")
         traj = simulate(string, leader)
         strings = _strings(setup, traj)
         rows = [{"string": text, **summary(part)} for text, part in strings]
+        stage_of("linear test")
         linear, loops = _linear(experiment, described, float(leader.v[0, 0]))
         report = {
             "leader": setup.leader,
@@ -394,6 +401,7 @@ def run_platoon(
         text = _markdown(report)
         plant = experiment.plant_with(False)
         with run.staged() as stage:
+            stage_of("tables")
             path = stage.path
             with atomic_path(path / FILES["table"]) as tmp:
                 tmp.write_text(text, encoding="utf-8")
@@ -403,6 +411,7 @@ def run_platoon(
             assert string.vehicles is not None
             with atomic_path(path / FILES["vehicles"]) as tmp:
                 _vehicle_table(strings, string.vehicles, traj.platoons).to_csv(tmp, index=False)
+            stage_of("plots")
             every = max(1, traj.steps // 2000)
             plot_time_space(strings, path / FILES["time_space"], every)
             plot_spacing(strings, path / FILES["spacing"])
@@ -411,6 +420,7 @@ def run_platoon(
             if video:
                 from lqrl.sim.platoon_video import write_platoon_video
 
+                stage_of("video")
                 write_platoon_video(
                     strings, path / FILES["video"], fps, video_vehicles, progress=progress
                 )

@@ -20,6 +20,7 @@ from lqrl.experiment import Experiment
 from lqrl.files import open_run, write_json
 from lqrl.results import ANALYZE, measure, write_plots
 from lqrl.sim.log import log_trajectory, trajectory_log, write_log
+from lqrl.sim.stages import stages
 
 __all__ = ["FILES", "SimulationResult", "simulate"]
 
@@ -75,21 +76,29 @@ def simulate(
             f"episode: pick one with --profile (profiles: {profiles})"
         )
     plant = experiment.plant
-    with open_run(out, "simulate", overwrite=overwrite) as run:
+    names = ["rollout", "log and metrics", "plots", *(["video"] if video else [])]
+    with (
+        open_run(out, "simulate", overwrite=overwrite) as run,
+        stages("simulate", names, progress) as stage_of,
+    ):
+        stage_of("rollout")
         with torch.no_grad():
             traj = rollout(controller, plant, x0, lead)
+        stage_of("log and metrics")
         vehicle = not plant.actuator.ideal or lead.ego is not None
         log = trajectory_log(traj, shield=plant.shield is not None, vehicle=vehicle)
         logged = log_trajectory(log)
         values = measure(logged, ANALYZE, experiment.judges)
         with run.staged() as stage:
             write_log(log, stage.path / FILES["log"])
-            write_plots(logged, stage.path / FILES["plots"])
             write_json(values, stage.path / FILES["metrics"])
             write_json(experiment.config.model_dump(mode="json"), stage.path / FILES["config"])
+            stage_of("plots")
+            write_plots(logged, stage.path / FILES["plots"])
             if video:
                 from lqrl.sim.video import write_video
 
+                stage_of("video")
                 write_video(log, stage.path / FILES["video"], fps, *size, progress=progress)
     kinds = [kind for kind in FILES if video or kind != "video"]
     return SimulationResult(log=log, metrics=values, paths={k: out / FILES[k] for k in kinds})

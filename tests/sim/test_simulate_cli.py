@@ -144,3 +144,15 @@ def test_simulate_refuses_to_write_into_a_training_run(tmp_path, capsys):
     assert err.count("\n") == 1
     assert (run / "config.json").read_text() == "{}\n"
     assert sorted(p.name for p in run.iterdir()) == ["agent.pt", "config.json"]
+
+
+def test_simulate_names_each_stage_as_it_starts(tmp_path, capsys):
+    """A run of several seconds says which stage it is in (rollout, log and metrics, plots,
+    video) on its progress bar, not only when it is done."""
+    out = tmp_path / "sim"
+    argv = ["simulate", "--controller", "lqr", "--duration", "2", "--no-video", "--out", str(out)]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    shown = [name for name in ("rollout", "log and metrics", "plots", "video") if name in err]
+    assert shown == ["rollout", "log and metrics", "plots"]
+    assert "3/3" in err
