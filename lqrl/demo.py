@@ -123,13 +123,16 @@ def demo_configs(
             changes["policy"] = {"kind": "mlp"}
         cfg = update_config(cfg, changes)
         method = f"{cfg.train.grad}, {cfg.train.optimizer}, {cfg.lyapunov.candidate} V"
-        resolved[name] = (f"{text}: {cfg.train.episodes} episode(s), {method}", cfg)
+        # The bar counts updates, each from a batch of rollouts (the config's "episodes").
+        steps = f"{cfg.train.episodes} update(s) of {cfg.train.batch} episodes"
+        resolved[name] = (f"{text}: {steps}, {method}", cfg)
     return resolved
 
 
 def demo_table(rows: Sequence[Mapping[str, Any]], width: int = WIDTH) -> str:
     """The comparison's `DEMO_COLUMNS` as a Markdown table, or, where a line of it would be
-    wider than `width` characters, as one block per row (the controller, then its figures)."""
+    wider than `width` characters, as one block per row: the controller, then its figures as
+    "title value" pairs, as many to a line as fit (a pair is never split)."""
     from lqrl.results import markdown
 
     table = markdown(rows, DEMO_COLUMNS)
@@ -140,10 +143,24 @@ def demo_table(rows: Sequence[Mapping[str, Any]], width: int = WIDTH) -> str:
     blocks = []
     for line in table_lines[2:]:
         cells = [c.strip() for c in line.strip("|").split("|")]
-        figures = ", ".join(f"{h} {c}" for h, c in zip(heads[1:], cells[1:], strict=True))
-        pad = {"initial_indent": "  ", "subsequent_indent": "  ", "width": width}
-        blocks.append(textwrap.fill(cells[0], width) + "\n" + textwrap.fill(figures, **pad))
+        pairs = [f"{h} {c}" for h, c in zip(heads[1:], cells[1:], strict=True)]
+        blocks += [textwrap.fill(cells[0], width), *_packed(pairs, width, "  ")]
     return "\n".join(blocks)
+
+
+def _packed(items: Sequence[str], width: int, indent: str) -> list[str]:
+    """`items` joined by ", " into lines of at most `width` characters after `indent`, an item
+    never split across lines (one longer than a line stands alone)."""
+    lines: list[str] = []
+    current = ""
+    for item in items:
+        joined = f"{current}, {item}" if current else item
+        if current and len(indent) + len(joined) + 1 > width:
+            lines.append(f"{indent}{current},")
+            current = item
+        else:
+            current = joined
+    return [*lines, f"{indent}{current}"]
 
 
 def run_demo(

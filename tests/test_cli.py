@@ -44,6 +44,29 @@ def test_python_dash_m_runs_the_cli():
     assert result.stdout.startswith("lqrl ")
 
 
+def test_the_demo_table_fits_120_columns_and_keeps_every_figure():
+    """The demo prints `DEMO_COLUMNS` (comparison.md holds all 20): a Markdown table where it
+    fits 120 characters, else one block per row, its label then its figures, each pair whole."""
+    from lqrl.demo import demo_table
+
+    short = {"controller": "LQR", "rmse_z": 0.1201, "mean_abs_u": 0.685, "min_gap": 19.19}
+    short |= {"collisions": 0, "return": -48.5, "decrease_certified": 0.875, "shield_share": 0.0}
+    assert demo_table([short], width=200).splitlines()[2] == (
+        "| LQR | 0.1201 | 0.685 | 19.19 | 0 | -48.5 | 87.5% | 0.0% |"
+    )
+    label = "LQRL quantum, certified V, autograd (default) + shield (certified V)" * 2
+    wide = {**short, "controller": label, "return": -1021884.7}
+    blocks = demo_table([short, wide]).splitlines()
+    assert max(map(len, blocks)) <= 120 < len(label)
+    assert blocks[0] == "LQR" and blocks[1].startswith("  RMSE_z [m] 0.1201, ")
+    pairs = ["RMSE_z [m] 0.1201", "collisions 0", "decrease (certified V) 87.5%"]
+    for pair in [*pairs, "return -48.5"]:  # each figure beside its title, on one line
+        assert sum(pair in line for line in blocks) == 2 - (pair == "return -48.5"), pair
+    assert sum("return -1021884.7" in line for line in blocks) == 1
+    labels = [line for line in blocks if not line.startswith("  ")]
+    assert labels[0] == "LQR" and " ".join(labels[1:]) == label
+
+
 def test_demo_reports_agreeing_gradients(tmp_path, capsys):
     # A tiny demo: one update per run, 1 s episodes, no video; the full one is `make demo`.
     out = tmp_path / "demo"
@@ -71,4 +94,6 @@ def test_demo_reports_agreeing_gradients(tmp_path, capsys):
     # zero, PID, CTH, LQR and the three agents, without and with shield
     assert (out / "comparison.md").read_text().count("| paper |") == 14
     stages = [line for line in lines if re.match(r"\[\d/6\] ", line)]
+    # A training stage says what its bar counts: updates, each from a batch of episodes.
+    assert all(" update(s) of " in line for line in stages[:3])
     assert [line[:5] for line in stages] == [f"[{i}/6]" for i in range(1, 7)]

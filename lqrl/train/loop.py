@@ -245,13 +245,14 @@ class Run:
             del member.rows[int(step) :]
 
     def progress_bar(self, progress: bool | None) -> tqdm:
-        """The run's tqdm bar over episodes (None: shown when stderr is a terminal)."""
+        """The run's tqdm bar over training episodes, each one update from a batch of rollouts
+        (None: shown when stderr is a terminal)."""
         tc, count = self.setup.cfg.train, len(self.members)
         return tqdm(
             total=tc.episodes,
             initial=self.start,
             desc=f"train {tc.grad}" + (f" x{count}" if count > 1 else ""),
-            unit="ep",
+            unit="update",
             disable=None if progress is None else not progress,
         )
 
