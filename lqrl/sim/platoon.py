@@ -377,7 +377,7 @@ def run_platoon(
     names = ["rollout", "linear test", "tables", "plots", *(["video"] if video else [])]
     with (
         open_run(out, "platoon", overwrite=overwrite) as run,
-        stages("platoon", names, progress) as stage_of,
+        stages("platoon", names, None if progress else False) as stage_of,
     ):
         stage_of("rollout")
         traj = simulate(string, leader)

@@ -79,7 +79,7 @@ def simulate(
     names = ["rollout", "log and metrics", "plots", *(["video"] if video else [])]
     with (
         open_run(out, "simulate", overwrite=overwrite) as run,
-        stages("simulate", names, progress) as stage_of,
+        stages("simulate", names, None if progress else False) as stage_of,
     ):
         stage_of("rollout")
         with torch.no_grad():

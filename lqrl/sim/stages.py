@@ -28,6 +28,7 @@ def stages(desc: str, names: Sequence[str], progress: bool | None = None) -> Ite
         unit="stage",
         disable=None if progress is None else not progress,
         leave=False,
+        mininterval=0.0,  # a handful of stages: each one shown as it starts
     )
     started = [False]
 

@@ -2,6 +2,7 @@
 with exit code 2 and nothing written."""
 
 import json
+import sys
 
 import imageio.v2 as imageio
 import numpy as np
@@ -146,9 +147,10 @@ def test_simulate_refuses_to_write_into_a_training_run(tmp_path, capsys):
     assert sorted(p.name for p in run.iterdir()) == ["agent.pt", "config.json"]
 
 
-def test_simulate_names_each_stage_as_it_starts(tmp_path, capsys):
+def test_simulate_names_each_stage_as_it_starts(tmp_path, capsys, monkeypatch):
     """A run of several seconds says which stage it is in (rollout, log and metrics, plots,
-    video) on its progress bar, not only when it is done."""
+    video) on its progress bar, not only when it is done; on a terminal only."""
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
     out = tmp_path / "sim"
     argv = ["simulate", "--controller", "lqr", "--duration", "2", "--no-video", "--out", str(out)]
     assert main(argv) == 0
