@@ -661,7 +661,7 @@ def _cmd_policy_map(args: argparse.Namespace) -> int:
     with (
         open_run(args.out, "policy-map", overwrite=args.overwrite) as run,
         run.staged() as stage,
-        stages("policy-map", ["map", "plot"], progress=True) as stage_of,
+        stages("policy-map", ["map", "plot"]) as stage_of,
     ):
         stage_of("map")
         frame = policy_map(
