@@ -121,3 +121,24 @@ def test_bad_input_is_one_line_exit_2_and_nothing_written(argv, message, agents,
     assert err.startswith("lqrl compare: error: ") and message in err
     assert err.count("\n") == 1 and "Traceback" not in err
     assert not (tmp_path / "out").exists()
+
+
+def test_compare_rows_do_not_depend_on_its_workers():
+    """compare's tasks (certificates, margins, rollouts) give the same rows, bit for bit, on
+    forked workers as in one process."""
+    from lqrl.compare import classical_contenders, compare
+    from lqrl.config import load_config
+    from lqrl.experiment import Experiment
+
+    cfg = load_config(IDEAL_PATH)
+    contenders = classical_contenders(Experiment(cfg))
+    args = (contenders, ["paper", "hard-brake"], cfg)
+    kwargs = {"duration": 2.0, "episodes": 2, "progress": False}
+    alone, forked = compare(*args, workers=1, **kwargs), compare(*args, workers=2, **kwargs)
+    assert [row["controller"] for row in forked] == [row["controller"] for row in alone]
+    assert len(alone) == 2 * 2 * len(contenders)
+    for one, other in zip(alone, forked, strict=True):
+        assert one.keys() == other.keys()
+        for key, value in one.items():
+            same = value == other[key] or (value != value and other[key] != other[key])
+            assert same, (one["scenario"], one["controller"], key, value, other[key])
