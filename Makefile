@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	@echo "Installing lqrl into $(VENV) with the versions in constraints.txt: torch (CPU), the test, baselines, scale, bench and sumo extras (about 2 GB to download and unpack, about 3 minutes; quiet until done)"
+	@echo "Installing lqrl, torch (CPU) and the extras below into $(VENV) at the versions in constraints.txt: about 2 GB, about 3 minutes, quiet until done"
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test,baselines,scale,bench,sumo]'
 	touch $(STAMP)
