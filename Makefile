@@ -9,9 +9,11 @@ STAMP := $(VENV)/.installed
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	@echo "Installing lqrl, torch (CPU) and the extras below into $(VENV) at the versions in constraints.txt: about 2 GB, about 3 minutes, quiet until done"
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test,baselines,scale,bench,sumo,docs]'
 	touch $(STAMP)
+	@echo "Installed lqrl into $(VENV)"
 
 install: $(STAMP)
 

@@ -2,6 +2,7 @@
 with exit code 2 and nothing written."""
 
 import json
+import sys
 
 import imageio.v2 as imageio
 import numpy as np
@@ -36,7 +37,7 @@ def test_simulate_writes_the_log_plots_metrics_and_video(tmp_path, capsys):
 
     log = pd.read_csv(out / "simulation_log.csv")
     # The default car has an actuator model: its achieved acceleration is logged.
-    assert tuple(log.columns) == (*LOG_COLUMNS, "a_e")
+    assert tuple(log.columns) == (*LOG_COLUMNS, "d_end", "a_e")
     cfg, traj = run("cth", ["plant.duration=2", "lyapunov.candidate=certified"])
     for name in (*LOG_COLUMNS, "a_e"):
         np.testing.assert_array_equal(log[name].to_numpy(), getattr(traj, name)[:, 0].numpy())
@@ -67,7 +68,7 @@ def test_shielded_crash_run_without_video_replaces_an_earlier_run(tmp_path, caps
     assert main([*argv, *overrides, "--overwrite"]) == 0
     assert not (out / "simulation_run.mp4").exists()  # the first run's video is not kept
     log = pd.read_csv(out / "simulation_log.csv")
-    assert tuple(log.columns) == (*LOG_COLUMNS, "shield_active", "shield_emergency", "a_e")
+    assert tuple(log.columns) == (*LOG_COLUMNS, "d_end", "shield_active", "shield_emergency", "a_e")
     assert log["shield_active"].any() and not log["collided"].any()
     assert json.loads((out / "metrics.json").read_text())["duration"] == pytest.approx(5.0)
 
@@ -144,3 +145,16 @@ def test_simulate_refuses_to_write_into_a_training_run(tmp_path, capsys):
     assert err.count("\n") == 1
     assert (run / "config.json").read_text() == "{}\n"
     assert sorted(p.name for p in run.iterdir()) == ["agent.pt", "config.json"]
+
+
+def test_simulate_names_each_stage_as_it_starts(tmp_path, capsys, monkeypatch):
+    """A run of several seconds says which stage it is in (rollout, log and metrics, plots,
+    video) on its progress bar, not only when it is done; on a terminal only."""
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    out = tmp_path / "sim"
+    argv = ["simulate", "--controller", "lqr", "--duration", "2", "--no-video", "--out", str(out)]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    shown = [name for name in ("rollout", "log and metrics", "plots", "video") if name in err]
+    assert shown == ["rollout", "log and metrics", "plots"]
+    assert "3/3" in err
