@@ -491,17 +491,6 @@ def _certificate(contender: Contender, experiment: Experiment, on: bool) -> floa
     return rho.rho if rho.rho > rho.core else 0.0
 
 
-def _verified(
-    contenders: Sequence[Contender], experiment: Experiment, settings: Sequence[bool]
-) -> dict[tuple[str, bool], float | None]:
-    """`_certificate` of each contender and shield setting, by (label, setting)."""
-    return {
-        (contender.label, on): _certificate(contender, experiment, on)
-        for contender in contenders
-        for on in settings
-    }
-
-
 def designed_on(actuator: Actuator, mismatch: MismatchRanges | None = None) -> str:
     """The model a controller was designed or trained on, in words: "ideal" for the paper's
     plant, else its lag and delay (and the ranges drawn, for domain randomisation)."""

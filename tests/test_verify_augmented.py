@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from lqrl.cli import main
-from lqrl.compare import Contender, _verified
+from lqrl.compare import Contender, _certificate
 from lqrl.config import Config
 from lqrl.control.lqr import vehicle_matrices
 from lqrl.experiment import Experiment
@@ -144,7 +144,9 @@ def test_compare_fills_verified_rho_on_the_realistic_plant(experiment):
         Contender("LQR", experiment.controller("lqr")),
         Contender("PID", experiment.controller("pid")),
     ]
-    rho = _verified(contenders, experiment, (False, True))
+    rho = {
+        (c.label, on): _certificate(c, experiment, on) for c in contenders for on in (False, True)
+    }
     assert rho["LQR", False] == pytest.approx(
         experiment.certify(experiment.controller("lqr"), kinds=("continuous",))["continuous"].rho
     )
