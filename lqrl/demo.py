@@ -104,7 +104,9 @@ def demo_configs(
             "of the repository (make demo)"
         )
     default = Config() if base is None else base
-    where = "embedded default" if base is None else "--config"
+    where = (
+        "embedded default" if base is None or base == Config() else "config given (--config, --set)"
+    )
     runs = {
         "paper": ("the paper's configuration (configs/paper.json)", load_config(PAPER_CONFIG)),
         "default": (f"the {where}", default),
