@@ -34,7 +34,7 @@ markdown_extensions:
 plugins:
   - search
   - mkdocs-jupyter:
-      execute: false
+      execute: true
       include_source: true
   - mkdocstrings:
       handlers:
