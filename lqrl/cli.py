@@ -496,11 +496,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             )
         experiment = Experiment(cfg)
         controller = experiment.executed(controller)
-        dtype = controller.dtype
+        dtype, label = controller.dtype, agent.label
     else:
         experiment = Experiment(load_config(args.config, overrides))
         controller = experiment.controller(args.controller)
-        dtype = torch.float64
+        dtype, label = torch.float64, args.controller
     result = simulate(
         controller,
         experiment,
@@ -509,6 +509,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         video=not args.no_video,
         fps=args.fps,
         dtype=dtype,
+        label=label,
+        overlay=None if args.overlay is None else experiment.controller(args.overlay),
+        overlay_label="zero controller" if args.overlay == "zero" else str(args.overlay).upper(),
     )
     print(text_view(result.metrics, ANALYZE))
     print("wrote " + ", ".join(str(path) for path in result.paths.values()))
@@ -528,6 +531,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     from lqrl.experiment import Experiment
     from lqrl.results import ANALYZE, check_candidate, measure, text_view, write_plots
     from lqrl.sim import log_trajectory, read_log
+    from lqrl.sim.run import run_title
 
     path = _plots_path(args.log)
     if args.plots and (path.exists() or path.is_symlink()) and not args.overwrite:
@@ -542,8 +546,16 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     check_candidate(traj, experiment.candidate, source=args.log)
     values = measure(traj, ANALYZE, experiment.judges)
     if args.plots:
+        plant = experiment.config.plant
         try:
-            write_plots(traj, path)
+            # The log does not name its controller: the title names the log.
+            write_plots(
+                traj,
+                path,
+                title=run_title(Path(args.log).as_posix(), experiment),
+                candidate=experiment.candidate,
+                u_limits=(plant.u_min, plant.u_max),
+            )
         except OSError as err:
             raise InputError(f"{path}: cannot write the plots ({err.strerror or err})") from None
         print(f"wrote {path}", file=sys.stderr)
@@ -586,9 +598,10 @@ def _cmd_compare(args: argparse.Namespace) -> int:
             duration=args.duration,
             progress=True,
         )
-        seed_rows = seed_statistics(rows, seed_groups(contenders))
+        groups = seed_groups(contenders)
+        seed_rows = seed_statistics(rows, groups)
         with run.staged() as stage:
-            written = write_comparison(rows, stage.path, seed_rows)
+            written = write_comparison(rows, stage.path, seed_rows, groups)
             names = [path.name for path in written.values()]
     print(markdown(rows, COLUMNS))
     if seed_rows:
@@ -1526,6 +1539,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument(
         "--out", default="runs/sim", help="output folder (several agents: one folder each inside)"
+    )
+    sim.add_argument(
+        "--overlay",
+        choices=("zero", "pid", "cth", "lqr"),
+        help="a classical controller on the same episode, dashed in the plots (default: none)",
     )
     sim.add_argument("--no-video", action="store_true", help="skip simulation_run.mp4")
     sim.add_argument("--overwrite", action="store_true", help=_OVERWRITE)

@@ -76,7 +76,7 @@ COLUMNS = (
 )
 """The comparison's columns, in order (`lqrl.results.tables.column`)."""
 
-PLOT_KEYS = ("rmse_z", "mean_abs_u", "min_gap", "decrease_certified")
+PLOT_KEYS = ("rmse_z", "return", "collisions", "min_gap", "decrease_certified")
 """The metrics drawn in comparison.png, one panel each."""
 
 HUMAN = "human (NGSIM follower)"
@@ -319,7 +319,8 @@ def compare(
     progress: bool | None = None,
 ) -> list[dict[str, Any]]:
     """One row per (scenario, contender, shield setting), plus the human follower's on NGSIM
-    scenarios; keys as `COLUMNS`.
+    scenarios; keys as `COLUMNS`, and `contender` (the controller's label without the shield)
+    and `shielded` (bool), by which comparison.png puts both settings on one line.
 
     `cfg` gives the plant, reward and scenario settings (its classical rows' Lyapunov section);
     `shield` is "off", "on" or "both" (unshielded, then shielded); `episodes` seeded episodes
@@ -352,8 +353,8 @@ def compare(
         disable=None if progress is None else not progress,
     )
     with bar:
-        for name, (base, x0, lead) in drawn.items():
-            scenario_cfg = configs[name]
+        for scenario, (base, x0, lead) in drawn.items():
+            scenario_cfg = configs[scenario]
             for contender in contenders:
                 own = base
                 if contender.lyapunov is not None:
@@ -368,17 +369,20 @@ def compare(
                             x0.to(contender.dtype),
                             lead,
                         )
-                    label = contender.label
+                    name = contender.label
                     if controller is not contender.controller and base.execution_text:
-                        label += f" [{base.execution_text}]"
+                        name += f" [{base.execution_text}]"
+                    label = name
                     if on:
                         label += f" + shield ({own.config.lyapunov.candidate} V)"
                     # Judged under the scenario's own candidates, the same for every row.
                     measured = measure(traj, METRICS, base.judges)
                     rows.append(
                         {
-                            "scenario": name,
+                            "scenario": scenario,
                             "controller": label,
+                            "contender": name,
+                            "shielded": on,
                             **measured,
                             "verified_rho": verified[contender.label, on],
                             **found[contender.label],
@@ -387,7 +391,7 @@ def compare(
                     bar.update()
             human = human_follower_row(scenario_cfg.scenario.name)
             if human is not None:
-                rows.append({**human, "scenario": name})
+                rows.append({**human, "scenario": scenario})
     return rows
 
 
@@ -551,17 +555,19 @@ def write_comparison(
     rows: Sequence[Mapping[str, Any]],
     folder: str | Path,
     seed_rows: Sequence[Mapping[str, Any]] = (),
+    groups: Mapping[str, Sequence[str]] | None = None,
 ) -> dict[str, Path]:
-    """Write `OUTPUTS` (the Markdown table, the CSV and the bar plot) into `folder`, each
+    """Write `OUTPUTS` (the Markdown table, the CSV and the chart) into `folder`, each
     atomically, and `SEED_OUTPUTS` where there are `seed_rows` (`seed_statistics`); returns
-    their paths by kind ("seeds_md", "seeds_csv" for the latter)."""
+    their paths by kind ("seeds_md", "seeds_csv" for the latter). The chart draws each seed
+    group of `groups` (`seed_groups`) as one line, its IQM and 95% interval."""
     folder = Path(folder)
     paths = {kind: folder / name for kind, name in OUTPUTS.items()}
     with atomic_path(paths["md"]) as tmp:
         tmp.write_text(markdown(rows, COLUMNS) + "\n", encoding="utf-8")
     with atomic_path(paths["csv"]) as tmp:
         frame(rows, COLUMNS).to_csv(tmp, index=False)
-    plot_comparison(rows, paths["png"], PLOT_KEYS)
+    plot_comparison(rows, paths["png"], PLOT_KEYS, groups=groups)
     if seed_rows:
         paths |= {f"seeds_{kind}": folder / name for kind, name in SEED_OUTPUTS.items()}
         with atomic_path(paths["seeds_md"]) as tmp:

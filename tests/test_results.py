@@ -159,30 +159,86 @@ def test_the_table_names_every_metric_with_its_unit():
     assert len(text.splitlines()) == len(KEYS)
 
 
-def test_plots_are_fig_4_of_the_log(tmp_path):
-    """Three panels holding the log's z, v_r and v_e, V_dot and u; the shield's steps shaded,
-    the collision marked at the end of its step; one PNG and nothing else written."""
+def _panels(fig) -> dict:
+    """The figure's axes by their panel title."""
+    return dict(sorted((ax.get_title(loc="left"), ax) for ax in fig.axes))
+
+
+def _line(ax, label: str):
+    (found,) = [line for line in ax.lines if line.get_label() == label]
+    return found
+
+
+def test_plots_draw_the_run_as_a_controls_paper_does(tmp_path):
+    """Six panels: z; v_e and v_l on one axis; v_r on its own; V on a log axis; V_dot against
+    the paper's bound -c V (hand-computed), the steps that break it marked; u with the config's
+    limits dashed, the shield's steps shaded and its emergency braking marked; the title, a
+    collision at the end of its step; one PNG and nothing else written."""
     log = hand_made_log()
     log["shield_active"] = [False, True, True, False]
+    log["shield_emergency"] = [False, False, True, False]
     log.loc[3, "collided"] = True
     traj = log_trajectory(log)
-    fig = simulation_figure(traj)
-    ax_z, ax_v, ax_l, ax_u = fig.axes
-    np.testing.assert_array_equal(ax_z.lines[0].get_ydata(), log["z"])
-    np.testing.assert_array_equal(ax_v.lines[0].get_ydata(), log["v_r"])
-    np.testing.assert_array_equal(ax_v.lines[1].get_ydata(), log["v_e"])
-    np.testing.assert_array_equal(ax_l.lines[0].get_ydata(), log["V_dot"])
-    np.testing.assert_array_equal(ax_u.lines[0].get_ydata(), log["u"])
-    collision = [line for line in ax_z.lines if line.get_linestyle() == "--"]
-    assert len(collision) == 1 and collision[0].get_xdata()[0] == pytest.approx(0.4)
-    assert any(c.get_label() == "shield active" for c in ax_l.collections)
-    assert "collision" in [text.get_text() for text in ax_z.texts]
-    path = write_plots(traj, tmp_path / "simulation_plots.png")
+    limits = (PAPER.config.plant.u_min, PAPER.config.plant.u_max)
+    title = "cth on paper, seed 0"
+    fig = simulation_figure(traj, title=title, candidate=PAPER.candidate, u_limits=limits)
+    assert fig.get_suptitle() == title
+    panels = _panels(fig)
+    assert list(panels) == [
+        "(a) spacing error",
+        "(b) speeds",
+        "(c) relative speed",
+        "(d) Lyapunov function",
+        "(e) decrease condition",
+        "(f) control",
+    ]
+    z, speeds, relative, lyapunov, condition, control = panels.values()
+    np.testing.assert_array_equal(_line(z, "z").get_ydata(), log["z"])
+    np.testing.assert_array_equal(_line(speeds, "$v_e$ (ego)").get_ydata(), log["v_e"])
+    np.testing.assert_array_equal(_line(speeds, "$v_l$ (lead)").get_ydata(), log["v_l"])
+    np.testing.assert_array_equal(_line(relative, "$v_r$").get_ydata(), log["v_r"])
+    assert [line.get_label() for line in relative.lines].count("$v_e$ (ego)") == 0
+    np.testing.assert_array_equal(_line(lyapunov, "V").get_ydata(), log["V"])
+    assert lyapunov.get_yscale() == "log"
+    np.testing.assert_array_equal(_line(condition, r"$\dot V$").get_ydata(), log["V_dot"])
+    (bound,) = [line for line in condition.lines if line.get_label().startswith("bound")]
+    # -c V at c = 0.05 (the paper's budget is 0); V_dot breaks it at t = 0.1 and 0.3.
+    np.testing.assert_allclose(bound.get_ydata(), [-0.525, -0.60375, -0.60375, -0.5])
+    (broken,) = [line for line in condition.lines if line.get_label().startswith("condition")]
+    np.testing.assert_allclose(broken.get_xdata(), [0.1, 0.3])
+    assert "50%" in broken.get_label()
+    np.testing.assert_array_equal(_line(control, "u").get_ydata(), log["u"])
+    dashed = [line for line in control.lines if line.get_label().startswith("$u_{m")]
+    assert [line.get_ydata()[0] for line in dashed] == [-3.0, 3.0] == list(limits)
+    assert all(line.get_linestyle() == "--" for line in dashed)
+    assert any(c.get_label() == "shield active" for c in control.collections)
+    np.testing.assert_allclose(_line(control, "emergency braking").get_xdata(), [0.2])
+    for ax in panels.values():
+        collision = [line for line in ax.lines if line.get_label() == "_collision"]
+        assert len(collision) == 1 and collision[0].get_xdata()[0] == pytest.approx(0.4)
+    assert "collision" in [text.get_text() for text in z.texts]
+    path = write_plots(traj, tmp_path / "simulation_plots.png", title=title)
     image = imageio.imread(path)
-    assert image.shape[:2] == (800, 800) and image.std() > 0
+    assert image.shape[:2] == (750, 1100) and image.std() > 0
     assert [p.name for p in tmp_path.iterdir()] == ["simulation_plots.png"]
-    plain = simulation_figure(log_trajectory(hand_made_log()))
-    assert not plain.axes[2].collections and not plain.axes[0].texts
+    plain = _panels(simulation_figure(log_trajectory(hand_made_log())))
+    assert not plain["(f) control"].collections and not plain["(a) spacing error"].texts
+    assert not [line for line in plain["(f) control"].lines if line.get_linestyle() == "--"]
+
+
+def test_plots_draw_a_reference_run_behind_the_run():
+    log = hand_made_log()
+    reference = hand_made_log()
+    reference["z"] = [0.5, 0.25, 0.0, 0.0]
+    reference["u"] = [0.1, 0.2, 0.3, 0.4]
+    fig = simulation_figure(log_trajectory(log), overlay=log_trajectory(reference))
+    panels = _panels(fig)
+    np.testing.assert_array_equal(
+        _line(panels["(a) spacing error"], "LQR").get_ydata(), reference["z"]
+    )
+    np.testing.assert_array_equal(_line(panels["(f) control"], "LQR").get_ydata(), reference["u"])
+    for title in ("(c) relative speed", "(d) Lyapunov function"):
+        assert _line(panels[title], "LQR").get_linestyle() == "--"
 
 
 def test_comparison_markdown_csv_and_bar_plot(tmp_path):
@@ -244,3 +300,55 @@ def test_analyze_refuses_bad_logs_with_one_line(tmp_path, capsys, text, message)
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
     assert not (tmp_path / "log_plots.png").exists()
+
+
+def test_the_comparison_chart_puts_the_shield_on_the_same_line_and_seeds_as_an_iqm(tmp_path):
+    """One line per controller: its shielded row an open diamond on the same line, a seed
+    group one line at the IQM of its members (trimmed 25% each side, computed here with
+    scipy) with its interval; collisions and the cost -return (log axis) drawn."""
+    from scipy import stats
+
+    from lqrl.compare import PLOT_KEYS
+    from lqrl.results.plots import comparison_figure, plot_comparison
+
+    shield = " + shield (certified V)"
+    rows = []
+    for on in (False, True):
+        rows.append({"scenario": "paper", "controller": "lqr" + shield * on, "contender": "lqr",
+                     "shielded": on, "rmse_z": 0.02, "return": -33.0, "collisions": 6 - 6 * on,
+                     "min_gap": 9.0, "decrease_certified": 0.9})  # fmt: skip
+    members = [f"quantum (seed-{k})" for k in range(5)]
+    rmse = [0.05, 0.04, 0.30, 0.045, 0.041]
+    for member, value in zip(members, rmse, strict=True):
+        for on in (False, True):
+            rows.append({"scenario": "paper", "controller": member + shield * on,
+                         "contender": member, "shielded": on, "rmse_z": value + 0.01 * on,
+                         "return": -40.0, "collisions": 1, "min_gap": 8.0,
+                         "decrease_certified": 0.8})  # fmt: skip
+    groups = {"quantum (5 seeds)": members}
+    path = plot_comparison(rows, tmp_path / "comparison.png", PLOT_KEYS, groups=groups)
+    assert imageio.imread(path).std() > 0
+    axes = comparison_figure(rows, PLOT_KEYS, groups=groups).axes
+    titles = [ax.get_title() for ax in axes]
+    assert titles == ["RMSE_z [m]", "cost: -return", "collisions", "min gap [m]",
+                      "decrease (certified V)"]  # fmt: skip
+    assert [t.get_text() for t in axes[0].get_yticklabels()] == ["lqr", "quantum (5 seeds)"]
+    assert axes[0].get_xscale() == axes[1].get_xscale() == "log"
+    points = {}
+    for container in axes[0].containers:
+        line = container.lines[0]
+        points[(float(line.get_ydata()[0]), line.get_marker())] = container
+    ys = sorted({round(y) for y, _ in points})
+    assert ys == [0, 1]  # both settings of a controller on its line
+    by_marker = {m: [c for (y, mm), c in points.items() if mm == m] for m in ("o", "D")}
+    assert len(by_marker["o"]) == len(by_marker["D"]) == 2
+    group = next(c for (y, m), c in points.items() if round(y) == 1 and m == "o")
+    centre = group.lines[0].get_xdata()[0]
+    assert centre == pytest.approx(stats.trim_mean(rmse, 0.25))
+    (bars,) = group.lines[2]
+    low, high = bars.get_segments()[0][:, 0]
+    assert low < centre < high
+    lqr = next(c for (y, m), c in points.items() if round(y) == 0 and m == "o")
+    assert not lqr.lines[2] and lqr.lines[0].get_xdata()[0] == 0.02
+    cost = [c.lines[0].get_xdata()[0] for c in axes[1].containers]
+    assert sorted(cost) == [33.0, 33.0, 40.0, 40.0]

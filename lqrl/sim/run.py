@@ -21,7 +21,7 @@ from lqrl.files import open_run, write_json
 from lqrl.results import ANALYZE, measure, write_plots
 from lqrl.sim.log import log_trajectory, trajectory_log, write_log
 
-__all__ = ["FILES", "SimulationResult", "simulate"]
+__all__ = ["FILES", "SimulationResult", "run_title", "simulate"]
 
 FILES = {
     "log": "simulation_log.csv",
@@ -42,6 +42,13 @@ class SimulationResult:
     paths: dict[str, Path]
 
 
+def run_title(label: str, experiment: Experiment) -> str:
+    """ "LABEL on SCENARIO[:PROFILE], seed N": what a run's plots are titled with."""
+    scenario = experiment.config.scenario
+    name = scenario.name if scenario.profile is None else f"{scenario.name}:{scenario.profile}"
+    return f"{label} on {name}, seed {scenario.seed}"
+
+
 def simulate(
     controller: Controller,
     experiment: Experiment,
@@ -53,6 +60,9 @@ def simulate(
     size: tuple[int, int] = (960, 240),
     progress: bool = True,
     dtype: torch.dtype = torch.float64,
+    label: str = "controller",
+    overlay: Controller | None = None,
+    overlay_label: str = "LQR",
 ) -> SimulationResult:
     """Run `controller` on one evaluation episode of `experiment` and write `FILES` into `out`.
 
@@ -60,9 +70,11 @@ def simulate(
     metrics are those of the log read back, so `lqrl analyze` of the log gives them again, and
     config.json records the experiment's config. An earlier simulation in `out` is replaced only
     with `overwrite`, and then whole (a run without video leaves no earlier MP4 behind). `size`
-    is the video's (width, height) in px, multiples of 16. Bad input (a scenario of several
-    profiles, an `out` that is a file, holds another kind of run or cannot be written) raises
-    `InputError` before anything is written.
+    is the video's (width, height) in px, multiples of 16. The plots are titled with `label`
+    (the controller), the scenario and its seed; `overlay`, a reference controller (the LQR),
+    runs the same episode on the same plant and is drawn behind the run as `overlay_label`.
+    Bad input (a scenario of several profiles, an `out` that is a file, holds another kind of
+    run or cannot be written) raises `InputError` before anything is written.
     """
     out = Path(out)
     if video and (fps < 1 or size[0] % 16 or size[1] % 16):
@@ -78,18 +90,35 @@ def simulate(
     with open_run(out, "simulate", overwrite=overwrite) as run:
         with torch.no_grad():
             traj = rollout(controller, plant, x0, lead)
+            reference = None if overlay is None else rollout(overlay, plant, x0, lead)
         vehicle = not plant.actuator.ideal or lead.ego is not None
         log = trajectory_log(traj, shield=plant.shield is not None, vehicle=vehicle)
         logged = log_trajectory(log)
         values = measure(logged, ANALYZE, experiment.judges)
         with run.staged() as stage:
             write_log(log, stage.path / FILES["log"])
-            write_plots(logged, stage.path / FILES["plots"])
+            write_plots(
+                logged,
+                stage.path / FILES["plots"],
+                title=run_title(label, experiment),
+                candidate=experiment.candidate,
+                u_limits=(experiment.config.plant.u_min, experiment.config.plant.u_max),
+                overlay=reference,
+                overlay_label=overlay_label,
+            )
             write_json(values, stage.path / FILES["metrics"])
             write_json(experiment.config.model_dump(mode="json"), stage.path / FILES["config"])
             if video:
                 from lqrl.sim.video import write_video
 
-                write_video(log, stage.path / FILES["video"], fps, *size, progress=progress)
+                spacing = (experiment.config.plant.d0, experiment.config.plant.h)
+                write_video(
+                    log,
+                    stage.path / FILES["video"],
+                    fps,
+                    *size,
+                    progress=progress,
+                    spacing=spacing,
+                )
     kinds = [kind for kind in FILES if video or kind != "video"]
     return SimulationResult(log=log, metrics=values, paths={k: out / FILES[k] for k in kinds})

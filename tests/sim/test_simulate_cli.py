@@ -144,3 +144,36 @@ def test_simulate_refuses_to_write_into_a_training_run(tmp_path, capsys):
     assert err.count("\n") == 1
     assert (run / "config.json").read_text() == "{}\n"
     assert sorted(p.name for p in run.iterdir()) == ["agent.pt", "config.json"]
+
+
+def test_the_plots_name_the_run_and_draw_the_limits_and_the_overlay(tmp_path, monkeypatch):
+    """simulate passes the plots the controller, scenario and seed, the config's u limits and
+    its candidate, and with --overlay the LQR's run of the same episode; analyze --plots the
+    config beside the log."""
+    import lqrl.results
+    import lqrl.sim.run
+
+    seen = []
+    real = lqrl.sim.run.write_plots
+
+    def spy(traj, path, **figure):
+        seen.append(figure)
+        return real(traj, path, **figure)
+
+    monkeypatch.setattr(lqrl.sim.run, "write_plots", spy)
+    monkeypatch.setattr(lqrl.results, "write_plots", spy)
+    out = tmp_path / "sim"
+    argv = ["simulate", "--controller", "cth", "--overlay", "lqr", "--scenario", "hard-brake"]
+    argv += ["--seed", "3", "--duration", "2", "--no-video", "--out", str(out)]
+    assert main([*argv, "--set", "plant.u_min=-2.5"]) == 0
+    (figure,) = seen
+    assert figure["title"] == "cth on hard-brake, seed 3"
+    assert figure["u_limits"] == (-2.5, 3.0)
+    assert figure["overlay_label"] == "LQR"
+    overrides = ["plant.duration=2", 'scenario.name="hard-brake"', "scenario.seed=3"]
+    cfg, lqr = run("lqr", [*overrides, "plant.u_min=-2.5"])
+    np.testing.assert_array_equal(figure["overlay"].u[:, 0].numpy(), lqr.u[:, 0].numpy())
+    assert type(figure["candidate"]) is type(Experiment(cfg).candidate)
+    assert main(["analyze", str(out / "simulation_log.csv"), "--plots", "--overwrite"]) == 0
+    assert seen[1]["title"] == f"{(out / 'simulation_log.csv').as_posix()} on hard-brake, seed 3"
+    assert seen[1]["u_limits"] == (-2.5, 3.0)
