@@ -180,7 +180,9 @@ class ACCEnv(gym.Env[np.ndarray, np.ndarray]):
 
         state = self._state
         if self._renderer is None:
-            self._renderer = Renderer(*_FRAME, 2.0 * float(state.d[0]))
+            dynamics = self.plant.dynamics
+            spacing = (dynamics.d0, dynamics.h)
+            self._renderer = Renderer(*_FRAME, 2.0 * float(state.d[0]), spacing)
         row = SimpleNamespace(
             **self._info_state(),
             v_e=float(state.v_e[0]),

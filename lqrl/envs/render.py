@@ -1,7 +1,10 @@
 """The scene as a picture: a headless Pygame top view of the lane, ego and lead to scale.
 
 `Renderer.draw(row)` paints one instant from the quantities a log or the Gymnasium env has:
-t, the gap d, the speeds, u, V_dot, the ego's distance travelled x_e and the flags. The video
+t, the gap d, the speeds, u, V_dot, the ego's distance travelled x_e and the flags. Beside the
+cars it draws a legend (ego, lead, desired gap), the desired gap d_des = d0 + h v_e as a marker
+ahead of the ego (eq. 1), a 10 m scale bar (the same length in metres in every video) and, while
+the shield changes the control, a red badge (SHIELD, or EMERGENCY BRAKE beyond u_min). The video
 writer (`lqrl.sim.video`) and `ACCEnv.render` both draw with it. `PlatoonRenderer` draws strings
 of vehicles the same way, one lane per string, each vehicle in its controller's colour (the
 platoon video of `lqrl platoon`). Pygame draws on an off-screen Surface: no window, no display
@@ -22,11 +25,14 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 import pygame
 
 __all__ = [
+    "ALERT",
     "CAR_LENGTH",
     "CONTROLLER_COLORS",
+    "DESIRED_COLOR",
     "EGO_COLOR",
     "LEAD_COLOR",
     "MIN_SPAN",
+    "SCALE_BAR",
     "PlatoonRenderer",
     "Renderer",
 ]
@@ -43,21 +49,35 @@ DASH, DASH_PERIOD = 3.0, 12.0  # lane-marking dash and its repeat [m]
 MIN_SPAN = 20.0
 """The smallest gap the view is sized for [m], so close following is not a zoom-in."""
 
+SCALE_BAR = 10.0
+"""The scale bar's length [m], the same in every video."""
+DESIRED_COLOR = (245, 170, 0)
+"""The desired-gap marker's RGB colour (amber)."""
+ALERT = (200, 30, 30)
+"""The shield badge's RGB colour (red)."""
+
 BACKGROUND = (236, 236, 232)
 ROAD = (72, 72, 76)
 MARKING = (245, 245, 245)
 TEXT = (25, 25, 25)
-ALERT = (200, 30, 30)
+WHITE = (255, 255, 255)
 
 
 class Renderer:
     """Draws one frame of the scene onto an off-screen Surface; `draw(row)` returns RGB pixels.
 
     `max_gap` [m] sizes the scale (px per m, `scale`) so that gap fits between the cars; the
-    ego's rear sits at `ego_x` px, the cars centred on the lane.
+    ego's rear sits at `ego_x` px, the cars centred on the lane. `spacing` = (d0 [m], h [s])
+    places the desired-gap marker at d0 + h v_e ahead of the ego (None: no marker).
     """
 
-    def __init__(self, width: int, height: int, max_gap: float) -> None:
+    def __init__(
+        self,
+        width: int,
+        height: int,
+        max_gap: float,
+        spacing: tuple[float, float] | None = None,
+    ) -> None:
         if width < 64 or height < 48:
             raise ValueError(f"frame {width}x{height} px is too small (at least 64x48)")
         pygame.font.init()
@@ -76,6 +96,9 @@ class Renderer:
         self.lane_px = min(max(LANE_WIDTH * self.scale, 1.6 * car_w), room / 2)
         self.car_px = (max(3, round(CAR_LENGTH * self.scale)), round(min(car_w, self.lane_px - 2)))
         self.road_y = text_bottom + (room - 2 * self.lane_px) / 2
+        self.spacing = spacing
+        # The scale bar's length [px]: SCALE_BAR m at this video's scale.
+        self.bar_px = round(SCALE_BAR * self.scale)
 
     def _car(self, rear_px: float, color: tuple[int, int, int]) -> None:
         length, width = self.car_px
@@ -83,10 +106,40 @@ class Renderer:
         rect = pygame.Rect(round(rear_px), round(top), length, width)
         pygame.draw.rect(self.surface, color, rect, border_radius=max(1, width // 4))
 
-    def _text(self, text: str, x: int, y: int, color: tuple[int, int, int] = TEXT) -> int:
-        image = self.font.render(text, True, color, BACKGROUND)
+    def _text(
+        self,
+        text: str,
+        x: int,
+        y: int,
+        color: tuple[int, int, int] = TEXT,
+        background: tuple[int, int, int] = BACKGROUND,
+    ) -> int:
+        image = self.font.render(text, True, color, background)
         self.surface.blit(image, (x, y))
         return x + image.get_width()
+
+    def _badge(self, text: str) -> None:
+        """A red box with white `text` in the top-right corner (the shield acts)."""
+        image = self.font.render(text, True, WHITE, ALERT)
+        pad = 3
+        box = pygame.Rect(0, 0, image.get_width() + 2 * pad, image.get_height() + 2 * pad)
+        box.topright = (self.width - 2, 2)
+        pygame.draw.rect(self.surface, ALERT, box)
+        self.surface.blit(image, (box.x + pad, box.y + pad))
+
+    def _legend(self, y: int) -> None:
+        """Ego, lead and the desired gap's marker, right-aligned on the scale bar's line."""
+        entries = [("ego", EGO_COLOR), ("lead", LEAD_COLOR)]
+        if self.spacing is not None:
+            entries.append(("desired gap d0 + h v_e", DESIRED_COLOR))
+        swatch = max(6, self.line_height // 2)
+        images = [self.font.render(f" {label}   ", True, TEXT, BACKGROUND) for label, _ in entries]
+        x = self.width - sum(swatch + image.get_width() for image in images)
+        for (_, color), image in zip(entries, images, strict=True):
+            rect = pygame.Rect(x, y + (image.get_height() - swatch) // 2, swatch, swatch)
+            pygame.draw.rect(self.surface, color, rect)
+            self.surface.blit(image, (x + swatch, y))
+            x += swatch + image.get_width()
 
     def draw(self, row: Any) -> np.ndarray:
         """The frame [height, width, 3] uint8 of one row of `resample` (any object with its
@@ -104,6 +157,11 @@ class Renderer:
             x0 = self.ego_x + (start - row.x_e) * s
             pygame.draw.line(surface, MARKING, (x0, middle), (x0 + DASH * s, middle), 2)
         ego_front = self.ego_x + CAR_LENGTH * s
+        if self.spacing is not None:
+            # Across the lane, so it shows above and below a lead that sits on it.
+            d0, h = self.spacing
+            x = round(ego_front + (d0 + h * row.v_e) * s)
+            pygame.draw.line(surface, DESIRED_COLOR, (x, middle + 1), (x, bottom - 4), 3)
         self._car(self.ego_x, EGO_COLOR)
         self._car(ego_front + max(row.d, 0.0) * s, LEAD_COLOR)
 
@@ -115,17 +173,16 @@ class Renderer:
             2,
         )
         x = self._text(f"u {row.u:+5.2f} m/s^2   V_dot {row.V_dot:+.3g}", pad, 2 + self.line_height)
-        if row.shield_emergency:
-            x = self._text("   emergency braking", x, 2 + self.line_height, ALERT)
-        elif row.shield_active:
-            x = self._text("   shield", x, 2 + self.line_height, ALERT)
         if row.collided:
             self._text("   COLLISION", x, 2 + self.line_height, ALERT)
-        # Scale bar: 10 m, or 50 m when 10 m would be under 20 px.
-        bar = 10.0 if 10.0 * s >= 20 else 50.0
+        if row.shield_emergency:
+            self._badge("EMERGENCY BRAKE")
+        elif row.shield_active:
+            self._badge("SHIELD")
         y = self.height - self.line_height // 2 - 2
-        pygame.draw.line(surface, TEXT, (pad, y), (pad + bar * s, y), 2)
-        self._text(f"{bar:g} m", round(pad + bar * s) + 4, y - self.line_height // 2)
+        pygame.draw.line(surface, TEXT, (pad, y), (pad + self.bar_px - 1, y), 2)
+        self._text(f"{SCALE_BAR:g} m", pad + self.bar_px + 4, y - self.line_height // 2)
+        self._legend(y - self.line_height // 2)
         pixels = pygame.image.tobytes(surface, "RGB")
         return np.frombuffer(pixels, np.uint8).reshape(self.height, self.width, 3)
 

@@ -7,9 +7,10 @@ held), so the video plays in real time at any fps; it has floor(duration fps) fr
 
 The picture is `lqrl.envs.render.Renderer`'s top view of one lane: the ego (blue) on the left,
 the lead (green) ahead of it at the logged gap, both to one scale fixed for the whole video
-(chosen so the largest gap in the log fits), with lane markings moving past at the ego's speed, a
-scale bar, and a readout of t, gap, v_e, v_l, u and V_dot. The MP4 is H.264 from imageio-ffmpeg's
-bundled ffmpeg.
+(chosen so the largest gap in the log, and the desired gap, fit), with lane markings moving past
+at the ego's speed, the desired gap d0 + h v_e marked, a legend, a 10 m scale bar, a red badge
+while the shield acts, and a readout of t, gap, v_e, v_l, u and V_dot. The MP4 is H.264 from
+imageio-ffmpeg's bundled ffmpeg.
 """
 
 from __future__ import annotations
@@ -57,11 +58,19 @@ def resample(log: pd.DataFrame, fps: int) -> pd.DataFrame:
 
 
 def render_frames(
-    log: pd.DataFrame, fps: int = 20, width: int = 960, height: int = 240
+    log: pd.DataFrame,
+    fps: int = 20,
+    width: int = 960,
+    height: int = 240,
+    spacing: tuple[float, float] | None = None,
 ) -> Iterator[np.ndarray]:
-    """The video's frames [height, width, 3] uint8, one per frame time (see `frame_times`)."""
+    """The video's frames [height, width, 3] uint8, one per frame time (see `frame_times`);
+    `spacing` = (d0 [m], h [s]) draws the desired gap d0 + h v_e, which the scale then fits."""
     log = check_log(log)
-    renderer = Renderer(width, height, float(log["d"].max()))
+    widest = float(log["d"].max())
+    if spacing is not None:
+        widest = max(widest, spacing[0] + spacing[1] * float(log["v_e"].max()))
+    renderer = Renderer(width, height, widest, spacing)
     for row in resample(log, fps).itertuples(index=False):
         yield renderer.draw(row)
 
@@ -73,11 +82,13 @@ def write_video(
     width: int = 960,
     height: int = 240,
     progress: bool = True,
+    spacing: tuple[float, float] | None = None,
 ) -> int:
     """Render `log` to an MP4 at `path` (atomically), real time at `fps`; returns the frames.
 
     `width` and `height` [px] must be multiples of 16 (H.264 macroblocks, so ffmpeg need not
-    resize); `progress` shows a tqdm bar on stderr.
+    resize); `progress` shows a tqdm bar on stderr; `spacing` = (d0 [m], h [s]) of the
+    desired-gap marker (`render_frames`).
     """
     if fps < 1:
         raise ValueError(f"fps must be >= 1, got {fps}")
@@ -85,7 +96,7 @@ def write_video(
         raise ValueError(f"frame {width}x{height} px: width and height must be multiples of 16")
     log = check_log(log)
     total = len(frame_times(log, fps))
-    write_frames(render_frames(log, fps, width, height), total, path, fps, progress)
+    write_frames(render_frames(log, fps, width, height, spacing), total, path, fps, progress)
     return total
 
 

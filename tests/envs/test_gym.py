@@ -86,8 +86,10 @@ def test_episode_ends_on_collision_or_at_the_end() -> None:
     assert truncated and not terminated and steps == 600
 
 
-def _car_columns(frame: np.ndarray, color: tuple[int, int, int]) -> np.ndarray:
-    return np.nonzero((frame == color).all(-1).any(0))[0]
+def _car_columns(frame: np.ndarray, color: tuple[int, int, int], renderer) -> np.ndarray:
+    """Columns of `color` on the road (the legend below it has swatches in the cars' colours)."""
+    road = frame[round(renderer.road_y) : round(renderer.road_y + 2 * renderer.lane_px)]
+    return np.nonzero((road == color).all(-1).any(0))[0]
 
 
 def test_render_draws_the_scene_with_the_video_renderer() -> None:
@@ -97,13 +99,15 @@ def test_render_draws_the_scene_with_the_video_renderer() -> None:
     _, info = env.reset(seed=0, options={"x0": [0.0, -3.0, 20.0]})
     frame = env.render()
     assert frame.shape == (128, 480, 3) and frame.dtype == np.uint8
-    ego, lead = _car_columns(frame, EGO_COLOR), _car_columns(frame, LEAD_COLOR)
-    scale = env._renderer.scale
+    drawer = env._renderer
+    ego, lead = _car_columns(frame, EGO_COLOR, drawer), _car_columns(frame, LEAD_COLOR, drawer)
+    scale = drawer.scale
     assert lead.min() - ego.max() - 1 == pytest.approx(info["d"] * scale, abs=1.5)
     for _ in range(40):
         *_, info = env.step(np.array([0.0], dtype=np.float32))
     later = env.render()
-    closer = _car_columns(later, LEAD_COLOR).min() - _car_columns(later, EGO_COLOR).max() - 1
+    closer = _car_columns(later, LEAD_COLOR, drawer).min()
+    closer -= _car_columns(later, EGO_COLOR, drawer).max() + 1
     assert closer == pytest.approx(info["d"] * scale, abs=1.5)
     assert closer < lead.min() - ego.max() - 1
     assert make_env().render() is None

@@ -1,5 +1,8 @@
 """The MP4: it decodes, has duration x fps frames, and shows the blue ego and the green lead
-at the logged gap, drawn headless."""
+at the logged gap, drawn headless; the frame's legend, desired-gap marker, 10 m scale bar and
+shield badge."""
+
+from types import SimpleNamespace
 
 import imageio.v2 as imageio
 import numpy as np
@@ -7,7 +10,15 @@ import pandas as pd
 import pygame
 import pytest
 
-from lqrl.envs.render import Renderer
+from lqrl.envs.render import (
+    ALERT,
+    CAR_LENGTH,
+    DESIRED_COLOR,
+    EGO_COLOR,
+    LEAD_COLOR,
+    SCALE_BAR,
+    Renderer,
+)
 from lqrl.sim import LOG_COLUMNS
 from lqrl.sim.video import frame_times, render_frames, write_video
 
@@ -23,8 +34,16 @@ def _log(gap: np.ndarray, dt: float = 0.05) -> pd.DataFrame:
     return pd.DataFrame(data)
 
 
+def _road(frame: np.ndarray, renderer: Renderer | None = None) -> np.ndarray:
+    """The rows of the road (the legend below it has swatches in the cars' colours)."""
+    renderer = renderer or Renderer(WIDTH, HEIGHT, GAP.max())
+    top = round(renderer.road_y)
+    return frame[top : round(renderer.road_y + 2 * renderer.lane_px)]
+
+
 def _cars(frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Column indices of blue (ego) and green (lead) pixels in an RGB frame."""
+    """Column indices of blue (ego) and green (lead) pixels on the road of an RGB frame."""
+    frame = _road(frame)
     r, g, b = (frame[..., i].astype(int) for i in range(3))
     blue = (b > 150) & (r < 100) & (b - g > 60)
     green = (g > 120) & (r < 100) & (g - b > 50)
@@ -76,3 +95,61 @@ def test_bad_video_settings_are_refused(tmp_path, fps, size):
     with pytest.raises(ValueError):
         write_video(_log(GAP), tmp_path / "v.mp4", fps=fps, width=size[0], height=size[1])
     assert not list(tmp_path.iterdir())
+
+
+def _row(**flags) -> SimpleNamespace:
+    values = dict(t=1.0, d=30.0, v_e=20.0, v_l=20.0, u=0.0, V_dot=0.0, x_e=0.0, collided=False)
+    values |= dict(shield_active=False, shield_emergency=False)
+    return SimpleNamespace(**(values | flags))
+
+
+def _matches(pixels: np.ndarray, color: tuple[int, int, int]) -> np.ndarray:
+    return np.all(pixels == np.array(color, np.uint8), axis=-1)
+
+
+@pytest.mark.parametrize(("flags", "shown"), [
+    ({}, False),
+    ({"shield_active": True}, True),
+    ({"shield_active": True, "shield_emergency": True}, True),
+])  # fmt: skip
+def test_the_shield_badge_shows_exactly_when_the_shield_acts(flags, shown):
+    renderer = Renderer(WIDTH, HEIGHT, 40.0, (5.0, 1.2))
+    frame = renderer.draw(_row(**flags))
+    corner = frame[: 2 * renderer.line_height, WIDTH // 2 :]
+    red = _matches(corner, ALERT).sum()
+    assert (red > 100) if shown else red == 0
+
+
+def _bar_px(renderer: Renderer, frame: np.ndarray) -> int:
+    """The scale bar's length [px]: the dark run from the left edge on its row."""
+    y = renderer.height - renderer.line_height // 2 - 2
+    dark = frame[y, :, :].max(axis=-1) < 60
+    start = int(np.argmax(dark))
+    return int(np.argmin(dark[start:]))
+
+
+def test_the_scale_bar_is_10_m_in_every_video():
+    """Two videos sized for gaps of 25 m and 150 m: different px per metre, the same metres
+    of bar."""
+    lengths = []
+    for gap in (25.0, 150.0):
+        renderer = Renderer(960, 240, gap, (5.0, 1.2))
+        lengths.append(_bar_px(renderer, renderer.draw(_row(d=gap))) / renderer.scale)
+    near, far = (Renderer(960, 240, gap).scale for gap in (25.0, 150.0))
+    assert near > 3 * far
+    np.testing.assert_allclose(lengths, SCALE_BAR, atol=1.0 / far)
+
+
+def test_the_desired_gap_is_marked_d0_plus_h_v_e_ahead_of_the_ego_and_legend_names_all():
+    d0, h = 5.0, 1.2
+    renderer = Renderer(WIDTH, HEIGHT, 60.0, (d0, h))
+    for v_e in (10.0, 30.0):
+        frame = renderer.draw(_row(v_e=v_e, d=50.0))
+        columns = np.nonzero(_matches(_road(frame, renderer), DESIRED_COLOR).any(axis=0))[0]
+        ego_front = renderer.ego_x + CAR_LENGTH * renderer.scale
+        assert columns.mean() == pytest.approx(ego_front + (d0 + h * v_e) * renderer.scale, abs=2)
+    below = frame[round(renderer.road_y + 2 * renderer.lane_px) :]
+    for color in (EGO_COLOR, LEAD_COLOR, DESIRED_COLOR):
+        assert _matches(below, color).sum() >= 25  # the legend's swatches
+    plain = Renderer(WIDTH, HEIGHT, 60.0).draw(_row())
+    assert not _matches(plain, DESIRED_COLOR).any()
