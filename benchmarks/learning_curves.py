@@ -11,9 +11,10 @@ Every run evaluates its deterministic policy along the way exactly as `lqrl base
 `hard-brake`. Env steps count every simulated plant step of every episode, the perturbed
 rollouts of finite differences included; wall time is the run's own training time (one torch
 thread), evaluations left out. Each run lands in `--out`/METHOD-SEED.csv and is skipped when
-present; the report (`--out`/learning_curves.png and a Markdown table on stdout) gives, per
-method, the median over seeds of the env steps and wall time to come within 5% of the LQR's
-return on `paper`, or "not reached in N steps", and the final return, RMSE_z and collisions.
+present; the report (`--out`/learning_curves.png, drawn from those CSVs alone, and a Markdown
+table on stdout) gives, per method, the median over seeds of the env steps and wall time to
+come within 5% of the LQR's return on `paper`, or "not reached in N steps", and the final
+return, RMSE_z and collisions.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -94,15 +96,56 @@ def first_within(curve: pd.DataFrame, target: float) -> tuple[float, float] | No
     return float(row["env_steps"]), float(row["wall_s"])
 
 
+def band(runs: Sequence[pd.DataFrame], x: str, y: str) -> pd.DataFrame:
+    """Per evaluation index (the same env steps in every seed of a method), the median over
+    seeds of `x` and the 25th, 50th and 75th percentiles of `y` (columns x, lo, mid, hi); the
+    evaluations every seed reached only."""
+    n = min(len(run) for run in runs)
+    xs = np.stack([run[x].to_numpy(float)[:n] for run in runs])
+    ys = np.stack([run[y].to_numpy(float)[:n] for run in runs])
+    lo, mid, hi = np.percentile(ys, (25, 50, 75), axis=0)
+    return pd.DataFrame({"x": np.median(xs, axis=0), "lo": lo, "mid": mid, "hi": hi})
+
+
+def curve_figure(curves: Mapping[str, pd.DataFrame], lqr: Mapping[str, float]) -> Figure:
+    """The learning curves of the runs `curves` (METHOD-SEED -> its CSV): per method the median
+    over seeds with the interquartile band shaded, against env steps (left) and training wall
+    time (right); the cost -return on `paper` on a log axis (top: returns are negative and span
+    four decades) and the hard-brake collisions (bottom); the LQR dashed."""
+    fig = Figure(figsize=(11, 7), layout="constrained")
+    axes = fig.subplots(2, 2, sharex="col")
+    for i, method in enumerate(METHODS):
+        runs = [c for name, c in curves.items() if name.rsplit("-", 1)[0] == method]
+        if not runs:
+            continue
+        label = f"{method} ({len(runs)} seeds)"
+        for col, x in enumerate(("env_steps", "wall_s")):
+            for row, (y, sign) in enumerate((("return", -1.0), ("collisions", 1.0))):
+                part = band([run.assign(**{y: sign * run[y]}) for run in runs], x, y)
+                ax = axes[row, col]
+                ax.plot(part["x"], part["mid"], color=f"C{i}", label=label if row == 0 else None)
+                ax.fill_between(part["x"], part["lo"], part["hi"], color=f"C{i}", alpha=0.2, lw=0)
+    for col, x in enumerate(("env steps", "training wall time [s]")):
+        top, bottom = axes[0, col], axes[1, col]
+        top.axhline(-lqr["return"], color="k", ls="--", lw=1, label="LQR")
+        bottom.axhline(lqr["collisions"], color="k", ls="--", lw=1)
+        top.set_yscale("log")
+        top.set_ylabel("cost -return on paper")
+        bottom.set_ylabel("collisions on hard-brake (8 episodes)")
+        bottom.set_xlabel(x)
+        for ax in (top, bottom):
+            ax.set_xscale("log")
+            ax.grid(True, which="both", alpha=0.3)
+    axes[0, 0].legend(fontsize=8, title="median, interquartile band", title_fontsize=8)
+    return fig
+
+
 def report(folder: Path) -> None:
     lqr = lqr_reference()
     target = lqr["return"]
     curves = {
         path.stem: pd.read_csv(path) for path in sorted(folder.glob("*.csv")) if "-" in path.stem
     }
-    fig = Figure(figsize=(12, 8), layout="constrained")
-    axes = fig.subplots(2, 2)
-    colours = {m: f"C{i}" for i, m in enumerate(METHODS)}
     print(
         f"| method | seeds | env steps to within {WITHIN:.0%} of the LQR's return | wall [s] to "
         "it | final return | final RMSE_z [m] | final hard-brake collisions |"
@@ -112,11 +155,6 @@ def report(folder: Path) -> None:
         runs = {name: c for name, c in curves.items() if name.rsplit("-", 1)[0] == method}
         if not runs:
             continue
-        for i, curve in enumerate(runs.values()):
-            label = method if i == 0 else None
-            for col, x in enumerate(("env_steps", "wall_s")):
-                axes[0, col].plot(curve[x], curve["return"], color=colours[method], label=label)
-                axes[1, col].plot(curve[x], curve["collisions"], color=colours[method])
         reached = [first_within(c, target) for c in runs.values()]
         hits = [r for r in reached if r is not None]
         most = max(float(c["env_steps"].iloc[-1]) for c in runs.values())
@@ -130,18 +168,7 @@ def report(folder: Path) -> None:
             f"| {method} | {len(runs)} | {steps} | {wall} | {finals['return'].median():.6g} "
             f"| {finals['rmse_z'].median():.4f} | {finals['collisions'].median():.0f} |"
         )
-    for col, x in enumerate(("env steps", "training wall time [s]")):
-        top, bottom = axes[0, col], axes[1, col]
-        top.axhline(target, color="k", ls="--", lw=1, label="LQR")
-        bottom.axhline(lqr["collisions"], color="k", ls="--", lw=1)
-        top.set_yscale("symlog", linthresh=100)
-        top.set_ylabel("return on paper")
-        bottom.set_ylabel("collisions on hard-brake (8 episodes)")
-        for ax in (top, bottom):
-            ax.set_xscale("log")
-            ax.set_xlabel(x)
-    axes[0, 0].legend(fontsize=8)
-    fig.savefig(folder / "learning_curves.png", dpi=90)
+    curve_figure(curves, lqr).savefig(folder / "learning_curves.png", dpi=90)
     print(
         f"\nLQR: return {target:.4g}, RMSE_z {lqr['rmse_z']:.4f} m, hard-brake collisions "
         f"{lqr['collisions']:.0f}; wrote {folder / 'learning_curves.png'}"
