@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench lint format install clean
+.PHONY: demo test bench figures lint format install clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -32,6 +32,11 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_shots.py
 	$(BIN)/python benchmarks/learning_curves.py
 	$(BIN)/python benchmarks/bench_platoon.py
+
+# The docs' images (benchmarks/figures.py RECIPES) and docs/figures.json; SLOW=1 adds the ones
+# that train for many minutes, ONLY="policy_map certificate" picks some.
+figures: $(STAMP)
+	$(BIN)/python benchmarks/figures.py $(if $(SLOW),--slow) $(if $(ONLY),--only $(ONLY))
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
