@@ -118,7 +118,7 @@ def curve_figure(curves: Mapping[str, pd.DataFrame], lqr: Mapping[str, float]) -
         runs = [c for name, c in curves.items() if name.rsplit("-", 1)[0] == method]
         if not runs:
             continue
-        label = f"{method} ({len(runs)} seeds)"
+        label = f"{method} ({len(runs)} seed{'s' if len(runs) != 1 else ''})"
         for col, x in enumerate(("env_steps", "wall_s")):
             for row, (y, sign) in enumerate((("return", -1.0), ("collisions", 1.0))):
                 part = band([run.assign(**{y: sign * run[y]}) for run in runs], x, y)
