@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench lint format install docs serve-docs clean
+.PHONY: demo test bench figures lint format install docs serve-docs clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -41,6 +41,11 @@ docs: $(STAMP)
 
 serve-docs: $(STAMP)
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs serve
+
+# The docs' images (benchmarks/figures.py RECIPES) and docs/figures.json; SLOW=1 adds the ones
+# that train for many minutes, ONLY="policy_map certificate" picks some.
+figures: $(STAMP)
+	$(BIN)/python benchmarks/figures.py $(if $(SLOW),--slow) $(if $(ONLY),--only $(ONLY))
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -80,7 +80,7 @@ COLUMNS = (
 )
 """The comparison's columns, in order (`lqrl.results.tables.column`)."""
 
-PLOT_KEYS = ("rmse_z", "mean_abs_u", "min_gap", "decrease_certified")
+PLOT_KEYS = ("rmse_z", "return", "collisions", "min_gap", "decrease_certified")
 """The metrics drawn in comparison.png, one panel each."""
 
 HUMAN = "human (NGSIM follower)"
@@ -324,7 +324,8 @@ def compare(
     workers: int | None = None,
 ) -> list[dict[str, Any]]:
     """One row per (scenario, contender, shield setting), plus the human follower's on NGSIM
-    scenarios; keys as `COLUMNS`.
+    scenarios; keys as `COLUMNS`, and `contender` (the controller's label without the shield)
+    and `shielded` (bool), by which comparison.png puts both settings on one line.
 
     `cfg` gives the plant, reward and scenario settings (its classical rows' Lyapunov section);
     `shield` is "off", "on" or "both" (unshielded, then shielded); `episodes` seeded episodes
@@ -420,13 +421,20 @@ def _row(
     controller = base.executed(contender.controller)
     with torch.no_grad():
         traj = rollout(controller, own.plant_with(on), x0.to(contender.dtype), lead)
-    label = contender.label
+    contender_name = contender.label
     if controller is not contender.controller and base.execution_text:
-        label += f" [{base.execution_text}]"
+        contender_name += f" [{base.execution_text}]"
+    label = contender_name
     if on:
         label += f" + shield ({own.config.lyapunov.candidate} V)"
     # Judged under the scenario's own candidates, the same for every row.
-    return {"scenario": name, "controller": label, **measure(traj, METRICS, base.judges)}
+    return {
+        "scenario": name,
+        "controller": label,
+        "contender": contender_name,
+        "shielded": on,
+        **measure(traj, METRICS, base.judges),
+    }
 
 
 _TASKS: list[Callable[[], Any]] = []
@@ -620,17 +628,19 @@ def write_comparison(
     rows: Sequence[Mapping[str, Any]],
     folder: str | Path,
     seed_rows: Sequence[Mapping[str, Any]] = (),
+    groups: Mapping[str, Sequence[str]] | None = None,
 ) -> dict[str, Path]:
-    """Write `OUTPUTS` (the Markdown table, the CSV and the bar plot) into `folder`, each
+    """Write `OUTPUTS` (the Markdown table, the CSV and the chart) into `folder`, each
     atomically, and `SEED_OUTPUTS` where there are `seed_rows` (`seed_statistics`); returns
-    their paths by kind ("seeds_md", "seeds_csv" for the latter)."""
+    their paths by kind ("seeds_md", "seeds_csv" for the latter). The chart draws each seed
+    group of `groups` (`seed_groups`) as one line, its IQM and 95% interval."""
     folder = Path(folder)
     paths = {kind: folder / name for kind, name in OUTPUTS.items()}
     with atomic_path(paths["md"]) as tmp:
         tmp.write_text(markdown(rows, COLUMNS) + "\n", encoding="utf-8")
     with atomic_path(paths["csv"]) as tmp:
         frame(rows, COLUMNS).to_csv(tmp, index=False)
-    plot_comparison(rows, paths["png"], PLOT_KEYS)
+    plot_comparison(rows, paths["png"], PLOT_KEYS, groups=groups)
     if seed_rows:
         paths |= {f"seeds_{kind}": folder / name for kind, name in SEED_OUTPUTS.items()}
         with atomic_path(paths["seeds_md"]) as tmp:

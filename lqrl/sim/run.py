@@ -22,7 +22,7 @@ from lqrl.results import ANALYZE, measure, write_plots
 from lqrl.sim.log import log_trajectory, trajectory_log, write_log
 from lqrl.sim.stages import stages
 
-__all__ = ["FILES", "SimulationResult", "simulate"]
+__all__ = ["FILES", "SimulationResult", "run_title", "simulate"]
 
 FILES = {
     "log": "simulation_log.csv",
@@ -43,6 +43,13 @@ class SimulationResult:
     paths: dict[str, Path]
 
 
+def run_title(label: str, experiment: Experiment) -> str:
+    """ "LABEL on SCENARIO[:PROFILE], seed N": what a run's plots are titled with."""
+    scenario = experiment.config.scenario
+    name = scenario.name if scenario.profile is None else f"{scenario.name}:{scenario.profile}"
+    return f"{label} on {name}, seed {scenario.seed}"
+
+
 def simulate(
     controller: Controller,
     experiment: Experiment,
@@ -54,6 +61,9 @@ def simulate(
     size: tuple[int, int] = (960, 240),
     progress: bool = True,
     dtype: torch.dtype = torch.float64,
+    label: str = "controller",
+    overlay: Controller | None = None,
+    overlay_label: str = "LQR",
 ) -> SimulationResult:
     """Run `controller` on one evaluation episode of `experiment` and write `FILES` into `out`.
 
@@ -61,9 +71,11 @@ def simulate(
     metrics are those of the log read back, so `lqrl analyze` of the log gives them again, and
     config.json records the experiment's config. An earlier simulation in `out` is replaced only
     with `overwrite`, and then whole (a run without video leaves no earlier MP4 behind). `size`
-    is the video's (width, height) in px, multiples of 16. Bad input (a scenario of several
-    profiles, an `out` that is a file, holds another kind of run or cannot be written) raises
-    `InputError` before anything is written.
+    is the video's (width, height) in px, multiples of 16. The plots are titled with `label`
+    (the controller), the scenario and its seed; `overlay`, a reference controller (the LQR),
+    runs the same episode on the same plant and is drawn behind the run as `overlay_label`.
+    Bad input (a scenario of several profiles, an `out` that is a file, holds another kind of
+    run or cannot be written) raises `InputError` before anything is written.
     """
     out = Path(out)
     if video and (fps < 1 or size[0] % 16 or size[1] % 16):
@@ -84,6 +96,7 @@ def simulate(
         stage_of("rollout")
         with torch.no_grad():
             traj = rollout(controller, plant, x0, lead)
+            reference = None if overlay is None else rollout(overlay, plant, x0, lead)
         stage_of("log and metrics")
         vehicle = not plant.actuator.ideal or lead.ego is not None
         log = trajectory_log(traj, shield=plant.shield is not None, vehicle=vehicle)
@@ -94,11 +107,27 @@ def simulate(
             write_json(values, stage.path / FILES["metrics"])
             write_json(experiment.config.model_dump(mode="json"), stage.path / FILES["config"])
             stage_of("plots")
-            write_plots(logged, stage.path / FILES["plots"])
+            write_plots(
+                logged,
+                stage.path / FILES["plots"],
+                title=run_title(label, experiment),
+                candidate=experiment.candidate,
+                u_limits=(experiment.config.plant.u_min, experiment.config.plant.u_max),
+                overlay=reference,
+                overlay_label=overlay_label,
+            )
             if video:
                 from lqrl.sim.video import write_video
 
                 stage_of("video")
-                write_video(log, stage.path / FILES["video"], fps, *size, progress=progress)
+                spacing = (experiment.config.plant.d0, experiment.config.plant.h)
+                write_video(
+                    log,
+                    stage.path / FILES["video"],
+                    fps,
+                    *size,
+                    progress=progress,
+                    spacing=spacing,
+                )
     kinds = [kind for kind in FILES if video or kind != "video"]
     return SimulationResult(log=log, metrics=values, paths={k: out / FILES[k] for k in kinds})
