@@ -939,6 +939,7 @@ def _certificate_plot(
     """certificate.png: each controller's decrease condition around its largest set."""
     import numpy as np
 
+    from lqrl.control import VehicleLQRController
     from lqrl.results import condition_map, plot_certificates
 
     # A window around the largest set drawn, so an ellipse a few metres wide is not a sliver of
@@ -948,6 +949,11 @@ def _certificate_plot(
     v_r = np.linspace(max(box.v_r[0], -6 * reach), min(box.v_r[1], 6 * reach), 161)
     speeds = np.linspace(*box.v_e, 3).tolist()
     condition = experiment.certificate_condition(a_l_max, "continuous")
+    # The map samples the condition with the actuator at rest, where the augmented LQR's
+    # memory is zero and its law a function of (z, v_r).
+    contenders = [
+        (name, c.at_rest() if isinstance(c, VehicleLQRController) else c) for name, c in contenders
+    ]
     panels = [
         (
             row.label,

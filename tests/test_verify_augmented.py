@@ -151,3 +151,30 @@ def test_compare_fills_verified_rho_on_the_realistic_plant(experiment):
         experiment.certify(experiment.controller("lqr"), kinds=("continuous",))["continuous"].rho
     )
     assert rho["LQR", True] is None and rho["PID", False] is None
+
+
+def test_the_lqr_at_rest_is_its_first_step_from_rest(experiment):
+    lqr = experiment.controller("lqr")
+    x = torch.tensor([[1.5, -0.7, 20.0], [-0.4, 2.0, 12.0]], dtype=F64)
+    u, _ = lqr.step(x, lqr.initial_memory(x))
+    torch.testing.assert_close(lqr.at_rest()(x), u, rtol=1e-12, atol=0)
+
+
+def test_verify_plots_the_augmented_condition(tmp_path):
+    """On the realistic car the plot samples the augmented condition with the actuator at rest;
+    the map's F is the condition's own at xi = (z, v_r, 0, ..., 0)."""
+    from lqrl.results import condition_map
+
+    out = tmp_path / "verify"
+    assert main(["verify", "--controller", "lqr", "--plot", "--out", str(out)]) == 0
+    assert (out / "certificate.png").stat().st_size > 0
+    experiment = Experiment(Config())
+    condition = experiment.certificate_condition(1.3, "continuous")
+    law = experiment.controller("lqr").at_rest()
+    grid = condition_map(
+        experiment.closed_loop(law), condition, [20.0], np.array([-1.0, 2.0]), np.array([0.5])
+    )
+    e = torch.tensor([[-1.0, 0.5], [2.0, 0.5]], dtype=F64)
+    xi = torch.cat((e, torch.zeros(2, condition.p.shape[0] - 2, dtype=F64)), 1)
+    u = torch.clamp(law(torch.cat((e, torch.full((2, 1), 20.0, dtype=F64)), 1)), -3.0, 3.0)
+    np.testing.assert_allclose(grid["F"].to_numpy(), condition.value(xi, u).numpy(), rtol=1e-12)

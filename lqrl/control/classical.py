@@ -118,6 +118,11 @@ class VehicleLQRController(nn.Module):
         """The actuator at rest: a = 0, no command before."""
         return x0.new_zeros(x0.shape[0], 1 + self.lqr.queue)
 
+    def at_rest(self) -> LinearController:
+        """The law with the actuator at rest (a = 0, no command queued): u = K_z z + K_vr v_r,
+        what a map over (z, v_r) of this controller draws."""
+        return LinearController(float(self.k[0]), float(self.k[1]))
+
     def step(self, x: Tensor, memory: Tensor) -> tuple[Tensor, Tensor]:
         k = self.k.to(x)
         xi = torch.cat((x[..., :2], memory), dim=-1)

@@ -17,7 +17,7 @@ import torch
 from matplotlib.figure import Figure
 
 from lqrl.files import atomic_path
-from lqrl.verify import Certificate, ClosedLoop, Condition
+from lqrl.verify import AugmentedCondition, Certificate, ClosedLoop, Condition
 
 __all__ = ["Verified", "certificate_table", "condition_map", "plot_certificates"]
 
@@ -32,19 +32,25 @@ class Verified:
 
 def condition_map(
     loop: ClosedLoop,
-    condition: Condition,
+    condition: Condition | AugmentedCondition,
     v_e: Sequence[float],
     z: np.ndarray,
     v_r: np.ndarray,
 ) -> pd.DataFrame:
-    """F (`Condition.value`) and V on the grid z x v_r at each speed: columns z, v_r, v_e, F, V."""
+    """F (`Condition.value`) and V on the grid z x v_r at each speed: columns z, v_r, v_e, F, V.
+
+    On a plant with an actuator model the condition is the augmented state's (z, v_r, then the
+    actuator's state y: its acceleration and queued commands); the map samples it with the
+    actuator at rest (y = 0), and V is the least over every y (the projection the proved set is
+    drawn with)."""
     zz, vv = np.meshgrid(z, v_r, indexing="ij")
+    rest = torch.zeros(zz.size, condition.p.shape[0] - 2, dtype=torch.float64)
     frames = []
     for speed in v_e:
         x = torch.tensor(
             np.stack((zz.ravel(), vv.ravel(), np.full(zz.size, speed)), -1), dtype=torch.float64
         )
-        f = condition.value(x[:, :2], loop.point(x))
+        f = condition.value(torch.cat((x[:, :2], rest), 1), loop.point(x))
         v = condition.level(x[:, :2], x[:, :2])[0]
         frames.append(
             pd.DataFrame(
