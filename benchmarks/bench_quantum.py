@@ -11,11 +11,11 @@ Three parts, each printing Markdown:
   default.qubit (torch, backprop; broadcasting over the batch) and lightning.qubit (adjoint),
   qulacs (a loop over the batch: it has no batch axis) and Qiskit Aer's EstimatorV2 (forward
   only). Every peer is checked to agree with lqrl to 1e-6 first.
-- `--targets`: the figures the engine is held to (README, "Circuit benchmark"): batch 1 forward
-  and forward + gradient; the exported policy in C (a compiled harness timing 10^6 calls) and
-  in onnxruntime; batch 4096 forward against "main"; parameter-shift against autograd at 2
-  and 6 layers; 6 qubits against the best peer; and the rollout's cost per step (the default
-  agent's policy, bound, on the paper scenario) against "main".
+- `--targets`: the figures the engine is held to (docs/results/circuit-benchmark.md): batch 1
+  forward and forward + gradient; the exported policy in C (a compiled harness timing 10^6 calls)
+  and in onnxruntime; batch 4096 forward against "main"; parameter-shift against autograd at 2 and 6
+  layers; 6 qubits against the best peer; and the rollout's cost per step (the default agent's
+  policy, bound, on the paper scenario) against "main".
 - `--lean`: the small-batch closed form (`lqrl.quantum.lean`) against the torch paths it
   replaces, 1 to 6 qubits, batches 1 to 256, with and without a gradient: where it stops
   paying (`LEAN_MAX_WORK`).

@@ -1,7 +1,7 @@
 """`lqrl verify`: how far each policy is proved stable, how long the proof takes, and what
 training with the region term (`train.region`) does to both.
 
-    .venv/bin/python benchmarks/bench_verify.py                 # the README's tables
+    .venv/bin/python benchmarks/bench_verify.py             # docs/concepts/stability.md's tables
     .venv/bin/python benchmarks/bench_verify.py --no-region     # certificates only (~1 min)
 
 The first table certifies the LQR, the embedded default's MLP and quantum agents (trained

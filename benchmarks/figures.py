@@ -39,7 +39,7 @@ WORK = "runs/figures"
 @dataclass(frozen=True)
 class Recipe:
     """How one docs image is drawn: `commands` (shell syntax, `lqrl` and `python` as on the
-    README's command lines) run in order from the repository root, the last one writing
+    docs' command lines) run in order from the repository root, the last one writing
     `output`; `sources` the files of the code that draws it (relative to the root); `needs`
     names in `PREREQUISITES`; `slow` when it takes more than a few minutes on 2 cores;
     `broken` why the recipe cannot run today (it is skipped, and its image kept)."""
@@ -94,9 +94,6 @@ RECIPES: dict[str, Recipe] = {
         output=f"{WORK}/verify/certificate.png",
         sources=("lqrl/results/certificate.py",),
         needs=("agent",),
-        broken="lqrl verify --plot fails on a car with an actuator model: "
-        "lqrl.results.certificate.condition_map passes (z, v_r) where the augmented "
-        "candidate's condition takes the augmented state",
     ),
     "mismatch.png": Recipe(
         commands=(
@@ -120,8 +117,8 @@ RECIPES: dict[str, Recipe] = {
     ),
     "robustness.png": Recipe(
         commands=(
-            f"lqrl robustness --agent {AGENT} --shots 10,100,1000,10000,exact "
-            f"--noise-sweep depolarizing=0:0.1 --seeds 5 --out {WORK}/robustness --overwrite",
+            f"lqrl robustness --agent {AGENT} --shots-sweep 10,100,1000,10000,exact "
+            f"--noise-sweep depolarizing=0:0.1 --shot-seeds 5 --out {WORK}/robustness --overwrite",
         ),
         output=f"{WORK}/robustness/robustness.png",
         sources=("lqrl/robustness.py",),

@@ -1,4 +1,4 @@
-"""The ring-road table (README, "Traffic in SUMO"): Sugiyama's ring (230 m, 22 vehicles, IDM
+"""The ring-road table (docs/concepts/traffic.md): Sugiyama's ring (230 m, 22 vehicles, IDM
 humans, +-1 m perturbation), 400 s, figures over the last 200 s; all-human in SUMO and in
 lqrl's own simulator (the cross-check), then 1, 2 and 4 controlled vehicles of each controller
 in SUMO. Prints a markdown table and the SUMO / lqrl ratio of the all-human figures.

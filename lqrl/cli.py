@@ -1466,7 +1466,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     demo = _subcommand(
-        sub, "demo", "the README's main job: train, simulate and compare, into runs/demo"
+        sub, "demo", "the main job (make demo): train, simulate and compare, into runs/demo"
     )
     demo.add_argument("--seed", type=_seed, default=0, help="seed of every run")
     demo.add_argument("--out", default="runs/demo", help="output folder")

@@ -1,4 +1,4 @@
-"""`lqrl demo`: the README's main job, start to finish, into one folder (runs/demo by default).
+"""`lqrl demo`: the main job (`make demo`), start to finish, into one folder (runs/demo by default).
 
 1. The policy circuit's gradient by each diff method, side by side (cheap, complex128).
 2. Train three agents: the paper's configuration (configs/paper.json, Table III: finite

@@ -335,7 +335,7 @@ def _single(seed: int, episodes: int) -> torch.Tensor:
 
 
 def test_a_member_resumed_alone_does_not_freeze_the_others(tmp_path, capsys):
-    """W1: after one member was resumed on its own (a README workflow), `--resume` of the
+    """W1: after one member was resumed on its own (a documented workflow), `--resume` of the
     population froze the others as "stopped on a non-finite J", exit 1."""
     population = tmp_path / "P"
     argv = ["train", *SET, "--workers", "1"]

@@ -1,5 +1,5 @@
-"""The layout's one-way data flow (README, "Layout"): no module imports a higher layer, lazy
-imports inside functions included, so there is no import cycle between layers."""
+"""The layout's one-way data flow (docs/development.md, "Layout"): no module imports a higher
+layer, lazy imports inside functions included, so there is no import cycle between layers."""
 
 import ast
 from pathlib import Path

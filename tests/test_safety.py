@@ -60,7 +60,7 @@ def test_nominal_following_is_untouched_by_the_shield(
     unshielded one, the shield acting on at most 1% of steps and never braking beyond u_min;
     on the ideal plant with its one-step barrier, and on the default car with the robust
     shield's bounds (lag <= 0.5 s, delay <= 0.2 s, brakes >= 80%, the sensors' errors). The
-    PID's noisy command keeps the robust shield busier (README, "Safety"): it is checked on
+    PID's noisy command keeps the robust shield busier (docs/concepts/safety.md): it is checked on
     the ideal plant only."""
     base = IDEAL if plant == "ideal" else Config()
     experiment = Experiment(update_config(base, {"scenario": {"name": scenario}}))
@@ -243,7 +243,7 @@ def test_bad_scenario_parameters_are_one_line(override, expected, capsys) -> Non
 
 
 def test_policy_map_of_the_default_agent(default_agents, tmp_path, capsys) -> None:
-    """The map the README shows: the agent brakes like the LQR where it is far too close."""
+    """The map the safety page shows: the agent brakes like the LQR where it is far too close."""
     out = tmp_path / "map"
     agent = default_agents["runs"] / "quantum" / "agent.pt"
     assert main(["policy-map", "--agent", str(agent), "--v-e", "20", "--out", str(out)]) == 0

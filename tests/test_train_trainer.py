@@ -239,7 +239,7 @@ def test_shipped_paper_config_is_table_iii() -> None:
     assert (ly.candidate, ly.beta, ly.gamma, ly.lam, ly.c) == ("paper", 0.6, 0.05, 2.0, 0.05)
     assert (tr.grad, tr.optimizer, tr.lr, tr.episodes) == ("fd", "sgd", 0.02, 60)
     assert (tr.batch, tr.init, tr.duration, tr.clip) == (1, None, None, None)
-    # The embedded default differs from it only where training needs it (README).
+    # The embedded default differs from it only where training needs it (docs/reproducing.md).
     assert Config().lyapunov.candidate == "certified"
 
 

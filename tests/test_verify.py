@@ -221,7 +221,7 @@ def test_quantum_agent_is_verified_nearly_as_far_as_the_lqr(
         assert cert.rho >= 0.8 * lqr_certificates[kind].rho
         condition = experiment.condition(0.0, kind)
         assert _violations(loop, condition, _inside(condition, cert, 1_000_000, 11)) == 0
-    # The region term with the overshooting head takes it to the LQR's set (README).
+    # The region term with the overshooting head takes it to the LQR's set (docs/reproducing.md).
     assert certs["continuous"].rho >= 0.99 * lqr_certificates["continuous"].rho
 
 

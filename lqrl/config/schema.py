@@ -1,13 +1,13 @@
 """The configuration schema: one pydantic model per section; `Config()` is the embedded default.
 
-The embedded default keeps the paper's Table III (appendix A: dt 0.05 s, h 1.2 s, d0 5 m,
-u in [-3, 3] m/s^2, beta 0.6, gamma 0.05, lambda 2.0, c 0.05, 30 s) where it works and changes
-what training needs to reach LQR-level control: the certified Lyapunov candidate, and the
-optimiser, learning rate, clipping, episodes, batch, sampled starts and horizon of the `train`
-section (the README lists each). configs/paper.json holds Table III exactly. Every numeric field
-has a range and every section forbids unknown keys, so a typo or an out-of-range value is refused
-naming the field and what is allowed. Loading from JSON, the one-line error text and the `--set`
-language live beside this module (`lqrl.config.loading`, `lqrl.config.overrides`); turning a
+The embedded default keeps the paper's Table III (appendix A: dt 0.05 s, h 1.2 s, d0 5 m, u in [-3,
+3] m/s^2, beta 0.6, gamma 0.05, lambda 2.0, c 0.05, 30 s) where it works and changes what training
+needs to reach LQR-level control: the certified Lyapunov candidate, and the optimiser, learning
+rate, clipping, episodes, batch, sampled starts and horizon of the `train` section
+(docs/reference/config.md lists each). configs/paper.json holds Table III exactly. Every numeric
+field has a range and every section forbids unknown keys, so a typo or an out-of-range value is
+refused naming the field and what is allowed. Loading from JSON, the one-line error text and the
+`--set` language live beside this module (`lqrl.config.loading`, `lqrl.config.overrides`); turning a
 config into objects is `lqrl.experiment`'s job.
 
 A new section is a new `_Section` subclass and one more field on `Config`.
@@ -476,7 +476,7 @@ class ControllersConfig(_Section):
 class PolicyConfig(_Section):
     """The learned policy (section III-E): `quantum` (the VQC, eq. 14-15) or `mlp` (classical).
 
-    Not in Table III; these defaults are what training needs (README, "Training"). The inputs
+    Not in Table III; these defaults are what training needs (docs/reproducing.md). The inputs
     x = (z, v_r, v_e) are divided by `input_scale` before the tanh encoding phi = a tanh(x /
     scale): z and v_r on the scale of the errors that occur keep the encoding near-linear there,
     and a large v_e scale keeps the ego speed (20 m/s, not an error) from dominating the angles.
@@ -488,7 +488,7 @@ class PolicyConfig(_Section):
     0.1 lets the quantum policy reach the limits (`lqrl.policies.base.squash`): eq. 15's tanh
     only tends to u_max, and where only u_max makes V fall, a policy short of it cannot be
     certified. The MLP keeps eq. 15 as it stands (overshoot 0), with which it tracks better
-    and is certified (README, "Stability region"); `head_overshoot` resolves the default.
+    and is certified (docs/concepts/stability.md); `head_overshoot` resolves the default.
     """
 
     kind: Literal["quantum", "mlp"] = Field(
@@ -546,13 +546,13 @@ class RegionConfig(_Section):
     the Lyapunov-risk losses of neural Lyapunov control. The default shell V <= 1.8 reaches just
     past the LQR's verified level on the default box (1.73): no controller within the plant's
     limits is certified much further, so asking more only trades tracking. With `policy.overshoot`
-    it takes the default agent's set to the LQR's (README, "Stability region"). `model`
+    it takes the default agent's set to the LQR's (docs/concepts/stability.md). `model`
     "certificate" asks instead the condition `lqrl verify` proves on this plant
     (`Experiment.certificate_condition`: on a lagging, delaying actuator the augmented
     candidate's, states drawn over its level sets with the actuator's state, `levels` in its V's
     units), of time model `kind`; `equilibrium` adds that weight times the mean of
     u(0, 0, v_e)^2 over the sampled speeds, the offset at the equilibrium that the excluded core
-    must cover (README, "On the realistic car")."""
+    must cover (docs/concepts/stability.md, "On the realistic car")."""
 
     weight: StrictFloat = Field(3.0, gt=0.0, le=1e9, description="weight of the term in J")
     samples: StrictInt = Field(1024, ge=1, le=65_536, description="states drawn per update")

@@ -15,9 +15,10 @@ The fused observable and the closed form are cached while the weights do not cha
 moved. Each evaluator's time per call is modelled as a non-negative combination of its cost
 terms (`FEATURES`); `COEFFICIENTS` are fitted by non-negative least squares on relative error
 to the forward times `python benchmarks/bench_quantum.py --fusion` measured on this project's
-2-core machine (one thread, 1 to 10 qubits, 1 to 12 layers, batches 1, 64 and 4096; the README's
-"Fusion rule" table), and the rule picks the evaluator of least predicted time. Only the ratio
-between evaluators matters, so the fit carries to a faster or slower machine of the same kind.
+2-core machine (one thread, 1 to 10 qubits, 1 to 12 layers, batches 1, 64 and 4096; the
+"Fusion rule" table of docs/results/circuit-benchmark.md), and the rule picks the evaluator
+of least predicted time. Only the ratio between evaluators matters, so the fit carries to a
+faster or slower machine of the same kind.
 """
 
 from __future__ import annotations

@@ -40,7 +40,7 @@ LEAN_MAX_WORK = (45, 16384)
 """The largest batch x 3^n x rows (entries of the product G b: 1 row without a gradient, 1 + P
 with) the lean path takes, (without, with a gradient): where its Python and numpy arithmetic
 stops costing less than the torch calls it saves, measured by `python
-benchmarks/bench_quantum.py --lean` (README, "Circuit benchmark"). Without a gradient the
+benchmarks/bench_quantum.py --lean` (docs/results/circuit-benchmark.md). Without a gradient the
 torch closed form is five calls, so the lean path pays only at a handful of inputs (it stopped
 paying at 24 to 81 entries for 1 to 4 qubits: the median); with one, the fused path records and
 walks forty, and the lean path paid up to 5376 to 431568 entries (1 to 6 qubits; 29952 and up
