@@ -1,8 +1,11 @@
 """`lqrl verify`: how far each policy is proved stable, how long the proof takes, and what
 training with the region term (`train.region`) does to both.
 
-    .venv/bin/python benchmarks/bench_verify.py             # docs/concepts/stability.md's tables
+    .venv/bin/python benchmarks/bench_verify.py --config configs/ideal.json   # stability.md's
     .venv/bin/python benchmarks/bench_verify.py --no-region     # certificates only (~1 min)
+
+`--config configs/ideal.json` for the (z, v_r) certificate these tables are of: on the
+embedded default's car (lag and delay) `verify` proves the augmented state's condition instead.
 
 The first table certifies the LQR, the embedded default's MLP and quantum agents (trained
 here, seed 0, one thread) on the default box at a_l = 0 and at |a_l| <= 1 m/s^2: rho of the
@@ -23,7 +26,7 @@ import time
 
 import torch
 
-from lqrl.config import Config, apply_overrides
+from lqrl.config import Config, apply_overrides, load_config
 from lqrl.control.base import MemorylessController
 from lqrl.envs import rollout
 from lqrl.experiment import Experiment
@@ -32,6 +35,9 @@ from lqrl.train import train
 from lqrl.verify import CONDITIONS, Certificate
 
 F64 = torch.float64
+
+BASE = Config()
+"""The config every run starts from (`--config`; default: the embedded default)."""
 
 REGION: dict[str, list[str]] = {
     "embedded default (overshoot 0.1, region weight 3, V <= 1.8)": [],
@@ -81,10 +87,10 @@ def rho(cert: Certificate) -> str:
 
 
 def certificates() -> None:
-    experiment = Experiment(Config())
+    experiment = Experiment(BASE)
     agents = {}
     for kind in ("mlp", "quantum"):
-        cfg = apply_overrides(Config(), [f"policy.kind={kind}"])
+        cfg = apply_overrides(BASE, [f"policy.kind={kind}"])
         agents[kind] = train(cfg, progress=False).policy
     rows = [
         ("LQR", experiment.controller("lqr"), None),
@@ -123,7 +129,7 @@ def region() -> None:
     )
     print("|---|---:|---:|---:|---:|---:|---:|")
     for name, overrides in REGION.items():
-        cfg = apply_overrides(Config(), overrides)
+        cfg = apply_overrides(BASE, overrides)
         start = time.perf_counter()
         policy = train(cfg, progress=False).policy
         wall = time.perf_counter() - start
@@ -145,7 +151,10 @@ def region() -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--no-region", action="store_true", help="skip the training table")
+    parser.add_argument("--config", help="base config (default: the embedded default)")
     args = parser.parse_args()
+    global BASE
+    BASE = load_config(args.config)
     torch.set_num_threads(1)
     certificates()
     if not args.no_region:
