@@ -1,6 +1,6 @@
 """Safe and good: what each choice of the embedded default's training does to the agent.
 
-    .venv/bin/python benchmarks/ablate_safety.py            # docs/reproducing.md's ablations
+    .venv/bin/python benchmarks/ablate_safety.py --config configs/ideal.json   # reproducing.md's
     .venv/bin/python benchmarks/ablate_safety.py --policy mlp --seed 1
 
 Each row trains the policy (autograd, one thread) with the embedded default plus the row's

@@ -1,6 +1,6 @@
 """Finite shots: what the default agent tolerates, and training as a device would run it.
 
-    .venv/bin/python benchmarks/bench_shots.py                 # both tables (~5 min)
+    .venv/bin/python benchmarks/bench_shots.py --config configs/ideal.json   # circuit.md's (~2 min)
     .venv/bin/python benchmarks/bench_shots.py --no-training   # the first table only
 
 The first table runs the embedded default's agent (trained exactly here, seed 0) on `paper`
