@@ -14,7 +14,7 @@ from lqrl.cli import main
 from lqrl.config import Config, apply_overrides, load_config
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
-from lqrl.train import LOG_COLUMNS, Objective, StopReason, train
+from lqrl.train import LOG_COLUMNS, Objective, StopReason, checkpoints, train
 from lqrl.train import update as update_module
 from tests.helpers import IDEAL
 
@@ -282,3 +282,21 @@ def test_an_interrupt_inside_a_gradient_resumes_to_the_uninterrupted_run(
     pd.testing.assert_frame_equal(
         _without_wall(whole / "training_log.csv"), _without_wall(cut_dir / "training_log.csv")
     )
+
+
+@pytest.mark.parametrize("kind", ["adam", "sgd"])
+def test_saved_optimizer_state_is_torch_optims(kind, tmp_path) -> None:
+    cfg = _cfg(f"train.optimizer={kind}", "train.lr=0.05", "train.episodes=2")
+    result = train(cfg, tmp_path, progress=False)
+    saved = load_checkpoint(tmp_path / "agent.pt").optimizer
+    made = (torch.optim.Adam if kind == "adam" else torch.optim.SGD)(
+        result.policy.parameters(), lr=0.05
+    )
+    assert saved["param_groups"] == made.state_dict()["param_groups"]
+    made.load_state_dict(saved)
+    assert made.state_dict()["param_groups"] == saved["param_groups"]
+    # Hyperparameters other than the defaults reach the group as torch.optim puts them there.
+    custom = update_module.Optimizer("adam", 0.3, betas=(0.8, 0.99), eps=1e-6)
+    group = torch.optim.Adam([torch.zeros(1)], lr=0.3, betas=(0.8, 0.99), eps=1e-6)
+    expected = {k: v for k, v in group.state_dict()["param_groups"][0].items() if k != "params"}
+    assert checkpoints.param_group(custom) == expected

@@ -11,6 +11,7 @@ reads the optimiser state of P members' checkpoints back into one `OptState` [P,
 from __future__ import annotations
 
 import copy
+import inspect
 import subprocess
 from collections.abc import Sequence
 from functools import cache
@@ -78,14 +79,21 @@ def check_resumable(cfg: Config, saved: Config, path: Path) -> None:
 
 
 @cache
-def _param_group(optimizer: Optimizer) -> dict[str, Any]:
-    """torch.optim's param group of the optimiser (its hyperparameters, as a run saves them)."""
-    params = [torch.zeros(1)]
+def param_group(optimizer: Optimizer) -> dict[str, Any]:
+    """torch.optim's param group of the optimiser without "params" (its hyperparameters, as a
+    run saves them): the torch class's keyword defaults with the run's own. Read from the
+    class's signature, because constructing one imports torch._dynamo, 1.4 s of every
+    `lqrl train` on this machine."""
     if optimizer.kind == "adam":
-        made = torch.optim.Adam(params, lr=optimizer.lr, betas=optimizer.betas, eps=optimizer.eps)
+        made, own = torch.optim.Adam, {"betas": optimizer.betas, "eps": optimizer.eps}
     else:
-        made = torch.optim.SGD(params, lr=optimizer.lr)
-    return made.state_dict()["param_groups"][0]
+        made, own = torch.optim.SGD, {}
+    defaults = {
+        name: parameter.default
+        for name, parameter in inspect.signature(made.__init__).parameters.items()
+        if parameter.default is not inspect.Parameter.empty
+    }
+    return {**defaults, "lr": optimizer.lr, **own}
 
 
 def optimizer_dict(
@@ -94,7 +102,7 @@ def optimizer_dict(
     """Member k's optimiser state as torch.optim's state dict over the policy's parameters
     (one entry per parameter; none before the first step or for SGD)."""
     names = policy.parameter_names
-    group = {**_param_group(optimizer), "params": list(range(len(names)))}
+    group = {**param_group(optimizer), "params": list(range(len(names)))}
     steps = float(state.step[k])
     entries: dict[int, dict[str, Any]] = {}
     if steps > 0 and state.exp_avg is not None and state.exp_avg_sq is not None:
