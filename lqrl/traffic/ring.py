@@ -246,15 +246,20 @@ def simulate_ring(
     )
 
 
-def ring_objective(traj: RingTrajectory, warmup_steps: int = 0) -> Tensor:
+def ring_objective(
+    traj: RingTrajectory, warmup_steps: int = 0, speed_weight: float = 1.0
+) -> Tensor:
     """What a controller on the ring is trained to lower, differentiable: the variance of
     every vehicle's speed about the ring's mean over the steps after `warmup_steps` [m^2/s^2]
     (the square of the speed standard deviation over space and time, `lqrl.traffic.waves`),
-    less the mean speed [m/s] (so that stopping everyone is not the answer), averaged over
-    the rings."""
+    less `speed_weight` [m/s] times the mean speed [m/s] (so that stopping everyone is not
+    the answer), averaged over the rings. Stopping everyone scores 0; Sugiyama's wave (speed
+    std 2.6 m/s, mean 2.4 m/s) scores 6.8 - 2.4 w, so below a weight of about 3 m/s a stopped
+    ring scores better than the wave."""
     v = traj.grid(traj.v[warmup_steps:])
     per_ring = v.permute(2, 0, 1).reshape(traj.rings, -1)
-    return (per_ring.var(dim=1, unbiased=False) - per_ring.mean(dim=1)).mean()
+    variance = per_ring.var(dim=1, unbiased=False)
+    return (variance - speed_weight * per_ring.mean(dim=1)).mean()
 
 
 def groups_of(drivers: list[tuple[str, Controller]]) -> tuple[Group, ...]:
