@@ -1,10 +1,11 @@
 """Train an lqrl policy on Sugiyama's ring by backpropagation through lqrl's own ring
 (`lqrl.traffic.ring`), then run it as `benchmarks/ring_table.py` runs its rows.
 
-Training: Q rings of 22 IDM humans (230 m), the controlled car vehicle 0 of each, driven by the
-config's policy (`Experiment.policy`, clipped to the plant's comfort limits as `lqrl traffic`
-clips it). The rings start from wave states of the all-human ring (seeded starts, taken after
-`--settle` s, every `--every` s) and run on from window to window: each update is one window of
+Training: Q rings of 22 IDM humans (230 m), `--controlled` cars of each (1 by default, or a
+count per ring: 1,2,4) driven by the config's policy (`Experiment.policy`, clipped to the
+plant's comfort limits as `lqrl traffic` clips it), the others human. The rings start from
+wave states of the all-human ring (seeded starts, taken from `--settle` s for `--span` s,
+every `--every` s) and run on from window to window: each update is one window of
 `--window` s, its `ring_objective` (speed variance less mean speed, over the window's steps
 after `--objective-warmup` s) differentiated through the rollout back to the window's start
 (truncated backpropagation through time: the state a window starts from is a constant), the
@@ -21,6 +22,12 @@ the last 200 s, the start of seed 0) for 1, 2 and 4 controlled cars in lqrl's ri
 ring_table's format.
 
     .venv/bin/python benchmarks/train_ring.py [--config configs/ideal.json] [--out runs/ring]
+        [--set policy.input_scale=[8,8,8]] [--set policy.kind=mlp]
+
+configs/ideal.json scales v_e by 100 m/s before encoding it (the highway's 15-35 m/s): on the
+ring's 0-7 m/s its angle moves by 0.1 rad, and a policy that must track a speed is hard to
+reach; `--set policy.input_scale=[8,8,8]` scales it as the gap and relative speed are (the
+agent's config keeps the scale it was trained with).
 """
 
 from __future__ import annotations
@@ -66,23 +73,25 @@ class Settings:
     `objective_warmup` [s], weighs the mean speed by `speed_weight` [m/s] and the gap's
     shortfall below `safe_gap` [m] by `gap_weight` (`window`), the gradient's norm clipped to
     `clip`, the rings reset every `reset` updates to wave states of the all-human ring taken
-    from `settle` [s] for `span` [s], every `every` [s], of `starts` seeded rings; `seed`
-    seeds the draws."""
+    from `settle` [s] for `span` [s], every `every` [s], of `starts` seeded rings; ring q has
+    the q-th (cyclically) of the comma-separated counts `controlled` of controlled cars, spread
+    evenly as `lqrl traffic --controlled agent:COUNT` spreads them; `seed` seeds the draws."""
 
     rings: int = 8
-    updates: int = 60
-    lr: float = 0.02
+    updates: int = 120
+    lr: float = 0.03
     window: float = 60.0
     objective_warmup: float = 0.0
     speed_weight: float = 5.0
-    safe_gap: float = 2.0
-    gap_weight: float = 10.0
+    safe_gap: float = 4.0
+    gap_weight: float = 20.0
     clip: float = 1.0
-    reset: int = 5
-    settle: float = 200.0
-    span: float = 200.0
+    reset: int = 3
+    settle: float = 0.0
+    span: float = 400.0
     every: float = 20.0
     starts: int = 16
+    controlled: str = "1"
     seed: int = 0
 
 
@@ -151,8 +160,8 @@ def window(
     steps: int,
     settings: Settings,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """One window of `steps` steps of the rings [N Q] from (positions, speeds), vehicle 0 of
-    each ring driven by `policy` (clipped to the config's comfort limits as `lqrl traffic`
+    """One window of `steps` steps of the rings [N Q] from (positions, speeds), the cars of
+    `controlled_rows` driven by `policy` (clipped to the config's comfort limits as `lqrl traffic`
     clips it), the others human: (the objective, differentiable in the policy's parameters:
     `ring_objective` plus `gap_weight` times the controlled cars' mean squared shortfall of
     their gap below `safe_gap` [m^2], which a collision, frozen in the plant, would not show
@@ -161,17 +170,34 @@ def window(
     q = positions.shape[0] // ring.vehicles
     u_min, u_max = experiment.config.plant.u_min, experiment.config.plant.u_max
     drivers = [("human", human(plant))] * (ring.vehicles * q)
-    drivers[:q] = [("agent", Clipped(policy, u_min, u_max))] * q
+    agent = Clipped(policy, u_min, u_max)
+    rows = controlled_rows(ring, q, settings.controlled)
+    for r in rows.tolist():
+        drivers[r] = ("agent", agent)
     traj = simulate_ring(
         plant, groups_of(drivers), ring, positions, speeds, steps, differentiable=True
     )
     warmup = round(settings.objective_warmup / plant.dt)
-    shortfall = torch.relu(settings.safe_gap - traj.d[warmup:, :q])
+    shortfall = torch.relu(settings.safe_gap - traj.d[warmup:, rows])
     objective = ring_objective(traj, warmup, settings.speed_weight)
     objective = objective + settings.gap_weight * (shortfall**2).mean()
     collided = traj.grid(traj.collided.any(0)).any(0)
     end_p = rebase(traj.p[-1].detach(), ring, q)
     return objective, end_p, traj.v[-1].detach(), collided
+
+
+def controlled_rows(ring: Ring, rings: int, controlled: str) -> Tensor:
+    """The rows [M] of the controlled cars of `rings` rings: ring q has the q-th (cyclically)
+    of the counts in `controlled` (e.g. "1,2,4"), vehicles floor(j N / count), j < count, as
+    `lqrl.sim.traffic.choose` places COUNT cars on the ring."""
+    counts = [int(c) for c in controlled.split(",")]
+    n = ring.vehicles
+    rows = [
+        (j * n // counts[q % len(counts)]) * rings + q
+        for q in range(rings)
+        for j in range(counts[q % len(counts)])
+    ]
+    return torch.tensor(sorted(rows))
 
 
 def gradient(policy: LearnedPolicy, objective: Tensor) -> Tensor:

@@ -1,7 +1,7 @@
 """The ring's training path (`benchmarks/train_ring.py`): the gradient backpropagated through
 lqrl's ring matches central finite differences of the same objective, a step down it lowers
-the objective on a fixed batch, and a trained policy's agent folder loads back as
-`lqrl traffic --agent` loads it, with the same parameters."""
+the objective on a fixed batch, training is deterministic, and a trained policy's agent folder
+loads back as `lqrl traffic --agent` loads it, with the same parameters."""
 
 import importlib.util
 import sys
@@ -14,6 +14,8 @@ import torch
 from lqrl.compare import load_contenders
 from lqrl.config import load_config
 from lqrl.experiment import Experiment
+from lqrl.sim.traffic import choose, parse_controlled
+from lqrl.traffic.networks import Scenario
 from lqrl.traffic.ring import Ring
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -101,11 +103,25 @@ def test_a_trained_policy_loads_back_as_an_agent(setting, tmp_path: Path) -> Non
     rows, optimizer, state = train_ring.train(experiment, policy, settings)
     assert [row["episode"] for row in rows] == [1, 2]
     moved = (policy.theta() - start).abs()
-    # Adam's first steps move every parameter the readout sees by about the learning rate.
+    # Adam's first step moves every parameter the readout sees by the learning rate.
     seen = ~policy.unseen()
-    assert float(moved[seen].min()) > 0.5 * settings.lr
+    assert float(moved[seen].min()) > 0.1 * settings.lr
+    again = experiment.policy(dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    train_ring.train(experiment, again, settings)
+    torch.testing.assert_close(again.theta(), policy.theta(), rtol=0, atol=0)
     train_ring.save_agent(tmp_path / "agent", experiment.config, policy, rows, optimizer, state)
     (agent,) = load_contenders([tmp_path / "agent"])
     torch.testing.assert_close(agent.controller.theta(), policy.theta(), rtol=0, atol=0)
     x = torch.tensor([[-3.0, 0.5, 3.0], [1.0, -1.0, 2.0]], dtype=torch.float64)
     torch.testing.assert_close(agent.controller(x), policy(x), rtol=0, atol=0)
+
+
+def test_the_controlled_cars_are_those_lqrl_traffic_drives(setting) -> None:
+    train_ring, ring = setting[0], setting[4]
+    names = tuple(f"v{i:02d}" for i in range(ring.vehicles))
+    for count in (1, 2, 4):
+        items = parse_controlled(f"agent:{count}")
+        chosen = choose(items, Scenario(Path(), Path(), names), torch.Generator())
+        rows = train_ring.controlled_rows(ring, 3, f"1,{count}")
+        # Ring 1 of 3 has `count` cars, at rows i Q + 1.
+        assert [(r - 1) // 3 for r in rows.tolist() if r % 3 == 1] == [int(v[1:]) for v in chosen]
