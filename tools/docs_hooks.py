@@ -79,11 +79,11 @@ def readme_page() -> str:
     """The README with its relative links rewritten for a page at the site's root."""
 
     def link(match: re.Match[str]) -> str:
-        target = match.group(1)
+        target, anchor = match.group(1), match.group(2) or ""
         target = SITE_LINKS.get(target, target.removeprefix("docs/"))
-        return f"]({target})"
+        return f"]({target}{anchor})"
 
-    return re.sub(r"\]\(([^)#:]+)\)", link, (ROOT / "README.md").read_text())
+    return re.sub(r"\]\(([^)#:]+)(#[^)]*)?\)", link, (ROOT / "README.md").read_text())
 
 
 def on_page_markdown(markdown: str, **_: Any) -> str:
