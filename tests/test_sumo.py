@@ -208,6 +208,9 @@ def test_the_20_s_ring_in_sumo_and_in_lqrl(tmp_path: Path, capsys: pytest.Captur
     assert np.abs(final - v).max() > 1e-3
     assert (tmp_path / "sumo" / "time_space.png").stat().st_size > 10_000
     assert "Simulation version 1.28" in (tmp_path / "sumo" / "sumo.log").read_text()
+    # The counts mean different things in the two engines, and each table says which.
+    assert "one per pair (vehicle) and step" in (tmp_path / "sumo" / "traffic.md").read_text()
+    assert "collisions: vehicles that collided" in (tmp_path / "lqrl" / "traffic.md").read_text()
     assert not libsumo_module().simulation.isLoaded()
 
 

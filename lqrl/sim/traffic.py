@@ -555,9 +555,14 @@ def _markdown(report: dict[str, Any]) -> str:
     for row in [*report["rows"], {"seed": "mean", **report["means"]}]:
         cells = [_cell(row[n]) for n in names]
         lines.append("| " + " | ".join(cells) + " |")
+    counts = (
+        "collisions, emergency_stops: SUMO's reports, one per pair (vehicle) and step it lasts"
+        if report["engine"] == "sumo"
+        else "collisions: vehicles that collided"
+    )
     units = (
         "speed_std, mean_speed [m/s]; braking_events: onsets of braking past 1 m/s^2; "
-        "throughput [veh/h]; gaps [m]."
+        f"throughput [veh/h]; gaps [m]; {counts}."
     )
     return "\n".join([*lines, "", units, ""])
 
