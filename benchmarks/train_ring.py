@@ -37,7 +37,7 @@ import importlib.util
 import math
 import tempfile
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -51,12 +51,12 @@ from lqrl.experiment import Experiment
 from lqrl.policies import LearnedPolicy
 from lqrl.sim.traffic import TrafficSetup, run_traffic
 from lqrl.traffic.ring import (
-    HUMAN_LIMITS,
     Clipped,
     Ring,
     groups_of,
     human,
     ring_objective,
+    ring_plant,
     simulate_ring,
 )
 from lqrl.train.checkpoints import git_commit, save_member
@@ -93,13 +93,6 @@ class Settings:
     starts: int = 16
     controlled: str = "1"
     seed: int = 0
-
-
-def ring_plant(experiment: Experiment) -> Plant:
-    """The ring's plant as `lqrl traffic --engine lqrl` builds it: the configured one without
-    the shield, with the humans' limits (the controlled car is clipped to its own)."""
-    plant = experiment.plant_with(False)
-    return replace(plant, u_min=HUMAN_LIMITS[0], u_max=HUMAN_LIMITS[1])
 
 
 def rebase(positions: Tensor, ring: Ring, rings: int) -> Tensor:
@@ -214,7 +207,7 @@ def train(
 ) -> tuple[list[dict[str, float]], Optimizer, OptState]:
     """Train `policy` in place (module docstring): (one log row per update, the optimiser and
     its state after the last)."""
-    plant, ring = ring_plant(experiment), Ring()
+    plant, ring = ring_plant(experiment.plant_with(False)), Ring()
     steps = round(settings.window / plant.dt)
     pool_p, pool_v = wave_states(plant, ring, settings)
     draws = torch.Generator().manual_seed(settings.seed + 1)

@@ -16,7 +16,7 @@ from lqrl.config import load_config
 from lqrl.experiment import Experiment
 from lqrl.sim.traffic import choose, parse_controlled
 from lqrl.traffic.networks import Scenario
-from lqrl.traffic.ring import Ring
+from lqrl.traffic.ring import Ring, ring_plant
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,7 +36,7 @@ def setting():
     train_ring = _module()
     experiment = Experiment(load_config(ROOT / "configs/ideal.json"))
     policy = experiment.policy(dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-    plant = train_ring.ring_plant(experiment)
+    plant = ring_plant(experiment.plant_with(False))
     ring = Ring()
     positions, speeds = ring.start(2, torch.Generator().manual_seed(3))
     # Away from the steady speed (the objective's variance term sees the controlled car), with

@@ -25,7 +25,7 @@ import math
 import re
 import tempfile
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +40,7 @@ from lqrl.files import atomic_path, open_run, write_json
 from lqrl.sim.platoon import _controller, _vehicles
 from lqrl.traffic import Group
 from lqrl.traffic.networks import Scenario, file_scenario, merge_scenario, ring_scenario
-from lqrl.traffic.ring import HUMAN_LIMITS, Clipped, Ring, groups_of, human, simulate_ring
+from lqrl.traffic.ring import Clipped, Ring, groups_of, human, ring_plant, simulate_ring
 from lqrl.traffic.spec import Driver, _driver, _split
 from lqrl.traffic.sumo import Driven, SumoTrace, cosimulate
 from lqrl.traffic.waves import braking_events, mean_speed, speed_std
@@ -352,7 +352,7 @@ def _lqrl_seeds(
     speeds = torch.stack([v for _, v in starts], dim=1).reshape(-1)
     ids = tuple(f"v{i:02d}" for i in range(ring.vehicles))
     names = [f"v{i:02d}" for i in range(ring.vehicles)]
-    plant = replace(experiment.plant_with(False), u_min=HUMAN_LIMITS[0], u_max=HUMAN_LIMITS[1])
+    plant = ring_plant(experiment.plant_with(False))
     person = human(plant)
     drivers: list[tuple[str, Any]] = [("human", person)] * (ring.vehicles * q)
     nominal = EgoDraw(

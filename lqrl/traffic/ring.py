@@ -47,6 +47,7 @@ __all__ = [
     "groups_of",
     "human",
     "ring_objective",
+    "ring_plant",
     "simulate_ring",
 ]
 
@@ -244,6 +245,12 @@ def simulate_ring(
         rings=q,
         labels=tuple(labels),
     )
+
+
+def ring_plant(plant: Plant) -> Plant:
+    """The ring's plant: `plant` (without its shield) with the humans' limits `HUMAN_LIMITS`
+    [m/s^2]; a controlled car keeps to its own through `Clipped`."""
+    return replace(plant, u_min=HUMAN_LIMITS[0], u_max=HUMAN_LIMITS[1])
 
 
 def ring_objective(
