@@ -31,6 +31,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_verify.py
 	$(BIN)/python benchmarks/bench_vector_env.py
 	$(BIN)/python benchmarks/bench_noise.py
+	$(BIN)/python benchmarks/bench_traffic.py
 	$(BIN)/python benchmarks/bench_shots.py
 	$(BIN)/python benchmarks/learning_curves.py
 	$(BIN)/python benchmarks/bench_platoon.py

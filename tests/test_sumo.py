@@ -20,9 +20,10 @@ from lqrl.envs.vehicle import EgoDraw
 from lqrl.errors import InputError
 from lqrl.experiment import Experiment
 from lqrl.traffic import Group, Leader, Platoons, simulate
-from lqrl.traffic.networks import ring_scenario, road_scenario
+from lqrl.traffic import sumo as cosim
+from lqrl.traffic.networks import HUMAN, file_scenario, merge_scenario, ring_scenario, road_scenario
 from lqrl.traffic.ring import RING_IDM, Ring
-from lqrl.traffic.sumo import Driven, cosimulate, libsumo_module
+from lqrl.traffic.sumo import LOOKAHEAD, Driven, cosimulate, libsumo_module, sumo_session
 from tests.helpers import IDEAL, IDEAL_PATH
 
 libsumo = pytest.importorskip("libsumo")
@@ -92,6 +93,59 @@ def test_an_lqrl_car_in_sumo_goes_through_lqrls_own_rollout(tmp_path: Path) -> N
     # The leader's braking makes the follower's gap move by metres: the match is not trivial.
     assert float(ours.d.max() - ours.d.min()) > 3.0
     assert not trace.collisions
+
+
+def test_a_controlled_cars_leader_is_its_closest_in_path_vehicle(tmp_path: Path) -> None:
+    """On the merge's highway: a car ahead on the next lane is the leader only while its
+    blinker points into this lane and there is room to stop behind it; on the acceleration
+    lane, whose end the route does not reach, the lane's end is a standing obstacle."""
+    experiment = Experiment(IDEAL)
+    net = merge_scenario(tmp_path, 10.0, 0).net
+    vtype = f'<vType id="{HUMAN}" carFollowModel="IDM" length="{LENGTH!r}" minGap="2" sigma="0"/>'
+    depart = 'type="human" depart="0" route="main" departSpeed="20"'
+    routes = tmp_path / "two.rou.xml"
+    routes.write_text(
+        f'<routes>\n  {vtype}\n  <route id="main" edges="up mix down"/>\n'
+        f'  <vehicle id="c" {depart} departLane="0" departPos="100"/>\n'
+        f'  <vehicle id="n" {depart} departLane="1" departPos="140"/>\n</routes>\n'
+    )
+    plant = experiment.plant_with(False)
+    lqr = Group("lqr", experiment.controller("lqr"), torch.tensor([0]))
+    controls = cosim._Controls(Driven(("c",), (lqr,), plant), F64)
+    with sumo_session(file_scenario(net, routes), DT, tmp_path / "sumo.log") as sumo:
+        sumo.simulationStep()
+        cosim._take_over(sumo, controls, "c")
+        sumo.vehicle.subscribe("n", cosim._RECORDED)
+        for vid in ("c", "n"):
+            sumo.vehicle.setLaneChangeMode(vid, 0)
+
+        def step_and_select(signals: int) -> tuple[float, float, float]:
+            sumo.simulationStep()
+            sumo.vehicle.setSignals("n", signals)
+            results = sumo.vehicle.getAllSubscriptionResults()
+            return cosim._in_path(sumo, controls, "c", results)
+
+        def behind_n() -> tuple[float, float, float]:
+            gap = sumo.vehicle.getLanePosition("n") - LENGTH - sumo.vehicle.getLanePosition("c")
+            return gap, sumo.vehicle.getSpeed("n"), sumo.vehicle.getAcceleration("n")
+
+        allowed = sumo.vehicle.getAllowedSpeed("c")
+        assert step_and_select(0) == (LOOKAHEAD, allowed, 0.0)
+        assert step_and_select(0b01) == pytest.approx(
+            behind_n()
+        )  # right blinker, from the left lane
+        assert step_and_select(0b10) == (LOOKAHEAD, allowed, 0.0)  # moving away
+        # Slowed to 2 m/s about 35 m ahead: 18 m/s faster, c could not stop behind it at 2 m/s^2.
+        sumo.vehicle.setSpeedMode("n", 0)
+        sumo.vehicle.setSpeed("n", 2.0)
+        assert step_and_select(0b01) == (LOOKAHEAD, allowed, 0.0)
+        closing = sumo.vehicle.getSpeed("c") - sumo.vehicle.getSpeed("n")
+        assert behind_n()[0] < experiment.config.plant.d0 / 2 + closing**2 / 4
+        sumo.vehicle.moveTo("c", "mix_0", 150.0)
+        gap, speed, accel = step_and_select(0)
+        assert sumo.vehicle.getLaneID("c") == "mix_0"
+        end = sumo.lane.getLength("mix_0") - sumo.vehicle.getLanePosition("c")
+        assert (gap, speed, accel) == (pytest.approx(end), 0.0, 0.0) and 40 < end < 60
 
 
 def _profile(plant: Plant, a: Tensor) -> LeadProfile:

@@ -45,7 +45,15 @@ from lqrl.traffic.spec import Driver, _driver, _split
 from lqrl.traffic.sumo import Driven, SumoTrace, cosimulate
 from lqrl.traffic.waves import braking_events, mean_speed, speed_std
 
-__all__ = ["FILES", "Item", "TrafficResult", "TrafficSetup", "parse_controlled", "run_traffic"]
+__all__ = [
+    "FILES",
+    "Item",
+    "TrafficResult",
+    "TrafficSetup",
+    "drive",
+    "parse_controlled",
+    "run_traffic",
+]
 
 FILES = {
     "table": "traffic.md",
@@ -198,27 +206,31 @@ def _scenario(setup: TrafficSetup, folder: Path, seed: int) -> tuple[Scenario, A
     return file_scenario(setup.network, setup.routes), None
 
 
-def _driven(
+def drive(
     experiment: Experiment,
-    chosen: dict[str, Driver],
+    items: Sequence[Item],
+    scenario: Scenario,
     agents: Sequence[tuple[str, Any]],
     steps: int,
     shield: bool,
     generator: torch.Generator,
-) -> tuple[Driven, dict[str, str]]:
+) -> tuple[dict[str, Driver], Driven]:
+    """Which of the scenario's vehicles lqrl drives and with what (`choose`), as the `Driven`
+    a co-simulation of `steps` steps takes: one controller group per distinct driver, the
+    plant (behind its shield if `shield`) and each vehicle's model, drawn from `generator`."""
+    chosen = choose(items, scenario, generator)
     ids = tuple(chosen)
     drivers = [chosen[v] for v in ids]
     by_key: dict[Any, list[int]] = {}
     for r, driver in enumerate(drivers):
         by_key.setdefault(driver.controller_key, []).append(r)
-    groups, described = [], {}
+    groups = []
     for rows in by_key.values():
         driver = drivers[rows[0]]
         label = Driver(driver.name, tuple(sorted(driver.controller_settings().items()))).label
         groups.append(Group(label, _controller(experiment, driver, agents), torch.tensor(rows)))
-        described[label] = label
     vehicles = _vehicles(experiment, drivers, None, steps, generator) if ids else None
-    return Driven(ids, tuple(groups), experiment.plant_with(shield), vehicles), described
+    return chosen, Driven(ids, tuple(groups), experiment.plant_with(shield), vehicles)
 
 
 def _arrays(trace: SumoTrace, steps: int) -> dict[str, np.ndarray]:
@@ -248,8 +260,7 @@ def _sumo_seed(
     generator = torch.Generator().manual_seed(seed)
     with tempfile.TemporaryDirectory(prefix="lqrl-sumo-") as scratch:
         scenario, start = _scenario(setup, Path(scratch), seed)
-        chosen = choose(items, scenario, generator)
-        driven, _ = _driven(experiment, chosen, agents, steps, setup.shield, generator)
+        chosen, driven = drive(experiment, items, scenario, agents, steps, setup.shield, generator)
         seed_log = Path(scratch) / "sumo.log"
         trace = cosimulate(
             scenario,

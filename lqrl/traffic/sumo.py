@@ -22,10 +22,16 @@ the very states lqrl's own rollout gives it behind the same leader (tests/test_s
 1e-6 m), and a policy sees in SUMO the states it was trained on. SUMO's gap excludes the
 follower's minGap; lqrl adds it back (its d is front to rear).
 
-A vehicle without a leader within `LOOKAHEAD` follows a virtual leader that far ahead at its
-allowed speed. A controlled vehicle that reaches its route's end leaves the batch (its row is
-idle from then on); one that SUMO teleports, or that leaves a closed network, is an
-`InputError`, as is a network SUMO does not load. SUMO's messages go to `log`, not the
+A controlled vehicle's leader is its closest in-path vehicle, as an ACC's target selection
+picks it (`_in_path`): the nearest of its leader in its lane; a vehicle ahead on a neighbouring
+lane whose blinker says it is changing into this one, if there is room to let it in (SUMO's
+lane changes are instantaneous: a cut-in seen only once it has happened is a leader that
+appears at a short gap); and the end of a lane that ends before its route does (an
+acceleration lane), as a standing obstacle. Without any within `LOOKAHEAD`, it follows a
+virtual leader that far ahead at its allowed speed. A controlled vehicle that reaches its
+route's end leaves the batch (its row is idle from then on); one that SUMO teleports, or that
+leaves a closed network, is an `InputError`, as is a network SUMO does not load. SUMO's
+messages go to `log`, not the
 terminal; libsumo is closed however the run ends (an error, Ctrl-C), so no SUMO outlives it.
 """
 
@@ -54,8 +60,16 @@ __all__ = ["LOOKAHEAD", "Driven", "SumoTrace", "cosimulate", "libsumo_module", "
 LOOKAHEAD = 250.0
 """How far ahead [m] a controlled vehicle looks for its leader."""
 
+YIELD_DECEL = 2.0
+"""The deceleration [m/s^2] a controlled vehicle accepts to let a merging vehicle in ahead."""
+
 # traci.constants' codes for the variables a step reads (libsumo has the same names).
 _SPEED, _ACCEL, _DISTANCE, _LANE, _ALLOWED, _LEADER = 0x40, 0x72, 0x84, 0x51, 0xB7, 0x68
+_POSITION = 0x56
+_RECORDED = (_SPEED, _ACCEL, _DISTANCE, _LANE)
+# getNeighbors' modes (left / right leaders) and the blinker bits of getSignals.
+_LEFT_LEADERS, _RIGHT_LEADERS = 0b010, 0b011
+_BLINKER_RIGHT, _BLINKER_LEFT = 0b01, 0b10
 
 
 def libsumo_module() -> Any:
@@ -246,6 +260,11 @@ class _Controls:
         self.a_lead = zeros.clone()
         self.results: dict[str, dict[int, Any]] = {}
         self.min_gaps: dict[str, float] = {}
+        self.last_edge: dict[str, str] = {}
+        """Each controlled vehicle's route's last edge (where its lane may end: it arrives)."""
+        self.lanes: dict[str, tuple[int, int, bool, float]] = {}
+        """Per lane id: its index, its edge's lane count, whether it leads anywhere, its
+        length [m] (`_lane`)."""
         self.shielded = 0
         """Vehicle-steps on which the shield changed a command."""
 
@@ -326,7 +345,6 @@ def cosimulate(
     names, lanes = _Index(trace.names), _Index(trace.lanes)
     controls = _Controls(driven, dtype)
     watched = set(driven.ids)
-    variables = (_SPEED, _ACCEL, _DISTANCE, _LANE)
     log.unlink(missing_ok=True)
     with sumo_session(scenario, dt, log, seed) as sumo, _quiet_stderr(log) as terminal:
         bar = progress(terminal) if progress is not None else None
@@ -337,13 +355,9 @@ def cosimulate(
                 sumo.simulationStep()
                 for vid in sumo.simulation.getDepartedIDList():
                     if vid in watched:
-                        sumo.vehicle.subscribe(
-                            vid, (*variables, _ALLOWED, _LEADER), parameters={_LEADER: LOOKAHEAD}
-                        )
-                        sumo.vehicle.setSpeedMode(vid, 0)
-                        controls.min_gaps[vid] = sumo.vehicle.getMinGap(vid)
+                        _take_over(sumo, controls, vid)
                     else:
-                        sumo.vehicle.subscribe(vid, variables)
+                        sumo.vehicle.subscribe(vid, _RECORDED)
                 _leaving(sumo, controls, watched, closed, k * dt)
                 results = sumo.vehicle.getAllSubscriptionResults()
                 _departures(controls, results)
@@ -371,6 +385,17 @@ def cosimulate(
             if bar is not None:
                 bar.close()
     return trace
+
+
+def _take_over(sumo: Any, controls: _Controls, vid: str) -> None:
+    """A controlled vehicle that just departed: its variables and leader read every step, its
+    speed lqrl's (speed mode 0), its minGap and its route's last edge noted."""
+    sumo.vehicle.subscribe(
+        vid, (*_RECORDED, _ALLOWED, _LEADER, _POSITION), parameters={_LEADER: LOOKAHEAD}
+    )
+    sumo.vehicle.setSpeedMode(vid, 0)
+    controls.min_gaps[vid] = sumo.vehicle.getMinGap(vid)
+    controls.last_edge[vid] = sumo.vehicle.getRoute(vid)[-1]
 
 
 def _departures(controls: _Controls, results: dict[str, dict[int, Any]]) -> None:
@@ -404,27 +429,84 @@ def _leaving(sumo: Any, controls: _Controls, watched: set[str], closed: bool, t:
             controls.done[r] = True
 
 
+def _lane(sumo: Any, controls: _Controls, lane: str) -> tuple[int, int, bool, float]:
+    """The lane's index, its edge's lane count, whether it has links on, and its length [m]."""
+    found = controls.lanes.get(lane)
+    if found is None:
+        edge = sumo.lane.getEdgeID(lane)
+        found = controls.lanes[lane] = (
+            int(lane.rsplit("_", 1)[1]),
+            sumo.edge.getLaneNumber(edge),
+            bool(sumo.lane.getLinks(lane)),
+            sumo.lane.getLength(lane),
+        )
+    return found
+
+
+def _in_path(
+    sumo: Any, controls: _Controls, vid: str, results: dict[str, dict[int, Any]]
+) -> tuple[float, float, float]:
+    """(gap [m], speed [m/s], acceleration [m/s^2]) of the closest in-path vehicle ahead of
+    controlled vehicle `vid` (an ACC's target selection): its leader in its lane, a vehicle
+    ahead on a neighbouring lane whose blinker says it is changing into this one (a cut-in),
+    or, where this lane ends before the vehicle's route does (an acceleration lane), the
+    lane's end as a standing obstacle; the nearest of them. None within `LOOKAHEAD`: a
+    virtual leader that far ahead at the allowed speed. Gaps are front to rear (SUMO's plus
+    the vehicle's minGap)."""
+    mine = results[vid]
+    min_gap = controls.min_gap(vid)
+    best = (LOOKAHEAD, mine[_ALLOWED], 0.0)
+    leader = mine.get(_LEADER)
+    if leader is not None and leader[0]:
+        ahead = results.get(leader[0])
+        if ahead is not None:
+            best = (leader[1] + min_gap, ahead[_SPEED], ahead[_ACCEL])
+    lane = mine[_LANE]
+    index, count, links, length = _lane(sumo, controls, lane)
+    if count > 1:
+        sides = []
+        if index + 1 < count:
+            sides.append((_LEFT_LEADERS, _BLINKER_RIGHT))
+        if index > 0:
+            sides.append((_RIGHT_LEADERS, _BLINKER_LEFT))
+        dynamics = controls.driven.plant.dynamics
+        for mode, toward in sides:
+            for other, gap in sumo.vehicle.getNeighbors(vid, mode):
+                ahead = results.get(other)
+                if ahead is None or not gap + min_gap < best[0]:
+                    continue
+                # Let it in only with room to stop behind it comfortably; closer, go first
+                # (and it merges behind), or two cars wait for each other.
+                closing = max(mine[_SPEED] - ahead[_SPEED], 0.0)
+                room = dynamics.d0 / 2 + closing**2 / (2 * YIELD_DECEL)
+                if gap + min_gap >= room and sumo.vehicle.getSignals(other) & toward:
+                    best = (gap + min_gap, ahead[_SPEED], ahead[_ACCEL])
+    if not links and sumo.lane.getEdgeID(lane) != controls.last_edge[vid]:
+        end = length - mine[_POSITION]
+        if end < best[0]:
+            best = (max(end, 0.0), 0.0, 0.0)
+    return best
+
+
 def _leaders(
-    controls: _Controls, results: dict[str, dict[int, Any]], dt: float
+    sumo: Any, controls: _Controls, results: dict[str, dict[int, Any]], dt: float
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """(plant gaps d, lead speeds, own speeds, allowed speeds) [n] of the controlled rows
-    (module docstring's d = gap_SUMO + minGap - dt (v_l - v_e)); idle rows get zeros."""
-    n = len(controls.driven.ids)
-    d = torch.zeros(n, dtype=controls.dtype)
-    v_l, v_e, allowed = torch.zeros_like(d), torch.zeros_like(d), torch.zeros_like(d)
-    a_l = torch.zeros_like(d)
-    for r in torch.nonzero(controls.running).flatten().tolist():
-        mine = results[controls.driven.ids[r]]
-        speed, limit = mine[_SPEED], mine[_ALLOWED]
-        leader = mine.get(_LEADER)
-        gap, lead_speed, lead_accel = LOOKAHEAD, limit, 0.0
-        if leader is not None and leader[0]:
-            ahead = results.get(leader[0])
-            if ahead is not None:
-                gap = leader[1] + controls.min_gap(controls.driven.ids[r])
-                lead_speed, lead_accel = ahead[_SPEED], ahead[_ACCEL]
-        d[r] = gap - dt * (lead_speed - speed)
-        v_l[r], v_e[r], allowed[r], a_l[r] = lead_speed, speed, limit, lead_accel
+    """(plant gaps d, lead speeds, own speeds, allowed speeds) [n] of the controlled rows, the
+    lead being each one's closest in-path vehicle (`_in_path`; the module docstring's
+    d = gap - dt (v_l - v_e)); idle rows get zeros."""
+    rows = torch.nonzero(controls.running).flatten().tolist()
+    found = []
+    for r in rows:
+        vid = controls.driven.ids[r]
+        speed, limit = results[vid][_SPEED], results[vid][_ALLOWED]
+        gap, lead_speed, lead_accel = _in_path(sumo, controls, vid, results)
+        found.append((gap - dt * (lead_speed - speed), lead_speed, speed, limit, lead_accel))
+    # One array, then one tensor: a per-element tensor write costs microseconds each.
+    table = np.zeros((len(controls.driven.ids), 5))
+    if rows:
+        table[rows] = found
+    columns = torch.from_numpy(table.T.copy()).to(controls.dtype)
+    d, v_l, v_e, allowed, a_l = columns.unbind(0)
     controls.a_lead = a_l
     return d, v_l, v_e, allowed
 
@@ -444,7 +526,7 @@ def _apply(sumo: Any, controls: _Controls, k: int, dt: float) -> None:
     """Step k's commands: every running controlled vehicle's next speed set in SUMO."""
     if not bool(controls.running.any()):
         return
-    d, v_l, v_e, allowed = _leaders(controls, controls.results, dt)
+    d, v_l, v_e, allowed = _leaders(sumo, controls, controls.results, dt)
     nxt = torch.minimum(controls.command(k, d, v_l, v_e), allowed)
     controls.state = replace(controls.state, v_e=nxt)
     ids = controls.driven.ids
