@@ -1391,7 +1391,10 @@ EXAMPLES = {
         "lqrl robustness --agent runs/train --shots-sweep 10,100,1000,exact",
         "lqrl robustness --controller lqr --mismatch tau=0:0.5 --scenario hard-brake",
     ],
-    "sweep": ["lqrl sweep configs/sweeps/encoding-lr-grad.json"],
+    "sweep": [
+        "lqrl sweep configs/sweeps/encoding-lr-grad.json",
+        "lqrl sweep configs/sweeps/ring-penetration.json   # traffic: penetration x controller",
+    ],
     "verify": ["lqrl verify --controller lqr", "lqrl verify --agent runs/train --shield --plot"],
     "margins": ["lqrl margins --controller lqr", "lqrl margins --agent runs/train --no-verify"],
     "baseline": ["lqrl baseline --algo sac --steps 20000 --out runs/sac"],

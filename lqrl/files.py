@@ -58,6 +58,7 @@ __all__ = [
     "open_run",
     "read_manifest",
     "remove_run",
+    "trial_kind",
     "write_json",
     "write_together",
 ]
@@ -144,13 +145,21 @@ SUBRUNS = {
     "sweep": {"trials": "trials"},
 }
 """The entries of a kind that are folders, and the kind of run each holds; a population's
-`seed-K` entries are training runs, a sweep's trials folder holds populations by key."""
+`seed-K` entries are training runs, a sweep's trials folder holds populations (or, of a traffic
+sweep, traffic runs) by key."""
 
 MEMBER = re.compile(r"seed-(0|[1-9][0-9]*)")
 """A population's member folder."""
 
 TRIAL = re.compile(r"[0-9a-f]{12}")
 """A sweep's trial folder (the hash of its config and seeds)."""
+
+
+def trial_kind(folder: Path) -> str:
+    """The kind of run a sweep's trial folder holds: a traffic run (its report is there) or a
+    population."""
+    return "traffic" if (folder / "traffic.json").exists() else "population"
+
 
 MAX_ENTRIES = 70_000
 """The most entries a manifest may name (a population of `lqrl.limits.MAX_SEEDS` members)."""
@@ -340,7 +349,8 @@ def _remove(path: Path) -> None:
 def _foreign(path: Path, kind: str | None) -> Path | None:
     """The first path at or below the entry `path` that lqrl did not write there, or None:
     an entry that is a file (`kind` None) must be one, an entry that is a folder must hold a
-    run of `kind` (`trials`: populations by key) and nothing but its entries and leftovers."""
+    run of `kind` (`trials`: populations or traffic runs by key) and nothing but its entries and
+    leftovers."""
     if not path.exists() and not path.is_symlink():
         return None
     is_folder = path.is_dir() and not path.is_symlink()
@@ -351,7 +361,7 @@ def _foreign(path: Path, kind: str | None) -> Path | None:
         for child in children:
             if not TRIAL.fullmatch(child.name):
                 return child
-            inner = _foreign(child, "population")
+            inner = _foreign(child, trial_kind(child))
             if inner is not None:
                 return inner
         return None

@@ -6,22 +6,33 @@ of the listed values) or a `random` search (`samples` draws from uniform, log-un
 distributions, seeded) -- and the `seeds` of every trial's population. Each trial is one
 population run (`lqrl.train.train_population`): every seed of one configuration, batched.
 
+A traffic sweep's spec carries a `traffic` section instead (`TrafficSection`: the options of
+`lqrl traffic`, its `agents` and a network file relative to the spec), and its search may vary
+those fields by the name `traffic.FIELD` besides config fields; each trial is one
+`lqrl.sim.traffic.run_traffic` of every one of `seeds`, ranked by a traffic figure (default
+speed_std). E.g. SUMO's ring with 1 to 4 vehicles driven by lqr, pi or followerstopper:
+
+    lqrl sweep configs/sweeps/ring-penetration.json
+
 The spec is read through `lqrl.inputs` (bounded, no repeated keys) and validated; the trials
 are counted (at most `lqrl.limits.MAX_TRIALS`) before any is built, then every trial is built,
 validated and sized (its population's rollout must fit in memory) before Ray starts, so an
 unknown field, an empty grid, a value out of range or a trial too large is one line and exit
-code 2 with nothing started. `train.seed` is not swept: every trial trains each of `seeds`.
+code 2 with nothing started (for traffic: an unknown field, a bad --controlled SPEC, an agent or
+network file that is not there, a metric that is not a traffic figure). `train.seed` is not
+swept: every trial trains each of `seeds`.
 Trials run as Ray tasks (one CPU each) on a local Ray started with this machine's CPUs on the
 loopback interface (whatever RAY_ADDRESS says), or on the cluster `address` names (its nodes
 need lqrl installed and --out on storage they all see). A trial's folder is named by a hash of
-its resolved config and seeds: a finished trial is skipped on rerun, an interrupted one resumed;
-a folder holding another spec's sweep is replaced only with `overwrite`, reusing the trials
-the two share. Ctrl-C or SIGTERM cancels the running tasks, which keep their last checkpoints;
-a Ray that cannot be started or joined, or a task's error, is one line; a local Ray's processes
-are gone when the sweep ends, however it ends (`_RayWatch`, SIGKILL included). The results:
+its resolved config (and traffic section) and seeds: a finished trial is skipped on rerun, an
+interrupted one resumed (a traffic trial run again); a folder holding another spec's sweep is
+replaced only with `overwrite`, reusing the trials the two share. Ctrl-C or SIGTERM cancels the
+running tasks, which keep their last checkpoints; a Ray that cannot be started or joined, or a
+task's error, is one line; a local Ray's processes are gone when the sweep ends, however it
+ends (`_RayWatch`, SIGKILL included). The results:
 sweep.csv (one row per trial and seed), sweep.md (per configuration the interquartile mean of
-each figure with its 95% bootstrap interval, ranked by `metric`), sweep.png and sweep.json (the
-spec).
+each figure -- `FIGURES`, or a traffic sweep's `TRAFFIC_FIGURES` -- with its 95% bootstrap
+interval, ranked by `metric`), sweep.png and sweep.json (the spec).
 """
 
 from __future__ import annotations
@@ -38,7 +49,7 @@ import threading
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -47,6 +58,7 @@ from pydantic import (
     ConfigDict,
     Discriminator,
     Field,
+    StrictBool,
     StrictInt,
     StrictStr,
     Tag,
@@ -55,15 +67,28 @@ from pydantic import (
 
 from lqrl.config import Config, load_config, update_config
 from lqrl.errors import Fault, InputError, shorten, user_message
-from lqrl.files import KNOWN_FILES, TRIAL, RunFolder, open_run, remove_run, write_together
-from lqrl.inputs import read_json
+from lqrl.files import (
+    KNOWN_FILES,
+    TRIAL,
+    RunFolder,
+    open_run,
+    remove_run,
+    trial_kind,
+    write_together,
+)
+from lqrl.inputs import read_json, validate
 from lqrl.limits import FILE_BYTES, MAX_TRIALS
 from lqrl.results.statistics import interval_text, iqm_columns
 
+if TYPE_CHECKING:
+    from lqrl.sim.traffic import TrafficSetup
+
 __all__ = [
     "FIGURES",
+    "TRAFFIC_FIGURES",
     "SweepResult",
     "SweepSpec",
+    "TrafficSection",
     "Trial",
     "load_spec",
     "plan",
@@ -75,8 +100,35 @@ FIGURES = ("rmse_z", "return", "collisions", "J")
 
 LOWER_IS_BETTER = {"rmse_z": True, "return": False, "collisions": True, "J": False}
 
+TRAFFIC_LOWER_IS_BETTER = {
+    "speed_std": True,
+    "mean_speed": False,
+    "braking_events": True,
+    "throughput": False,
+    "collisions": True,
+    "collisions_controlled": True,
+    "emergency_stops": True,
+    "min_gap_controlled": False,
+    "min_gap": False,
+}
+"""Each figure of a traffic run (`lqrl.sim.traffic.FIGURES`, in its order) and whether lower is
+better: m/s, m/s, count, veh/h, count, count, count, m, m."""
+
+TRAFFIC_FIGURES = tuple(TRAFFIC_LOWER_IS_BETTER)
+"""The figures of traffic.json a traffic sweep reports per configuration."""
+
+TRAFFIC_UNITS = (
+    "speed_std, mean_speed [m/s]; braking_events: onsets of braking past 1 m/s^2; throughput "
+    "[veh/h]; gaps [m]; collisions, emergency_stops: as `lqrl traffic` counts them in the "
+    "trial's engine."
+)
+"""sweep.md's last line for a traffic sweep."""
+
+TRAFFIC = "traffic."
+"""The prefix of a traffic section's field in a search (`traffic.controlled`)."""
+
 TRIALS = "trials"
-"""The folder of a sweep's trials, each a population folder."""
+"""The folder of a sweep's trials: population folders, or a traffic sweep's traffic runs."""
 
 SEED = "train.seed"
 """The field a sweep never varies: each member of a trial's population has its own."""
@@ -150,8 +202,55 @@ class RandomSearch(_Strict):
     space: dict[str, Distribution] = Field(min_length=1)
 
 
+class TrafficSection(_Strict):
+    """A traffic sweep's trial (`lqrl traffic`'s options of the same names): the `network`
+    (ring, merge, or a .net.xml with its `routes`, both relative to the spec), the --controlled
+    SPEC (None: humans only), `duration` [s], the figures taken after `warmup` [s] (None: half
+    the run), the `engine`, the shield, the ring's `ring_length` [m], `ring_vehicles` and
+    `perturbation` [m], the merge's `main_flow` and `ramp_flow` [veh/h], every how many steps a
+    vehicle is recorded, and the `agents` (run folders relative to the spec: agent, agent2...)."""
+
+    network: StrictStr = Field("ring", min_length=1)
+    routes: StrictStr | None = None
+    controlled: StrictStr | None = None
+    duration: FiniteFloat = Field(300.0, gt=0)
+    warmup: FiniteFloat | None = Field(None, ge=0)
+    engine: Literal["sumo", "lqrl"] = "sumo"
+    shield: StrictBool = False
+    ring_length: FiniteFloat = Field(230.0, gt=0)
+    ring_vehicles: StrictInt = Field(22, ge=2, le=10_000)
+    perturbation: FiniteFloat = Field(1.0, ge=0)
+    main_flow: FiniteFloat = Field(1800.0, ge=0, le=10_000)
+    ramp_flow: FiniteFloat = Field(300.0, ge=0, le=5_000)
+    record_every: StrictInt = Field(1, ge=1, le=10_000)
+    agents: list[StrictStr] = Field(default_factory=list, max_length=64)
+
+    @model_validator(mode="after")
+    def _runs(self) -> TrafficSection:
+        from lqrl.traffic.ring import Ring
+
+        if self.warmup is not None and self.warmup >= self.duration:
+            raise ValueError(f"warmup {self.warmup:g} must be shorter than duration")
+        if self.network not in ("ring", "merge") and self.routes is None:
+            raise ValueError(f"network {self.network}: give its route file as routes")
+        if self.engine == "lqrl" and (self.network != "ring" or self.shield):
+            raise ValueError("engine lqrl runs the ring without a shield; run others in sumo")
+        try:
+            Ring(self.ring_length, self.ring_vehicles, perturbation=self.perturbation)
+        except ValueError as err:
+            raise ValueError(f"ring_length/ring_vehicles: {err}") from None
+        return self
+
+
+class _Traffic(_Strict):
+    """A trial's traffic section, validated under its name (errors read traffic.FIELD)."""
+
+    traffic: TrafficSection
+
+
 class SweepSpec(_Strict):
-    """A sweep (module docstring). Field names are config paths, e.g. "train.lr"."""
+    """A sweep (module docstring). Field names are config paths, e.g. "train.lr", or a
+    traffic section's as traffic.FIELD."""
 
     name: StrictStr = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.-]+$")
     description: StrictStr = ""
@@ -160,8 +259,22 @@ class SweepSpec(_Strict):
     grid: dict[str, list[Any]] | None = Field(None, max_length=64)
     random: RandomSearch | None = None
     seeds: StrictStr = "0:8"
-    metric: Literal["rmse_z", "return", "collisions", "J"] = "rmse_z"
+    metric: StrictStr = "rmse_z"
     checkpoint_every: StrictInt = Field(10, ge=1, le=1_000_000)
+    traffic: TrafficSection | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _traffic_metric(cls, data: Any) -> Any:
+        """A traffic sweep ranks by speed_std unless told otherwise."""
+        if isinstance(data, dict) and data.get("traffic") is not None and "metric" not in data:
+            return {**data, "metric": "speed_std"}
+        return data
+
+    @property
+    def directions(self) -> dict[str, bool]:
+        """The figures this sweep reports, each whether lower is better."""
+        return LOWER_IS_BETTER if self.traffic is None else TRAFFIC_LOWER_IS_BETTER
 
     @model_validator(mode="after")
     def _one_search(self) -> SweepSpec:
@@ -173,6 +286,25 @@ class SweepSpec(_Strict):
         for name, values in (self.grid or {}).items():
             if not values:
                 raise ValueError(f"grid.{name}: an empty list of values")
+        if self.metric not in self.directions:
+            kind = "training" if self.traffic is None else "traffic"
+            raise ValueError(
+                f"metric: {shorten(self.metric)!r} is not a figure of a {kind} sweep (choose "
+                f"from {', '.join(self.directions)})"
+            )
+        for name in fields:
+            if not name.startswith(TRAFFIC):
+                continue
+            if self.traffic is None:
+                raise ValueError(
+                    f"{name}: a training sweep has no traffic section (give `traffic` to sweep "
+                    "traffic runs)"
+                )
+            if name.removeprefix(TRAFFIC) not in TrafficSection.model_fields:
+                raise ValueError(
+                    f"{name}: unknown traffic field (allowed: "
+                    f"{', '.join(TrafficSection.model_fields)})"
+                )
         seeded = [n for n in fields if n == SEED] + [i for i in self.set if i.startswith(SEED)]
         if seeded:
             raise ValueError(
@@ -192,12 +324,15 @@ class SweepSpec(_Strict):
 
 @dataclass(frozen=True)
 class Trial:
-    """One configuration of a sweep: its swept values, resolved config, seeds and folder."""
+    """One configuration of a sweep: its swept values, resolved config, seeds and folder; a
+    traffic trial's run (`setup`, its seeds those of the trial) and agents' folders."""
 
     values: dict[str, Any]
     config: Config
     seeds: list[int]
     key: str
+    setup: TrafficSetup | None = None
+    agents: tuple[str, ...] = ()
 
     @property
     def label(self) -> str:
@@ -276,28 +411,139 @@ def plan(spec: SweepSpec, root: Path, label: str = "sweep") -> list[Trial]:
             for _ in range(spec.random.samples)
         ]
     trials, keys = [], set()
+    checks = _TrafficChecks(root, label)
     for values in points:
         shown = ", ".join(f"{n}={_text(v)}" for n, v in values.items())
-        cfg = update_config(base, _nested(values), source=f"{label}: trial {shown}")
-        digest = json.dumps([cfg.model_dump(mode="json"), seeds], sort_keys=True)
+        where = f"{label}: trial {shown}"
+        fields = {n: v for n, v in values.items() if not n.startswith(TRAFFIC)}
+        cfg = update_config(base, _nested(fields), source=where)
+        if spec.traffic is None:
+            digest = json.dumps([cfg.model_dump(mode="json"), seeds], sort_keys=True)
+        else:
+            changes = {n.removeprefix(TRAFFIC): v for n, v in values.items() if n not in fields}
+            merged = {**spec.traffic.model_dump(), **changes}
+            section = validate(_Traffic, {"traffic": merged}, where).traffic
+            digest = json.dumps(
+                [cfg.model_dump(mode="json"), section.model_dump(mode="json"), seeds],
+                sort_keys=True,
+            )
         key = hashlib.sha256(digest.encode()).hexdigest()[:12]
         if key in keys:
-            raise InputError(f"{label}: trial {shown} repeats another trial's config")
+            raise InputError(f"{where} repeats another trial's config")
+        keys.add(key)
+        if spec.traffic is not None:
+            setup, agents = checks.trial(cfg, section, seeds, where)
+            trials.append(Trial(values, cfg, seeds, key, setup, agents))
+            continue
         try:
             check_population(cfg, len(seeds))
         except InputError as err:
-            raise InputError(f"{label}: trial {shown}: {err}") from None
-        keys.add(key)
+            raise InputError(f"{where}: {err}") from None
         trials.append(Trial(values, cfg, seeds, key))
     return trials
 
 
+class _TrafficChecks:
+    """What `lqrl traffic` would refuse of a traffic trial, found before Ray starts: the
+    agents' and network's files (each read once), the --controlled SPEC and its controllers,
+    a count larger than the ring's vehicles, an agent trained on another plant."""
+
+    def __init__(self, root: Path, label: str) -> None:
+        # Resolved: a Ray worker's current folder need not be this one's.
+        self.root = root.resolve()
+        self.label = label
+        self.agents: dict[str, Any] = {}
+        self.networks: set[tuple[str, str]] = set()
+
+    def _agent(self, given: str) -> Any:
+        from lqrl.compare import load_contenders
+
+        path = self.root / given
+        if str(path) not in self.agents:
+            if not path.exists():
+                raise InputError(
+                    f"{self.label}: traffic.agents: {shorten(given)}: no such run in "
+                    f"{shorten(str(self.root))} (the spec's folder)"
+                )
+            found = load_contenders([path])
+            if len(found) != 1:  # a population folder stands for its members
+                raise InputError(
+                    f"{self.label}: traffic.agents: {shorten(str(path))} holds {len(found)} "
+                    "agents; name one per entry (a member's folder, seed-K)"
+                )
+            self.agents[str(path)] = found[0]
+        return self.agents[str(path)]
+
+    def trial(
+        self, cfg: Config, section: TrafficSection, seeds: list[int], where: str
+    ) -> tuple[TrafficSetup, tuple[str, ...]]:
+        """The trial's `TrafficSetup` (its files resolved from the spec's folder) and agents'
+        folders, once all is found to run; else an `InputError` naming the trial."""
+        import torch
+
+        from lqrl.agents import check_same_plant
+        from lqrl.experiment import Experiment
+        from lqrl.sim.platoon import _controller
+        from lqrl.sim.traffic import TrafficSetup, choose, parse_controlled
+        from lqrl.traffic.networks import Scenario, file_scenario
+        from lqrl.traffic.ring import Ring
+
+        experiment = Experiment(cfg)
+        agents, folders = [], []
+        for given in section.agents:
+            agent = self._agent(given)
+            if agent.trained is not None:
+                check_same_plant(f"{where}: agent {given}", agent.trained, cfg, "traffic")
+            agents.append((agent.label, agent.controller))
+            folders.append(str(self.root / given))
+        network, routes = section.network, section.routes
+        if network not in ("ring", "merge"):
+            network, routes = str(self.root / network), str(self.root / (routes or ""))
+            if (network, routes) not in self.networks:
+                file_scenario(network, routes)
+                self.networks.add((network, routes))
+        ring = Ring(section.ring_length, section.ring_vehicles, perturbation=section.perturbation)
+        try:
+            items = parse_controlled(section.controlled) if section.controlled else []
+            for item in items:
+                _controller(experiment, item.driver, agents)
+            if network == "ring":
+                ids = tuple(f"v{i:02d}" for i in range(ring.vehicles))
+                for seed in seeds:  # what each seed's draw of a share asks of the ring
+                    choose(
+                        items, Scenario(Path(), Path(), ids), torch.Generator().manual_seed(seed)
+                    )
+        except InputError as err:
+            raise InputError(f"{where}: traffic.controlled: {err}") from None
+        setup = TrafficSetup(
+            network=network,
+            routes=routes,
+            controlled=section.controlled,
+            duration=section.duration,
+            warmup=section.warmup,
+            seeds=tuple(seeds),
+            ring=ring,
+            main_flow=section.main_flow,
+            ramp_flow=section.ramp_flow,
+            engine=section.engine,
+            shield=section.shield,
+            every=section.record_every,
+        )
+        return setup, tuple(folders)
+
+
 def finished(folder: Path, trial: Trial) -> bool:
     """Whether `folder` holds the trial's complete population: its summary written, every
-    member at train.episodes or stopped where its J or gradient was not finite. A damaged
-    summary is an `InputError` naming it (`lqrl.train.trainer.read_summary`)."""
+    member at train.episodes or stopped where its J or gradient was not finite; of a traffic
+    trial, its traffic.json with a row of every seed. A damaged summary or traffic.json is an
+    `InputError` naming it (`lqrl.train.trainer.read_summary`, `traffic_rows`)."""
     from lqrl.train.trainer import read_summary
 
+    if trial.setup is not None:
+        report = folder / TRAFFIC_REPORT
+        return report.exists() and sorted(traffic_rows(report)["seed"].tolist()) == sorted(
+            trial.seeds
+        )
     path = folder / "population.csv"
     if not path.exists():
         return False
@@ -307,6 +553,32 @@ def finished(folder: Path, trial: Trial) -> bool:
         raise InputError(f"{err}; remove the trial's folder {folder} to train it again") from None
     done = (table["episodes"] == trial.config.train.episodes) | (table["stop"] == "not finite")
     return sorted(table["seed"].tolist()) == sorted(trial.seeds) and bool(done.all())
+
+
+TRAFFIC_REPORT = "traffic.json"
+"""A traffic trial's report (`lqrl.sim.traffic.FILES`), written once its run is complete."""
+
+
+def traffic_rows(path: Path) -> pd.DataFrame:
+    """The per-seed rows of the traffic.json at `path`: seed and `TRAFFIC_FIGURES` (NaN where
+    a run has no such figure); a damaged one is an `InputError` naming it."""
+    again = f"remove the trial's folder {shorten(str(path.parent))} to run it again"
+    try:
+        report = read_json(path, "trial's traffic report", FILE_BYTES["json"])
+    except InputError as err:
+        raise InputError(f"{err}; {again}") from None
+    rows = report.get("rows") if isinstance(report, dict) else None
+    names = ("seed", *TRAFFIC_FIGURES)
+    if not isinstance(rows, list) or not all(
+        isinstance(row, dict)
+        and all(isinstance(row.get(n), int | float) for n in names)
+        and isinstance(row["seed"], int)
+        for row in rows
+    ):
+        raise InputError(
+            f"{shorten(str(path))}: not a traffic report of seeds and figures; {again}"
+        )
+    return pd.DataFrame([[row[n] for n in names] for row in rows], columns=list(names))
 
 
 def _train_trial(config: dict[str, Any], seeds: list[int], folder: str, every: int) -> None:
@@ -323,6 +595,27 @@ def _train_trial(config: dict[str, Any], seeds: list[int], folder: str, every: i
     train_population(
         cfg, seeds, folder, resume=resume, checkpoint_every=every, progress=False, workers=1
     )
+
+
+def _traffic_trial(
+    config: dict[str, Any], setup: TrafficSetup, agents: list[str], folder: str
+) -> None:
+    """A traffic trial as a Ray task: `lqrl traffic`'s run of `setup` with the agents in
+    `agents` (agent, agent2, ...) into `folder` (one left by an interrupted run replaced)."""
+    import torch
+
+    from lqrl.compare import load_contenders
+    from lqrl.config import config_from_dict
+    from lqrl.experiment import Experiment
+    from lqrl.sim.traffic import run_traffic
+
+    torch.set_num_threads(1)
+    experiment = Experiment(config_from_dict(config))
+    drivers = []
+    for path in agents:
+        (agent,) = load_contenders([path])
+        drivers.append((agent.label, experiment.executed(agent.controller)))
+    run_traffic(experiment, setup, drivers, folder, overwrite=True, progress=False)
 
 
 LOOPBACK = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
@@ -520,7 +813,8 @@ def _earlier_spec(folder: Path) -> SweepSpec | None:
 
 
 def _document(spec: SweepSpec) -> str:
-    return spec.model_dump_json(indent=2) + "\n"
+    # A training sweep's spec is written as it was before traffic sweeps existed.
+    return spec.model_dump_json(indent=2, exclude=None if spec.traffic else {"traffic"}) + "\n"
 
 
 def run_sweep(
@@ -581,7 +875,7 @@ def run_sweep(
             if ray is not None:
                 _stop_ray(ray, address)
         members = _members(trials, folders)
-        ranked = rank(members, trials, spec.metric)
+        ranked = rank(members, trials, spec.metric, spec.directions)
         _write(run.path, spec, members, ranked)
         if replacing:
             _drop_other_trials(run, set(folders))
@@ -601,11 +895,15 @@ def _run_trials(
     say: Callable[[str], None],
 ) -> None:
     """The trials `todo` as Ray tasks until all are done; Ctrl-C or SIGTERM cancels them."""
-    task = ray.remote(num_cpus=1, max_retries=0)(_train_trial)
-    pending = {
-        task.remote(t.config.model_dump(mode="json"), t.seeds, str(folders[t.key]), every): t
-        for t in todo
-    }
+    train = ray.remote(num_cpus=1, max_retries=0)(_train_trial)
+    drive = ray.remote(num_cpus=1, max_retries=0)(_traffic_trial)
+    pending = {}
+    for t in todo:
+        config, folder = t.config.model_dump(mode="json"), str(folders[t.key])
+        if t.setup is None:
+            pending[train.remote(config, t.seeds, folder, every)] = t
+        else:
+            pending[drive.remote(config, t.setup, list(t.agents), folder)] = t
     try:
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
@@ -622,10 +920,10 @@ def _run_trials(
 
 def _drop_other_trials(run: RunFolder, keep: set[str]) -> None:
     """Remove the trials of an earlier sweep that this one does not share (each checked to
-    hold nothing but its population)."""
+    hold nothing but its population or traffic run)."""
     for folder in sorted((run.path / TRIALS).iterdir()):
         if TRIAL.fullmatch(folder.name) and folder.name not in keep:
-            remove_run(folder, "population")
+            remove_run(folder, trial_kind(folder))
 
 
 def _members(trials: Sequence[Trial], folders: Mapping[str, Path]) -> pd.DataFrame:
@@ -633,7 +931,10 @@ def _members(trials: Sequence[Trial], folders: Mapping[str, Path]) -> pd.DataFra
 
     frames = []
     for trial in trials:
-        table = read_summary(folders[trial.key] / "population.csv")
+        if trial.setup is not None:
+            table = traffic_rows(folders[trial.key] / TRAFFIC_REPORT)
+        else:
+            table = read_summary(folders[trial.key] / "population.csv")
         table.insert(0, "trial", trial.key)
         for i, (name, value) in enumerate(trial.values.items()):
             table.insert(1 + i, name, value if not isinstance(value, list) else json.dumps(value))
@@ -641,21 +942,25 @@ def _members(trials: Sequence[Trial], folders: Mapping[str, Path]) -> pd.DataFra
     return pd.concat(frames, ignore_index=True)
 
 
-def rank(members: pd.DataFrame, trials: Sequence[Trial], metric: str) -> pd.DataFrame:
-    """Per trial: its swept values, seeds and, for each of `FIGURES`, the IQM over its seeds
-    with the 95% bootstrap interval (FIGURE, FIGURE_lo, FIGURE_hi); best `metric` first."""
+def rank(
+    members: pd.DataFrame,
+    trials: Sequence[Trial],
+    metric: str,
+    directions: Mapping[str, bool] = LOWER_IS_BETTER,
+) -> pd.DataFrame:
+    """Per trial: its swept values, seeds and, for each figure of `directions` (each whether
+    lower is better; `FIGURES` by default), the IQM over its seeds with the 95% bootstrap
+    interval (FIGURE, FIGURE_lo, FIGURE_hi); best `metric` first."""
     rows = []
     for trial in trials:
         part = members[members["trial"] == trial.key]
         row: dict[str, Any] = {"trial": trial.key, "configuration": trial.label}
         row["seeds"] = len(part)
-        for figure in FIGURES:
+        for figure in directions:
             row |= iqm_columns(part[figure].to_numpy(dtype=float), figure)
         rows.append(row)
     table = pd.DataFrame(rows)
-    return table.sort_values(
-        metric, ascending=LOWER_IS_BETTER[metric], kind="stable", ignore_index=True
-    )
+    return table.sort_values(metric, ascending=directions[metric], kind="stable", ignore_index=True)
 
 
 def markdown(spec: SweepSpec, ranked: pd.DataFrame) -> str:
@@ -663,17 +968,20 @@ def markdown(spec: SweepSpec, ranked: pd.DataFrame) -> str:
     lines = [f"# Sweep {spec.name}", ""]
     if spec.description:
         lines += [spec.description, ""]
-    better = "lower" if LOWER_IS_BETTER[spec.metric] else "higher"
+    figures = tuple(spec.directions)
+    better = "lower" if spec.directions[spec.metric] else "higher"
     lines.append(
         f"Seeds {spec.seeds} per configuration; interquartile mean [95% bootstrap interval] "
         f"over seeds; ranked by {spec.metric} ({better} is better)."
     )
-    lines += ["", "| rank | configuration | seeds | " + " | ".join(FIGURES) + " |"]
-    lines.append("|---:|---|---:|" + "---|" * len(FIGURES))
+    lines += ["", "| rank | configuration | seeds | " + " | ".join(figures) + " |"]
+    lines.append("|---:|---|---:|" + "---|" * len(figures))
     for i, row in enumerate(ranked.to_dict("records"), start=1):
-        cells = [interval_text(row[f], row[f"{f}_lo"], row[f"{f}_hi"]) for f in FIGURES]
+        cells = [interval_text(row[f], row[f"{f}_lo"], row[f"{f}_hi"]) for f in figures]
         label = f"| {i} | {row['configuration']} | {row['seeds']} | "
         lines.append(label + " | ".join(cells) + " |")
+    if spec.traffic is not None:
+        lines += ["", TRAFFIC_UNITS]
     return "\n".join(lines) + "\n"
 
 
