@@ -386,9 +386,9 @@ def _foreign(path: Path, kind: str | None) -> Path | None:
 
 def _what_it_holds(folder: Path) -> tuple[str | None, list[str]]:
     """(kind, entries) of the run in `folder`: from its manifest (`read_manifest`), else
-    recognised by the files a run of that kind writes; ("other", []) for files lqrl did not
-    write, (None, []) if empty but for leftovers. A damaged or forged manifest is an
-    `InputError`."""
+    recognised by the files a run of that kind writes (a population by member folders that
+    hold training runs); ("other", []) for files lqrl did not write, (None, []) if empty but
+    for leftovers. A damaged or forged manifest is an `InputError`."""
     names = {p.name for p in folder.iterdir() if not TEMP_NAME.fullmatch(p.name)}
     if not names:
         return None, []
@@ -402,6 +402,18 @@ def _what_it_holds(folder: Path) -> tuple[str | None, list[str]]:
     for kind, first in (("simulate", "simulation_log.csv"), ("compare", "comparison.md")):
         if first in names:
             return kind, [name for name in KNOWN_FILES[kind] if name in names]
+    # A population killed while writing its first checkpoints: members, no manifest yet.
+    members = [name for name in names if MEMBER.fullmatch(name)]
+    if members and all(
+        name in KNOWN_FILES["population"]
+        or (
+            name in members
+            and (folder / name).is_dir()
+            and _what_it_holds(folder / name)[0] in ("train", None)
+        )
+        for name in names
+    ):
+        return "population", sorted(names)
     return "other", []
 
 

@@ -26,10 +26,10 @@ loopback interface (whatever RAY_ADDRESS says), or on the cluster `address` name
 need lqrl installed and --out on storage they all see). A trial's folder is named by a hash of
 its resolved config (and traffic section) and seeds: a finished trial is skipped on rerun, an
 interrupted one resumed (a traffic trial run again); a folder holding another spec's sweep is
-replaced only with `overwrite`, reusing the trials the two share. Ctrl-C or SIGTERM cancels the
-running tasks, which keep their last checkpoints; a Ray that cannot be started or joined, or a
-task's error, is one line; a local Ray's processes are gone when the sweep ends, however it
-ends (`_RayWatch`, SIGKILL included). The results:
+replaced only with `overwrite`, reusing the trials the two share. Ctrl-C or SIGTERM stops the
+sweep and, with its driver, the running tasks, which keep their last checkpoints; a Ray that
+cannot be started or joined, or a task's error, is one line; a local Ray's processes are gone
+when the sweep ends, however it ends (`_RayWatch`, SIGKILL included). The results:
 sweep.csv (one row per trial and seed), sweep.md (per configuration the interquartile mean of
 each figure -- `FIGURES`, or a traffic sweep's `TRAFFIC_FIGURES` -- with its 95% bootstrap
 interval, ranked by `metric`), sweep.png and sweep.json (the spec).
@@ -591,9 +591,19 @@ def _train_trial(config: dict[str, Any], seeds: list[int], folder: str, every: i
     torch.set_num_threads(1)
     cfg = config_from_dict(config)
     resume = (Path(folder) / "lqrl-run.json").is_file()
+    # A trial killed (with the sweep's Ray) while writing its first checkpoints holds members
+    # but no manifest: nothing to resume, so it trains again and replaces them.
+    again = not resume and Path(folder).is_dir() and any(Path(folder).iterdir())
     # Ray gives the trial its CPU: the population stays in this process.
     train_population(
-        cfg, seeds, folder, resume=resume, checkpoint_every=every, progress=False, workers=1
+        cfg,
+        seeds,
+        folder,
+        resume=resume,
+        overwrite=again,
+        checkpoint_every=every,
+        progress=False,
+        workers=1,
     )
 
 
@@ -894,7 +904,10 @@ def _run_trials(
     every: int,
     say: Callable[[str], None],
 ) -> None:
-    """The trials `todo` as Ray tasks until all are done; Ctrl-C or SIGTERM cancels them."""
+    """The trials `todo` as Ray tasks until all are done. Ctrl-C, SIGTERM or a trial's error
+    leaves the tasks still running to the driver's shutdown, which ends them (Ray ends the
+    tasks a driver owns with it): `ray.cancel` of a task whose start is in flight makes Ray
+    2.61's driver fail a check and exit at once, leaving no line and no clean-up."""
     train = ray.remote(num_cpus=1, max_retries=0)(_train_trial)
     drive = ray.remote(num_cpus=1, max_retries=0)(_traffic_trial)
     pending = {}
@@ -904,18 +917,14 @@ def _run_trials(
             pending[train.remote(config, t.seeds, folder, every)] = t
         else:
             pending[drive.remote(config, t.setup, list(t.agents), folder)] = t
-    try:
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            trial = pending.pop(done[0])
-            try:
-                ray.get(done[0])
-            except Exception as err:  # a task's error, or its worker's death
-                raise _trial_error(ray, err, trial) from None
-            say(f"done {trial.key} ({trial.label})")
-    finally:
-        for ref in pending:
-            ray.cancel(ref)
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1)
+        trial = pending.pop(done[0])
+        try:
+            ray.get(done[0])
+        except Exception as err:  # a task's error, or its worker's death
+            raise _trial_error(ray, err, trial) from None
+        say(f"done {trial.key} ({trial.label})")
 
 
 def _drop_other_trials(run: RunFolder, keep: set[str]) -> None:

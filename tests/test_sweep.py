@@ -116,6 +116,37 @@ def test_a_four_trial_sweep_runs_on_local_ray_and_a_rerun_skips_all(tmp_path, mo
     assert (out / "sweep.csv").read_bytes() == before
 
 
+def test_a_trial_killed_in_its_first_checkpoint_trains_again(tmp_path, capsys) -> None:
+    """A trial's task killed with the sweep's Ray (SIGKILL: no clean-up) while writing its
+    first checkpoints leaves member files and no manifest: the rerun refused the folder as
+    "files lqrl did not write". Now the trial trains again, to what a fresh run gives, and a
+    user's file beside the members still makes the folder not lqrl's."""
+    (trial,) = plan(*load_spec(_spec(tmp_path, grid={"train.lr": [0.05]})))
+    config = trial.config.model_dump(mode="json")
+    begun = tmp_path / "begun"
+    train_population(trial.config, trial.seeds, begun, progress=False)
+    killed = tmp_path / "killed"
+    (killed / "seed-1").mkdir(parents=True)
+    for name in ("agent.pt", "agent.npy", "config.json"):
+        (killed / "seed-1" / name).write_bytes((begun / "seed-1" / name).read_bytes())
+    refused = ["train", "--seeds", "0:2", "--out", str(killed)]
+    refused += [item for setting in TINY for item in ("--set", setting)]
+    assert main(refused) == 2
+    assert "already holds a population run" in capsys.readouterr().err
+    sweep_module._train_trial(config, trial.seeds, str(killed), 10)
+    assert (killed / "population.csv").read_bytes() == (begun / "population.csv").read_bytes()
+    for seed in trial.seeds:
+        member = f"seed-{seed}/agent.npy"
+        assert (killed / member).read_bytes() == (begun / member).read_bytes()
+    mine = tmp_path / "mine"
+    (mine / "seed-1").mkdir(parents=True)
+    (mine / "seed-1" / "agent.pt").write_bytes((begun / "seed-1" / "agent.pt").read_bytes())
+    (mine / "notes.txt").write_text("mine")
+    with pytest.raises(Exception, match="holds files lqrl did not write"):
+        sweep_module._train_trial(config, trial.seeds, str(mine), 10)
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt", "seed-1"]
+
+
 def test_random_search_draws_the_same_trials_from_its_seed(tmp_path) -> None:
     space = {
         "train.lr": {"log_uniform": [0.01, 0.3]},
