@@ -246,6 +246,10 @@ def test_the_20_s_ring_in_sumo_and_in_lqrl(tmp_path: Path, capsys: pytest.Captur
     assert len(start) == 22 and len(table) == 22 * 401
     assert np.allclose(start["speed"], Ring().steady_speed(), atol=1e-12)
     assert start[start["vehicle"] == "v00"]["controller"].item() == "pi"
+    # Each car's lane: the ring's quarter it starts on (230 / 4 m each).
+    quarter = (start["position"] // (230 / 4)).astype(int)
+    assert (start["lane"] == "e" + quarter.astype(str) + "_0").all()
+    assert set(table["lane"]) == {"e0_0", "e1_0", "e2_0", "e3_0"}
     # A steady speed that s_e(v) = (2 + v) / sqrt(1 - (v / 30)^4) = 230 / 22 - 5 makes.
     v = Ring().steady_speed()
     assert math.isclose((2 + v) / math.sqrt(1 - (v / 30) ** 4), 230 / 22 - 5, rel_tol=1e-12)

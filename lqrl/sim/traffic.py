@@ -2,9 +2,9 @@
 user's files), the vehicles lqrl controls and with what, run in SUMO (`lqrl.traffic.sumo`) or,
 for the ring, in lqrl's own simulator (`lqrl.traffic.ring`), once per seed, measured after the
 transient (`lqrl.traffic.waves`) and written: traffic.md and traffic.json (one row per seed and
-the figures' means), trajectories.csv (every vehicle's speed, acceleration, distance and lane
-per recorded step; on the ring its position along it), time_space.png (the ring's first seed),
-sumo.log (SUMO's own messages) and config.json.
+the figures' means), trajectories.csv (every vehicle's speed, acceleration, distance and, in
+SUMO, lane per recorded step; on the ring its position along it), time_space.png (the ring's
+first seed), sumo.log (SUMO's own messages) and config.json.
 
 The --controlled SPEC: comma-separated items DRIVER[:COUNT | =SHARE | @ID+ID+...], DRIVER a
 controller as `lqrl platoon` names it (lqr, pid, cth, zero, idm[...], followerstopper[U=...],
@@ -234,7 +234,8 @@ def drive(
 
 
 def _arrays(trace: SumoTrace, steps: int) -> dict[str, np.ndarray]:
-    """The trace's samples as [S, M] arrays by recorded step and vehicle (NaN: absent)."""
+    """The trace's samples as [S, M] arrays by recorded step and vehicle (NaN, and lane index
+    -1: absent)."""
     c = trace.columns()
     rows = c["step"] // trace.every
     shape = (steps // trace.every + 1, len(trace.names))
@@ -243,6 +244,9 @@ def _arrays(trace: SumoTrace, steps: int) -> dict[str, np.ndarray]:
         grid = np.full(shape, np.nan)
         grid[rows, c["vehicle"]] = c[name]
         out[name] = grid
+    lane = np.full(shape, -1, dtype=np.int64)
+    lane[rows, c["vehicle"]] = c["lane"]
+    out["lane"] = lane
     return out
 
 
@@ -309,6 +313,7 @@ def _sumo_seed(
             "speed": grids["speed"].reshape(-1),
             "acceleration": grids["acceleration"].reshape(-1),
             "distance": grids["distance"].reshape(-1),
+            "lane": np.array([*trace.lanes, ""], dtype=object)[grids["lane"].reshape(-1)],
         }
     )
     if positions is not None:
