@@ -227,12 +227,17 @@ class _Index:
         self.names = names
         self.of: dict[str, int] = {}
 
-    def __call__(self, name: str) -> int:
-        found = self.of.get(name)
-        if found is None:
-            found = self.of[name] = len(self.names)
-            self.names.append(name)
-        return found
+    def __call__(self, names: list[str]) -> np.ndarray:
+        """The indices [len(names)] of `names`, those not seen before numbered on."""
+        of = self.of
+        found = [of.get(name, -1) for name in names]
+        if -1 in found:
+            for i, name in enumerate(names):
+                if found[i] == -1:
+                    found[i] = of.setdefault(name, len(self.names))
+                    if found[i] == len(self.names):
+                        self.names.append(name)
+        return np.array(found, dtype=np.int64)
 
 
 class _Controls:
@@ -369,16 +374,16 @@ def cosimulate(
                 controls.results = results
                 trace.controlled_gap.append(_smallest_gap(controls, results))
                 if k % every == 0 and results:
-                    ids = list(results)
+                    rows = list(results.values())
                     values = np.array(
-                        [[results[v][c] for c in (_SPEED, _ACCEL, _DISTANCE)] for v in ids]
+                        [(r[_SPEED], r[_ACCEL], r[_DISTANCE]) for r in rows], dtype=np.float64
                     )
-                    trace.step.append(np.full(len(ids), k, dtype=np.int64))
-                    trace.vehicle.append(np.array([names(v) for v in ids], dtype=np.int64))
+                    trace.step.append(np.full(len(rows), k, dtype=np.int64))
+                    trace.vehicle.append(names(list(results)))
                     trace.speed.append(values[:, 0])
                     trace.acceleration.append(values[:, 1])
                     trace.distance.append(values[:, 2])
-                    trace.lane.append(np.array([lanes(results[v][_LANE]) for v in ids]))
+                    trace.lane.append(lanes([r[_LANE] for r in rows]))
                 if bar is not None:
                     bar.update(1)
         finally:
