@@ -230,14 +230,11 @@ class _Index:
     def __call__(self, names: list[str]) -> np.ndarray:
         """The indices [len(names)] of `names`, those not seen before numbered on."""
         of = self.of
-        found = [of.get(name, -1) for name in names]
-        if -1 in found:
-            for i, name in enumerate(names):
-                if found[i] == -1:
-                    found[i] = of.setdefault(name, len(self.names))
-                    if found[i] == len(self.names):
-                        self.names.append(name)
-        return np.array(found, dtype=np.int64)
+        for name in names:
+            if name not in of:
+                of[name] = len(self.names)
+                self.names.append(name)
+        return np.array([of[name] for name in names], dtype=np.int64)
 
 
 class _Controls:
@@ -267,9 +264,9 @@ class _Controls:
         self.min_gaps: dict[str, float] = {}
         self.last_edge: dict[str, str] = {}
         """Each controlled vehicle's route's last edge (where its lane may end: it arrives)."""
-        self.lanes: dict[str, tuple[int, int, bool, float]] = {}
-        """Per lane id: its index, its edge's lane count, whether it leads anywhere, its
-        length [m] (`_lane`)."""
+        self.lanes: dict[str, tuple[str, int, int, bool, float]] = {}
+        """Per lane id: its edge, its index, its edge's lane count, whether it leads anywhere,
+        its length [m] (`_lane`)."""
         self.shielded = 0
         """Vehicle-steps on which the shield changed a command."""
 
@@ -434,12 +431,14 @@ def _leaving(sumo: Any, controls: _Controls, watched: set[str], closed: bool, t:
             controls.done[r] = True
 
 
-def _lane(sumo: Any, controls: _Controls, lane: str) -> tuple[int, int, bool, float]:
-    """The lane's index, its edge's lane count, whether it has links on, and its length [m]."""
+def _lane(sumo: Any, controls: _Controls, lane: str) -> tuple[str, int, int, bool, float]:
+    """The lane's edge, its index (SUMO names a lane EDGE_INDEX), its edge's lane count,
+    whether it has links on, and its length [m]."""
     found = controls.lanes.get(lane)
     if found is None:
         edge = sumo.lane.getEdgeID(lane)
         found = controls.lanes[lane] = (
+            edge,
             int(lane.rsplit("_", 1)[1]),
             sumo.edge.getLaneNumber(edge),
             bool(sumo.lane.getLinks(lane)),
@@ -467,7 +466,7 @@ def _in_path(
         if ahead is not None:
             best = (leader[1] + min_gap, ahead[_SPEED], ahead[_ACCEL])
     lane = mine[_LANE]
-    index, count, links, length = _lane(sumo, controls, lane)
+    edge, index, count, links, length = _lane(sumo, controls, lane)
     if count > 1:
         sides = []
         if index + 1 < count:
@@ -486,7 +485,7 @@ def _in_path(
                 room = dynamics.d0 / 2 + closing**2 / (2 * YIELD_DECEL)
                 if gap + min_gap >= room and sumo.vehicle.getSignals(other) & toward:
                     best = (gap + min_gap, ahead[_SPEED], ahead[_ACCEL])
-    if not links and sumo.lane.getEdgeID(lane) != controls.last_edge[vid]:
+    if not links and edge != controls.last_edge[vid]:
         end = length - mine[_POSITION]
         if end < best[0]:
             best = (max(end, 0.0), 0.0, 0.0)
